@@ -1,0 +1,165 @@
+"""Camera, marker-geometry and image-effect parameters, validated from TOML."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from visform.errors import InputError
+from visform.io.tables import Table, check_rgb
+
+Matrix3 = NDArray[np.float64]  # (3, 3)
+
+
+@dataclass(frozen=True)
+class MarkerGeometry:
+    """Robot body and colour bars, metres. Bars are rectangles centred on the
+    robot's heading axis at +/- bar_offset from the robot's centre, `bar_length`
+    across the heading and `bar_width` along it."""
+
+    body_length: float = 0.075
+    body_width: float = 0.065
+    bar_length: float = 0.05
+    bar_width: float = 0.016
+    bar_offset: float = 0.02
+
+    @classmethod
+    def from_table(cls, t: Table) -> "MarkerGeometry":
+        d = cls()
+        g = cls(**{k: t.float(k, getattr(d, k), positive=True) for k in d.__dataclass_fields__})
+        t.done()
+        if g.bar_offset * 2 < g.bar_width:
+            raise InputError(f"{t.where}.bar_offset: bars overlap (2*bar_offset < bar_width)")
+        return g
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A fixed camera over the floor. Either `homography` (world metres to
+    pixels) is given, or it follows from the pose: a pinhole of focal length
+    `focal_px` and principal point `principal`, at `height` metres over the
+    floor point `position`, turned by `yaw_deg` about the vertical (0: image u
+    along world +x, image v along world -y) and tilted by `tilt_deg` from
+    looking straight down."""
+
+    width: int = 640
+    height_px: int = 480
+    fps: float = 30.0
+    latency_frames: int = 0
+    focal_px: float = 600.0
+    principal: tuple[float, float] | None = None   # default: image centre
+    height: float = 1.5
+    tilt_deg: float = 0.0
+    yaw_deg: float = 0.0
+    position: tuple[float, float] = (0.0, 0.0)
+    matrix: Matrix3 | None = None                    # given homography, if any
+
+    @classmethod
+    def from_table(cls, t: Table) -> "CameraSpec":
+        width = t.int("width", 640, low=16, high=8192)
+        height_px = t.int("height_px", 480, low=16, high=8192)
+        principal = t.vector("principal", 2, None) if t.has("principal") else None
+        spec = cls(
+            width=width,
+            height_px=height_px,
+            fps=t.float("fps", 30.0, positive=True, high=1000.0),
+            latency_frames=t.int("latency_frames", 0, low=0, high=100),
+            focal_px=t.float("focal_px", 600.0, positive=True),
+            principal=None if principal is None else (float(principal[0]), float(principal[1])),
+            height=t.float("height", 1.5, positive=True),
+            tilt_deg=t.float("tilt_deg", 0.0, low=-60.0, high=60.0),
+            yaw_deg=t.float("yaw_deg", 0.0, low=-360.0, high=360.0),
+            position=tuple(t.vector("position", 2, [0.0, 0.0])),
+            matrix=t.matrix("homography", (3, 3), None),
+        )
+        t.done()
+        if spec.matrix is not None and abs(np.linalg.det(spec.matrix)) < 1e-12:
+            raise InputError(f"{t.where}.homography: singular matrix")
+        return spec
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in pixels, OpenCV's order."""
+        return self.width, self.height_px
+
+    def homography(self) -> Matrix3:
+        """World metres (x, y, 1) to image pixels (u, v, 1)."""
+        if self.matrix is not None:
+            return np.array(self.matrix, dtype=float)
+        cx, cy = self.principal if self.principal is not None else (
+            (self.width - 1) / 2.0, (self.height_px - 1) / 2.0)
+        K = np.array([[self.focal_px, 0.0, cx], [0.0, self.focal_px, cy], [0.0, 0.0, 1.0]])
+        yaw, tilt = np.radians(self.yaw_deg), np.radians(self.tilt_deg)
+        # Camera axes (rows) in world coordinates, looking down: x_c = +x, y_c = -y, z_c = -z.
+        down = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+        c, s = np.cos(yaw), np.sin(yaw)
+        rz = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])     # world -> yawed world
+        ct, st = np.cos(tilt), np.sin(tilt)
+        rx = np.array([[1.0, 0.0, 0.0], [0.0, ct, -st], [0.0, st, ct]])  # pitch about camera x
+        R = rx @ down @ rz
+        centre = np.array([self.position[0], self.position[1], self.height])
+        t = -R @ centre
+        H = K @ np.column_stack([R[:, 0], R[:, 1], t])
+        return H / H[2, 2]
+
+
+@dataclass(frozen=True)
+class Occluder:
+    """A rectangle (pixels) that moves over the scene from `start` at `velocity`,
+    visible during [t_on, t_off)."""
+
+    size: tuple[float, float]
+    start: tuple[float, float]
+    velocity: tuple[float, float] = (0.0, 0.0)
+    t_on: float = 0.0
+    t_off: float = float("inf")
+    colour: tuple[int, int, int] = (90, 80, 70)
+
+
+@dataclass(frozen=True)
+class EffectsSpec:
+    """Image effects, all off by default. Each is seeded by the run's seed."""
+
+    noise_sigma: float = 0.0           # Gaussian sensor noise, grey levels
+    blur_sigma: float = 0.0            # Gaussian blur, pixels
+    gradient: float = 0.0              # linear lighting ramp across the frame, fraction
+    vignette: float = 0.0              # darkening at the corners, fraction
+    brightness_amplitude: float = 0.0  # global brightness oscillation, fraction
+    brightness_period: float = 10.0    # s
+    jpeg_quality: int = 0              # 0: off, else 1-100
+    distractors: int = 0               # marker-coloured non-robot objects on the floor
+    floor: str = "plain"               # "plain", "texture" or an image path
+    floor_colour: tuple[int, int, int] = (150, 150, 145)
+    occluders: tuple[Occluder, ...] = ()
+
+    @classmethod
+    def from_table(cls, t: Table) -> "EffectsSpec":
+        occluders = []
+        if t.has("occluders"):
+            for o in t.tables("occluders"):
+                occluders.append(Occluder(
+                    size=tuple(o.vector("size", 2, positive=True)),
+                    start=tuple(o.vector("start", 2)),
+                    velocity=tuple(o.vector("velocity", 2, [0.0, 0.0])),
+                    t_on=o.float("t_on", 0.0, nonnegative=True),
+                    t_off=o.float("t_off", 1e9, nonnegative=True),
+                    colour=check_rgb(o.raw("colour", [90, 80, 70]), f"{o.where}.colour"),
+                ))
+                o.done()
+        spec = cls(
+            noise_sigma=t.float("noise_sigma", 0.0, nonnegative=True, high=100.0),
+            blur_sigma=t.float("blur_sigma", 0.0, nonnegative=True, high=20.0),
+            gradient=t.float("gradient", 0.0, low=-0.9, high=0.9),
+            vignette=t.float("vignette", 0.0, nonnegative=True, high=0.9),
+            brightness_amplitude=t.float("brightness_amplitude", 0.0, nonnegative=True, high=0.9),
+            brightness_period=t.float("brightness_period", 10.0, positive=True),
+            jpeg_quality=t.int("jpeg_quality", 0, low=0, high=100),
+            distractors=t.int("distractors", 0, low=0, high=1000),
+            floor=t.str("floor", "plain"),
+            floor_colour=check_rgb(t.raw("floor_colour", [150, 150, 145]), f"{t.where}.floor_colour"),
+            occluders=tuple(occluders),
+        )
+        t.done()
+        return spec

@@ -1,0 +1,149 @@
+"""The `visform` command: a thin argparse front. Each subcommand calls one
+library function, imported only when that subcommand runs.
+
+Exit status: 0 success, 2 bad input (one line on stderr), 1 internal error,
+130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import traceback
+
+from visform.errors import InputError
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = _nonnegative_int(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("must be >= 1, got 0")
+    return value
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but usage errors are one line and exit 2."""
+
+    def error(self, message: str) -> None:  # noqa: D102
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        sys.exit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="visform", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    run = sub.add_parser("run", help="run a closed-loop scenario")
+    run.add_argument("scenario", nargs="?", default="paper-experiment",
+                     help="built-in name or TOML path (default: paper-experiment)")
+    run.add_argument("--out", help="output directory (default runs/<scenario>-<timestamp>)")
+    run.add_argument("--no-video", action="store_true", help="do not write video.mp4")
+    run.add_argument("--record", metavar="FILE.mkv", help="record the camera stream losslessly (FFV1)")
+    run.add_argument("--calibration", metavar="FILE", help="calibration TOML file")
+    run.add_argument("--duration", type=_positive_float, metavar="S", help="simulated seconds")
+    run.add_argument("--seed", type=_nonnegative_int, metavar="N", help="random seed")
+    run.set_defaults(handler="visform.loop:run_command")
+
+    scen = sub.add_parser("scenarios", help="list the built-in scenarios")
+    scen.set_defaults(handler="visform.cli:scenarios_command")
+
+    track = sub.add_parser("track", help="track robots in a video, image folder, dataset or camera")
+    track.add_argument("source", help="video file, image folder, dataset folder, or cam:N")
+    track.add_argument("--markers", metavar="FILE", help="JSON file with the robots' colours")
+    track.add_argument("--calibration", metavar="FILE", help="calibration TOML file")
+    track.add_argument("--formation", metavar="FILE", help="desired formation (scenario or TOML)")
+    track.add_argument("--out", default="track-out", help="output directory (default track-out)")
+    track.add_argument("--video", action="store_true", help="write annotated.mp4")
+    track.set_defaults(handler="visform.offline:track_command")
+
+    ev = sub.add_parser("eval", help="score the tracker on a labelled-frames dataset")
+    ev.add_argument("dataset", help="labelled-frames dataset folder")
+    ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.set_defaults(handler="visform.vision.evaluate:eval_command")
+
+    cal = sub.add_parser("calibrate", help="camera, colour and motor-model calibration")
+    calsub = cal.add_subparsers(dest="what", required=True, parser_class=_Parser)
+    cam = calsub.add_parser("camera", help="world-to-image homography")
+    src = cam.add_mutually_exclusive_group(required=True)
+    src.add_argument("--points", metavar="CSV", help="correspondences with header x,y,u,v (m, px)")
+    src.add_argument("--board", metavar="IMAGE", help="image of a chessboard on the floor")
+    cam.add_argument("--board-spec", metavar="TOML", help="board size, square size and pose")
+    cam.add_argument("--out", required=True, metavar="FILE", help="calibration TOML to write")
+    cam.set_defaults(handler="visform.calibrate.camera:calibrate_camera_command")
+    col = calsub.add_parser("colours", help="colour classes for the lighting seen")
+    col.add_argument("source", help="dataset folder, or frames (folder or video)")
+    col.add_argument("--clicks", metavar="CSV", help="frame,robot,u,v rough robot positions")
+    col.add_argument("--out", required=True, metavar="FILE", help="calibration TOML to write")
+    col.set_defaults(handler="visform.calibrate.colours:calibrate_colours_command")
+    dyn = calsub.add_parser("dynamics", help="motor-model constants from a step-test log")
+    dyn.add_argument("log", help="log.csv of `visform run step-test`, or a run directory")
+    dyn.add_argument("--out", required=True, metavar="FILE", help="calibration TOML to write")
+    dyn.set_defaults(handler="visform.calibrate.dynamics:calibrate_dynamics_command")
+
+    ds = sub.add_parser("dataset", help="labelled-frames datasets")
+    dssub = ds.add_subparsers(dest="what", required=True, parser_class=_Parser)
+    mk = dssub.add_parser("make", help="render a labelled-frames dataset from a scenario")
+    mk.add_argument("scenario", help="built-in name or TOML path")
+    mk.add_argument("--out", required=True, metavar="DIR", help="dataset folder to write")
+    mk.add_argument("--frames", type=_positive_int, default=100, metavar="N", help="frames (default 100)")
+    mk.set_defaults(handler="visform.io.dataset_make:make_command")
+
+    bench = sub.add_parser("bench", help="the performance suite")
+    bench.add_argument("--quick", action="store_true", help="short runs (under a minute)")
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--only", metavar="NAME", help="run only the benchmarks whose name contains NAME")
+    bench.set_defaults(handler="visform.bench:bench_command")
+    return p
+
+
+def scenarios_command(args: argparse.Namespace) -> int:
+    from visform import scenario
+
+    for name in scenario.builtin_names():
+        s = scenario.load(name)
+        print(f"{name:<20} {s.plane:<6} n={s.n:<3} {s.description}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    module, func = args.handler.split(":")
+    try:
+        return int(getattr(importlib.import_module(module), func)(args) or 0)
+    except InputError as exc:
+        sys.stderr.write(f"visform: error: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("visform: interrupted\n")
+        return 130
+    except BrokenPipeError:
+        return 0
+    except Exception:  # an internal error: keep the traceback for the bug report
+        traceback.print_exc()
+        sys.stderr.write("visform: internal error (exit 1); please report it with the traceback above\n")
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,208 @@
+"""Scenarios: frozen, validated parameters of a run, read once from TOML.
+
+A scenario names the control plane (``world``: ideal sensing in metres, the
+seed's simulations; ``image``: camera in the loop, pixels, the seed's
+experiment), the robots with their true motor constants and the controller's
+belief of them, the desired formation and its motion, and (image plane) the
+camera, its effects and the estimator.  The built-in files live in
+``visform/scenarios``; their comments document every key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from visform.camera.spec import CameraSpec, EffectsSpec, MarkerGeometry
+from visform.errors import InputError
+from visform.io.tables import Table, check_rgb, load_toml
+
+Vector = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MotorModel:
+    """Seed eq. (6) constants, SI units: Kv m/(s V), Tv s, Kphi rad/(s V), Tphi s."""
+
+    Kv: float
+    Tv: float
+    Kphi: float
+    Tphi: float
+
+    @classmethod
+    def from_table(cls, t: Table) -> "MotorModel":
+        m = cls(**{k: t.float(k, positive=True) for k in ("Kv", "Tv", "Kphi", "Tphi")})
+        t.done()
+        return m
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    id: int
+    pose: Vector            # (3,) x, y in m, phi in rad: the world's initial pose
+    gains: Vector           # (3,) k1, k2, k3 of seed eqs. (7), (9)
+    motor: MotorModel       # the world's true constants
+    model: MotorModel       # the controller's belief (defaults to `motor`)
+    front: tuple[int, int, int]   # RGB marker colours
+    back: tuple[int, int, int]
+
+
+@dataclass(frozen=True)
+class Timing:
+    duration: float     # s simulated
+    physics_dt: float   # s, fixed pymunk step
+    control_dt: float   # s, world-plane control period (image plane: 1/camera.fps)
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    kg: Vector          # (2n,) saturating-gain numerators, seed eq. (13)
+    a: float            # saturating-gain offset, seed eq. (13)
+    u_max: float        # V, per-motor voltage limit
+    v_hold: float       # control units/s: below this reference speed phi_r is held
+
+
+@dataclass(frozen=True)
+class FormationSpec:
+    desired: Vector     # (n, 2) xi_d(0) in control-plane units
+    velocity: Vector    # (2,) desired centroid velocity, units/s
+
+    def at(self, t: float) -> tuple[Vector, Vector]:
+        """Desired positions (n, 2) and their velocities (n, 2) at time t."""
+        return self.desired + self.velocity * t, np.broadcast_to(self.velocity, self.desired.shape)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    plane: str          # "world" or "image"
+    seed: int
+    timing: Timing
+    controller: ControllerSpec
+    formation: FormationSpec
+    arena: Vector       # (4,) xmin, xmax, ymin, ymax in m; walls on these lines
+    robots: tuple[RobotSpec, ...]
+    markers: MarkerGeometry
+    camera: CameraSpec
+    effects: EffectsSpec
+    source: str = ""    # where it was read from
+    extra: dict = field(default_factory=dict)   # tables owned by later stages (estimation, faults)
+
+    @property
+    def n(self) -> int:
+        return len(self.robots)
+
+    @property
+    def units(self) -> str:
+        return "m" if self.plane == "world" else "px"
+
+    def with_overrides(self, duration: float | None = None, seed: int | None = None) -> "Scenario":
+        timing = self.timing if duration is None else replace(self.timing, duration=duration)
+        return replace(self, timing=timing, seed=self.seed if seed is None else seed)
+
+
+def builtin_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("visform.scenarios").iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def builtin_path(name: str) -> Path:
+    return Path(str(resources.files("visform.scenarios").joinpath(f"{name}.toml")))
+
+
+def resolve(name_or_path: str) -> Path:
+    """A built-in scenario name or a TOML path."""
+    if name_or_path in builtin_names():
+        return builtin_path(name_or_path)
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        return path
+    raise InputError(f"scenario {name_or_path!r}: neither a built-in "
+                     f"({', '.join(builtin_names())}) nor a TOML file")
+
+
+def load(name_or_path: str) -> Scenario:
+    path = resolve(name_or_path)
+    return parse(load_toml(path), path.name, str(path))
+
+
+def parse(data: dict, filename: str, source: str = "") -> Scenario:
+    """Validate a parsed TOML scenario; errors name ``filename: field``."""
+    top = Table(data, f"{filename}:")
+    name = top.str("name", Path(filename).stem)
+    description = top.str("description", "")
+    plane = top.str("plane", choices=("world", "image"))
+    seed = top.int("seed", 0, low=0)
+    duration = top.float("duration", positive=True)
+
+    robots_t = top.tables("robots")
+    robots = tuple(_robot(t) for t in robots_t)
+    n = len(robots)
+    if n < 2:
+        raise InputError(f"{filename}: robots: need at least 2 robots, got {n}")
+    ids = [r.id for r in robots]
+    if len(set(ids)) != n:
+        raise InputError(f"{filename}: robots: duplicate id")
+    pairs = [(r.front, r.back) for r in robots]
+    if len(set(pairs)) != n:
+        raise InputError(f"{filename}: robots: two robots share the same (front, back) colours")
+
+    timing_t = top.table("timing")
+    physics_dt = timing_t.float("physics_dt", 0.002, positive=True)
+    control_dt = timing_t.float("control_dt", 0.02, positive=True)
+    timing_t.done()
+    if control_dt < physics_dt:
+        raise InputError(f"{filename}: timing.control_dt: must be >= physics_dt ({physics_dt:g})")
+
+    ctl = top.table("controller", required=True)
+    controller = ControllerSpec(
+        kg=ctl.vector("kg", 2 * n, positive=True),
+        a=ctl.float("a", positive=True),
+        u_max=ctl.float("u_max", 12.0, positive=True),
+        v_hold=ctl.float("v_hold", 1e-3 if plane == "world" else 0.5, nonnegative=True),
+    )
+    ctl.done()
+
+    form = top.table("formation", required=True)
+    desired = form.vector("desired", 2 * n).reshape(n, 2)
+    velocity = form.vector("velocity", 2, [0.0, 0.0])
+    form.done()
+
+    arena = top.vector("arena", 4, [-1.5, 1.5, -1.5, 1.5])
+    if arena[0] >= arena[1] or arena[2] >= arena[3]:
+        raise InputError(f"{filename}: arena: expected [xmin, xmax, ymin, ymax] with min < max")
+
+    markers = MarkerGeometry.from_table(top.table("markers"))
+    camera = CameraSpec.from_table(top.table("camera"))
+    effects = EffectsSpec.from_table(top.table("effects"))
+    extra = {k: top.raw(k) for k in ("estimation", "faults", "step_test") if top.has(k)}
+    top.done()
+
+    if plane == "image":
+        timing = Timing(duration, physics_dt, 1.0 / camera.fps)
+    else:
+        timing = Timing(duration, physics_dt, control_dt)
+    return Scenario(name, description, plane, seed, timing, controller,
+                    FormationSpec(desired, velocity), arena, robots, markers, camera,
+                    effects, source, extra)
+
+
+def _robot(t: Table) -> RobotSpec:
+    motor = MotorModel.from_table(t.table("motor", required=True))
+    model = MotorModel.from_table(t.table("model")) if t.has("model") else motor
+    spec = RobotSpec(
+        id=t.int("id", low=1),
+        pose=t.vector("pose", 3),
+        gains=t.vector("gains", 3, positive=True),
+        motor=motor,
+        model=model,
+        front=check_rgb(t.raw("front", [220, 40, 40]), f"{t.where}.front"),
+        back=check_rgb(t.raw("back", [235, 215, 40]), f"{t.where}.back"),
+    )
+    t.done()
+    return spec

@@ -1,0 +1,1 @@
+"""Built-in scenario TOML files (`visform scenarios` lists them)."""
