@@ -1,0 +1,277 @@
+"""The pymunk arena: a top-down Space without gravity, static walls on the
+arena bounds, one dynamic box body per robot driven by seed eq. (6)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pymunk
+from numpy.typing import NDArray
+from pymunk import batch
+
+from visform.camera.spec import MarkerGeometry
+from visform.errors import InputError
+from visform.scenario import MotorModel, RobotSpec, Scenario
+from visform.world.motors import Voltages, common_differential, lag_coefficients, wrap_angle
+
+Poses = NDArray[np.float64]        # (n, 3) x, y (m), phi (rad) in (-pi, pi]
+Velocities = NDArray[np.float64]   # (n, 2) forward speed v (m/s), yaw rate omega (rad/s)
+
+ROBOT_MASS = 0.3        # kg: a small two-wheeled lab robot with its battery
+WALL_RADIUS = 0.05      # m: walls are 0.1 m thick, their inner faces on the arena bounds
+FRICTION = 0.5          # Coulomb coefficient, robot-robot and robot-wall contacts
+COLLISION_SLOP = 2e-4   # m of overlap pymunk tolerates (its default 0.1 assumes pixels)
+OVERLAP_FIX = 0.1       # fraction of overlap pushed out per physics step (pymunk's default per 1/60 s frame)
+
+_GET = batch.BodyFields.ANGLE | batch.BodyFields.VELOCITY | batch.BodyFields.ANGULAR_VELOCITY
+_SET = batch.BodyFields.VELOCITY | batch.BodyFields.ANGULAR_VELOCITY
+_POSE = batch.BodyFields.POSITION | batch.BodyFields.ANGLE
+
+
+def robot_moment(geometry: MarkerGeometry, mass: float = ROBOT_MASS) -> float:
+    """Moment of inertia (kg m^2) of a uniform box body_length x body_width:
+    m (l^2 + w^2) / 12 (2.46e-4 kg m^2 for the default 0.3 kg, 75 x 65 mm)."""
+    return pymunk.moment_for_box(mass, (geometry.body_length, geometry.body_width))
+
+
+def footprint(poses: Poses, geometry: MarkerGeometry) -> NDArray[np.float64]:
+    """Corners (n, 4, 2) of each robot's body box, world metres."""
+    hl, hw = geometry.body_length / 2.0, geometry.body_width / 2.0
+    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)   # (n, 2, 2)
+    return poses[:, None, :2] + local @ rot.transpose(0, 2, 1)
+
+
+class World:
+    """Robots on a floor. ``step`` holds voltages over whole physics steps.
+
+    Each physics step, for all robots at once (pymunk's batch API, no per-body
+    Python callback): read the heading and the body's velocity, which includes
+    the last step's collision impulses and any ``push``; keep its component
+    along the heading as v and drop the lateral one (the wheels do not slip
+    sideways); advance v and omega exactly by one ZOH step of eq. (6); write
+    them back; let pymunk integrate positions and resolve contacts.
+
+    The forward speed is carried as a state, so that turning does not shave
+    it (re-projecting the world velocity on the new heading every step would
+    cost a factor cos(omega dt) per step); only the change pymunk made to the
+    velocity since it was written (contacts, pushes) is projected.  In free
+    motion v and omega are therefore exact at every step instant.
+
+    The world draws no random numbers (pymunk is deterministic for a given
+    order of operations); ``seed`` is kept for the run's record."""
+
+    def __init__(self, robots: Sequence[RobotSpec], arena: NDArray[np.float64],
+                 physics_dt: float, geometry: MarkerGeometry, seed: int = 0, *,
+                 where: str = "world"):
+        arena = np.asarray(arena, dtype=float)
+        if not (len(robots) >= 1 and arena.shape == (4,) and np.all(np.isfinite(arena))
+                and arena[0] < arena[1] and arena[2] < arena[3]):
+            raise ValueError("World: need >= 1 robot and arena [xmin, xmax, ymin, ymax], min < max")
+        if not (math.isfinite(physics_dt) and physics_dt > 0):
+            raise ValueError(f"World: physics_dt must be positive, got {physics_dt!r}")
+        start = np.array([r.pose for r in robots], dtype=float).reshape(-1, 3)
+        _check_inside(start, [r.id for r in robots], arena, geometry, where)
+
+        self.n = len(robots)
+        self.ids = tuple(r.id for r in robots)
+        self.arena = arena
+        self.physics_dt = float(physics_dt)
+        self.geometry = geometry
+        self.seed = seed
+        self.motors = [r.motor for r in robots]
+        self._lags = lag_coefficients(self.motors, self.physics_dt)
+        self._steps = 0
+
+        self._space, self._bodies = space, bodies = _build_space(start, arena, geometry, self.physics_dt)
+
+        # pymunk's batch records follow its body order: dynamic bodies as added, then static.
+        ids = batch.Buffer()
+        batch.get_space_bodies(space, batch.BodyFields.BODY_ID, ids)
+        order = list(memoryview(ids.int_buf()).cast("P"))
+        if order[:self.n] != [b.id for b in bodies]:
+            raise RuntimeError("pymunk batch order differs from the order robots were added")
+        get_layout = batch.get_body_layout(_GET)
+        set_layout = batch.get_body_layout(_SET)
+        self._get_cols = [get_layout[f][0] for f in
+                          (batch.BodyFields.ANGLE, batch.BodyFields.VELOCITY,
+                           batch.BodyFields.ANGULAR_VELOCITY)]
+        self._get_stride = get_layout.float_stride
+        self._get = batch.Buffer()
+        pose_layout = batch.get_body_layout(_POSE)
+        self._pose_cols = (pose_layout[batch.BodyFields.ANGLE][0], pose_layout[batch.BodyFields.POSITION][0])
+        self._pose_stride = pose_layout.float_stride
+        self._pose_buf = batch.Buffer()
+        # What we last wrote: (records, 3) velocity x, y and angular velocity, rows
+        # beyond n belong to static bodies and stay zero.  Exported once to pymunk.
+        self._written = np.zeros((len(order), set_layout.float_stride))
+        self._set = batch.Buffer()
+        self._set.set_float_buf(self._written)
+        vcol, wcol = set_layout[batch.BodyFields.VELOCITY][0], set_layout[batch.BodyFields.ANGULAR_VELOCITY][0]
+        self._wx = self._written[:self.n, vcol]
+        self._wy = self._written[:self.n, vcol + 1]
+        self._ww = self._written[:self.n, wcol]
+        self._v = np.zeros(self.n)        # forward speed state, m/s
+        self._c = np.empty(self.n)        # scratch: cos, sin of heading, products
+        self._s = np.empty(self.n)
+        self._tmp = np.empty(self.n)
+
+    @classmethod
+    def from_scenario(cls, s: Scenario) -> "World":
+        where = Path(s.source).name if s.source else s.name
+        return cls(s.robots, s.arena, s.timing.physics_dt, s.markers, s.seed, where=where)
+
+    @property
+    def time(self) -> float:
+        """Seconds simulated (whole physics steps times physics_dt)."""
+        return self._steps * self.physics_dt
+
+    @property
+    def poses(self) -> Poses:
+        buf = self._pose_buf
+        buf.clear()
+        batch.get_space_bodies(self._space, _POSE, buf)
+        rec = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, self._pose_stride)
+        a, p, n = self._pose_cols[0], self._pose_cols[1], self.n
+        return np.column_stack([rec[:n, p], rec[:n, p + 1], wrap_angle(rec[:n, a])])
+
+    @property
+    def velocities(self) -> Velocities:
+        """Forward speed and yaw rate of the bodies as they are now (after contacts)."""
+        phi, vx, vy, w = self._read()
+        v = self._v + (vx - self._wx) * np.cos(phi) + (vy - self._wy) * np.sin(phi)
+        return np.column_stack([v, w])
+
+    def step(self, voltages: Voltages, duration: float) -> None:
+        """Hold voltages (n, 2) [uR, uL] for ``duration`` s, a whole number of physics steps."""
+        steps = self._whole_steps(duration)
+        self._advance(self._voltages(voltages), steps)
+
+    def step_to(self, voltages: Voltages, t: float) -> None:
+        """Hold voltages until the physics step nearest to time ``t`` (s), for control
+        periods that are not whole physics steps (a 30 fps camera over 2 ms steps:
+        16 or 17 steps a frame, never drifting from the frame clock)."""
+        steps = round(t / self.physics_dt) - self._steps if math.isfinite(t) else -1
+        if steps < 0:
+            raise ValueError(f"World.step_to: t = {t!r} s is before the world's time {self.time!r} s")
+        self._advance(self._voltages(voltages), steps)
+
+    def _voltages(self, voltages: Voltages) -> Voltages:
+        u = np.asarray(voltages, dtype=float)
+        if u.shape != (self.n, 2) or not np.all(np.isfinite(u)):
+            raise ValueError(f"World.step: voltages must be finite, shape ({self.n}, 2); got {u.shape}")
+        return u
+
+    def _advance(self, u: Voltages, steps: int) -> None:
+        """The physics loop: ``steps`` ZOH steps of eq. (6) with pymunk in between."""
+        u_plus, u_minus = common_differential(u)
+        a_v, a_w = self._lags[:, 0], self._lags[:, 2]
+        b_v, b_w = self._lags[:, 1] * u_plus, self._lags[:, 3] * u_minus
+        v, c, s, tmp = self._v, self._c, self._s, self._tmp
+        wx, wy, ww = self._wx, self._wy, self._ww
+        space, dt = self._space, self.physics_dt
+        for _ in range(steps):
+            phi, vx, vy, w = self._read()
+            np.cos(phi, out=c)
+            np.sin(phi, out=s)
+            # v += (body velocity - what we wrote) . heading: contacts and pushes, no lateral part
+            np.subtract(vx, wx, out=tmp)
+            tmp *= c
+            v += tmp
+            np.subtract(vy, wy, out=tmp)
+            tmp *= s
+            v += tmp
+            v *= a_v
+            v += b_v
+            np.multiply(w, a_w, out=ww)
+            ww += b_w
+            np.multiply(v, c, out=wx)
+            np.multiply(v, s, out=wy)
+            batch.set_space_bodies(space, _SET, self._set)
+            space.step(dt)
+        self._steps += steps
+
+    def push(self, index: int, impulse: tuple[float, float]) -> None:
+        """Apply an impulse (N s, world frame) at robot ``index``'s centre."""
+        j = np.asarray(impulse, dtype=float)
+        if j.shape != (2,) or not np.all(np.isfinite(j)):
+            raise ValueError(f"World.push: impulse must be two finite numbers, got {impulse!r}")
+        body = self._bodies[self._index(index)]
+        body.apply_impulse_at_world_point((float(j[0]), float(j[1])), body.position)
+
+    def set_motor(self, index: int, motor: MotorModel) -> None:
+        """Replace robot ``index``'s true motor constants from now on."""
+        i = self._index(index)
+        self.motors[i] = motor
+        self._lags[i] = lag_coefficients([motor], self.physics_dt)[0]
+
+    def _read(self) -> tuple[NDArray[np.float64], ...]:
+        """Heading, velocity x, y and angular velocity (n,) views of the bodies' state."""
+        buf = self._get
+        buf.clear()
+        batch.get_space_bodies(self._space, _GET, buf)
+        rec = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, self._get_stride)
+        a, v, w = self._get_cols
+        n = self.n
+        return rec[:n, a], rec[:n, v], rec[:n, v + 1], rec[:n, w]
+
+    def _whole_steps(self, duration: float) -> int:
+        steps = round(duration / self.physics_dt) if math.isfinite(duration) else 0
+        if steps < 1 or abs(steps * self.physics_dt - duration) > 1e-9 * abs(duration):
+            raise ValueError(f"World.step: duration {duration!r} s is not a positive whole "
+                             f"number of physics steps of {self.physics_dt!r} s")
+        return steps
+
+    def _index(self, index: int) -> int:
+        if not 0 <= index < self.n:
+            raise IndexError(f"World: robot index {index} out of range 0..{self.n - 1}")
+        return index
+
+
+def _build_space(start: Poses, arena: NDArray[np.float64], geometry: MarkerGeometry,
+                 dt: float) -> tuple[pymunk.Space, list[pymunk.Body]]:
+    """A Space without gravity or damping, one box body per pose, walls on the arena."""
+    space = pymunk.Space()
+    space.gravity = (0.0, 0.0)
+    space.damping = 1.0
+    space.collision_slop = COLLISION_SLOP
+    space.collision_bias = (1.0 - OVERLAP_FIX) ** (1.0 / dt)
+    bodies = []
+    moment = robot_moment(geometry)
+    for pose in start:
+        body = pymunk.Body(ROBOT_MASS, moment)
+        body.position = (pose[0], pose[1])
+        body.angle = pose[2]
+        box = pymunk.Poly.create_box(body, (geometry.body_length, geometry.body_width))
+        box.friction = FRICTION
+        space.add(body, box)
+        bodies.append(body)
+    space.add(*_walls(space.static_body, arena))
+    return space, bodies
+
+
+def _walls(static: pymunk.Body, arena: NDArray[np.float64]) -> list[pymunk.Segment]:
+    """Four thick segments whose inner faces lie on the arena bounds; their
+    rounded ends overlap at the corners so the box is closed."""
+    r = WALL_RADIUS
+    x0, x1, y0, y1 = arena[0] - r, arena[1] + r, arena[2] - r, arena[3] + r
+    ends = [((x0, y0), (x1, y0)), ((x1, y0), (x1, y1)), ((x1, y1), (x0, y1)), ((x0, y1), (x0, y0))]
+    walls = [pymunk.Segment(static, a, b, r) for a, b in ends]
+    for w in walls:
+        w.friction = FRICTION
+    return walls
+
+
+def _check_inside(poses: Poses, ids: Sequence[int], arena: NDArray[np.float64],
+                  geometry: MarkerGeometry, where: str) -> None:
+    corners = footprint(poses, geometry)
+    inside = ((corners[..., 0] > arena[0]) & (corners[..., 0] < arena[1])
+              & (corners[..., 1] > arena[2]) & (corners[..., 1] < arena[3])).all(axis=1)
+    if not inside.all():   # a NaN coordinate fails every comparison, so it lands here too
+        i = int(np.argmin(inside))
+        raise InputError(f"{where}: robots[{i}].pose: robot {ids[i]}'s body at "
+                         f"{poses[i].tolist()} is not inside the arena {arena.tolist()}")
