@@ -1,0 +1,54 @@
+"""Video overlays: the camera stream with detections, filtered estimates and
+the desired formation drawn over it, written with OpenCV's video I/O."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from visform.errors import InputError
+
+_SHIFT = 4          # fractional bits for sub-pixel drawing
+_SCALE = 1 << _SHIFT
+
+
+def _pt(p: np.ndarray) -> tuple[int, int]:
+    return int(round(p[0] * _SCALE)), int(round(p[1] * _SCALE))
+
+
+def draw_overlay(frame: np.ndarray, detected: np.ndarray, uv: np.ndarray, heading: np.ndarray,
+                 desired: np.ndarray | None = None, label: str = "") -> np.ndarray:
+    """A copy of `frame` with each detected robot (circle, heading arrow, id),
+    the desired formation as a dotted polygon with crosses, and a text line."""
+    img = frame.copy()
+    if desired is not None:
+        pts = np.vstack([desired, desired[:1]])
+        for a, b in zip(pts[:-1], pts[1:]):
+            seg = np.linspace(0.0, 1.0, max(2, int(np.hypot(*(b - a)) / 6)))
+            for s0, s1 in zip(seg[0::2], seg[1::2]):
+                cv2.line(img, _pt(a + s0 * (b - a)), _pt(a + s1 * (b - a)), (255, 255, 255), 1,
+                         cv2.LINE_AA, _SHIFT)
+        for d in desired:
+            cv2.drawMarker(img, (int(round(d[0])), int(round(d[1]))), (255, 255, 255),
+                           cv2.MARKER_TILTED_CROSS, 8, 1, cv2.LINE_AA)
+    for i in np.nonzero(detected)[0]:
+        c = uv[i]
+        tip = c + 18.0 * np.array([np.cos(heading[i]), np.sin(heading[i])])
+        cv2.circle(img, _pt(c), 12 * _SCALE, (0, 255, 255), 1, cv2.LINE_AA, _SHIFT)
+        cv2.line(img, _pt(c), _pt(tip), (0, 255, 255), 1, cv2.LINE_AA, _SHIFT)
+        cv2.putText(img, str(i + 1), (int(c[0]) + 13, int(c[1]) - 13), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.45, (0, 255, 255), 1, cv2.LINE_AA)
+    if label:
+        cv2.putText(img, label, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+    return img
+
+
+def open_writer(path: Path, fps: float, size: tuple[int, int], fourcc: str = "mp4v") -> cv2.VideoWriter:
+    """An OpenCV VideoWriter, or an InputError when the file cannot be opened."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), size)
+    if not writer.isOpened():
+        raise InputError(f"{path}: cannot open a {fourcc} video writer there")
+    return writer
