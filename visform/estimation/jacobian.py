@@ -1,0 +1,210 @@
+"""Online estimation of the image Jacobians J_v and J_phi per robot (seed eqs. 17-20).
+
+The seed's image-plane model is ``vbar = J_v v`` and ``phibar' = J_phi phi'``:
+image speed along the image heading, and image heading rate, against the world
+speed and turn rate.  The world rates are not measured; the controller's motor
+model (eq. 6) predicts them from the voltages it applied, integrated exactly
+over each zero-order-hold interval.  The estimate is the ratio of measured
+image rate to model rate.
+
+Estimator (default ``method="rls"``): a recursive least squares of image rate
+``y`` on model rate ``x`` through the origin, with exponential forgetting
+``lambda``: ``J = sum lambda^k x y / sum lambda^k x^2``.  It is better founded
+than smoothing the instantaneous ratio ``y / x`` with an alpha-beta filter
+(``method="alphabeta"``, the seed's choice, kept for comparison): the noise on
+``y`` (filtered image rates) is roughly constant, so the ratio's noise grows as
+``1 / |x|`` and is heavy-tailed near the guard threshold, whereas least squares
+weights each sample by ``x^2``, the inverse of the ratio's noise variance
+(the Gauss-Markov weighting), and is unbiased under that noise model.
+
+Guards and prior:
+- no update when ``|x|`` is below ``v_min`` (m/s) or ``omega_min`` (rad/s), or
+  when the caller marks the robot invalid (coasting, just re-acquired);
+- forgetting applies only on updated steps, so standing still keeps the estimate;
+- the sums start from a prior ``J0`` worth ``prior_samples`` samples at the
+  threshold rate (e.g. from a calibration homography's local scale,
+  :func:`homography_jacobians`, or a configured guess);
+- ``|J|`` is kept within ``[|J0| / bound_ratio, |J0| bound_ratio]``; J_v is
+  positive; the sign of J_phi is learned (it is the sign of ``det`` of the
+  homography's local affine map, about -1 for a top-down camera because image
+  v points down) and starts from the prior's.
+
+Lag matching (``match_gains``): the image rates come out of the pose filter's
+g-h loop and lag the true rates during accelerations.  Passing the model rates
+through an identical g-h loop (fed with the model's exactly integrated
+displacement) gives both sides the same linear lag, so the ratio is unbiased
+during transients.  ``delay`` (frames) delays the model by the camera latency.
+
+Since the model's gains Kv, Kphi enter the prediction, an error in them is
+absorbed into J; this is what the laws of eqs. (18)-(19) need, as they use
+only the products ``J K``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from visform.errors import InputError
+from visform.io.tables import Table
+
+Vector = NDArray[np.float64]      # (n,)
+Voltages = NDArray[np.float64]    # (n, 2) [uR, uL]
+Matrix3 = NDArray[np.float64]     # (3, 3)
+
+
+def zoh_step(rate: Vector, gain: Vector, tau: Vector, u: Vector, dt: float) -> tuple[Vector, Vector]:
+    """Exact step of ``rate + tau rate' = gain u`` with `u` held over `dt`:
+    the rate at the end and its integral over the interval."""
+    a = np.exp(-dt / tau)
+    target = gain * u
+    return target + (rate - target) * a, target * dt + (rate - target) * tau * (1.0 - a)
+
+
+def homography_jacobians(H: Matrix3, xy: ArrayLike, phi: ArrayLike) -> tuple[Vector, Vector]:
+    """Local J_v = |A d| and J_phi = det(A) / |A d|^2 at world points `xy` (n, 2)
+    with headings `phi` (n,), A the 2x2 derivative of the homography there and
+    ``d = (cos phi, sin phi)``.  J_phi is the heading-rate ratio of a robot
+    turning on the spot (the image heading's derivative with respect to phi)."""
+    xy = np.atleast_2d(np.asarray(xy, dtype=float))
+    phi = np.atleast_1d(np.asarray(phi, dtype=float))
+    ph = np.column_stack([xy, np.ones(len(xy))]) @ H.T
+    w = ph[:, 2]
+    q = ph[:, :2] / w[:, None]
+    A = (H[None, :2, :2] - q[:, :, None] * H[None, 2, :2][:, None, :]) / w[:, None, None]
+    d = np.column_stack([np.cos(phi), np.sin(phi)])
+    Ad = np.einsum("nij,nj->ni", A, d)
+    s2 = np.einsum("ni,ni->n", Ad, Ad)
+    return np.sqrt(s2), np.linalg.det(A) / s2
+
+
+def image_rates(pose: ArrayLike, rates: ArrayLike) -> tuple[Vector, Vector]:
+    """Signed image speed along the image heading and the image heading rate,
+    from filtered poses (n, 3) and rates (n, 3)."""
+    pose, rates = np.asarray(pose, dtype=float), np.asarray(rates, dtype=float)
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    return rates[:, 0] * c + rates[:, 1] * s, rates[:, 2]
+
+
+@dataclass(frozen=True)
+class JacobianSettings:
+    """Tunables of :class:`JacobianEstimator` (the ``[estimation.jacobian]`` table)."""
+
+    method: str = "rls"          # "rls" or "alphabeta"
+    forgetting: float = 0.985    # rls: per updated step (memory ~ 1 / (1 - lambda) samples)
+    g: float = 0.05              # alphabeta: gains of the g-h filter on the ratio
+    h: float = 0.001
+    prior_samples: float = 10.0  # weight of the prior, in samples at the threshold rate
+    v_min: float = 0.01          # m/s
+    omega_min: float = 0.1       # rad/s
+    bound_ratio: float = 3.0
+
+    METHODS = ("rls", "alphabeta")
+
+    @classmethod
+    def from_table(cls, t: Table) -> "JacobianSettings":
+        d = cls()
+        s = cls(
+            method=t.str("method", d.method, choices=cls.METHODS),
+            forgetting=t.float("forgetting", d.forgetting, low=0.5, high=1.0),
+            g=t.float("g", d.g, positive=True, high=1.0),
+            h=t.float("h", d.h, positive=True, high=1.0),
+            prior_samples=t.float("prior_samples", d.prior_samples, positive=True),
+            v_min=t.float("v_min", d.v_min, positive=True),
+            omega_min=t.float("omega_min", d.omega_min, positive=True),
+            bound_ratio=t.float("bound_ratio", d.bound_ratio, low=1.0),
+        )
+        t.done()
+        if s.method == "alphabeta" and 2 * s.g + s.h >= 4:
+            raise InputError(f"{t.where}: g, h: unstable (need 2g + h < 4)")
+        return s
+
+
+class _RateLag:
+    """A bank of g-h filters fed with displacements, mirroring the pose filter's
+    lag. State: the offset `e` of the true (integrated) position from the
+    filter's, and the filter's rate `dx`."""
+
+    def __init__(self, shape: tuple[int, ...], dt: float, g: NDArray, h: NDArray):
+        self.e, self.dx = np.zeros(shape), np.zeros(shape)
+        self.dt, self.g, self.h = dt, g, h
+
+    def update(self, displacement: NDArray) -> NDArray:
+        y = self.e + displacement - self.dx * self.dt    # residual against the prediction
+        self.dx = self.dx + self.h * y / self.dt
+        self.e = (1.0 - self.g) * y
+        return self.dx
+
+
+class JacobianEstimator:
+    """J_v and J_phi for n robots from the applied voltages and the measured
+    image rates, one :meth:`update` per control step `dt` (s).
+
+    Kv, Tv, Kphi, Tphi: (n,) the controller's motor model (SI); J_v0, J_phi0:
+    (n,) priors (px/m and image rad per rad); `match_gains`: the pose filter's
+    ``(g, h)`` for [speed, heading] as two (2,) arrays, or None for no lag
+    matching; `delay`: camera latency in steps."""
+
+    def __init__(self, Kv: ArrayLike, Tv: ArrayLike, Kphi: ArrayLike, Tphi: ArrayLike,
+                 dt: float, J_v0: ArrayLike, J_phi0: ArrayLike,
+                 settings: JacobianSettings = JacobianSettings(),
+                 match_gains: tuple[ArrayLike, ArrayLike] | None = None, delay: int = 0):
+        self.K = np.column_stack([np.asarray(Kv, float), np.asarray(Kphi, float)])    # (n, 2)
+        self.T = np.column_stack([np.asarray(Tv, float), np.asarray(Tphi, float)])
+        n = len(self.K)
+        J0 = np.column_stack([np.broadcast_to(np.asarray(J_v0, float), n),
+                              np.broadcast_to(np.asarray(J_phi0, float), n)])
+        if np.any(self.K <= 0) or np.any(self.T <= 0) or dt <= 0:
+            raise ValueError("motor constants and dt must be > 0")
+        if np.any(J0[:, 0] <= 0) or np.any(J0[:, 1] == 0) or not np.all(np.isfinite(J0)):
+            raise ValueError("priors: need J_v0 > 0 and J_phi0 != 0")
+        self.n, self.dt, self.s = n, float(dt), settings
+        self.xmin = np.array([settings.v_min, settings.omega_min])
+        self.lo, self.hi = np.abs(J0) / settings.bound_ratio, np.abs(J0) * settings.bound_ratio
+        self.rate = np.zeros((n, 2))                    # model v, omega
+        self.history = np.zeros((delay + 1, n, 2))      # model rates, newest last
+        self.lag = None if match_gains is None else _RateLag(
+            (n, 2), self.dt, np.asarray(match_gains[0], float), np.asarray(match_gains[1], float))
+        # rls sums, or alphabeta state (J, dJ)
+        self.sxx = np.full((n, 2), settings.prior_samples) * self.xmin ** 2
+        self.sxy = self.sxx * J0
+        self.J = J0.copy()
+        self.dJ = np.zeros((n, 2))
+
+    @property
+    def model_rates(self) -> NDArray[np.float64]:
+        """(n, 2) the model's world v, omega that the image rates are compared with now."""
+        return self.history[0]
+
+    def update(self, voltages_applied: ArrayLike, image_speed: ArrayLike, image_turn_rate: ArrayLike,
+               valid: ArrayLike | None = None) -> tuple[Vector, Vector]:
+        """`voltages_applied` (n, 2) [uR, uL]: held over the step that ends at the
+        instant the image rates (n,) refer to; `valid` (n,) bool marks robots whose
+        rates are measured (not coasting)."""
+        u = np.asarray(voltages_applied, dtype=float).reshape(self.n, 2)
+        uc = np.column_stack([u[:, 0] + u[:, 1], u[:, 0] - u[:, 1]])    # u+, u-
+        self.rate, moved = zoh_step(self.rate, self.K, self.T, uc, self.dt)
+        x_now = self.rate if self.lag is None else self.lag.update(moved)
+        self.history = np.concatenate([self.history[1:], x_now[None]])
+        x = self.history[0]
+        y = np.column_stack([np.asarray(image_speed, float), np.asarray(image_turn_rate, float)])
+        ok = np.isfinite(y) & (np.abs(x) >= self.xmin)
+        if valid is not None:
+            ok &= np.asarray(valid, dtype=bool).reshape(self.n)[:, None]
+        y = np.where(ok, y, 0.0)
+
+        if self.s.method == "rls":
+            lam = np.where(ok, self.s.forgetting, 1.0)
+            self.sxx = lam * self.sxx + np.where(ok, x * x, 0.0)
+            self.sxy = lam * self.sxy + x * y
+            J = self.sxy / self.sxx
+        else:
+            J_pred = self.J + self.dJ * self.dt
+            r = np.where(ok, y / np.where(ok, x, 1.0) - J_pred, 0.0)
+            J = np.where(ok, J_pred + self.s.g * r, self.J)
+            self.dJ = np.where(ok, self.dJ + self.s.h * r / self.dt, self.dJ)
+        sign = np.column_stack([np.ones(self.n), np.where(J[:, 1] < 0, -1.0, 1.0)])
+        self.J = sign * np.clip(np.abs(J), self.lo, self.hi)
+        return self.J[:, 0].copy(), self.J[:, 1].copy()
