@@ -17,14 +17,14 @@ def test_defaults_and_overrides():
     assert f.gh.g.tolist() == pytest.approx([g7, g7, g8]) and f.gh.h.tolist() == pytest.approx([h7, h7, h8])
     spec = EstimationSpec.from_table(Table(
         {"max_coast": 0.2, "position": {"rule": "benedict-bordner", "g": 0.4},
-         "jacobian": {"forgetting": 0.99}, "J_v0": 350.0, "J_phi0": -1.0}, "s.toml: estimation"))
+         "jacobian": {"forgetting": 0.99}, "jv_prior": 350.0, "jphi_prior": -1.0}, "s.toml: estimation"))
     assert spec.max_coast == 0.2 and spec.jacobian.forgetting == 0.99
     assert spec.pose_filter(2, 0.05).gh.h[0] == pytest.approx(0.16 / 1.6)
-    assert (spec.J_v0, spec.J_phi0) == (350.0, -1.0)
+    assert (spec.jv_prior, spec.jphi_prior) == (350.0, -1.0)
 
 
 @pytest.mark.parametrize("data,field", [
-    ({"J_phi0": 0.0}, "estimation.J_phi0"),
+    ({"jphi_prior": 0.0}, "estimation.jphi_prior"),
     ({"jacobian": {"method": "kalman"}}, "estimation.jacobian.method"),
     ({"heading": {"bogus": 1}}, "estimation.heading.bogus"),
     ({"max_coast": -1.0}, "estimation.max_coast"),

@@ -4,8 +4,8 @@ the Jacobian estimator's settings, validated once.
 ```toml
 [estimation]
 max_coast = 0.5                 # s a missed robot is extrapolated before its track goes stale
-J_v0 = 400.0                    # optional prior, px/m (default: the homography's local scale)
-J_phi0 = -1.0                   # optional prior (default: from the homography)
+jv_prior = 400.0                # optional prior, px/m (default: the homography's local scale)
+jphi_prior = -1.0               # optional prior (default: from the homography)
 [estimation.position]           # gain rule for u, v (see alphabeta.GainRule)
 rule = "critical"
 theta = 0.7
@@ -34,8 +34,8 @@ class EstimationSpec:
     heading: GainRule = GainRule(rule="critical", theta=0.8)
     max_coast: float = 0.5
     jacobian: JacobianSettings = field(default_factory=JacobianSettings)
-    J_v0: float | None = None
-    J_phi0: float | None = None
+    jv_prior: float | None = None
+    jphi_prior: float | None = None
 
     @classmethod
     def from_table(cls, t: Table) -> "EstimationSpec":
@@ -45,12 +45,12 @@ class EstimationSpec:
             heading=GainRule.from_table(t.table("heading"), d.heading),
             max_coast=t.float("max_coast", d.max_coast, nonnegative=True),
             jacobian=JacobianSettings.from_table(t.table("jacobian")),
-            J_v0=t.float("J_v0", None, positive=True),
-            J_phi0=t.float("J_phi0", None),
+            jv_prior=t.float("jv_prior", None, positive=True),
+            jphi_prior=t.float("jphi_prior", None),
         )
         t.done()
-        if spec.J_phi0 == 0.0:
-            raise InputError(f"{t.where}.J_phi0: must be nonzero (its sign is the image's handedness)")
+        if spec.jphi_prior == 0.0:
+            raise InputError(f"{t.where}.jphi_prior: must be nonzero (its sign is the image's handedness)")
         return spec
 
     def pose_filter(self, n: int, dt: float) -> PoseFilter:
