@@ -25,8 +25,8 @@ from tqdm import tqdm
 
 from visform import scenario as scenario_mod
 from visform.errors import InputError
+from visform.formation.controller import control_step
 from visform.formation.error_model import formation_error
-from visform.formation.law import reference_velocity
 from visform.formation.robot_laws import RobotLaws
 from visform.io.runlog import RunLog, settle_time
 from visform.io.tables import Table, check_vector
@@ -131,15 +131,14 @@ def run(s: Scenario, out: Path, video: bool = True, record: str | None = None,
             t = k * dt
             m = sensing.measure(t)
             xi_d, xi_d_dot = s.formation.at(t)
-            xi = m.pose[:, :2]
-            e = formation_error(xi, xi_d)
-            if schedule is not None:
-                u = schedule.voltages(t)
-            elif np.all(np.isfinite(m.pose)):
-                xr = reference_velocity(xi, xi_d, xi_d_dot, kg, a)
-                u = laws.voltages(xr, m.speed, m.pose[:, 2], m.turn_rate, m.J_v, m.J_phi)
-            else:  # not every robot acquired yet: wait in place
-                u = zero
+            if schedule is None and np.all(np.isfinite(m.pose)):
+                u, e = control_step(laws, m.pose[:, :2], m.pose[:, 2], m.speed, m.turn_rate,
+                                    xi_d, xi_d_dot, kg, a, m.J_v, m.J_phi)
+            else:
+                # Open-loop schedule, or a robot never acquired yet: the formation
+                # law couples all robots through J^-1, so they wait in place.
+                e = formation_error(m.pose[:, :2], xi_d)
+                u = zero if schedule is None else schedule.voltages(t)
             log.write(t, world.poses, m.pose, u, e)
             sensing.applied(u)
             world.step_to(u, (k + 1) * dt)
