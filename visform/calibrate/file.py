@@ -1,0 +1,206 @@
+"""The calibration file (TOML): read and validated once; each `calibrate`
+subcommand adds or replaces its own table and keeps the others.
+
+```toml
+[camera]                        # visform calibrate camera
+homography = [[...], [...], [...]]   # world metres -> image pixels
+reprojection_rms_px = 0.21
+reprojection_rms_mm = 0.4       # optional: the same residuals on the floor
+points = 54                     # optional: correspondences used (inliers)
+source = "board.png"            # optional
+
+[colours]                       # visform calibrate colours (layout owned by the tracker)
+
+[robots.1]                      # visform calibrate dynamics: seed eq. (6), SI
+Kv = 0.0119                     # m/(s V)
+Tv = 0.132                      # s
+Kphi = 0.17                     # rad/(s V)
+Tphi = 0.365                    # s
+
+[dynamics]                      # optional: how [robots] was fitted (standard errors...)
+```
+
+The writer is our own (tomllib only reads): numbers, booleans, strings, lists
+(nested lists for matrices) and nested tables, written so that tomllib reads
+back exactly what was written. Comments in a rewritten file are not kept.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from visform.errors import InputError
+from visform.io.tables import Table, load_toml
+from visform.scenario import MotorModel
+
+Matrix3 = NDArray[np.float64]  # (3, 3)
+
+_HEADER = "# visform calibration file: written by `visform calibrate`; comments are not kept.\n"
+_RAW_TABLES = ("colours", "markers", "dynamics")   # validated by their owners
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    homography: Matrix3                 # world metres -> image pixels
+    reprojection_rms_px: float | None = None
+    reprojection_rms_mm: float | None = None
+    points: int | None = None
+    source: str | None = None
+
+
+@dataclass(frozen=True)
+class Calibration:
+    path: str
+    camera: CameraCalibration | None = None
+    robots: dict[int, MotorModel] = field(default_factory=dict)
+    colours: dict | None = None         # raw: the tracker validates its own layout
+    markers: dict | None = None
+    dynamics: dict | None = None
+
+    def motor(self, robot_id: int) -> MotorModel:
+        """The motor model of robot `robot_id`; InputError if the file has none."""
+        if robot_id not in self.robots:
+            raise InputError(f"{self.path}: robots.{robot_id}: missing (run `visform calibrate dynamics`)")
+        return self.robots[robot_id]
+
+
+def read_calibration(path: str | Path) -> Calibration:
+    """Read and validate a calibration file; errors name the file and field."""
+    path = Path(path)
+    top = Table(load_toml(path), f"{path}:")
+    camera = None
+    if top.has("camera"):
+        t = top.table("camera")
+        H = t.matrix("homography", (3, 3))
+        if abs(np.linalg.det(H)) < 1e-12 or not np.all(np.isfinite(H)):
+            raise InputError(f"{t.where}.homography: singular matrix")
+        camera = CameraCalibration(
+            homography=H,
+            reprojection_rms_px=t.float("reprojection_rms_px", None, nonnegative=True),
+            reprojection_rms_mm=t.float("reprojection_rms_mm", None, nonnegative=True),
+            points=t.int("points", 0, low=0) if t.has("points") else None,
+            source=t.str("source", None),
+        )
+        t.done()
+    robots: dict[int, MotorModel] = {}
+    if top.has("robots"):
+        rt = top.table("robots")
+        for key in list(rt.data):
+            if not re.fullmatch(r"[1-9][0-9]*", str(key)):
+                raise InputError(f"{rt.where}.{key}: robot ids are positive integers ([robots.1], ...)")
+            robots[int(key)] = MotorModel.from_table(rt.table(key))
+        rt.done()
+    raw = {}
+    for name in _RAW_TABLES:
+        raw[name] = Table(top.raw(name), f"{path}: {name}").data if top.has(name) else None
+    top.done()
+    return Calibration(str(path), camera, robots, **raw)
+
+
+def write_table(path: str | Path, name: str, table: dict) -> None:
+    """Add or replace table `name` (dotted for a sub-table, e.g. ``robots.2``) in
+    the TOML file at `path`, keeping every other table; creates the file."""
+    path = Path(path)
+    data = load_toml(path) if path.exists() else {}
+    keys = name.split(".")
+    node = data
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+        if not isinstance(node, dict):
+            raise InputError(f"{path}: {k}: is not a table, cannot write {name} into it")
+    node[keys[-1]] = table
+    text = _HEADER + dumps(data)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise InputError(f"{path}: cannot write: {exc}") from None
+
+
+# --- a small TOML writer -------------------------------------------------------
+
+_BARE = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def dumps(data: dict) -> str:
+    """TOML text of a dict of numbers, booleans, strings, lists and tables."""
+    lines: list[str] = []
+    _emit(lines, [], data, array_item=False)
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _key(k: Any) -> str:
+    k = str(k)
+    return k if _BARE.fullmatch(k) else _string(k)
+
+
+def _string(s: str) -> str:
+    out = []
+    for ch in s:
+        if ch == '"' or ch == "\\":
+            out.append("\\" + ch)
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append({"\n": "\\n", "\t": "\\t", "\r": "\\r"}.get(ch, f"\\u{ord(ch):04x}"))
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def _value(v: Any, indent: str = "") -> str:
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, (bool, np.bool_)):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return _string(v)
+    if isinstance(v, (list, tuple)):
+        if v and all(isinstance(x, (list, tuple, np.ndarray)) for x in v):
+            rows = ",\n".join(f"{indent}  {_value(x)}" for x in v)
+            return f"[\n{rows},\n{indent}]"
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_key(k)} = {_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _is_table_array(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def _emit(lines: list[str], path: list[str], table: dict, array_item: bool) -> None:
+    plain = {k: v for k, v in table.items() if not isinstance(v, dict) and not _is_table_array(v)}
+    subs = {k: v for k, v in table.items() if isinstance(v, dict)}
+    arrays = {k: v for k, v in table.items() if _is_table_array(v)}
+    dotted = ".".join(_key(k) for k in path)
+    if array_item:
+        lines += ["", f"[[{dotted}]]"]
+    elif path and (plain or not (subs or arrays)):
+        lines += ["", f"[{dotted}]"]
+    lines += [f"{_key(k)} = {_value(v)}" for k, v in plain.items()]
+    for k, v in subs.items():
+        _emit(lines, path + [k], v, array_item=False)
+    for k, items in arrays.items():
+        for item in items:
+            _emit(lines, path + [k], item, array_item=True)
