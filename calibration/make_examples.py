@@ -1,0 +1,38 @@
+"""Regenerates the example rig's calibration inputs (seeded): the floor marks of
+example-points.csv and the board photo example-board.png, as seen by the
+paper-experiment camera (600 px focal length, 1.5 m, straight down).
+
+    python calibration/make_examples.py
+    visform calibrate camera --points calibration/example-points.csv --out calibration/example.toml
+"""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from visform.calibrate.board import BoardSpec, render_board
+from visform.camera.spec import CameraSpec
+from visform.io.tables import Table, load_toml
+
+HERE = Path(__file__).resolve().parent
+
+
+def main() -> None:
+    cam = CameraSpec()
+    H = cam.homography()
+    rng = np.random.default_rng(2024)
+    # Tape marks every 0.3 m on the floor, clicked in the image to about 0.3 px.
+    x, y = np.meshgrid([-0.6, -0.3, 0.0, 0.3, 0.6], [-0.45, -0.15, 0.15, 0.45])
+    world = np.column_stack([x.ravel(), y.ravel()])
+    p = np.column_stack([world, np.ones(len(world))]) @ H.T
+    uv = p[:, :2] / p[:, 2:] + rng.normal(0.0, 0.3, (len(world), 2))
+    lines = ["x,y,u,v"] + [f"{a:.3f},{b:.3f},{c:.1f},{d:.1f}" for (a, b), (c, d) in zip(world, uv)]
+    (HERE / "example-points.csv").write_text("\n".join(lines) + "\n")
+    # The board of board.toml on the floor (noise-free, to keep the PNG small).
+    spec = BoardSpec.from_table(Table(load_toml(HERE / "board.toml"), "board.toml:"))
+    cv2.imwrite(str(HERE / "example-board.png"), render_board(spec, H, cam.size))
+
+
+if __name__ == "__main__":
+    main()
