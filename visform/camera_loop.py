@@ -6,44 +6,21 @@ voltages the controller itself applied."""
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from visform.camera.homography import local_scale
+from visform.camera.homography import unproject
 from visform.camera.render import Renderer
-from visform.estimation.alphabeta import PoseFilter
 from visform.errors import InputError
-from visform.estimation.jacobian import JacobianEstimator
+from visform.estimation.jacobian import JacobianEstimator, homography_jacobians, image_rates
+from visform.estimation.spec import EstimationSpec
 from visform.io.tables import Table
 from visform.loop import Measurement
 from visform.report.overlay import draw_overlay, open_writer
 from visform.scenario import Scenario
-from visform.vision.tracker import MarkerColours, Tracker
-
-
-@dataclass(frozen=True)
-class EstimationSpec:
-    """The `[estimation]` table of an image-plane scenario."""
-
-    pose_g: float          # alpha-beta gains on image position and heading
-    pose_h: float
-    jv_prior: float | None  # px/m; None: from the calibration homography
-    jphi_prior: float       # d(image heading)/d(heading), about -1 for a camera looking down
-
-    @classmethod
-    def from_table(cls, t: Table) -> "EstimationSpec":
-        spec = cls(
-            pose_g=t.float("pose_g", 0.5, positive=True, high=1.0),
-            pose_h=t.float("pose_h", 0.15, positive=True, high=2.0),
-            jv_prior=t.float("jv_prior", None, positive=True) if t.has("jv_prior") else None,
-            jphi_prior=t.float("jphi_prior", -1.0),
-        )
-        t.done()
-        if spec.jphi_prior == 0:
-            raise InputError(f"{t.where}.jphi_prior: must be non-zero")
-        return spec
+from visform.vision.colours import MarkerColours
+from visform.vision.tracker import Tracker
 
 
 class CameraSensing:
@@ -58,36 +35,41 @@ class CameraSensing:
         self.homography = cam.homography()
         self.est = EstimationSpec.from_table(Table(s.extra.get("estimation", {}),
                                                    f"{Path(s.source).name or s.name}: estimation"))
+        J_v0, J_phi0 = self._priors(calibration)
         colours = [(r.front, r.back) for r in s.robots]
         self.renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena)
         classes = getattr(calibration, "colours", None) if calibration is not None else None
         self.tracker = Tracker([MarkerColours(r.id, r.front, r.back) for r in s.robots], cam.size,
                                colour_classes=classes)
         dt = s.timing.control_dt
-        self.filter = PoseFilter(s.n, dt, g=self.est.pose_g, h=self.est.pose_h)
+        self.filter = self.est.pose_filter(s.n, dt)
         models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in s.robots])
-        self.jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=self._jv_prior(calibration),
-                                          J_phi0=np.full(s.n, self.est.jphi_prior))
+        self.jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=J_v0, J_phi0=J_phi0,
+                                          settings=self.est.jacobian,
+                                          match_gains=self.filter.speed_turn_gains(),
+                                          delay=cam.latency_frames)
         self.frames = 0
         self.queue: deque[np.ndarray] = deque(maxlen=cam.latency_frames + 1)
         self.last_u = np.zeros((s.n, 2))
         self.video = open_writer(out / "video.mp4", cam.fps, cam.size) if video else None
         self.record = open_writer(Path(record), cam.fps, cam.size, "FFV1") if record else None
-        self.last_detected = np.zeros(s.n, bool)
+        self.J: tuple[np.ndarray, np.ndarray] | None = None
 
-    def _jv_prior(self, calibration) -> np.ndarray:
-        """J_v's starting value: the configured guess, else the local scale of a
-        calibration homography at the image centre (never the true camera)."""
-        n = self.s.n
-        if self.est.jv_prior is not None:
-            return np.full(n, self.est.jv_prior)
+    def _priors(self, calibration) -> tuple[np.ndarray, np.ndarray]:
+        """J_v and J_phi starting values: the configured guesses, else the local
+        Jacobians of a calibration homography at the image centre (never the
+        true camera, which only the renderer knows)."""
+        n, est = self.s.n, self.est
         H = getattr(calibration, "homography", None) if calibration is not None else None
-        if H is None:
-            raise InputError(f"{self.s.name}: estimation.jv_prior: needed when no --calibration "
-                             "file gives a camera homography")
-        centre = np.linalg.solve(H, [self.s.camera.width / 2, self.s.camera.height_px / 2, 1.0])
-        xy = np.tile(centre[:2] / centre[2], (n, 1))
-        return local_scale(H, xy, np.zeros(n))
+        if H is None and (est.jv_prior is None or est.jphi_prior is None):
+            raise InputError(f"{self.s.name}: estimation.jv_prior and jphi_prior are needed when "
+                             "no --calibration file gives a camera homography")
+        if H is not None:
+            centre = unproject(H, np.array([[self.s.camera.width / 2, self.s.camera.height_px / 2]]))
+            jv, jphi = homography_jacobians(H, np.repeat(centre, n, axis=0), np.zeros(n))
+        jv = np.full(n, est.jv_prior) if est.jv_prior is not None else jv
+        jphi = np.full(n, est.jphi_prior) if est.jphi_prior is not None else jphi
+        return jv, jphi
 
     def measure(self, t: float) -> Measurement:
         frame = self.renderer.render(self.world.poses, t)
@@ -99,15 +81,13 @@ class CameraSensing:
         det = self.tracker.update(seen)
         z = np.column_stack([det.uv, det.heading])
         f = self.filter.update(z, det.detected)
-        heading = f.pose[:, 2]
-        speed = f.rates[:, 0] * np.cos(heading) + f.rates[:, 1] * np.sin(heading)
-        turn = f.rates[:, 2]
-        J_v, J_phi = self.jacobian.update(self.last_u, speed, turn)
+        speed, turn = image_rates(f.pose, f.rates)
+        J_v, J_phi = self.jacobian.update(self.last_u, speed, turn, valid=~f.coasting)
+        self.J = (J_v, J_phi)
         if self.video is not None:
             desired = self.s.formation.at(t)[0]
             label = f"t = {t:5.2f} s   J_v = {np.nanmean(J_v):.0f} px/m"
             self.video.write(draw_overlay(seen, det.detected, det.uv, det.heading, desired, label))
-        self.last_detected = det.detected
         pose = np.where(np.isfinite(f.pose), f.pose, np.nan)
         return Measurement(pose, speed, turn, J_v, J_phi)
 
@@ -118,4 +98,6 @@ class CameraSensing:
         for w in (self.video, self.record):
             if w is not None:
                 w.release()
-        return {"homography": self.homography.tolist(), "frames": self.frames}
+        J_v, J_phi = self.J if self.J is not None else (None, None)
+        return {"homography": self.homography.tolist(), "frames": self.frames,
+                "jacobians_final": None if J_v is None else {"J_v": J_v.tolist(), "J_phi": J_phi.tolist()}}
