@@ -99,6 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     dyn = calsub.add_parser("dynamics", help="motor-model constants from a step-test log")
     dyn.add_argument("log", help="log.csv of `visform run step-test`, or a run directory")
     dyn.add_argument("--out", required=True, metavar="FILE", help="calibration TOML to write")
+    dyn.add_argument("--calibration", metavar="FILE",
+                     help="take the homography from this file's [camera] (default: the log's summary.json)")
     dyn.set_defaults(handler="visform.calibrate.dynamics:calibrate_dynamics_command")
 
     ds = sub.add_parser("dataset", help="labelled-frames datasets")

@@ -1,0 +1,220 @@
+"""The tracker on frames drawn by the independent generator `visform.vision.synthetic`
+(exact supersampled coverage, truth in pixels): accuracy bounds of issue 4 under
+varied colours, sizes, lighting, noise and clutter; distractors, occlusion,
+shared colours, the frame edge and re-acquisition."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from visform.vision import synthetic as sy
+from visform.vision.colours import MarkerColours
+from visform.vision.evaluate import score, track_all
+from visform.vision.tracker import Tracker
+
+PALETTE = [(220, 40, 40), (235, 215, 40), (40, 90, 220), (40, 200, 60), (230, 120, 30),
+           (200, 50, 200), (40, 200, 210)]
+PAIRS = list(itertools.permutations(range(len(PALETTE)), 2))
+
+
+def pick_colours(rng, n, shared_front=False):
+    if shared_front:
+        return [(PALETTE[0], PALETTE[1 + i]) for i in range(n)]
+    sel = rng.choice(len(PAIRS), n, replace=False)
+    return [(PALETTE[PAIRS[i][0]], PALETTE[PAIRS[i][1]]) for i in sel]
+
+
+def robots(colours):
+    return [MarkerColours(i + 1, f, b) for i, (f, b) in enumerate(colours)]
+
+
+def run(seed, n=3, size=(640, 480), frames=40, look=sy.RobotLook(), shared_front=False,
+        distractors=0, texture=0.0, **effects):
+    rng = np.random.default_rng(seed)
+    colours = pick_colours(rng, n, shared_front)
+    uv, hd = sy.trajectories(rng, size, n, frames, border=look.body_length)
+    background = sy.floor(size, texture=texture, rng=rng)
+    if distractors:
+        sy.draw_distractors(background, rng, distractors, PALETTE, look)
+    frames_ = sy.render_sequence(uv, hd, colours, background, look, rng, **effects)
+    d, u, h, _ = track_all(Tracker(robots(colours), size), frames_)
+    return score(d, u, h, uv, hd, np.ones(d.shape, bool))
+
+
+def check(m, pos_median, pos_p95, head_p95, head_median=None):
+    assert m["recall"] >= 0.995
+    assert m["false_detections"] == 0
+    assert m["id_switches"] == 0
+    assert m["pos_err_px"]["median"] <= pos_median
+    assert m["pos_err_px"]["p95"] <= pos_p95
+    assert m["heading_err_deg"]["p95"] <= head_p95
+    if head_median is not None:
+        assert m["heading_err_deg"]["median"] <= head_median
+
+
+# Targets of issue 4: clean median 0.15 px, p95 0.4 px, heading median 0.5 deg, p95 1.5 deg.
+CLEAN = dict(pos_median=0.15, pos_p95=0.4, head_p95=1.5, head_median=0.5)
+# ... noisy, compressed or cluttered: median 0.3 px, p95 1.0 px, heading p95 3 deg.
+NOISY = dict(pos_median=0.3, pos_p95=1.0, head_p95=3.0)
+
+
+@pytest.mark.parametrize("seed,kw", [
+    (1, {}),
+    (2, {"look": sy.RobotLook().scaled(0.6)}),                       # smaller robots (higher camera)
+    (3, {"look": sy.RobotLook().scaled(1.8)}),                       # larger robots
+    (4, {"gain": 0.55, "gradient": 0.35}),                           # dim light with a ramp
+    (5, {"gain": 1.2}),                                              # bright light
+    (6, {"texture": 15.0}),                                          # textured floor
+], ids=["nominal", "small", "large", "dim-ramp", "bright", "texture"])
+def test_clean_accuracy(seed, kw):
+    check(run(seed, **kw), **CLEAN)
+
+
+@pytest.mark.slow
+def test_clean_accuracy_hd_ten_robots():
+    check(run(7, n=10, size=(1280, 720), frames=25), **CLEAN)
+
+
+@pytest.mark.parametrize("seed,kw", [
+    (11, {"noise": 6.0, "blur": 0.8, "gradient": 0.3, "jpeg": 75}),
+    (12, {"noise": 4.0, "jpeg": 60, "distractors": 40, "texture": 10.0}),
+    (13, {"noise": 8.0, "gain": 0.7, "look": sy.RobotLook().scaled(0.8)}),
+], ids=["noise-blur-ramp-jpeg", "jpeg-clutter", "strong-noise-dim"])
+def test_noisy_accuracy(seed, kw):
+    check(run(seed, **kw), **NOISY)
+
+
+def test_shared_front_colours_close_together():
+    # six robots with one front colour, driving in a tight group (grid cell ~ 45 px)
+    size = (260, 180)
+    rng = np.random.default_rng(21)
+    colours = pick_colours(rng, 6, shared_front=True)
+    uv, hd = sy.trajectories(rng, size, 6, 40, speed=1.0, border=30)
+    frames = sy.render_sequence(uv, hd, colours, sy.floor(size))
+    d, u, h, _ = track_all(Tracker(robots(colours), size), frames)
+    check(score(d, u, h, uv, hd, np.ones(d.shape, bool)), **CLEAN)
+
+
+def test_distractors_and_a_fake_pair_are_never_reported():
+    # robot 1 is absent; its two colours lie on the floor as lone bars at the robot's
+    # bar spacing (no dark body between) and among 60 random marker-coloured objects
+    size = (640, 480)
+    rng = np.random.default_rng(31)
+    look = sy.RobotLook()
+    colours = [(PALETTE[0], PALETTE[1]), (PALETTE[2], PALETTE[3]), (PALETTE[0], PALETTE[3])]
+    background = sy.floor(size)
+    sy.draw_distractors(background, rng, 60, PALETTE, look)
+    f, b = sy.bar_centres(np.array([[320.0, 240.0]]), np.array([0.4]), look)
+    sy.fill(background, [(sy.rectangle(f[0], look.bar_width, look.bar_length, 0.4), PALETTE[0]),
+                         (sy.rectangle(b[0], look.bar_width, look.bar_length, 0.4), PALETTE[1])])
+    uv, hd = sy.trajectories(rng, size, 2, 30)
+    frames = sy.render_sequence(uv, hd, colours[1:], background, look)
+    d, u, h, _ = track_all(Tracker(robots(colours), size), frames)
+    assert not d[:, 0].any()
+    m = score(d[:, 1:], u[:, 1:], h[:, 1:], uv, hd, np.ones((30, 2), bool))
+    assert m["recall"] == 1.0 and m["false_detections"] == 0
+
+
+def test_fully_occluded_robot_is_not_reported_and_comes_back():
+    size = (400, 300)
+    colours = [(PALETTE[0], PALETTE[1]), (PALETTE[2], PALETTE[3])]
+    n_frames = 40
+    uv = np.array([[[100.0 + 2 * k, 150.0], [300.0, 80.0 + k]] for k in range(n_frames)])
+    hd = np.array([[0.0, 1.2] for _ in range(n_frames)])
+    tracker = Tracker(robots(colours), size)
+    hidden = range(15, 25)
+    for k in range(n_frames):
+        frame = sy.floor(size)
+        sy.draw_robots(frame, uv[k], hd[k], colours)
+        if k in hidden:       # a grey box over robot 1 only
+            sy.fill(frame, [(sy.rectangle(uv[k, 0], 50, 50, 0.0), (90, 80, 70))])
+        d = tracker.update(frame)
+        assert d.detected[1]
+        assert d.detected[0] == (k not in hidden), k
+        if d.detected[0]:
+            assert np.hypot(*(d.uv[0] - uv[k, 0])) < 0.3
+
+
+def test_partly_occluded_bar_still_within_match_radius():
+    size = (300, 200)
+    colours = [(PALETTE[0], PALETTE[1])]
+    tracker = Tracker(robots(colours), size)
+    uv, hd = np.array([[150.0, 100.0]]), np.array([0.0])
+    for k in range(5):
+        frame = sy.floor(size)
+        sy.draw_robots(frame, uv, hd, colours)
+        if k >= 2:            # hide a fifth of the front bar's length
+            f, _ = sy.bar_centres(uv, hd, sy.RobotLook())
+            sy.fill(frame, [(sy.rectangle(f[0] + [0.0, 8.0], 10, 5, 0.0), (90, 80, 70))])
+        d = tracker.update(frame)
+        assert d.detected[0] and np.hypot(*(d.uv[0] - uv[0])) < 3.0
+
+
+def test_robot_leaving_and_reentering_the_frame():
+    size = (320, 240)
+    colours = [(PALETTE[0], PALETTE[1]), (PALETTE[2], PALETTE[4])]
+    look = sy.RobotLook()
+    us = np.concatenate([np.arange(250.0, 360.0, 3.0), np.arange(360.0, 250.0, -3.0)])
+    tracker = Tracker(robots(colours), size)
+    for k, u in enumerate(us):
+        uv = np.array([[u, 120.0 + 0.3 * k], [80.0, 60.0]])
+        hd = np.array([0.05, -1.0])
+        frame = sy.floor(size)
+        sy.draw_robots(frame, uv, hd, colours, look)
+        d = tracker.update(frame)
+        assert d.detected[1]
+        body_in = u + look.body_length / 2 + 2 < size[0]
+        body_out = u - look.body_length / 2 - 1 > size[0]
+        if body_in:           # fully inside, also just after re-entering
+            assert d.detected[0], (k, u)
+            assert np.hypot(*(d.uv[0] - uv[0])) < 0.3
+        if body_out:
+            assert not d.detected[0], (k, u)
+        if d.detected[0]:     # anything reported near the edge is still the right robot
+            assert np.hypot(*(d.uv[0] - uv[0])) < 3.0
+
+
+def test_reacquisition_after_a_jump():
+    size = (640, 480)
+    colours = [(PALETTE[0], PALETTE[1]), (PALETTE[3], PALETTE[2])]
+    tracker = Tracker(robots(colours), size)
+    uv = np.array([[100.0, 100.0], [500.0, 380.0]])
+    hd = np.array([0.3, 2.5])
+    for k in range(6):
+        if k == 3:            # robot 1 is lifted and put down far away, turned round
+            uv[0], hd[0] = [480.0, 120.0], -2.0
+        frame = sy.floor(size)
+        sy.draw_robots(frame, uv, hd, colours)
+        d = tracker.update(frame)
+        assert d.detected.all(), k
+        assert np.hypot(*(d.uv - uv).T).max() < 0.3
+
+
+def test_detections_are_nan_where_not_detected_and_shapes():
+    size = (200, 150)
+    tracker = Tracker(robots([(PALETTE[0], PALETTE[1]), (PALETTE[2], PALETTE[3])]), size)
+    frame = sy.floor(size)
+    sy.draw_robots(frame, np.array([[100.0, 75.0]]), np.array([1.0]), [(PALETTE[0], PALETTE[1])])
+    d = tracker.update(frame)
+    assert d.detected.tolist() == [True, False]
+    assert d.uv.shape == (2, 2) and d.heading.shape == (2,)
+    assert np.isnan(d.uv[1]).all() and np.isnan(d.heading[1])
+    assert abs(d.heading[0] - 1.0) < np.radians(0.5)
+
+
+def test_rejects_bad_robot_lists_and_frames():
+    with pytest.raises(ValueError):
+        Tracker(robots([(PALETTE[0], PALETTE[1]), (PALETTE[0], PALETTE[1])]), (100, 100))
+    with pytest.raises(ValueError):
+        Tracker(robots([(PALETTE[0], PALETTE[0])]), (100, 100))
+    t = Tracker(robots([(PALETTE[0], PALETTE[1])]), (100, 80))
+    with pytest.raises(ValueError):
+        t.update(np.zeros((100, 80, 3), np.uint8))
+
+
+def test_same_frames_same_result():
+    a, b = run(41, frames=10), run(41, frames=10)
+    assert a == b

@@ -1,0 +1,139 @@
+"""Blobs of one colour class, found in many patches at once.
+
+Patches of equal size are stacked into one mosaic image, one patch under the
+other with a blank row between, so one ``cv2.connectedComponentsWithStats`` call
+labels the blobs of every patch (one patch per robot bar, or per colour class
+of a full-frame search) and each blob knows its patch from its row.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+Frame = NDArray[np.uint8]       # (H, W, 3) BGR
+Patches = NDArray[np.uint8]     # (b, h, w, 3) BGR
+Points = NDArray[np.float64]    # (m, 2) u, v px
+
+_KERNEL = np.ones((3, 3), np.uint8)
+
+
+def patch_origins(centres: Points, side: int, size: tuple[int, int]) -> NDArray[np.intp]:
+    """Top-left corners (b, 2) of `side`-px square patches centred near `centres`,
+    moved inside a frame of `size` (width, height) so that none is cut (one
+    more row below each patch is read too: see :func:`gather`)."""
+    hi = np.array([size[0] - side, size[1] - side - 1])
+    return np.clip(np.rint(np.asarray(centres) - (side - 1) / 2.0), 0, hi).astype(np.intp)
+
+
+def gather(frame: Frame, origins: NDArray[np.intp], side: int) -> Patches:
+    """The patches (b, side + 1, side, 3) at `origins` (b, 2), copied in one
+    indexing call. The extra row under each patch is a spacer: masks made from
+    the patches get it cleared, so that stacked patches stay apart in a mosaic."""
+    frame = np.ascontiguousarray(frame)
+    h, w = frame.shape[:2]
+    s0, s1, s2 = frame.strides
+    win = np.lib.stride_tricks.as_strided(frame, (h - side, w - side + 1, side + 1, side, 3),
+                                          (s0, s1, s0, s1, s2), writeable=False)
+    return win[origins[:, 1], origins[:, 0]]
+
+
+def mosaic(masks: NDArray) -> NDArray[np.uint8]:
+    """(b, h + 1, w) masks, the last row of each cleared, as one (b (h + 1), w) uint8 image."""
+    m = masks.view(np.uint8) if masks.dtype == bool else masks.astype(np.uint8)
+    m[:, -1] = 0
+    b, h1, w = m.shape
+    return m.reshape(b * h1, w)
+
+
+@dataclass(frozen=True)
+class Blobs:
+    """Connected components of a mosaic of `h`-row patches."""
+
+    labels: NDArray             # (b (h + 1), w) int: 0 background, k + 1 for blob k
+    patch: NDArray[np.intp]     # (m,) which patch
+    area: NDArray[np.float64]   # (m,) px
+    centroid: Points            # (m, 2) u, v inside its patch
+    extent: NDArray[np.float64]  # (m,) longer side of the bounding box, px
+
+
+def blobs(masks: NDArray, small: bool = True) -> Blobs:
+    """Label the blobs of (b, h + 1, w) masks (last row a spacer) in one pass;
+    `small`: fewer than 65535 blobs (16-bit labels, several times faster)."""
+    h = masks.shape[1] - 1
+    _, labels, stats, cents = cv2.connectedComponentsWithStats(
+        mosaic(masks), connectivity=8, ltype=cv2.CV_16U if small else cv2.CV_32S)
+    stats, cents = stats[1:], cents[1:]
+    patch = stats[:, cv2.CC_STAT_TOP] // (h + 1)
+    centroid = cents - np.stack([np.zeros(len(patch)), patch * (h + 1.0)], axis=1)
+    extent = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]).astype(float)
+    return Blobs(labels, patch.astype(np.intp), stats[:, cv2.CC_STAT_AREA].astype(float), centroid, extent)
+
+
+def second_moments(b: Blobs) -> NDArray[np.float64]:
+    """(m, 3) central second moments (uu, vv, uv) of each blob, px^2."""
+    w = b.labels.shape[1]
+    nz = np.flatnonzero(b.labels)
+    lab = b.labels.ravel()[nz] - 1
+    v, u = np.divmod(nz, w)
+    m = len(b.area)
+    n = np.maximum(np.bincount(lab, minlength=m), 1)
+    su, sv = np.bincount(lab, u, m) / n, np.bincount(lab, v, m) / n
+    return np.stack([np.bincount(lab, u * u, m) / n - su * su,
+                     np.bincount(lab, v * v, m) / n - sv * sv,
+                     np.bincount(lab, u * v, m) / n - su * sv], axis=1)
+
+
+def nearest(b: Blobs, targets: Points, max_dist: float, area_lo: NDArray,
+            area_hi: NDArray) -> NDArray[np.intp]:
+    """Per patch, the blob nearest its target (b, 2) within `max_dist` whose
+    area lies in [area_lo, area_hi] (per patch); -1 where there is none."""
+    chosen = np.full(len(targets), -1, np.intp)
+    if len(b.area) == 0:
+        return chosen
+    p = b.patch
+    d = np.hypot(*(b.centroid - targets[p]).T)
+    ok = np.flatnonzero((d <= max_dist) & (b.area >= area_lo[p]) & (b.area <= area_hi[p]))
+    if len(ok) == 0:
+        return chosen
+    order = ok[np.lexsort((d[ok], p[ok]))]
+    first = order[np.r_[True, p[order][1:] != p[order][:-1]]]
+    chosen[p[first]] = first
+    return chosen
+
+
+def soft_centroids(b: Blobs, chosen: NDArray[np.intp], pixels: Patches, directions: NDArray,
+                   levels: NDArray) -> tuple[Points, NDArray[np.float64]]:
+    """Sub-pixel centroids (b, 2) inside each patch of its chosen blob, and the
+    weight sums (b,). The support is the blob grown by one pixel; each pixel
+    weighs its colour's projection on the patch's class direction (b, 3) minus
+    the background's projection `levels` (b,), which is proportional to the
+    bar's coverage of an anti-aliased pixel, so edge pixels count by the part
+    of them the bar covers."""
+    npatch, h1, w = pixels.shape[:3]
+    support = (b.labels.reshape(npatch, h1, w) == np.where(chosen >= 0, chosen + 1, -1)[:, None, None]).view(np.uint8)
+    support = cv2.dilate(support.reshape(npatch * h1, w), _KERNEL).reshape(npatch, h1, w)
+    support[:, -1] = 0
+    weights = (pixels.reshape(npatch, h1 * w, 3).astype(np.float32)
+               @ directions.astype(np.float32)[:, :, None])[:, :, 0]
+    weights -= levels.astype(np.float32)[:, None]
+    weights *= support.reshape(npatch, h1 * w)
+    m = weights @ _moment_grid(h1, w)
+    total = m[:, 0].astype(np.float64)
+    safe = np.where(total > 0, total, np.nan)
+    return m[:, 1:] / safe[:, None], total
+
+
+_GRIDS: dict[tuple[int, int], NDArray[np.float32]] = {}
+
+
+def _moment_grid(h: int, w: int) -> NDArray[np.float32]:
+    """(h w, 3) columns 1, u, v of an h x w patch, for moments by one product."""
+    g = _GRIDS.get((h, w))
+    if g is None:
+        v, u = np.mgrid[0:h, 0:w]
+        g = _GRIDS[(h, w)] = np.stack([np.ones(h * w), u.ravel(), v.ravel()], axis=1).astype(np.float32)
+    return g

@@ -1,0 +1,170 @@
+"""Marker colours and the one-pass colour classifier.
+
+Every marker colour is a class. A pixel belongs to class k when, in normalised
+chromaticity ``c / (R + G + B)`` (unchanged by brightness, so robust to lighting
+ramps, vignetting and exposure changes), it is nearer to class k's centre than to
+every other class and to the grey point, within `radius`, and its brightest
+channel reaches `min_value` (dark body, shadows and grey floor are class 0).
+The rule is evaluated once per quantised colour into a lookup table (6 bits per
+channel, as RoboCup's SSL-Vision does), so classifying a pixel is one table read
+whatever the number of classes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from visform.errors import InputError
+from visform.io.tables import Table, check_rgb
+
+RGB = tuple[int, int, int]
+Lut = NDArray[np.uint8]        # (2**18,) class index (0: none), indexed by quantised BGR
+Image = NDArray[np.uint8]      # (..., 3) BGR
+
+BITS = 6
+_SHIFT = 8 - BITS
+
+
+@dataclass(frozen=True)
+class MarkerColours:
+    """One robot's marker: its id and the RGB colours of its front and back bars."""
+
+    id: int
+    front: RGB
+    back: RGB
+
+
+def robots_from_json(value: Any, where: str) -> tuple[MarkerColours, ...]:
+    """Validate a ``robots`` list (``[{"id", "front", "back"}, ...]``) as found in a
+    dataset's meta.json or a --markers file; `where` names it in messages."""
+    if not isinstance(value, list) or not value:
+        raise InputError(f"{where}: expected a non-empty list of robots")
+    robots, ids, pairs = [], set(), set()
+    for i, r in enumerate(value):
+        name = f"{where}[{i}]"
+        if not isinstance(r, dict):
+            raise InputError(f"{name}: expected an object with id, front, back")
+        for key in ("id", "front", "back"):
+            if key not in r:
+                raise InputError(f"{name}.{key}: missing")
+        rid = r["id"]
+        if isinstance(rid, bool) or not isinstance(rid, int):
+            raise InputError(f"{name}.id: expected an integer, got {rid!r}")
+        if rid in ids:
+            raise InputError(f"{name}.id: duplicate robot id {rid}")
+        front, back = check_rgb(r["front"], f"{name}.front"), check_rgb(r["back"], f"{name}.back")
+        if front == back:
+            raise InputError(f"{name}: front and back colours are equal, the heading would be ambiguous")
+        if (front, back) in pairs:
+            raise InputError(f"{name}: (front, back) colours {front}, {back} repeat another robot's")
+        ids.add(rid)
+        pairs.add((front, back))
+        robots.append(MarkerColours(rid, front, back))
+    return tuple(robots)
+
+
+def chromaticity(rgb: NDArray) -> NDArray[np.float64]:
+    """(..., 3) colours to (..., 3) normalised chromaticity (sum 1; grey for black)."""
+    rgb = np.asarray(rgb, dtype=float)
+    s = rgb.sum(axis=-1, keepdims=True)
+    return np.where(s > 0, rgb / np.maximum(s, 1e-9), 1.0 / 3.0)
+
+
+@dataclass(frozen=True)
+class ColourClasses:
+    """Colour classes: `rgb` (K, 3) class centres (nominal marker colours, or
+    colours learned by calibration), a chromaticity `radius` and a `min_value`;
+    `nominal` names the marker colour each class stands for (default: `rgb`).
+
+    In a calibration file::
+
+        [colours]
+        classes = [[231, 52, 47], [240, 209, 60]]   # learned centres, RGB
+        nominal = [[220, 40, 40], [235, 215, 40]]   # the marker colours they are
+        radius = 0.16
+        min_value = 60
+    """
+
+    rgb: tuple[RGB, ...]
+    radius: float = 0.16
+    min_value: int = 60
+    nominal: tuple[RGB, ...] | None = None
+
+    @classmethod
+    def from_table(cls, t: Table) -> "ColourClasses":
+        raw = t.raw("classes")
+        if not isinstance(raw, list) or not raw:
+            raise InputError(f"{t.where}.classes: expected a non-empty list of RGB triples")
+        rgb = tuple(check_rgb(c, f"{t.where}.classes[{i}]") for i, c in enumerate(raw))
+        nominal = None
+        if t.has("nominal"):
+            raw = t.raw("nominal")
+            if not isinstance(raw, list) or len(raw) != len(rgb):
+                raise InputError(f"{t.where}.nominal: expected {len(rgb)} RGB triples, one per class")
+            nominal = tuple(check_rgb(c, f"{t.where}.nominal[{i}]") for i, c in enumerate(raw))
+        spec = cls(rgb, t.float("radius", 0.16, positive=True, high=1.0),
+                   t.int("min_value", 60, low=0, high=255), nominal)
+        t.done()
+        return spec
+
+    @classmethod
+    def from_robots(cls, robots: Sequence[MarkerColours]) -> "ColourClasses":
+        """The distinct marker colours of `robots`, in order of first use."""
+        seen: list[RGB] = []
+        for r in robots:
+            for c in (tuple(r.front), tuple(r.back)):
+                if c not in seen:
+                    seen.append(c)
+        return cls(tuple(seen))
+
+    def index(self, rgb: Sequence[int]) -> int:
+        """Class number (1-based, as the lookup table gives it) of an RGB colour."""
+        key = tuple(int(c) for c in rgb)
+        names = self.nominal if self.nominal is not None else self.rgb
+        if key not in names:
+            raise InputError(f"marker colour {key} has no colour class (classes stand for {list(names)})")
+        return names.index(key) + 1
+
+    def lut(self) -> Lut:
+        """The lookup table of class numbers over all quantised BGR colours."""
+        q = np.arange(1 << BITS, dtype=float) * (1 << _SHIFT) + ((1 << _SHIFT) - 1) / 2.0
+        b, g, r = np.meshgrid(q, q, q, indexing="ij")
+        cells = np.stack([r.ravel(), g.ravel(), b.ravel()], axis=1)       # RGB of each cell
+        chroma = chromaticity(cells)
+        centres = np.vstack([chromaticity(np.array(self.rgb)), np.full((1, 3), 1.0 / 3.0)])
+        d = np.linalg.norm(chroma[:, None, :] - centres[None, :, :], axis=2)   # (cells, K+1)
+        nearest = d.argmin(axis=1)
+        ok = ((nearest < len(self.rgb)) & (d[np.arange(len(d)), nearest] <= self.radius)
+              & (cells.max(axis=1) >= self.min_value))
+        return np.where(ok, nearest + 1, 0).astype(np.uint8)
+
+    def directions(self) -> NDArray[np.float64]:
+        """(K + 1, 3) unit BGR directions, one per class number (row 0 unused): the
+        class colour minus its grey part, so grey floor and dark body project to
+        about zero and a bar/body mixed pixel projects in proportion to its
+        coverage (the weights of the sub-pixel centroid)."""
+        bgr = np.array(self.rgb, dtype=float)[:, ::-1]
+        chroma = bgr - bgr.mean(axis=1, keepdims=True)
+        d = np.where(np.linalg.norm(chroma, axis=1, keepdims=True) > 20.0, chroma, bgr)
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+        return np.vstack([np.zeros((1, 3)), d])
+
+
+def lut_index(pixels: Image) -> NDArray[np.uint32]:
+    """Quantised BGR index of (..., 3) uint8 pixels into a :meth:`ColourClasses.lut`."""
+    q = (pixels >> _SHIFT).astype(np.uint32)
+    idx = q[..., 0]
+    idx <<= BITS
+    idx |= q[..., 1]
+    idx <<= BITS
+    idx |= q[..., 2]
+    return idx
+
+
+def classify(pixels: Image, lut: Lut) -> NDArray[np.uint8]:
+    """Class number of every pixel of (..., 3) BGR uint8 `pixels`."""
+    return lut.take(lut_index(pixels))

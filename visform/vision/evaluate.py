@@ -1,0 +1,107 @@
+"""Scoring the tracker against labels: `visform eval DATASET [--json]`.
+
+Rules (the spec's, made exact here):
+
+- a detection is *correct* when it has the right id and lies within 3 px of
+  that robot's label;
+- recall = correct detections of visible robots / visible robots;
+- a *false detection* is a detection that is not within 3 px of its own
+  robot's label, whatever the robot's visibility (a fully hidden robot cannot
+  be seen, so reporting it lands elsewhere; a partly hidden robot found where
+  it is, is not penalised);
+- an *id switch* is a detection that lies within 3 px of another robot's
+  label and not of its own;
+- position and heading errors are taken over the correct detections of
+  visible robots; fps is the tracker's alone (frames decoded beforehand).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+from numpy.typing import NDArray
+
+from visform.vision.tracker import Tracker, wrap
+
+MATCH_PX = 3.0
+
+
+def _stats(x: NDArray) -> dict:
+    if len(x) == 0:
+        return {"median": None, "p95": None, "max": None}
+    return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)), "max": float(np.max(x))}
+
+
+def score(detected: NDArray, uv: NDArray, heading: NDArray, label_uv: NDArray,
+          label_heading: NDArray, visible: NDArray) -> dict:
+    """Metrics of detections (F, n), (F, n, 2), (F, n) against labels of the same shapes."""
+    detected = np.asarray(detected, bool)
+    visible = np.asarray(visible, bool)
+    err = np.hypot(*(uv - label_uv).transpose(2, 0, 1))
+    close = detected & (err <= MATCH_PX)
+    correct = close & visible
+    # distance of each detection to every robot's label in the same frame
+    cross = np.hypot(*(uv[:, :, None, :] - label_uv[:, None, :, :]).transpose(3, 0, 1, 2))
+    n = uv.shape[1]
+    other = np.where(np.eye(n, dtype=bool)[None], np.inf, np.nan_to_num(cross, nan=np.inf)).min(axis=2)
+    switches = detected & ~close & (other <= MATCH_PX)
+    herr = np.degrees(np.abs(wrap(heading - label_heading)))
+    n_visible = int(visible.sum())
+    return {
+        "frames": int(detected.shape[0]),
+        "robots": int(n),
+        "visible": n_visible,
+        "recall": float(correct.sum() / n_visible) if n_visible else None,
+        "false_detections": int((detected & ~close).sum()),
+        "id_switches": int(switches.sum()),
+        "pos_err_px": _stats(err[correct]),
+        "heading_err_deg": _stats(herr[correct]),
+    }
+
+
+def track_all(tracker: Tracker, frames) -> tuple[NDArray, NDArray, NDArray, float]:
+    """Run `tracker` over an iterable of BGR frames: detected (F, n), uv (F, n, 2),
+    heading (F, n), and the tracker's own frames per second (only its
+    ``update`` calls are timed, so decoding does not count)."""
+    det, uv, hd = [], [], []
+    busy = 0.0
+    for frame in frames:
+        t0 = time.perf_counter()
+        d = tracker.update(frame)
+        busy += time.perf_counter() - t0
+        det.append(d.detected)
+        uv.append(d.uv)
+        hd.append(d.heading)
+    fps = len(det) / busy if busy > 0 else float("nan")
+    return np.array(det), np.array(uv), np.array(hd), fps
+
+
+def evaluate(folder) -> dict:
+    """Track a labelled-frames dataset and score it against its labels."""
+    from visform.offline import open_dataset
+
+    ds, source, robots = open_dataset(folder)
+    label_uv, label_heading, visible = ds.label_arrays()
+    tracker = Tracker(robots, source.size)
+    detected, uv, heading, fps = track_all(tracker, (frame for _, _, frame in source))
+    out = score(detected, uv, heading, label_uv, label_heading, visible)
+    out["fps"] = fps
+    return out
+
+
+def eval_command(args: argparse.Namespace) -> int:
+    m = evaluate(args.dataset)
+    if args.json:
+        print(json.dumps(m))
+        return 0
+    p, h = m["pos_err_px"], m["heading_err_deg"]
+    fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
+    print(f"frames {m['frames']}  robots {m['robots']}  visible {m['visible']}")
+    print(f"recall {fmt(m['recall'])}  false detections {m['false_detections']}  id switches {m['id_switches']}")
+    print(f"position error px   median {fmt(p['median'])}  p95 {fmt(p['p95'])}  max {fmt(p['max'])}")
+    print(f"heading error deg   median {fmt(h['median'])}  p95 {fmt(h['p95'])}  max {fmt(h['max'])}")
+    print(f"tracker {m['fps']:.0f} frames/s")
+    return 0

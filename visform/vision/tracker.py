@@ -1,0 +1,325 @@
+"""The robot tracker: colour classes -> bar blobs -> bar pairs -> pose.
+
+Each robot carries a front and a back colour bar. Per frame:
+
+1. **Tracked robots** (found in the previous frame): one small patch per bar
+   around its predicted position (constant velocity and turn rate), all
+   patches classified with one lookup and labelled with one
+   connected-components call; per patch the blob nearest the prediction with
+   a plausible area is the bar. The pair must keep the robot's learned bar
+   spacing, turn by no more than a gate since the last frame, and have a body
+   darker than its bars between them. Cost grows with robots, not pixels.
+2. **Lost robots** (never seen, hidden, out of frame, or failing a gate): a
+   full-frame search on a decimated frame (stride from the learned bar width)
+   proposes bar pairs -- blobs of the robot's two colours with a filled,
+   bar-like shape, similar areas, a spacing matching the learned ratio of
+   spacing to bar size, bars parallel and across the joining line, and a dark
+   body between -- assigned uniquely (each blob serves one robot, cheapest
+   first) and then measured with the patches of step 1 at full resolution.
+3. **Sub-pixel pose**: each bar's centroid weighs the pixels of its blob
+   (grown by one pixel) by their colour's projection on the class direction,
+   i.e. by how much of the pixel the bar covers; the centre is the midpoint of
+   the two centroids and the heading the angle of the back-to-front vector.
+
+Blobs that are not part of a valid pair are never reported, so distractors and
+fully hidden robots give no detection; two robots claiming the same blob both
+drop to the full-frame search, which assigns blobs uniquely.
+
+Known limit: two robots whose colours are each other's reversed (front A back
+B, and front B back A) look alike up to 180 degrees; tracking keeps them apart
+by heading continuity, but a first acquisition of both may swap them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from visform.camera.spec import MarkerGeometry
+from visform.vision import blobs as bl
+from visform.vision.colours import ColourClasses, MarkerColours, classify
+
+Frame = NDArray[np.uint8]       # (H, W, 3) BGR
+Points = NDArray[np.float64]    # (n, 2) u, v px
+Bars = NDArray[np.float64]      # (n, 2, 2) [front, back] x (u, v) px
+Vector = NDArray[np.float64]    # (n,)
+Mask = NDArray[np.bool_]        # (n,)
+
+_G = MarkerGeometry()
+SPACING_RATIO_PRIOR = 2 * _G.bar_offset / np.sqrt(_G.bar_length * _G.bar_width)  # spacing / sqrt(bar area)
+
+
+@dataclass(frozen=True)
+class Detections:
+    """One frame's measurements, in robot order; NaN where not detected."""
+
+    detected: Mask      # (n,)
+    uv: Points          # (n, 2) robot centre, px (midpoint of the bar centroids)
+    heading: Vector     # (n,) image heading of the back-to-front vector, rad
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    """Gates of the tracker (fractions, px and degrees)."""
+
+    margin_px: float = 4.0            # prediction slack around each bar, plus the last motion
+    spacing_tol: float = 0.3          # tracked: |log(spacing / learned)| at most log(1 + tol)
+    area_lo: float = 0.3              # tracked bar area at least this fraction of the learned one
+    area_hi: float = 2.5              # ... and at most this multiple
+    turn_gate_deg: float = 30.0       # tracked: heading change over one frame, plus the last turn
+    body_dark: float = 0.5            # body brightest channel below this fraction of the bars'
+    min_area_px: float = 6.0          # smallest bar a first acquisition accepts
+    ratio_tol_prior: float = 2.0      # acquisition before learning: spacing ratio within prior x/÷ this
+    ratio_tol: float = 1.35           # acquisition after learning: within the learned ratio x/÷ this
+    bar_area_ratio: float = 2.2       # acquisition: the two bars' areas within this factor
+    learn_rate: float = 0.3           # EMA weight of a new measurement of spacing, area, extent
+
+
+def wrap(a: NDArray) -> NDArray:
+    """Angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+class Tracker:
+    """Tracks robots by their two colour bars; see the module docstring."""
+
+    def __init__(self, robots: Sequence[MarkerColours], frame_size: tuple[int, int],
+                 colour_classes: ColourClasses | None = None, params: TrackerParams = TrackerParams()):
+        if not robots:
+            raise ValueError("need at least one robot")
+        pairs = [(tuple(r.front), tuple(r.back)) for r in robots]
+        if len(set(pairs)) < len(pairs) or any(f == b for f, b in pairs):
+            raise ValueError("each robot needs its own (front, back) colour pair, front != back")
+        self.robots = tuple(robots)
+        self.size = (int(frame_size[0]), int(frame_size[1]))
+        self.classes = colour_classes or ColourClasses.from_robots(self.robots)
+        self.params = params
+        self.lut = self.classes.lut()
+        self.dirs = self.classes.directions().astype(np.float32)
+        self.cls = np.array([[self.classes.index(r.front), self.classes.index(r.back)] for r in self.robots])
+        n = self.n = len(self.robots)
+        # bar slots (2 robot + bar) of one class on different robots: they may claim one blob
+        flat = self.cls.ravel()
+        slot = np.arange(2 * n)
+        self._same = np.nonzero((flat[:, None] == flat[None]) & (slot[:, None] // 2 < slot[None] // 2))
+        self.tracked = np.zeros(n, bool)
+        self.pose = np.full((n, 3), np.nan)      # last u, v, heading
+        self.rate = np.zeros((n, 3))             # change per frame, while tracked
+        self.geom = np.full((n, 4), np.nan)      # learned spacing, front area, back area, bar extent (px)
+
+    # -- per frame --------------------------------------------------------------------------
+    def update(self, frame: Frame) -> Detections:
+        """Measure every robot in one BGR uint8 frame."""
+        if frame.shape != (self.size[1], self.size[0], 3) or frame.dtype != np.uint8:
+            raise ValueError(f"expected a {self.size[0]}x{self.size[1]} BGR uint8 frame, "
+                             f"got shape {frame.shape} {frame.dtype}")
+        p = self.params
+        found = np.zeros(self.n, bool)
+        bars = np.full((self.n, 2, 2), np.nan)
+        meas = np.full((self.n, 4), np.nan)
+
+        idx = np.flatnonzero(self.tracked)
+        if len(idx):
+            pred = self.pose[idx] + self.rate[idx]
+            g = self.geom[idx]
+            half = (g[:, 0] / 2)[:, None] * np.column_stack([np.cos(pred[:, 2]), np.sin(pred[:, 2])])
+            targets = np.stack([pred[:, :2] + half, pred[:, :2] - half], axis=1)
+            turn = np.abs(self.rate[idx, 2])
+            margin = p.margin_px + float(np.max(np.hypot(self.rate[idx, 0], self.rate[idx, 1])
+                                                + g[:, 0] / 2 * turn))
+            ok, b, mm = self._measure(frame, idx, targets, margin, g, np.log1p(p.spacing_tol),
+                                      pred[:, 2], np.radians(p.turn_gate_deg) + 2 * turn)
+            found[idx], bars[idx], meas[idx] = ok, b, mm
+            if len(self._same[0]):
+                clash = self._clashes(bars, found)
+                found &= ~clash
+                bars[clash] = np.nan
+
+        lost = np.flatnonzero(~found)
+        if len(lost):
+            self._acquire(frame, lost, found, bars, meas)
+
+        uv = bars.mean(axis=1)
+        d = bars[:, 0] - bars[:, 1]
+        heading = np.arctan2(d[:, 1], d[:, 0])
+        self._learn(found, uv, heading, meas)
+        return Detections(found, uv, heading)
+
+    # -- stages -----------------------------------------------------------------------------
+    def _measure(self, frame: Frame, robots: NDArray[np.intp], targets: Bars, margin: float,
+                 geom: NDArray, log_tol: float, heading: Vector,
+                 turn_gate: float | Vector) -> tuple[Mask, Bars, NDArray]:
+        """Measure `robots` with full-resolution bar patches around `targets`
+        (m, 2, 2), given their expected geometry (m, 4) (spacing, bar areas,
+        extent), heading and gates: ok (m,), bars (m, 2, 2), geometry (m, 4)."""
+        p = self.params
+        m = len(robots)
+        side = int(min(np.ceil(np.max(geom[:, 3]) + 2 * margin) // 2 * 2 + 1, min(self.size) - 1))
+        flat = targets.reshape(-1, 2)
+        origins = bl.patch_origins(flat, side, self.size)
+        pixels = bl.gather(frame, origins, side)
+        cls = self.cls[robots].ravel()
+        found = bl.blobs(classify(pixels, self.lut) == cls[:, None, None])
+        a = geom[:, 1:3].ravel()
+        chosen = bl.nearest(found, flat - origins, margin + 1.0, p.area_lo * a - 2.0, p.area_hi * a + 4.0)
+        hard = _pick(found.centroid, chosen) + origins
+        # the body between the bars: darker than both, and the background level of the weights
+        mid = (hard[0::2] + hard[1::2]) / 2
+        px = _sample(frame, np.concatenate([hard, mid]))
+        body = px[2 * m:]
+        bright = px[:2 * m].max(axis=1).reshape(m, 2).min(axis=1)
+        dirs = self.dirs[cls]
+        levels = np.einsum("bc,bc->b", np.repeat(body, 2, axis=0), dirs)
+        soft, _ = bl.soft_centroids(found, chosen, pixels, dirs, levels)
+        bars = (soft + origins).reshape(m, 2, 2)
+        fb = bars[:, 0] - bars[:, 1]
+        spacing = np.hypot(fb[:, 0], fb[:, 1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ok = ((body.max(axis=1) < p.body_dark * bright)
+                  & (np.abs(np.log(spacing / geom[:, 0])) <= log_tol)
+                  & (np.abs(wrap(np.arctan2(fb[:, 1], fb[:, 0]) - heading)) <= turn_gate))
+        area = _pick(found.area, chosen).reshape(m, 2)
+        extent = _pick(found.extent, chosen).reshape(m, 2).max(axis=1)
+        bars[~ok] = np.nan
+        return ok, bars, np.column_stack([spacing, area, extent])
+
+    def _clashes(self, bars: Bars, found: Mask) -> Mask:
+        """Robots with a bar within 2 px of another robot's bar of the same class."""
+        flat = bars.reshape(-1, 2)
+        i, j = self._same
+        d = flat[i] - flat[j]
+        hit = np.hypot(d[:, 0], d[:, 1]) < 2.0
+        out = np.zeros(self.n, bool)
+        out[i[hit] // 2] = True
+        out[j[hit] // 2] = True
+        return out & found
+
+    def _acquire(self, frame: Frame, lost: NDArray[np.intp], found: Mask, bars: Bars,
+                 meas: NDArray) -> None:
+        """Full-frame search for the `lost` robots; fills their rows in place."""
+        p = self.params
+        known = np.isfinite(self.geom).all(axis=1)
+        if known.any():
+            g = self.geom[known]
+            ratio = float(np.median(g[:, 0] / np.sqrt(g[:, 1:3].mean(axis=1))))
+            ratio_tol = p.ratio_tol
+            amin = max(p.min_area_px, p.area_lo * float(g[:, 1:3].min()))
+            s = int(np.clip(np.min(g[:, 1:3].mean(axis=1) / g[:, 3]) // 3, 1, 4))   # bar width / 3
+        else:
+            ratio, ratio_tol, amin, s = SPACING_RATIO_PRIOR, p.ratio_tol_prior, p.min_area_px, 1
+        small = classify(frame[::s, ::s], self.lut)
+        classes = np.unique(self.cls[lost])
+        masks = np.zeros((len(classes), small.shape[0] + 1, small.shape[1]), bool)
+        masks[:, :-1] = small[None] == classes[:, None, None]
+        b = bl.blobs(masks, small=False)
+        if len(b.area) < 2:
+            return
+        ev = _eigen(bl.second_moments(b) * (s * s))
+        bcls = classes[b.patch]
+        centre = b.centroid * s
+        barea = b.area * (s * s)
+        fill = barea / np.maximum(12.0 * np.sqrt(ev[:, 0] * ev[:, 1]), 1e-9)
+        keep = (barea >= amin) & ((b.area < 15) | ((fill > 0.6) & (fill < 1.4)))
+        own = np.flatnonzero(found)              # blobs that robots found in this frame own
+        if len(own):
+            pts = bars[own].reshape(-1, 2)
+            rad = np.maximum(3.0, np.repeat(meas[own, 3], 2) / 2)
+            d = centre[:, None, :] - pts[None]
+            near = (np.hypot(d[..., 0], d[..., 1]) < rad) & (bcls[:, None] == self.cls[own].ravel())
+            keep &= ~near.any(axis=1)
+        k = np.flatnonzero(keep)
+        if len(k) < 2:
+            return
+        centre, barea, bcls, ev = centre[k], barea[k], bcls[k], ev[k]
+        cost = _pair_cost(centre, barea, ev, ratio, ratio_tol, p.bar_area_ratio)
+        # robot r may take blob a as its front and blob b as its back
+        allowed = ((bcls[None, :, None] == self.cls[lost, 0][:, None, None])
+                   & (bcls[None, None, :] == self.cls[lost, 1][:, None, None]))
+        cost = np.where(allowed, cost[None], np.inf)
+        r, i, j = np.nonzero(np.isfinite(cost))
+        if len(r) == 0:
+            return
+        px = _sample(frame, np.concatenate([(centre[i] + centre[j]) / 2, centre[i], centre[j]])).max(axis=1)
+        q = len(r)
+        cost[r, i, j] = np.where(px[:q] < p.body_dark * np.minimum(px[q:2 * q], px[2 * q:]), cost[r, i, j], np.inf)
+        picks = []
+        while np.isfinite(cost).any():          # cheapest pair first, each blob used once
+            r0, i0, j0 = np.unravel_index(np.argmin(cost), cost.shape)
+            picks.append((r0, i0, j0))
+            cost[r0] = np.inf
+            cost[:, [i0, j0], :] = np.inf
+            cost[:, :, [i0, j0]] = np.inf
+        if not picks:
+            return
+        r, i, j = (np.array(x) for x in zip(*picks))
+        robots = lost[r]
+        targets = np.stack([centre[i], centre[j]], axis=1)
+        fb = targets[:, 0] - targets[:, 1]
+        major = 2 * np.sqrt(3 * np.maximum(ev[i, 0], ev[j, 0]))      # bar length, px
+        coarse = np.column_stack([np.hypot(fb[:, 0], fb[:, 1]), barea[i], barea[j], major + s])
+        ok, b2, mm = self._measure(frame, robots, targets, s + 2.0, coarse, np.log(1.4),
+                                   np.arctan2(fb[:, 1], fb[:, 0]), np.radians(20.0 + 10.0 * s))
+        found[robots], bars[robots], meas[robots] = ok, b2, mm
+
+    def _learn(self, found: Mask, uv: Points, heading: Vector, meas: NDArray) -> None:
+        """Motion and the learned marker geometry from this frame."""
+        a = self.params.learn_rate
+        pose = np.column_stack([uv, heading])
+        step = pose - self.pose
+        step[:, 2] = wrap(step[:, 2])
+        self.rate = np.where((found & self.tracked)[:, None], step, 0.0)
+        f = found[:, None]
+        self.pose = np.where(f, pose, self.pose)
+        self.tracked = found
+        old = self.geom
+        self.geom = np.where(f, np.where(np.isfinite(old), (1 - a) * old + a * meas, meas), old)
+
+
+def _pick(values: NDArray, chosen: NDArray[np.intp]) -> NDArray[np.float64]:
+    """values[chosen], NaN where chosen is -1."""
+    out = np.full((len(chosen),) + values.shape[1:], np.nan)
+    ok = chosen >= 0
+    out[ok] = values[chosen[ok]]
+    return out
+
+
+def _sample(frame: Frame, pts: Points) -> NDArray[np.float64]:
+    """BGR (m, 3) of the pixels nearest `pts` (m, 2), clipped to the frame (NaN: pixel 0, 0)."""
+    h, w = frame.shape[:2]
+    pts = np.rint(np.where(np.isfinite(pts), pts, 0.0))
+    u = np.clip(pts[:, 0], 0, w - 1).astype(np.intp)
+    v = np.clip(pts[:, 1], 0, h - 1).astype(np.intp)
+    return frame[v, u].astype(float)
+
+
+def _eigen(cov: NDArray) -> NDArray:
+    """(m, 3): larger and smaller eigenvalue of each (uu, vv, uv) moment, and the
+    major axis angle."""
+    uu, vv, uv = cov.T
+    mean, diff = (uu + vv) / 2, np.hypot((uu - vv) / 2, uv)
+    return np.stack([mean + diff, np.maximum(mean - diff, 0.0), 0.5 * np.arctan2(2 * uv, uu - vv)], axis=1)
+
+
+def _pair_cost(centre: Points, area: Vector, ev: NDArray, ratio: float, ratio_tol: float,
+               area_ratio: float) -> NDArray:
+    """(m, m) cost of blob a as a front bar and blob b as the back bar of one
+    robot (inf where implausible): spacing against `ratio` x sqrt(bar area),
+    similar areas, and, for elongated bars, parallel bars across the joining line."""
+    d = centre[None, :, :] - centre[:, None, :]
+    dist = np.hypot(d[..., 0], d[..., 1])
+    join = np.arctan2(d[..., 1], d[..., 0])
+    mean_area = (area[:, None] + area[None, :]) / 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_ratio = np.abs(np.log(dist / np.sqrt(mean_area) / ratio))
+        log_area = np.abs(np.log(area[:, None] / area[None, :]))
+        elong = ev[:, 0] > 3.0 * ev[:, 1]          # axis ratio above sqrt(3)
+    axis = ev[:, 2]
+    both = elong[:, None] & elong[None, :]
+    par = np.abs(np.sin(axis[:, None] - axis[None, :]))
+    across = np.maximum(np.abs(np.cos(axis[:, None] - join)), np.abs(np.cos(axis[None, :] - join)))
+    ok = ((log_ratio <= np.log(ratio_tol)) & (log_area <= np.log(area_ratio))
+          & (~both | ((par < 0.4) & (across < 0.45))) & (dist > 0))
+    return np.where(ok, log_ratio + log_area + np.where(both, par + across, 0.0), np.inf)
