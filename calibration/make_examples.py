@@ -4,6 +4,9 @@ paper-experiment camera (600 px focal length, 1.5 m, straight down).
 
     python calibration/make_examples.py
     visform calibrate camera --points calibration/example-points.csv --out calibration/example.toml
+    visform run step-test --out runs/step-test --no-video
+    visform calibrate dynamics runs/step-test --calibration calibration/example.toml \
+        --out calibration/example.toml      # adds [robots.N], [dynamics], example-dynamics.png
 """
 
 from pathlib import Path

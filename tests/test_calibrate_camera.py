@@ -185,6 +185,8 @@ def test_shipped_example_matches_the_example_rig():
     assert np.abs(_project(fit.H, grid) - _project(H, grid)).max() < 0.5
     cal = read_calibration(CALIBRATION / "example.toml")
     assert np.abs(_project(cal.camera.homography, grid) - _project(H, grid)).max() < 0.5
+    # Its [robots] came from `visform run step-test` and `calibrate dynamics`: the seed's constants.
+    assert cal.motor(3).Kv == pytest.approx(0.0128, rel=0.05) and cal.motor(1).Tphi == pytest.approx(0.365, rel=0.05)
     spec = BoardSpec.from_table(Table(__import__("tomllib").loads((CALIBRATION / "board.toml").read_text()),
                                       "board.toml:"))
     frame = cv2.imread(str(CALIBRATION / "example-board.png"))
