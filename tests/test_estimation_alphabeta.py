@@ -142,11 +142,14 @@ def test_long_gap_goes_stale_and_reinitialises_at_the_measurement():
             held = out.pose.copy() if held is None else held
             assert np.all(out.rates == 0.0)
             assert np.array_equal(out.pose, held)       # stale: pose held, no run-off
+    assert out.track_age[0] == pytest.approx(89 * DT)   # one track since the first detection (k = 0)
     out = f.update([[400.0, 300.0, 2.0]], [True])       # re-acquired far away
     assert out.pose[0].tolist() == [400.0, 300.0, 2.0]  # reset at the measurement
     assert np.all(out.rates == 0.0)                     # rate zeroed (stated rule)
+    assert out.track_age[0] == 0.0                      # a new track
     out = f.update([[400.0, 300.0, 2.0]], [True])
     assert out.pose[0].tolist() == pytest.approx([400.0, 300.0, 2.0])
+    assert out.track_age[0] == pytest.approx(DT)
 
 
 def test_first_detection_initialises_and_unseen_robots_are_nan():
@@ -155,6 +158,7 @@ def test_first_detection_initialises_and_unseen_robots_are_nan():
     assert out.pose[0].tolist() == [1.0, 2.0, 3.0] and out.pose[2].tolist() == [4.0, 5.0, -3.0]
     assert np.isnan(out.pose[1]).all() and np.isnan(out.rates[1]).all()
     assert out.age[1] == np.inf and out.coasting.tolist() == [False, True, False]
+    assert out.track_age.tolist() == [0.0, np.inf, 0.0]
 
 
 def test_world_plane_units():

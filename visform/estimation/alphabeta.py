@@ -126,6 +126,8 @@ class FilteredPoses:
     rates: Rates       # (n, 3) [du/dt, dv/dt, dheading/dt]
     coasting: Mask     # (n,) True where this step had no detection
     age: Vector        # (n,) s since the last detection (0 when detected, inf if never)
+    track_age: Vector  # (n,) s since the track was (re)initialised (inf if never): its
+                       # rates need a few 1/h steps to settle after that
 
 
 class PoseFilter:
@@ -145,6 +147,7 @@ class PoseFilter:
         self.gh = GHFilter(x=np.zeros((n, 3)), dx=np.zeros((n, 3)), dt=self.dt, g=g.copy(), h=h.copy())
         self.started = np.zeros(n, dtype=bool)
         self.age = np.full(n, np.inf)
+        self.track_age = np.full(n, np.inf)
 
     @classmethod
     def from_rules(cls, n: int, dt: float, position: GainRule, heading: GainRule,
@@ -176,7 +179,8 @@ class PoseFilter:
         gh.x[:, HEADING] = wrap(gh.x[:, HEADING])
         self.started |= seen
         self.age = np.where(seen, 0.0, gap)
+        self.track_age = np.where(fresh, 0.0, self.track_age + self.dt)
 
         pose = np.where(self.started[:, None], gh.x, np.nan)
         rates = np.where(self.started[:, None], gh.dx, np.nan)
-        return FilteredPoses(pose, rates, ~seen, self.age.copy())
+        return FilteredPoses(pose, rates, ~seen, self.age.copy(), self.track_age.copy())

@@ -19,7 +19,8 @@ weights each sample by ``x^2``, the inverse of the ratio's noise variance
 
 Guards and prior:
 - no update when ``|x|`` is below ``v_min`` (m/s) or ``omega_min`` (rad/s), or
-  when the caller marks the robot invalid (coasting, just re-acquired);
+  when the caller marks the robot invalid (coasting, or just re-acquired: e.g.
+  ``valid = ~f.coasting & (f.track_age > 1.0)`` for the pose filter's output f);
 - forgetting applies only on updated steps, so standing still keeps the estimate;
 - the sums start from a prior ``J0`` worth ``prior_samples`` samples at the
   threshold rate (e.g. from a calibration homography's local scale,
