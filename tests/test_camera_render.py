@@ -1,0 +1,254 @@
+"""Renderer: sub-pixel bars, labels, effects, determinism (camera/render.py)."""
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from visform.camera import homography as hg
+from visform.camera.raster import robot_quads
+from visform.camera.render import Renderer
+from visform.camera.scene import BODY_BGR
+from visform.camera.spec import CameraSpec, EffectsSpec, MarkerGeometry, Occluder
+from visform.errors import InputError
+
+MARKERS = MarkerGeometry()
+RED, YELLOW, BLUE, GREEN = (220, 40, 40), (235, 215, 40), (40, 90, 230), (40, 200, 60)
+COLOURS = [(RED, YELLOW), (BLUE, YELLOW), (GREEN, YELLOW)]
+POSES = np.array([[-0.3, -0.2, 0.3], [0.1, 0.15, 2.0], [0.45, -0.3, -1.2]])
+ARENA = [-1.0, 1.0, -0.75, 0.75]
+ALL = EffectsSpec(noise_sigma=3.0, blur_sigma=0.8, gradient=0.3, vignette=0.3,
+                  brightness_amplitude=0.1, jpeg_quality=80, distractors=6, floor="texture",
+                  occluders=(Occluder(size=(120.0, 90.0), start=(100.0, 300.0), velocity=(40.0, 0.0)),))
+
+
+def _renderer(effects=EffectsSpec(), camera=CameraSpec(), seed=1, colours=COLOURS, arena=ARENA):
+    return Renderer(camera, MARKERS, colours, effects, seed, arena)
+
+
+def _polygon_centroid(p):
+    x, y = p[:, 0], p[:, 1]
+    x1, y1 = np.roll(x, -1), np.roll(y, -1)
+    c = x * y1 - x1 * y
+    return np.array([np.sum((x + x1) * c), np.sum((y + y1) * c)]) / (3 * np.sum(c))
+
+
+def _outside_distance(quad, u, v):
+    """Largest outward distance of points (u, v) from the edges of a convex quad."""
+    e = np.roll(quad, -1, axis=0) - quad
+    sign = np.sign(np.sum(quad[:, 0] * np.roll(quad[:, 1], -1) - np.roll(quad[:, 0], -1) * quad[:, 1]))
+    n = sign * np.stack([e[:, 1], -e[:, 0]], axis=1) / np.linalg.norm(e, axis=1)[:, None]
+    d = (u[..., None] - quad[:, 0]) * n[:, 0] + (v[..., None] - quad[:, 1]) * n[:, 1]
+    return d.max(axis=-1)
+
+
+def _bar_centre(frame, quad, bar_rgb):
+    """Intensity-weighted centre of a bar drawn over the dark body: each pixel's
+    bar fraction is the projection of (pixel - body) on (bar - body), taken over
+    the pixels within 2 px of the bar (all inside the body, away from the other bar)."""
+    lo, hi = np.floor(quad.min(0)).astype(int) - 3, np.ceil(quad.max(0)).astype(int) + 4
+    v, u = np.mgrid[lo[1]:hi[1], lo[0]:hi[0]].astype(float)
+    px = frame[lo[1]:hi[1], lo[0]:hi[0]].astype(float)
+    body = np.array(BODY_BGR)
+    d = np.array(bar_rgb[::-1], float) - body
+    cov = np.clip((px - body) @ d / (d @ d), 0.0, 1.0) * (_outside_distance(quad, u, v) <= 2.0)
+    return np.array([np.sum(cov * u), np.sum(cov * v)]) / np.sum(cov)
+
+
+@pytest.mark.parametrize("cam", [CameraSpec(), CameraSpec(tilt_deg=30.0, yaw_deg=20.0, height=1.2)],
+                         ids=["down", "tilted"])
+def test_bar_centre_from_mask_moments_within_0_05_px(cam):
+    """Intensity-weighted moments of each rendered bar give its centre to 0.05 px."""
+    rng = np.random.default_rng(7)
+    r = _renderer(camera=cam, colours=[(RED, BLUE)])
+    H = cam.homography()
+    errors = []
+    for _ in range(40):
+        uv0 = rng.uniform([120, 100], [520, 380])
+        pose = np.array([[*hg.unproject(H, uv0[None])[0], rng.uniform(-np.pi, np.pi)]])
+        frame = r.render(pose, 0.0)
+        quads = hg.project(H, robot_quads(pose, MARKERS).reshape(-1, 2)).reshape(3, 4, 2)
+        for quad, rgb in ((quads[1], RED), (quads[2], BLUE)):
+            errors.append(np.linalg.norm(_bar_centre(frame, quad, rgb) - _polygon_centroid(quad)))
+    # 0.05 px: the brief's bound; the exact reference is the projected quad's area centroid
+    assert max(errors) < 0.05, max(errors)
+
+
+def test_labels_are_projections_of_the_truth():
+    cam = CameraSpec(tilt_deg=20.0, yaw_deg=-15.0)
+    r = _renderer(camera=cam, arena=None)
+    H = cam.homography()
+    poses = np.column_stack([hg.unproject(H, np.array([[100.0, 80.0], [320, 240], [600, 400]])),
+                             POSES[:, 2]])
+    uv, heading, visible = r.labels(poses)
+    assert np.allclose(uv, hg.project(H, poses[:, :2]))
+    assert np.allclose(heading, hg.project_heading(H, poses[:, :2], poses[:, 2]))
+    assert visible.tolist() == [True, True, True]
+
+
+def test_visible_flag_at_the_frame_edge():
+    # straight-down camera, 400 px/m, heading 0: bars 6.4 px wide along u, centred
+    # 8 px before and behind the centre.  Centre k px inside the edge (u = -0.5 + k):
+    # k = 7: back bar 2.2 of 6.4 px inside -> (6.4 + 2.2) / 12.8 = 67 % < 75 %;
+    # k = 9: back bar 4.2 px inside -> 83 %.
+    r = _renderer(arena=None)
+    H = r.H
+    def pose_at(u):
+        return [*hg.unproject(H, np.array([[u, 240.0]]))[0], 0.0]
+    poses = np.array([pose_at(-0.5 + 7.0), pose_at(-0.5 + 9.0), pose_at(-0.5 + 12.0),
+                      pose_at(-0.5 - 0.1),   # centre outside
+                      pose_at(900.0)])       # far outside
+    visible = r.labels(poses)[2]
+    assert visible.tolist() == [False, True, True, False, False]
+
+
+def test_occluder_hides_a_robot_in_labels_and_in_the_frame():
+    uv = hg.project(CameraSpec().homography(), POSES[:1, :2])[0]
+    occ = Occluder(size=(80.0, 80.0), start=tuple(uv), t_on=1.0, t_off=2.0, colour=(90, 80, 70))
+    r = _renderer(EffectsSpec(occluders=(occ,)))
+    assert r.labels(POSES, t=0.5)[2][0] and not r.labels(POSES, t=1.5)[2][0]
+    frame = r.render(POSES, 1.5)
+    u, v = np.round(uv).astype(int)
+    # the occluder is opaque and unlit here: its own colour (BGR) over the robot
+    assert np.all(frame[v - 30:v + 30, u - 30:u + 30] == (70, 80, 90))
+
+
+def test_same_seed_same_frames_and_another_seed_differs():
+    frames = []
+    for seed in (5, 5, 6):
+        r = _renderer(ALL, seed=seed)
+        frames.append([r.render(POSES + k * 0.01, k / 30).copy() for k in range(3)])
+    assert all(np.array_equal(a, b) for a, b in zip(frames[0], frames[1]))
+    assert not np.array_equal(frames[0][0], frames[2][0])
+
+
+@pytest.mark.parametrize("effects", [
+    EffectsSpec(),
+    EffectsSpec(blur_sigma=1.3),
+    EffectsSpec(noise_sigma=4.0),
+    EffectsSpec(jpeg_quality=60),
+    EffectsSpec(noise_sigma=2.0, jpeg_quality=85, blur_sigma=0.7),
+    EffectsSpec(gradient=0.4, vignette=0.3, brightness_amplitude=0.2, floor="texture"),
+    ALL,
+], ids=["none", "blur", "noise", "jpeg", "noise-jpeg-blur", "light", "all"])
+def test_local_rendering_equals_the_full_frame_pipeline(effects):
+    """Redrawing only the moving objects' blocks gives the full-frame result,
+    even with robots at the frame edge, touching each other and under an occluder."""
+    H = CameraSpec().homography()
+    edge = hg.unproject(H, np.array([[3.0, 470.0], [636.0, 5.0], [150.0, 300.0], [172.0, 306.0]]))
+    poses = np.column_stack([edge, [0.5, -2.0, 1.0, 1.1]])
+    colours = COLOURS + [(RED, GREEN)]
+    fast = _renderer(effects, colours=colours, seed=3)
+    slow = _renderer(effects, colours=colours, seed=3)
+    for k in range(3):
+        a = fast.render(poses + k * 0.003, 1.0 + k / 30)
+        b = slow.render_reference(poses + k * 0.003, 1.0 + k / 30)
+        d = np.abs(a.astype(int) - b)
+        # float summation order may flip a rounding: at most 1 level, rarely
+        assert d.max() <= 1 and np.count_nonzero(d) < 20
+
+
+def test_noise_has_the_configured_sigma():
+    clean = _renderer().render(POSES, 0.0).astype(float)
+    noisy = _renderer(EffectsSpec(noise_sigma=4.0)).render(POSES, 0.0).astype(float)
+    d = (noisy - clean)[clean.min(axis=2) > 20]          # away from clipping at 0
+    # rounded Gaussian: sqrt(4^2 + 1/12) = 4.01 grey levels; 3 % tolerance at ~9e5 samples
+    assert abs(d.std() - 4.01) < 0.12 and abs(d.mean()) < 0.05
+
+
+def test_blur_matches_opencv_gaussian_of_the_sharp_frame():
+    sharp = _renderer(arena=None).render(POSES, 0.0).astype(np.float32)
+    blurred = _renderer(EffectsSpec(blur_sigma=1.5), arena=None).render(POSES, 0.0)
+    # the renderer blurs the float scene, OpenCV blurs the rounded one: 1 level apart at most
+    ref = cv2.GaussianBlur(sharp, (11, 11), 1.5)          # radius ceil(3 sigma) = 5
+    assert np.abs(blurred - ref).max() <= 1.0
+    assert np.abs(blurred.astype(float) - sharp).max() > 30   # and it did blur the edges
+
+
+def test_lighting_gradient_and_vignette_scale_the_floor():
+    plain = np.array(EffectsSpec().floor_colour[::-1], float)
+    g = _renderer(EffectsSpec(gradient=0.4), arena=None).render(np.zeros((0, 3)), 0.0)
+    ratio = g.astype(float) / plain
+    # ramp from 1 - 0.2 to 1 + 0.2 between opposite corners (quantisation 0.5/145)
+    assert ratio.max() == pytest.approx(1.2, abs=0.01) and ratio.min() == pytest.approx(0.8, abs=0.01)
+    v = _renderer(EffectsSpec(vignette=0.3), arena=None).render(np.zeros((0, 3)), 0.0)
+    ratio = v.astype(float) / plain
+    assert ratio[240, 320].mean() == pytest.approx(1.0, abs=0.01)
+    assert ratio[0, 0].mean() == pytest.approx(0.7, abs=0.01)          # corner: 1 - vignette
+
+
+def test_brightness_wave_has_the_configured_amplitude():
+    r = _renderer(EffectsSpec(brightness_amplitude=0.2, brightness_period=2.0), arena=None)
+    base = _renderer(arena=None).render(np.zeros((0, 3)), 0.0).astype(float).mean()
+    means = [r.render(np.zeros((0, 3)), t).astype(float).mean() / base for t in np.linspace(0, 2, 41)]
+    # 1 + 0.2 sin(pi t + phase), sampled every 1/20 period: extremes within 1.3 % of +/-0.2
+    assert max(means) == pytest.approx(1.2, abs=0.01) and min(means) == pytest.approx(0.8, abs=0.01)
+
+
+def test_jpeg_compresses_but_keeps_the_picture():
+    clean = _renderer(EffectsSpec(floor="texture")).render(POSES, 0.0).astype(float)
+    jpg = _renderer(EffectsSpec(floor="texture", jpeg_quality=50)).render(POSES, 0.0).astype(float)
+    mse = np.mean((jpg - clean) ** 2)
+    assert 0 < mse and 10 * np.log10(255 ** 2 / mse) > 30       # PSNR > 30 dB at quality 50
+
+
+def test_distractors_are_marker_coloured_and_static():
+    r0 = _renderer(arena=None)
+    r = _renderer(EffectsSpec(distractors=12), arena=None)
+    empty = np.zeros((0, 3))
+    a, b = r0.render(empty, 0.0), r.render(empty, 0.0).copy()
+    changed = np.any(a != b, axis=2)
+    assert changed.sum() > 12 * 30              # twelve objects of at least ~30 px each
+    # most changed pixels are close to one of the robots' marker colours
+    palette = np.array([c[::-1] for pair in COLOURS for c in pair] + [BODY_BGR], float)
+    px = b[changed].astype(float)
+    near = np.min(np.linalg.norm(px[:, None] - palette[None], axis=2), axis=1) < 30
+    assert near.mean() > 0.6
+    assert np.array_equal(r.render(empty, 3.0), b)           # they do not move
+
+
+def test_floor_image_file_fills_the_view(tmp_path):
+    rng = np.random.default_rng(0)
+    img = cv2.resize(rng.integers(0, 255, (30, 40, 3), dtype=np.uint8), (640, 480),
+                     interpolation=cv2.INTER_NEAREST)
+    path = tmp_path / "floor.png"
+    cv2.imwrite(str(path), img)
+    frame = _renderer(EffectsSpec(floor=str(path)), arena=None).render(np.zeros((0, 3)), 0.0)
+    assert np.array_equal(frame, img)
+    with pytest.raises(InputError, match="no such image"):
+        _renderer(EffectsSpec(floor=str(tmp_path / "missing.png")))
+    (tmp_path / "bad.png").write_bytes(b"not a png")
+    with pytest.raises(InputError, match="not a readable image"):
+        _renderer(EffectsSpec(floor=str(tmp_path / "bad.png")))
+
+
+def test_robots_behind_a_tilted_camera_are_skipped():
+    cam = CameraSpec(tilt_deg=60.0, focal_px=300.0)
+    r = _renderer(camera=cam, effects=EffectsSpec(floor="texture"))
+    # the horizon is in view (half field 38.7 deg > 90 - 60 deg); one robot in
+    # view, one at the same distance behind the camera (its projection lands in
+    # the frame, upside down, if the sign of w is ignored)
+    seen = hg.unproject(cam.homography(), np.array([[320.0, 400.0]]))[0]
+    poses = np.array([[*seen, 0.0], [*(-seen), 0.0]])
+    frame = r.render(poses, 0.0).copy()
+    assert r.labels(poses)[2].tolist() == [True, False]
+    assert np.array_equal(frame, r.render(poses[:1], 0.0))
+
+
+def test_render_into_given_buffer_and_internal_reuse():
+    r = _renderer()
+    out = np.zeros((480, 640, 3), np.uint8)
+    assert r.render(POSES, 0.0, out=out) is out
+    a = r.render(POSES, 0.0)
+    assert r.render(POSES * 0.5, 0.0) is a      # the documented internal buffer
+    assert np.array_equal(out, r.render(POSES, 0.0))
+
+
+def test_texture_floor_is_textured_and_seeded():
+    a = _renderer(EffectsSpec(floor="texture"), seed=1).render(np.zeros((0, 3)), 0.0).copy()
+    b = _renderer(EffectsSpec(floor="texture"), seed=2).render(np.zeros((0, 3)), 0.0)
+    assert a.astype(float).std() > 2.0 and not np.array_equal(a, b)
+    # the arena edge: beyond the walls the floor is darker
+    wide = _renderer(EffectsSpec(), camera=replace(CameraSpec(), height=3.0)).render(np.zeros((0, 3)), 0.0)
+    assert wide[240, 320].mean() > 1.8 * wide[5, 5].mean()

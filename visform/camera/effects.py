@@ -1,0 +1,112 @@
+"""Image effects as small pure functions plus a pre-generated noise bank.
+
+Cost notes (640x480, one core): drawing fresh Gaussian noise per frame takes
+~11 ms, so noise comes from a bank generated once and read at a random offset
+per frame (two saturating adds, ~0.14 ms); a full-frame JPEG round trip takes
+~1.3 ms, so the renderer encodes only the 16-px-aligned blocks a moving object
+touches (see render.py).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from visform.camera.spec import Occluder
+
+Image = NDArray[np.uint8]          # (h, w, 3) BGR
+Gain = NDArray[np.float32]         # (H, W, 1) lighting factor
+
+JPEG_BLOCK = 16                    # MCU size with 4:2:0 chroma subsampling
+OCCLUDER_COLOURS = ((90, 80, 70), (60, 62, 66), (150, 140, 128))   # RGB: dark cloth, grey, card
+
+
+def lighting(width: int, height: int, gradient: float, vignette: float,
+             angle: float) -> Gain:
+    """Illumination gain (H, W, 1): a linear ramp from 1 - gradient/2 to
+    1 + gradient/2 across the frame along `angle` (image radians), times
+    1 - vignette * (r / r_corner)^2."""
+    u = np.arange(width, dtype=np.float64) - (width - 1) / 2
+    v = np.arange(height, dtype=np.float64) - (height - 1) / 2
+    c, s = np.cos(angle), np.sin(angle)
+    span = abs(c) * (width - 1) + abs(s) * (height - 1)
+    ramp = 1.0 + gradient * (c * u[None, :] + s * v[:, None]) / span
+    r2 = (u[None, :] ** 2 + v[:, None] ** 2) / ((width - 1) ** 2 / 4 + (height - 1) ** 2 / 4)
+    return (ramp * (1.0 - vignette * r2)).astype(np.float32)[..., None]
+
+
+def brightness(t: float, amplitude: float, period: float, phase: float) -> float:
+    """Global brightness factor at time t: 1 + amplitude * sin(2 pi t / period + phase)."""
+    return 1.0 + amplitude * np.sin(2 * np.pi * t / period + phase)
+
+
+class NoiseBank:
+    """Rounded Gaussian noise, sigma grey levels, for frames of `shape`, stored as
+    its positive and negative parts (uint8) so that adding it is two saturating
+    OpenCV operations.  `frame(offset)` views one frame's worth of it."""
+
+    def __init__(self, shape: tuple[int, int, int], sigma: float, rng: np.random.Generator):
+        self.shape = shape
+        self.size = int(np.prod(shape))
+        self.offsets = self.size + 1          # offsets 0 .. size: a bank two frames long
+        n = np.clip(np.rint(rng.normal(0.0, sigma, 2 * self.size)), -255, 255).astype(np.int16)
+        self._pos = np.maximum(n, 0).astype(np.uint8)
+        self._neg = np.maximum(-n, 0).astype(np.uint8)
+
+    def frame(self, offset: int) -> tuple[Image, Image]:
+        """(positive, negative) parts, each (h, w, 3), for the frame at `offset`."""
+        s = slice(offset, offset + self.size)
+        return self._pos[s].reshape(self.shape), self._neg[s].reshape(self.shape)
+
+
+def add_noise(img: Image, noise: tuple[Image, Image], dst: Image | None = None) -> Image:
+    """img + noise with saturation, into dst (may be img)."""
+    dst = cv2.add(img, noise[0], dst=dst)
+    return cv2.subtract(dst, noise[1], dst=dst)
+
+
+def jpeg(img: Image, quality: int) -> Image:
+    """JPEG round trip (baseline, 4:2:0, libjpeg via OpenCV)."""
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("cv2.imencode failed for JPEG")
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+
+def occluder_box(o: Occluder, t: float) -> tuple[float, float, float, float] | None:
+    """The occluder's box (x0, y0, x1, y1) in pixels at time t, or None when it
+    is not on.  `start` is its centre at t_on."""
+    if not o.t_on <= t < o.t_off:
+        return None
+    cx = o.start[0] + o.velocity[0] * (t - o.t_on)
+    cy = o.start[1] + o.velocity[1] * (t - o.t_on)
+    return cx - o.size[0] / 2, cy - o.size[1] / 2, cx + o.size[0] / 2, cy + o.size[1] / 2
+
+
+def random_occluders(count: int, width: int, height: int, duration: float,
+                     rng: np.random.Generator) -> tuple[Occluder, ...]:
+    """`count` rectangles that each cross the whole frame once, from a random
+    side to the opposite one, at times spread over [0, duration)."""
+    out = []
+    for k in range(count):
+        w = rng.uniform(0.12, 0.3) * width
+        h = rng.uniform(0.12, 0.35) * height
+        crossing = rng.uniform(0.35, 0.7) * max(duration, 1e-3)    # s to cross the frame
+        t_on = (k + rng.uniform(0.0, 1.0)) / count * 0.8 * duration
+        side = rng.integers(4)
+        if side < 2:   # horizontal crossing, entering from the left (0) or right (1)
+            sign = 1.0 if side == 0 else -1.0
+            x = -w / 2 if side == 0 else width + w / 2
+            y = rng.uniform(0.15, 0.85) * height
+            v = (sign * (width + w) / crossing, rng.uniform(-0.2, 0.2) * height / crossing)
+        else:          # vertical crossing, from the top (2) or bottom (3)
+            sign = 1.0 if side == 2 else -1.0
+            x = rng.uniform(0.15, 0.85) * width
+            y = -h / 2 if side == 2 else height + h / 2
+            v = (rng.uniform(-0.2, 0.2) * width / crossing, sign * (height + h) / crossing)
+        out.append(Occluder(size=(w, h), start=(x, y), velocity=v, t_on=t_on,
+                            t_off=t_on + crossing,
+                            colour=OCCLUDER_COLOURS[int(rng.integers(len(OCCLUDER_COLOURS)))]))
+    return tuple(out)
+

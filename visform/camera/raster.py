@@ -1,0 +1,144 @@
+"""Sub-pixel, anti-aliased drawing of small polygons and rectangles.
+
+Polygons are drawn into a patch supersampled `SUPERSAMPLE` times per axis with
+OpenCV's anti-aliased fill at 8 fractional bits, then box-averaged down: the
+result is a premultiplied BGRA patch (alpha = coverage).  OpenCV's AA fill
+grows a shape by half a (supersampled) pixel, so polygons are first inset by
+that much.  Measured on random bars of 15-22 x 5-7 px: the coverage centroid is
+within 0.04 px of the exact polygon centroid (mean 0.004 px).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from visform.camera.spec import MarkerGeometry
+
+Quads = NDArray[np.float64]     # (..., 4, 2) corners, in order around the quad
+Poses = NDArray[np.float64]     # (n, 3) x, y, phi
+Rect = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) in pixels
+
+SUPERSAMPLE = 4                 # per axis; a power of two (box-averaged in 2x steps)
+_SHIFT = 8                      # fractional bits of the fixed-point vertices
+_HALVINGS = SUPERSAMPLE.bit_length() - 1
+AA_GROWTH = 0.5 / SUPERSAMPLE   # px by which OpenCV's AA fill grows a shape
+
+
+def rectangles(centre: NDArray, forward: NDArray, along: NDArray, across: NDArray) -> Quads:
+    """Corners (..., 4, 2) of rectangles centred at `centre` (..., 2), with half
+    sizes `along` the unit vector `forward` (..., 2) and `across` it."""
+    left = np.stack([-forward[..., 1], forward[..., 0]], axis=-1)
+    a = forward * np.asarray(along)[..., None]
+    b = left * np.asarray(across)[..., None]
+    return np.stack([centre + a + b, centre - a + b, centre - a - b, centre + a - b], axis=-2)
+
+
+_CORNERS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])   # (along, across) signs
+
+
+def robot_quads(poses: Poses, m: MarkerGeometry, shrink: NDArray | float = 0.0) -> Quads:
+    """World corners (n, 3, 4, 2) of each robot's body, front bar and back bar,
+    every side moved in by `shrink` (n,) metres."""
+    poses = np.asarray(poses, dtype=float)
+    f = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], axis=-1)[:, None, None, :]
+    left = np.concatenate([-f[..., 1:], f[..., :1]], axis=-1)
+    half = np.array([[m.body_length, m.body_width], [m.bar_width, m.bar_length],
+                     [m.bar_width, m.bar_length]]) / 2                          # (3, 2)
+    local = _CORNERS * (half[None, :, None, :] - np.asarray(shrink, float).reshape(-1, 1, 1, 1))
+    along = local[..., :1] + np.array([0.0, m.bar_offset, -m.bar_offset])[None, :, None, None]
+    return poses[:, None, None, :2] + along * f + local[..., 1:] * left
+
+
+def inset(quads: Quads, d: float) -> Quads:
+    """Convex quads (..., 4, 2) with every edge moved inward by d pixels."""
+    e = np.roll(quads, -1, axis=-2) - quads                        # edge k: p_k -> p_k+1
+    x, y = quads[..., 0], quads[..., 1]
+    area2 = np.sum(x * np.roll(y, -1, axis=-1) - np.roll(x, -1, axis=-1) * y, axis=-1)
+    sign = np.where(area2 >= 0, 1.0, -1.0)[..., None, None]
+    n = sign * np.stack([-e[..., 1], e[..., 0]], axis=-1) / np.linalg.norm(e, axis=-1)[..., None]
+    c = np.sum(n * quads, axis=-1) + d                              # n_k . p = c_k (inward)
+    # vertex k is on edges k-1 and k
+    A = np.stack([np.roll(n, 1, axis=-2), n], axis=-2)             # (..., 4, 2, 2)
+    b = np.stack([np.roll(c, 1, axis=-1), c], axis=-1)[..., None]
+    return np.linalg.solve(A, b)[..., 0]
+
+
+def to_fixed(points: NDArray, origin: NDArray) -> NDArray[np.int32]:
+    """Pixel coordinates (..., 2) to the fixed-point coordinates of supersampled
+    patches whose top-left pixels are `origin` (broadcast against points; pixel
+    centres at integers at both levels)."""
+    k = SUPERSAMPLE * (1 << _SHIFT)
+    return np.rint((points - origin) * k + (0.5 * SUPERSAMPLE - 0.5) * (1 << _SHIFT)).astype(np.int32)
+
+
+def draw_patch(polygons: list[NDArray[np.int32]], colours: list[tuple[float, ...]],
+               shape: tuple[int, int], convex: bool = True,
+               line_types: list[int] | None = None) -> NDArray[np.uint8]:
+    """Premultiplied BGRA patch `shape` (h, w) x 4 of the polygons (fixed-point,
+    see `to_fixed`; convex ones inset by AA_GROWTH beforehand) painted in order
+    with opaque BGR colours over transparency.  `line_types` (default all
+    LINE_AA) may ask for cv2.LINE_8 where sub-pixel edge accuracy matters less:
+    it is twice as fast, still anti-aliased by the supersampling."""
+    buf = np.zeros((shape[0] * SUPERSAMPLE, shape[1] * SUPERSAMPLE, 4), np.uint8)
+    line_types = line_types or [cv2.LINE_AA] * len(polygons)
+    for poly, colour, line in zip(polygons, colours, line_types):
+        bgra = (*colour, 255)
+        if convex:
+            cv2.fillConvexPoly(buf, poly, bgra, line, _SHIFT)
+        else:
+            cv2.fillPoly(buf, [poly], bgra, cv2.LINE_AA, _SHIFT)
+    for _ in range(_HALVINGS):
+        buf = cv2.resize(buf, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    return buf
+
+
+def bounding_rects(points: NDArray, margin: int = 1) -> NDArray[np.int64]:
+    """Integer pixel rectangles (n, 4) x0, y0, x1, y1 (exclusive) holding every
+    pixel that the hull of each set of points (n, k, 2) touches, anti-aliasing
+    included."""
+    lohi = np.concatenate([points.min(axis=1), points.max(axis=1)], axis=1)
+    return np.floor(lohi + 0.5).astype(np.int64) + np.array([-margin, -margin, margin + 1, margin + 1])
+
+
+def box_coverage(x0: float, y0: float, x1: float, y1: float, rect: Rect) -> NDArray[np.float32]:
+    """Exact area coverage (h, w) of the pixels of `rect` by the axis-aligned box
+    [x0, x1] x [y0, y1] (pixel i spans [i - 0.5, i + 0.5])."""
+    rx0, ry0, rx1, ry1 = rect
+    i = np.arange(rx0, rx1, dtype=np.float64)
+    j = np.arange(ry0, ry1, dtype=np.float64)
+    cx = np.clip(np.minimum(i + 0.5, x1) - np.maximum(i - 0.5, x0), 0.0, 1.0)
+    cy = np.clip(np.minimum(j + 0.5, y1) - np.maximum(j - 0.5, y0), 0.0, 1.0)
+    return (cy[:, None] * cx[None, :]).astype(np.float32)
+
+
+@dataclass
+class Sprite:
+    """A layer over a pixel rectangle, composited as dst * keep + add (float32)."""
+
+    rect: Rect
+    keep: NDArray[np.float32]   # (h, w, 3): 1 - coverage
+    add: NDArray[np.float32]    # (h, w, 3): lit premultiplied colour
+
+    def clipped(self, bounds: Rect) -> "Sprite | None":
+        """This sprite restricted to `bounds`, or None when they do not meet."""
+        x0, y0, x1, y1 = self.rect
+        cx0, cy0 = max(x0, bounds[0]), max(y0, bounds[1])
+        cx1, cy1 = min(x1, bounds[2]), min(y1, bounds[3])
+        if cx0 >= cx1 or cy0 >= cy1:
+            return None
+        if (cx0, cy0, cx1, cy1) == self.rect:
+            return self
+        s = (slice(cy0 - y0, cy1 - y0), slice(cx0 - x0, cx1 - x0))
+        return Sprite((cx0, cy0, cx1, cy1), self.keep[s], self.add[s])
+
+    def composite(self, dst: NDArray[np.float32], origin: tuple[int, int]) -> None:
+        """Paint onto `dst` (float32, h, w, 3) whose top-left pixel is `origin`;
+        the sprite must already lie inside it."""
+        x0, y0, x1, y1 = self.rect
+        view = dst[y0 - origin[1]:y1 - origin[1], x0 - origin[0]:x1 - origin[0]]
+        view *= self.keep
+        view += self.add

@@ -1,0 +1,274 @@
+"""The synthetic camera: world poses to BGR frames, and the labels that go with them.
+
+Pipeline (physical order): scene (floor, distractors, robots, occluders) times
+the lighting gain -> Gaussian blur -> rounding to 8 bits -> sensor noise ->
+JPEG -> global brightness.  Everything static is done once: the lit floor,
+its blurred 8-bit version and, with JPEG on, a small bank of compressed noisy
+floors.  Per frame the renderer copies the static frame and recomputes only the
+rectangles the moving objects touch (plus the blur margin, widened to whole
+16-px JPEG blocks), so a frame costs little more than the copy.  Those
+rectangles are computed from the complete scene, so the fast frame equals the
+full-frame pipeline (`render_reference`) up to float rounding.
+"""
+
+from __future__ import annotations
+
+from math import ceil
+from typing import Sequence
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from visform.camera import effects as fx
+from visform.camera import homography as hg
+from visform.camera.raster import (AA_GROWTH, Rect, Sprite, bounding_rects, box_coverage, draw_patch,
+                                   robot_quads, to_fixed)
+from visform.camera.scene import BODY_BGR, bgr, floor_image, front_sign, paint_distractors
+from visform.camera.spec import CameraSpec, EffectsSpec, MarkerGeometry
+
+Poses = NDArray[np.float64]      # (n, 3) x, y in m, phi in rad
+Frame = NDArray[np.uint8]        # (H, W, 3) BGR
+RGB = tuple[int, int, int]
+
+VISIBLE_FRACTION = 0.75          # spec: markers at least three quarters unoccluded
+JPEG_BANK = 8                    # compressed noisy floors kept when JPEG and noise are on
+_LINES = [cv2.LINE_8, cv2.LINE_AA, cv2.LINE_AA]   # body, front bar, back bar
+_BAR_SAMPLES = (8, 16)           # quadrature grid over each bar (along, across) for `visible`
+
+
+def _grow(r: Rect, k: int, size: tuple[int, int]) -> Rect:
+    return max(r[0] - k, 0), max(r[1] - k, 0), min(r[2] + k, size[0]), min(r[3] + k, size[1])
+
+
+def _align(r: Rect, size: tuple[int, int]) -> Rect:
+    b = fx.JPEG_BLOCK
+    return (r[0] // b * b, r[1] // b * b,
+            min(-(-r[2] // b) * b, size[0]), min(-(-r[3] // b) * b, size[1]))
+
+
+def _view(img: NDArray, r: Rect, origin: tuple[int, int] = (0, 0)) -> NDArray:
+    return img[r[1] - origin[1]:r[3] - origin[1], r[0] - origin[0]:r[2] - origin[0]]
+
+
+class Renderer:
+    """Renders robots (dark body, front and back colour bars) on a floor seen by
+    `camera`, with `effects`.  `colours[i]` is robot i's (front, back) RGB pair,
+    in the order of the poses given to `render`.  `arena` [xmin, xmax, ymin,
+    ymax] (m), when given, bounds the floor texture and darkens what lies
+    beyond.  All randomness comes from `seed`: the same seed and the same
+    sequence of calls give the same frames."""
+
+    def __init__(self, camera: CameraSpec, markers: MarkerGeometry,
+                 colours: Sequence[tuple[RGB, RGB]], effects: EffectsSpec, seed: int,
+                 arena: Sequence[float] | None = None):
+        self.camera, self.markers, self.effects = camera, markers, effects
+        self.H = camera.homography()
+        self.size = camera.size
+        self.arena = None if arena is None else np.asarray(arena, dtype=float)
+        w, h = self.size
+        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6)]
+        floor_rng, distractor_rng, light_rng, noise_rng, self._rng, phase_rng = streams
+        self.occluders = effects.occluders
+        self._colours = [(bgr(f), bgr(b)) for f, b in colours]
+        self._sign = front_sign(self.H, self.size)
+        self._clip = np.array([w, h, w, h])
+        # robot corners at the origin, heading 0, inset by OpenCV's AA growth (in
+        # metres at the image centre's scale: elsewhere within ~0.05 px of exact)
+        centre = hg.unproject(self.H, np.array([[(w - 1) / 2, (h - 1) / 2]]))
+        scale = float(np.sqrt(abs(np.linalg.det(hg.jacobian(self.H, centre)[0]))))
+        local = robot_quads(np.zeros((1, 3)), markers, AA_GROWTH / scale).reshape(12, 2)
+        self._local = local[:, 0] + 1j * local[:, 1]                     # (12,) complex
+        self._Hxy, self._Hw = self.H[:, :2].T.copy(), self.H[:, 2].copy()
+
+        floor = floor_image(self.H, self.size, effects.floor, effects.floor_colour,
+                            self.arena, floor_rng)
+        if effects.distractors:
+            palette = sorted({c for pair in self._colours for c in pair})
+            paint_distractors(floor, self.H, effects.distractors, markers, palette,
+                              self.arena, distractor_rng)
+        self._gain = None
+        if effects.gradient or effects.vignette:
+            self._gain = fx.lighting(w, h, effects.gradient, effects.vignette,
+                                     light_rng.uniform(-np.pi, np.pi))
+            self._gain = np.repeat(self._gain, 3, axis=2)      # (H, W, 3): no broadcasting per frame
+            floor *= self._gain
+        self._floor = floor                                   # lit, sharp, float32
+        self._radius = int(ceil(3 * effects.blur_sigma)) if effects.blur_sigma > 0 else 0
+        self._floor_u8 = cv2.convertScaleAbs(self._blur(floor))
+        self._phase = float(phase_rng.uniform(0, 2 * np.pi))        # of the brightness wave
+        self._noise = fx.NoiseBank((h, w, 3), effects.noise_sigma, noise_rng) \
+            if effects.noise_sigma > 0 else None
+        self._bases: list[tuple[int, Frame]] = []
+        if effects.jpeg_quality:
+            count = JPEG_BANK if self._noise is not None else 1
+            for offset in noise_rng.integers(0, self._noise.offsets if self._noise else 1, count):
+                self._bases.append((int(offset), fx.jpeg(self._add_noise(self._floor_u8.copy(),
+                                                                         int(offset)), effects.jpeg_quality)))
+        self._out = np.empty((h, w, 3), np.uint8)
+
+    # -- per-frame pieces ---------------------------------------------------
+
+    def _blur(self, img: NDArray[np.float32]) -> NDArray[np.float32]:
+        if not self._radius:
+            return img
+        k = 2 * self._radius + 1
+        return cv2.GaussianBlur(img, (k, k), self.effects.blur_sigma)
+
+    def _add_noise(self, img: Frame, offset: int | None, r: Rect | None = None) -> Frame:
+        if self._noise is None or offset is None:
+            return img
+        pos, neg = self._noise.frame(offset)
+        if r is not None:
+            pos, neg = _view(pos, r), _view(neg, r)
+        return fx.add_noise(img, (pos, neg), dst=img)
+
+    def _pick(self) -> tuple[int | None, Frame | None]:
+        """This frame's noise offset and, with JPEG, its compressed base frame."""
+        if self._bases:
+            offset, base = self._bases[int(self._rng.integers(len(self._bases)))]
+            return offset if self._noise is not None else None, base
+        if self._noise is not None:
+            return int(self._rng.integers(self._noise.offsets)), None
+        return None, None
+
+    def _robot_sprites(self, poses: Poses) -> list[Sprite]:
+        n = len(poses)
+        # world corners as complex numbers: centre + local corner * exp(i phi)
+        z = (poses[:, 0] + 1j * poses[:, 1])[:, None] + self._local * np.exp(1j * poses[:, 2])[:, None]
+        P = z.view(np.float64).reshape(n, 12, 2) @ self._Hxy + self._Hw     # (n, 12, 3)
+        uv = P[..., :2] / P[..., 2:]
+        ahead = (P[..., 2].min(axis=1) > 0) if self._sign > 0 else (P[..., 2].max(axis=1) < 0)
+        rects = np.clip(bounding_rects(uv), 0, self._clip)
+        polys = to_fixed(uv, rects[:, None, :2])
+        sprites = []
+        for i, r in enumerate(rects.tolist()):
+            if not (ahead[i] and r[0] < r[2] and r[1] < r[3]):
+                continue
+            p = polys[i]
+            f, b = self._colours[i]
+            patch = draw_patch([p[:4], p[4:8], p[8:]], [BODY_BGR, f, b], (r[3] - r[1], r[2] - r[0]),
+                               line_types=_LINES)
+            sprites.append(self._sprite(tuple(r), patch))
+        return sprites
+
+    def _occluder_boxes(self, t: float) -> list[tuple[float, float, float, float]]:
+        return [b for b in (fx.occluder_box(o, t) for o in self.occluders) if b is not None]
+
+    def _occluder_sprites(self, t: float) -> list[Sprite]:
+        sprites = []
+        W, H = self.size
+        for o in self.occluders:
+            box = fx.occluder_box(o, t)
+            if box is None:
+                continue
+            r = _grow((int(np.floor(box[0] + 0.5)), int(np.floor(box[1] + 0.5)),
+                       int(np.floor(box[2] + 0.5)) + 1, int(np.floor(box[3] + 0.5)) + 1), 0, self.size)
+            if r[0] >= r[2] or r[1] >= r[3]:
+                continue
+            cov = np.repeat(box_coverage(*box, r)[..., None], 3, axis=2)
+            sprites.append(Sprite(r, 1.0 - cov, self._lit(r, cov * np.array(bgr(o.colour), np.float32))))
+        return sprites
+
+    def _sprite(self, r: Rect, patch: NDArray[np.uint8]) -> Sprite:
+        """A sprite from a premultiplied BGRA patch."""
+        keep = cv2.cvtColor(np.ascontiguousarray(patch[..., 3]), cv2.COLOR_GRAY2BGR)
+        keep = 1.0 - keep * np.float32(1 / 255)
+        return Sprite(r, keep, self._lit(r, patch[..., :3].astype(np.float32)))
+
+    def _lit(self, r: Rect, colour: NDArray[np.float32]) -> NDArray[np.float32]:
+        return colour if self._gain is None else colour * _view(self._gain, r)
+
+    def _finish(self, sprites: list[Sprite], rs: Rect, re: Rect, offset: int | None) -> Frame:
+        """The final pixels of `re` (before brightness): the scene over `rs`
+        (re plus the blur margin), lit, blurred, rounded, noisy, compressed."""
+        scene = _view(self._floor, rs).copy()
+        for s in sprites:
+            c = s.clipped(rs)
+            if c is not None:
+                c.composite(scene, rs[:2])
+        patch = cv2.convertScaleAbs(_view(self._blur(scene), re, rs[:2]))
+        self._add_noise(patch, offset, re)
+        if self.effects.jpeg_quality:
+            patch = fx.jpeg(patch, self.effects.jpeg_quality)
+        return patch
+
+    def _gain_at(self, t: float) -> float:
+        e = self.effects
+        if not e.brightness_amplitude:
+            return 1.0
+        return float(fx.brightness(t, e.brightness_amplitude, e.brightness_period, self._phase))
+
+    # -- public ---------------------------------------------------------------
+
+    def render(self, poses: Poses, t: float, out: Frame | None = None) -> Frame:
+        """The frame (H, W, 3) uint8 BGR for world poses (n, 3) at time t (s).
+        Without `out` it is written into an internal buffer that the next call
+        overwrites: copy it to keep it."""
+        out = self._out if out is None else out
+        offset, base = self._pick()
+        gain = self._gain_at(t)
+        if base is None:
+            base = self._floor_u8
+            if offset is not None:
+                base = fx.add_noise(base, self._noise.frame(offset), dst=out)
+        if gain != 1.0:
+            cv2.convertScaleAbs(base, dst=out, alpha=gain)
+        elif base is not out:
+            np.copyto(out, base)
+        sprites = self._robot_sprites(np.asarray(poses, float)) + self._occluder_sprites(t)
+        jpeg = bool(self.effects.jpeg_quality)
+        for s in sprites:
+            paste = _grow(s.rect, self._radius, self.size)
+            if jpeg:   # whole blocks, plus the 2-px reach of chroma upsampling
+                paste = _grow(_align(paste, self.size), 2, self.size)
+                enc = _align(_grow(paste, 2, self.size), self.size)
+            else:
+                enc = paste
+            patch = _view(self._finish(sprites, _grow(enc, self._radius, self.size), enc, offset),
+                          paste, enc[:2])
+            if gain != 1.0:
+                cv2.convertScaleAbs(patch, dst=_view(out, paste), alpha=gain)
+            else:
+                _view(out, paste)[...] = patch
+        return out
+
+    def render_reference(self, poses: Poses, t: float) -> Frame:
+        """The same frame through the plain full-frame pipeline (slow; for
+        checking `render`).  Draws the same random numbers as `render`."""
+        offset, _ = self._pick()
+        sprites = self._robot_sprites(np.asarray(poses, float)) + self._occluder_sprites(t)
+        whole = (0, 0, *self.size)
+        return cv2.convertScaleAbs(self._finish(sprites, whole, whole, offset), alpha=self._gain_at(t))
+
+    def labels(self, poses: Poses, t: float = 0.0) -> tuple[NDArray, NDArray, NDArray]:
+        """Truth for poses (n, 3) at time t: image centre uv (n, 2) (projection of
+        the robot's centre), heading (n,) (of the projected forward direction)
+        and visible (n,) bool: at least three quarters of the bars' image area
+        inside the frame and outside the occluders, and the centre in the frame."""
+        poses = np.asarray(poses, float)
+        n = len(poses)
+        uv, w = hg.project_w(self.H, poses[:, :2])
+        heading = hg.project_heading(self.H, poses[:, :2], poses[:, 2])
+        m = self.markers
+        ka, kb = _BAR_SAMPLES
+        a = ((np.arange(ka) + 0.5) / ka - 0.5) * m.bar_width
+        b = ((np.arange(kb) + 0.5) / kb - 0.5) * m.bar_length
+        a, b = [g.ravel() for g in np.meshgrid(a, b)]
+        f = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], axis=-1)[:, None, None, :]
+        left = np.concatenate([-f[..., 1:], f[..., :1]], axis=-1)
+        side = np.array([1.0, -1.0])[None, :, None, None] * m.bar_offset
+        pts = poses[:, None, None, :2] + f * (side + a[None, None, :, None]) + left * b[None, None, :, None]
+        flat = pts.reshape(-1, 2)
+        puv, pw = hg.project_w(self.H, flat)
+        weight = np.abs(np.linalg.det(hg.jacobian(self.H, flat)))
+        W, H = self.size
+        seen = (pw * self._sign > 0) & (puv[:, 0] >= -0.5) & (puv[:, 0] < W - 0.5) \
+            & (puv[:, 1] >= -0.5) & (puv[:, 1] < H - 0.5)
+        for x0, y0, x1, y1 in self._occluder_boxes(t):
+            seen &= ~((puv[:, 0] > x0) & (puv[:, 0] < x1) & (puv[:, 1] > y0) & (puv[:, 1] < y1))
+        weight = weight.reshape(n, -1)
+        fraction = np.sum(weight * seen.reshape(n, -1), axis=1) / np.sum(weight, axis=1)
+        centre_in = (w * self._sign > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) \
+            & (uv[:, 1] >= -0.5) & (uv[:, 1] < H - 0.5)
+        return uv, heading, centre_in & (fraction >= VISIBLE_FRACTION)
