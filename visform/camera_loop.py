@@ -82,7 +82,9 @@ class CameraSensing:
         z = np.column_stack([det.uv, det.heading])
         f = self.filter.update(z, det.detected)
         speed, turn = image_rates(f.pose, f.rates)
-        J_v, J_phi = self.jacobian.update(self.last_u, speed, turn, valid=~f.coasting)
+        # A re-acquired track's rates need a second to settle before they teach J.
+        J_v, J_phi = self.jacobian.update(self.last_u, speed, turn,
+                                          valid=~f.coasting & (f.track_age > 1.0))
         self.J = (J_v, J_phi)
         if self.video is not None:
             desired = self.s.formation.at(t)[0]
