@@ -115,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="short runs (under a minute)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--only", metavar="NAME", help="run only the benchmarks whose name contains NAME")
+    bench.add_argument("--markdown", action="store_true", help="print the table as Markdown (benchmarks/README.md)")
     bench.set_defaults(handler="visform.bench:bench_command")
     return p
 

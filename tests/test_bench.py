@@ -1,0 +1,102 @@
+"""The performance suite runs and reports honestly (issue 8). Speed itself is
+never asserted here: the suite measures it, these tests check the harness."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from visform import bench
+
+
+def _visform(*args):
+    return subprocess.run([sys.executable, "-m", "visform.cli", *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_quick_json_runs_a_subset_with_stable_keys():
+    p = _visform("bench", "--quick", "--json", "--only", "control_step")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)                       # one JSON object, nothing else on stdout
+    assert out["format"] == "visform-bench/1" and out["mode"] == "quick"
+    assert out["only"] == "control_step" and out["errors"] == {}
+    for key in ("cpu", "cores", "python", "numpy", "opencv", "pymunk"):
+        assert key in out["machine"]
+    assert set(out["threads"]["env"].values()) == {"1"} and out["threads"]["cv2_num_threads"] == 1
+    for n in (3, 30, 300, 3000):
+        name = f"control_step.n{n}"
+        for suffix in ("median_ms", "q1_ms", "q3_ms", "min_ms", "max_ms", "runs", "target",
+                       "met", "ratio", "baseline", "note"):
+            assert f"{name}.{suffix}" in out
+        assert out[f"{name}.q1_ms"] <= out[f"{name}.median_ms"] <= out[f"{name}.q3_ms"]
+        assert out[f"{name}.runs"] >= 3
+    # issue 2's target is on n = 3000; its dense baseline is too slow for --quick
+    assert out["control_step.n3000.target"].startswith("<= 0.5 ms")
+    assert isinstance(out["control_step.n3000.met"], bool)
+    assert "control_step.n3000.dense_solve" in out["skipped"]
+    assert out["control_step.n300.baseline"] == "control_step.n300.dense_solve"
+    assert out["control_step.n300.ratio"] > 0
+    assert not any(k.startswith(("closed_loop", "tracker", "stage", "memory")) for k in out)
+
+
+def test_only_matching_nothing_is_bad_input():
+    p = _visform("bench", "--quick", "--only", "no-such-benchmark")
+    assert p.returncode == 2
+    assert p.stderr.count("\n") == 1 and "--only no-such-benchmark" in p.stderr
+
+
+def test_figure_statistics_and_ratio():
+    f = bench.Figure("a", "ms", (5.0, 1.0, 4.0, 2.0, 3.0))
+    # numpy's linear-interpolation percentiles of 1..5: q1 = 2, median 3, q3 = 4
+    assert f.median == 3.0 and f.quartiles == (2.0, 4.0)
+    assert f.speedup(bench.Figure("b", "ms", (12.0,))) == 4.0          # 12 ms / 3 ms
+    fast = bench.Figure("c", "fps", (100.0,), lower_is_better=False)
+    assert fast.speedup(bench.Figure("d", "fps", (20.0,), lower_is_better=False)) == 5.0
+
+
+def test_target_met_and_gap():
+    at_least = bench.Target(">=", 30.0, "issue 2")
+    assert at_least.met(30.0) and not at_least.met(15.0) and at_least.gap(15.0) == 2.0
+    at_most = bench.Target("<=", 0.5, "issue 2")
+    assert at_most.met(0.5) and not at_most.met(1.0) and at_most.gap(1.0) == 2.0
+    assert at_most.text("ms") == "<= 0.5 ms (issue 2)"
+
+
+def test_missing_module_is_skipped_and_a_broken_case_is_an_error(monkeypatch):
+    def missing(b):
+        import visform.no_such_module  # noqa: F401
+
+    def broken(b):
+        raise RuntimeError("boom")
+
+    def slow(b):
+        return [bench.Figure("t.slow", "ms", (2.0, 2.0, 2.0), target=bench.Target("<=", 1.0, "x")),
+                bench.Skipped("t.slow.baseline", "--quick: too slow")]
+    for name, fn in (("t.missing", missing), ("t.broken", broken), ("t.slow", slow)):
+        monkeypatch.setitem(bench.CASES, name, fn)
+    res = bench.run_suite(["t.missing", "t.broken", "t.slow"], bench.QUICK)
+    assert res.skipped["t.missing"].startswith("ModuleNotFoundError")
+    assert res.skipped["t.slow.baseline"] == "--quick: too slow"
+    assert res.errors == {"t.broken": "RuntimeError: boom"}
+    assert [f.name for f in res.figures] == ["t.slow"]
+    text = bench.text_table(res)
+    assert "NO (2.00x short)" in text and "skipped  t.missing" in text and "ERROR    t.broken" in text
+    out = bench.to_json(res, "quick", {}, {}, "now", 0.0, None)
+    assert json.loads(json.dumps(out))["t.slow.met"] is False
+
+
+def test_per_call_times_only_the_call(monkeypatch):
+    # a fake clock: each call of fn takes 1 s, each set-up 100 s
+    clock = [0.0]
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
+
+    def setup():
+        clock[0] += 100.0
+
+    def fn(state=None):
+        clock[0] += 1.0
+    b = bench.Budget(repeats=4, warmup_s=0.0, batch_s=3.0, figure_s=100.0, loop_duration=1.0,
+                     loop_repeats=1, frames=2, dense_max_n=3, tracker_max_pixels=1)
+    assert bench.per_call(fn, b) == pytest.approx([1.0] * 4)
+    assert bench.per_call(fn, b, setup=setup) == pytest.approx([1.0] * 4)
