@@ -99,3 +99,15 @@ def test_cli_run_bad_scenario_exits_2(tmp_path, capsys):
     assert main(["run", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "bad.toml" in err and "controller.a" in err and "Traceback" not in err
+
+
+def test_calibration_sets_the_controllers_belief_not_the_world(tmp_path):
+    from visform.calibrate.file import read_calibration
+    from visform.loop import with_calibrated_models
+
+    cal = tmp_path / "rig.toml"
+    cal.write_text("[robots.2]\nKv = 0.01\nTv = 0.2\nKphi = 0.2\nTphi = 0.3\n")
+    s = with_calibrated_models(scenario.load("paper-sim1"), read_calibration(cal))
+    assert (s.robots[1].model.Kv, s.robots[1].model.Tv) == (0.01, 0.2)
+    assert s.robots[1].motor.Kv == 0.0119           # the world's truth is unchanged
+    assert s.robots[0].model == s.robots[0].motor   # robots without a table keep theirs

@@ -38,9 +38,7 @@ class CameraSensing:
         J_v0, J_phi0 = self._priors(calibration)
         colours = [(r.front, r.back) for r in s.robots]
         self.renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena)
-        classes = getattr(calibration, "colours", None) if calibration is not None else None
-        self.tracker = Tracker([MarkerColours(r.id, r.front, r.back) for r in s.robots], cam.size,
-                               colour_classes=classes)
+        self.tracker = Tracker([MarkerColours(r.id, r.front, r.back) for r in s.robots], cam.size)
         dt = s.timing.control_dt
         self.filter = self.est.pose_filter(s.n, dt)
         models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in s.robots])
@@ -60,7 +58,7 @@ class CameraSensing:
         Jacobians of a calibration homography at the image centre (never the
         true camera, which only the renderer knows)."""
         n, est = self.s.n, self.est
-        H = getattr(calibration, "homography", None) if calibration is not None else None
+        H = calibration.camera.homography if calibration is not None and calibration.camera else None
         if H is None and (est.jv_prior is None or est.jphi_prior is None):
             raise InputError(f"{self.s.name}: estimation.jv_prior and jphi_prior are needed when "
                              "no --calibration file gives a camera homography")

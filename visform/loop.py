@@ -16,7 +16,7 @@ import json
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime
 from pathlib import Path
 
@@ -190,6 +190,13 @@ def write_figures(s: Scenario, log: RunLog, out: Path) -> None:
                   f"{s.name}: formation error")
 
 
+def with_calibrated_models(s: Scenario, calibration) -> Scenario:
+    """The controller's motor model (its belief) from a calibration file's
+    `[robots.N]` tables, where it has them; the world's truth is untouched."""
+    robots = tuple(replace(r, model=calibration.robots.get(r.id, r.model)) for r in s.robots)
+    return replace(s, robots=robots)
+
+
 def _check_writable(out: Path) -> None:
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -207,6 +214,7 @@ def run_command(args) -> int:
         from visform.calibrate.file import read_calibration
 
         calibration = read_calibration(args.calibration)
+        s = with_calibrated_models(s, calibration)
     if args.record and s.plane != "image":
         raise InputError(f"--record: scenario {s.name} is a world-plane run and has no camera")
     out = Path(args.out) if args.out else Path("runs") / f"{s.name}-{datetime.now():%Y%m%d-%H%M%S}"
