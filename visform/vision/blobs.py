@@ -36,8 +36,8 @@ def gather(frame: Frame, origins: NDArray[np.intp], side: int) -> Patches:
     frame = np.ascontiguousarray(frame)
     h, w = frame.shape[:2]
     s0, s1, s2 = frame.strides
-    win = np.lib.stride_tricks.as_strided(frame, (h - side, w - side + 1, side + 1, side, 3),
-                                          (s0, s1, s0, s1, s2), writeable=False)
+    win = np.ndarray((h - side, w - side + 1, side + 1, side, 3), np.uint8, frame,
+                     strides=(s0, s1, s0, s1, s2))     # every window, as a view
     return win[origins[:, 1], origins[:, 0]]
 
 
@@ -58,6 +58,7 @@ class Blobs:
     area: NDArray[np.float64]   # (m,) px
     centroid: Points            # (m, 2) u, v inside its patch
     extent: NDArray[np.float64]  # (m,) longer side of the bounding box, px
+    box: NDArray[np.intp]       # (m, 4) first and last column and row inside its patch
 
 
 def blobs(masks: NDArray, small: bool = True) -> Blobs:
@@ -69,8 +70,12 @@ def blobs(masks: NDArray, small: bool = True) -> Blobs:
     stats, cents = stats[1:], cents[1:]
     patch = stats[:, cv2.CC_STAT_TOP] // (h + 1)
     centroid = cents - np.stack([np.zeros(len(patch)), patch * (h + 1.0)], axis=1)
-    extent = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]).astype(float)
-    return Blobs(labels, patch.astype(np.intp), stats[:, cv2.CC_STAT_AREA].astype(float), centroid, extent)
+    x, y, w, hh = (stats[:, k].astype(np.intp) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
+                                                         cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+    y = y - patch * (h + 1)
+    box = np.stack([x, x + w - 1, y, y + hh - 1], axis=1)
+    return Blobs(labels, patch.astype(np.intp), stats[:, cv2.CC_STAT_AREA].astype(float), centroid,
+                 np.maximum(w, hh).astype(float), box)
 
 
 def second_moments(b: Blobs) -> NDArray[np.float64]:
@@ -100,37 +105,37 @@ def nearest(b: Blobs, targets: Points, max_dist: float, area_lo: NDArray,
     if len(ok) == 0:
         return chosen
     order = ok[np.lexsort((d[ok], p[ok]))]
-    first = order[np.r_[True, p[order][1:] != p[order][:-1]]]
+    po = p[order]
+    first = order[np.concatenate([[True], po[1:] != po[:-1]])]
     chosen[p[first]] = first
     return chosen
 
 
 def soft_centroids(b: Blobs, chosen: NDArray[np.intp], pixels: Patches, directions: NDArray,
-                   levels: NDArray) -> tuple[Points, NDArray[np.float64]]:
+                   levels: NDArray) -> tuple[Points, NDArray[np.float32]]:
     """Sub-pixel centroids (b, 2) inside each patch of its chosen blob, and the
-    weight sums (b,). The support is the blob grown by one pixel; each pixel
-    weighs its colour's projection on the patch's class direction (b, 3) minus
-    the background's projection `levels` (b,), which is proportional to the
-    bar's coverage of an anti-aliased pixel, so edge pixels count by the part
-    of them the bar covers."""
+    pixel weights (b, (h + 1) w). The support is the blob grown by one pixel;
+    each pixel weighs its colour's projection on the patch's class direction
+    (b, 3) minus the background's projection `levels` (b,), which is
+    proportional to the bar's coverage of an anti-aliased pixel, so edge pixels
+    count by the part of them the bar covers."""
     npatch, h1, w = pixels.shape[:3]
-    support = (b.labels.reshape(npatch, h1, w) == np.where(chosen >= 0, chosen + 1, -1)[:, None, None]).view(np.uint8)
-    support = cv2.dilate(support.reshape(npatch * h1, w), _KERNEL).reshape(npatch, h1, w)
+    support = (b.labels.reshape(npatch, h1, w) == np.where(chosen >= 0, chosen + 1, -1)[:, None, None])
+    support = cv2.dilate(support.view(np.uint8).reshape(npatch * h1, w), _KERNEL).reshape(npatch, h1, w)
     support[:, -1] = 0
     weights = (pixels.reshape(npatch, h1 * w, 3).astype(np.float32)
                @ directions.astype(np.float32)[:, :, None])[:, :, 0]
     weights -= levels.astype(np.float32)[:, None]
     weights *= support.reshape(npatch, h1 * w)
-    m = weights @ _moment_grid(h1, w)
+    m = weights @ moment_grid(h1, w)
     total = m[:, 0].astype(np.float64)
-    safe = np.where(total > 0, total, np.nan)
-    return m[:, 1:] / safe[:, None], total
+    return m[:, 1:] / np.where(total > 0, total, np.nan)[:, None], weights
 
 
 _GRIDS: dict[tuple[int, int], NDArray[np.float32]] = {}
 
 
-def _moment_grid(h: int, w: int) -> NDArray[np.float32]:
+def moment_grid(h: int, w: int) -> NDArray[np.float32]:
     """(h w, 3) columns 1, u, v of an h x w patch, for moments by one product."""
     g = _GRIDS.get((h, w))
     if g is None:

@@ -5,9 +5,9 @@ chromaticity ``c / (R + G + B)`` (unchanged by brightness, so robust to lighting
 ramps, vignetting and exposure changes), it is nearer to class k's centre than to
 every other class and to the grey point, within `radius`, and its brightest
 channel reaches `min_value` (dark body, shadows and grey floor are class 0).
-The rule is evaluated once per quantised colour into a lookup table (6 bits per
-channel, as RoboCup's SSL-Vision does), so classifying a pixel is one table read
-whatever the number of classes.
+The rule is evaluated once per quantised colour into a lookup table (5 bits per
+channel: 32 KB, cache-resident; RoboCup's SSL-Vision uses the same scheme), so
+classifying a pixel is one table read whatever the number of classes.
 """
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ from visform.errors import InputError
 from visform.io.tables import Table, check_rgb
 
 RGB = tuple[int, int, int]
-Lut = NDArray[np.uint8]        # (2**18,) class index (0: none), indexed by quantised BGR
+Lut = NDArray[np.uint8]        # (2**15,) class index (0: none), indexed by quantised BGR
 Image = NDArray[np.uint8]      # (..., 3) BGR
 
-BITS = 6
+BITS = 5
 _SHIFT = 8 - BITS
 
 
@@ -154,10 +154,10 @@ class ColourClasses:
         return np.vstack([np.zeros((1, 3)), d])
 
 
-def lut_index(pixels: Image) -> NDArray[np.uint32]:
+def lut_index(pixels: Image) -> NDArray[np.uint16]:
     """Quantised BGR index of (..., 3) uint8 pixels into a :meth:`ColourClasses.lut`."""
-    q = (pixels >> _SHIFT).astype(np.uint32)
-    idx = q[..., 0]
+    q = pixels >> _SHIFT
+    idx = q[..., 0].astype(np.uint16)
     idx <<= BITS
     idx |= q[..., 1]
     idx <<= BITS

@@ -75,6 +75,7 @@ class TrackerParams:
     ratio_tol_prior: float = 2.0      # acquisition before learning: spacing ratio within prior x/÷ this
     ratio_tol: float = 1.35           # acquisition after learning: within the learned ratio x/÷ this
     bar_area_ratio: float = 2.2       # acquisition: the two bars' areas within this factor
+    edge_fraction: float = 0.3        # a bar cut by the frame edge keeps this much of its partner's area
     learn_rate: float = 0.3           # EMA weight of a new measurement of spacing, area, extent
 
 
@@ -165,25 +166,37 @@ class Tracker:
         found = bl.blobs(classify(pixels, self.lut) == cls[:, None, None])
         a = geom[:, 1:3].ravel()
         chosen = bl.nearest(found, flat - origins, margin + 1.0, p.area_lo * a - 2.0, p.area_hi * a + 4.0)
-        hard = _pick(found.centroid, chosen) + origins
+        have = chosen >= 0
+        if not have.any():
+            return np.zeros(m, bool), np.full((m, 2, 2), np.nan), np.full((m, 4), np.nan)
+        c = np.where(have, chosen, 0)
+        hard = found.centroid[c] + origins
         # the body between the bars: darker than both, and the background level of the weights
-        mid = (hard[0::2] + hard[1::2]) / 2
-        px = _sample(frame, np.concatenate([hard, mid]))
+        px = _sample(frame, np.concatenate([hard, (hard[0::2] + hard[1::2]) / 2]))
         body = px[2 * m:]
-        bright = px[:2 * m].max(axis=1).reshape(m, 2).min(axis=1)
         dirs = self.dirs[cls]
         levels = np.einsum("bc,bc->b", np.repeat(body, 2, axis=0), dirs)
-        soft, _ = bl.soft_centroids(found, chosen, pixels, dirs, levels)
-        bars = (soft + origins).reshape(m, 2, 2)
+        soft, weights = bl.soft_centroids(found, chosen, pixels, dirs, levels)
+        soft += origins
+        area = np.where(have, found.area[c], np.nan).reshape(m, 2)
+        box = found.box[c] + np.repeat(origins, 2, axis=1)
+        cut = (have & ((box[:, 0] <= 0) | (box[:, 2] <= 0) | (box[:, 1] >= self.size[0] - 1)
+                       | (box[:, 3] >= self.size[1] - 1))).reshape(m, 2)
+        ok = (have.reshape(m, 2).all(axis=1) & ~cut.all(axis=1)
+              & (body.max(axis=1) < p.body_dark * px[:2 * m].max(axis=1).reshape(m, 2).min(axis=1)))
+        one = np.flatnonzero(cut.any(axis=1) & ok)
+        if len(one):    # a bar cut by the frame's edge: complete it from its partner
+            b = cut[one].argmax(axis=1)
+            pc, pp = 2 * one + b, 2 * one + 1 - b
+            soft[pc] = _complete(soft[pc], soft[pp], weights[pp], origins[pp], side, self.size)
+            ok[one] &= area[one, b] >= p.edge_fraction * area[one, 1 - b]
+        bars = soft.reshape(m, 2, 2)
         fb = bars[:, 0] - bars[:, 1]
         spacing = np.hypot(fb[:, 0], fb[:, 1])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            ok = ((body.max(axis=1) < p.body_dark * bright)
-                  & (np.abs(np.log(spacing / geom[:, 0])) <= log_tol)
-                  & (np.abs(wrap(np.arctan2(fb[:, 1], fb[:, 0]) - heading)) <= turn_gate))
-        area = _pick(found.area, chosen).reshape(m, 2)
-        extent = _pick(found.extent, chosen).reshape(m, 2).max(axis=1)
+        ok &= ((np.abs(np.log(spacing / geom[:, 0])) <= log_tol)
+               & (np.abs(wrap(np.arctan2(fb[:, 1], fb[:, 0]) - heading)) <= turn_gate))
         bars[~ok] = np.nan
+        extent = np.where(have, found.extent[c], np.nan).reshape(m, 2).max(axis=1)
         return ok, bars, np.column_stack([spacing, area, extent])
 
     def _clashes(self, bars: Bars, found: Mask) -> Mask:
@@ -278,12 +291,25 @@ class Tracker:
         self.geom = np.where(f, np.where(np.isfinite(old), (1 - a) * old + a * meas, meas), old)
 
 
-def _pick(values: NDArray, chosen: NDArray[np.intp]) -> NDArray[np.float64]:
-    """values[chosen], NaN where chosen is -1."""
-    out = np.full((len(chosen),) + values.shape[1:], np.nan)
-    ok = chosen >= 0
-    out[ok] = values[chosen[ok]]
-    return out
+def _complete(seen: Points, partner: Points, weights: NDArray, origins: NDArray[np.intp], side: int,
+              size: tuple[int, int], iterations: int = 8) -> Points:
+    """Centres (k, 2) of bars cut by the frame's edge. Each bar is its partner's
+    weight image (k, (side + 1) side) shifted by t, seen through the frame: t
+    is solved so that the visible part's centroid is the measured one, `seen`
+    (fixed-point iteration; each pixel counts by the part of it inside the frame)."""
+    g = bl.moment_grid(side + 1, side)
+    u = g[None, :, 1] + origins[:, :1]
+    v = g[None, :, 2] + origins[:, 1:]
+    w, h = size
+    t = seen - partner
+    for _ in range(iterations):
+        uu, vv = u + t[:, :1], v + t[:, 1:]
+        inside = (np.clip(uu + 1.0, 0, 1) * np.clip(w - uu, 0, 1)
+                  * np.clip(vv + 1.0, 0, 1) * np.clip(h - vv, 0, 1)) * weights
+        total = inside.sum(axis=1)
+        centroid = np.stack([(inside * uu).sum(axis=1), (inside * vv).sum(axis=1)], axis=1) / total[:, None]
+        t = t + (seen - centroid)
+    return partner + t
 
 
 def _sample(frame: Frame, pts: Points) -> NDArray[np.float64]:
