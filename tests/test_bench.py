@@ -100,3 +100,22 @@ def test_per_call_times_only_the_call(monkeypatch):
                      loop_repeats=1, frames=2, dense_max_n=3, tracker_max_pixels=1)
     assert bench.per_call(fn, b) == pytest.approx([1.0] * 4)
     assert bench.per_call(fn, b, setup=setup) == pytest.approx([1.0] * 4)
+
+
+def test_per_call_many_takes_turns_and_keeps_figures_apart(monkeypatch):
+    # fake clock: f takes 1 s, g takes 3 s; the log shows the repeats alternate
+    clock, log = [0.0], []
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
+
+    def f():
+        clock[0] += 1.0
+        log.append("f")
+
+    def g():
+        clock[0] += 3.0
+        log.append("g")
+    b = bench.Budget(repeats=3, warmup_s=0.0, batch_s=0.5, figure_s=100.0, loop_duration=1.0,
+                     loop_repeats=1, frames=2, dense_max_n=3, tracker_max_pixels=1)
+    tf, tg = bench.per_call_many([f, g], b)
+    assert tf == pytest.approx([1.0] * 3) and tg == pytest.approx([3.0] * 3)
+    assert log[-4:] == ["f", "g", "f", "g"]

@@ -42,6 +42,7 @@ for _name in THREAD_ENV:
     os.environ[_name] = "1"
 
 import copy  # noqa: E402
+import importlib  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
@@ -160,36 +161,56 @@ class Skipped:
     reason: str
 
 
-def per_call(fn: Callable[[], object], b: Budget, setup: Callable[[], object] | None = None) -> list[float]:
-    """Seconds per call of `fn`, one value per timed repeat.
-
-    Warm-up, then each repeat times a batch of calls sized (doubling) to last
-    `b.batch_s`. With `setup`, its result is passed to `fn` and only `fn` is
-    timed, call by call (for calls that need fresh state)."""
-    def batch(number: int) -> float:
-        if setup is None:
-            t0 = time.perf_counter()
-            for _ in range(number):
-                fn()
-            return time.perf_counter() - t0
-        total = 0.0
+def _batch(fn: Callable, number: int, setup: Callable[[], object] | None) -> float:
+    """Seconds for `number` calls of fn (with `setup`: of fn(setup()), timing fn only)."""
+    if setup is None:
+        t0 = time.perf_counter()
         for _ in range(number):
-            state = setup()
-            t0 = time.perf_counter()
-            fn(state)
-            total += time.perf_counter() - t0
-        return total
+            fn()
+        return time.perf_counter() - t0
+    total = 0.0
+    for _ in range(number):
+        state = setup()
+        t0 = time.perf_counter()
+        fn(state)
+        total += time.perf_counter() - t0
+    return total
 
-    end = time.perf_counter() + b.warmup_s
-    batch(1)
-    while time.perf_counter() < end:
-        batch(1)
-    number, took = 1, batch(1)
-    while took < b.batch_s:
-        number *= 2
-        took = batch(number)
-    repeats = int(max(3, min(b.repeats, b.figure_s / took)))
-    return [took / number] + [batch(number) / number for _ in range(repeats - 1)]
+
+def per_call_many(fns: list[Callable], b: Budget,
+                  setups: list[Callable[[], object] | None] | None = None) -> list[list[float]]:
+    """Seconds per call of each of `fns`, one value per timed repeat.
+
+    Each function is warmed up, then its batch size is doubled until a batch
+    lasts `b.batch_s`; the timed repeats then take turns (f0, f1, f0, f1, ...)
+    so that a change of load on a shared machine hits a figure and its
+    baseline alike. With a set-up, its result is passed to the function and
+    only the function is timed, call by call (for calls that need fresh state)."""
+    setups = setups or [None] * len(fns)
+    numbers, first = [], []
+    for fn, setup in zip(fns, setups):
+        end = time.perf_counter() + b.warmup_s
+        _batch(fn, 1, setup)
+        while time.perf_counter() < end:
+            _batch(fn, 1, setup)
+        number, took = 1, _batch(fn, 1, setup)
+        while took < b.batch_s:
+            number *= 2
+            took = _batch(fn, number, setup)
+        numbers.append(number)
+        first.append(took)
+    repeats = [int(max(3, min(b.repeats, b.figure_s / t))) for t in first]
+    out = [[t / k] for t, k in zip(first, numbers)]
+    for r in range(1, max(repeats)):
+        for i, (fn, setup) in enumerate(zip(fns, setups)):
+            if r < repeats[i]:
+                out[i].append(_batch(fn, numbers[i], setup) / numbers[i])
+    return out
+
+
+def per_call(fn: Callable, b: Budget, setup: Callable[[], object] | None = None) -> list[float]:
+    """Seconds per call of `fn`, one value per timed repeat (see `per_call_many`)."""
+    return per_call_many([fn], b, [setup])[0]
 
 
 # -- machine and threads ---------------------------------------------------------------------
@@ -434,7 +455,7 @@ def _laws(n: int, dt: float = 0.02):
 
 @case("stage.control")
 def _stage_control(b: Budget) -> list[Figure]:
-    from visform.formation.law import reference_velocity
+    from visform.formation.controller import control_step
     s = _scenario(EXPERIMENT)
     poses = _pose_sequence(s, b.frames)
     laws = _laws(s.n, s.timing.control_dt)
@@ -444,8 +465,7 @@ def _stage_control(b: Budget) -> list[Figure]:
     v, w = np.full(s.n, 20.0), np.full(s.n, 0.1)
 
     def step(p):
-        xr = reference_velocity(p[:, :2] * 400.0, xi_d, xi_d_dot, kg, a)
-        laws.voltages(xr, v, p[:, 2], w, jv, jphi)
+        control_step(laws, p[:, :2] * 400.0, p[:, 2], v, w, xi_d, xi_d_dot, kg, a, jv, jphi)
     return [times_ms("stage.control", per_call(Cycle(poses, step), b),
                      note="image plane, n=3: formation law and robot laws with J_v, J_phi")]
 
@@ -519,22 +539,12 @@ def _tracker_sequence(width: int, height: int, n: int, frames: int) -> tuple:
     return seq, truth, pairs
 
 
-def _inrange_baseline(colours) -> Callable:
-    """Per-colour full-frame cv2.inRange + cv2.connectedComponentsWithStats."""
-    boxes = [(np.clip(np.array(c[::-1]) - 45, 0, 255).astype(np.uint8),
-              np.clip(np.array(c[::-1]) + 45, 0, 255).astype(np.uint8)) for c in colours]
-
-    def run(frame):
-        for lo, hi in boxes:
-            cv2.connectedComponentsWithStats(cv2.inRange(frame, lo, hi), connectivity=8)
-    return run
-
-
 def _tracker_case(width: int, height: int, n: int, target: Target | None):
     name = f"tracker.{width}x{height}_n{n}"
 
     @case(name)
     def run(b: Budget) -> list[Figure]:
+        from visform.vision.benchmark import Scene, inrange_step
         from visform.vision.tracker import MarkerColours, Tracker
         if width * height > b.tracker_max_pixels:
             return [Skipped(name, "--quick: run in the full suite only")]
@@ -545,9 +555,9 @@ def _tracker_case(width: int, height: int, n: int, target: Target | None):
         for k in range(1, len(frames) + 1):
             d = t.update(frames[k % len(frames)])
             hits += int(np.sum(d.detected & (np.hypot(*(d.uv - truth[k % len(frames)]).T) < 3.0)))
-        ours = per_call(Cycle(frames, t.update), b)
-        colours = sorted({c for p in pairs for c in p})
-        base = per_call(Cycle(frames, _inrange_baseline(colours)), b)
+        scene = Scene(frames, np.array(truth), np.zeros((len(frames), n)), t.robots, (width, height))
+        ours, base = per_call_many([Cycle(frames, t.update), Cycle(frames, inrange_step(scene))], b)
+        colours = {c for p in pairs for c in p}
         bname = f"{name}.baseline_inrange_cc"
         return [rates(name, ours, "fps", target=target, baseline=bname,
                       note=f"{100 * hits / (n * len(frames)):.1f} % of robots found within 3 px"),
@@ -566,18 +576,20 @@ def _control_case(n: int, target: Target | None):
 
     @case(name)
     def run(b: Budget) -> list[Figure]:
+        from visform.formation.controller import control_step
         from visform.formation.error_model import formation_error, jacobian
-        from visform.formation.law import reference_velocity, saturating_gain
+        from visform.formation.law import saturating_gain
         x = _control_inputs(n)
         laws = _laws(n)
 
         def ours():
-            xr = reference_velocity(x["xi"], x["xi_d"], x["xi_d_dot"], x["kg"], x["a"])
-            return laws.voltages(xr, x["v"], x["phi"], x["phi_dot"])
-        figs = [times_ms(name, per_call(ours, b), target=target, note="formation law + robot laws")]
+            return control_step(laws, x["xi"], x["phi"], x["v"], x["phi_dot"], x["xi_d"],
+                                x["xi_d_dot"], x["kg"], x["a"])[0]
+        note = "formation law + robot laws"
         bname = f"{name}.dense_solve"
         if n > b.dense_max_n:
-            return figs + [Skipped(bname, f"--quick: one dense {2 * n}x{2 * n} solve takes seconds")]
+            return [times_ms(name, per_call(ours, b), target=target, note=note),
+                    Skipped(bname, f"--quick: one dense {2 * n}x{2 * n} solve takes seconds")]
         J = jacobian(n)
         yd_dot = J @ np.ravel(x["xi_d_dot"])
 
@@ -587,8 +599,9 @@ def _control_case(n: int, target: Target | None):
             return laws.voltages(xr, x["v"], x["phi"], x["phi_dot"])
         if not np.allclose(ours(), dense(), atol=1e-9):
             raise RuntimeError(f"{name}: the dense baseline disagrees with the O(n) law")
-        figs[0] = replace(figs[0], baseline=bname)
-        return figs + [times_ms(bname, per_call(dense, b), note="numpy.linalg.solve on the dense J")]
+        t_ours, t_dense = per_call_many([ours, dense], b)
+        return [times_ms(name, t_ours, target=target, baseline=bname, note=note),
+                times_ms(bname, t_dense, note="numpy.linalg.solve on the dense J")]
 
 
 for _n, _t in ((3, None), (30, None), (300, None), (3000, Target("<=", 0.5, "issue 2"))):
@@ -610,6 +623,53 @@ def _no_figures() -> Iterator[None]:
         loop.write_figures = saved
 
 
+# What the loop calls once a control step, by stage: (stage, module, function);
+# "sense" holds render, track, filter and jacobian in camera runs.
+LOOP_STAGES = (
+    ("sense", "visform.loop", "IdealSensing.measure"),
+    ("sense", "visform.camera_loop", "CameraSensing.measure"),
+    ("render", "visform.camera.render", "Renderer.render"),
+    ("track", "visform.vision.tracker", "Tracker.update"),
+    ("filter", "visform.estimation.alphabeta", "PoseFilter.update"),
+    ("jacobian", "visform.estimation.jacobian", "JacobianEstimator.update"),
+    ("control", "visform.loop", "control_step"),
+    ("physics", "visform.world.space", "World.step_to"),
+    ("log", "visform.io.runlog", "RunLog.write"),
+)
+TOP_STAGES = ("sense", "control", "physics", "log")
+
+
+@contextmanager
+def _stage_clock() -> Iterator[dict[str, list[float]]]:
+    """Time every call of the loop's stage functions (a wrapper: about 0.3 us a
+    call) for as long as the context lasts: seconds per call, by stage."""
+    times: dict[str, list[float]] = {}
+    undo = []
+    try:
+        for stage, module, path in LOOP_STAGES:
+            try:
+                mod = importlib.import_module(module)
+            except ImportError:
+                continue
+            owner_name, _, attr = path.rpartition(".")
+            owner = getattr(mod, owner_name) if owner_name else mod
+            fn = getattr(owner, attr)
+            calls = times.setdefault(stage, [])
+
+            def timed(*a, _fn=fn, _calls=calls, **k):
+                t0 = time.perf_counter()
+                try:
+                    return _fn(*a, **k)
+                finally:
+                    _calls.append(time.perf_counter() - t0)
+            setattr(owner, attr, timed)
+            undo.append((owner, attr, fn))
+        yield times
+    finally:
+        for owner, attr, fn in reversed(undo):
+            setattr(owner, attr, fn)
+
+
 def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Target):
     @case(name)
     def run(b: Budget) -> list[Figure]:
@@ -628,10 +688,21 @@ def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Targe
             for k in range(b.loop_repeats):
                 sm = loop.run(s, Path(d) / f"r{k}", video=False, progress=False).summary
                 rtf.append(sm["duration"] / max(sm["wall_time_s"], 1e-3))
+            with _stage_clock() as times:      # one more run, instrumented: the split by stage
+                sm = loop.run(s, Path(d) / "stages", video=False, progress=False).summary
         note = f"{s.timing.duration:g} s simulated, n={s.n}"
         if s.plane == "image":
             note += f", effects {effects}"
-        return [Figure(name, "x", tuple(rtf), lower_is_better=False, target=target, note=note)]
+        figs = [Figure(name, "x", tuple(rtf), lower_is_better=False, target=target, note=note)]
+        steps = sm["steps"]
+        for stage, calls in times.items():
+            if calls:
+                figs.append(times_ms(f"{name}.per_frame.{stage}", calls,
+                                     note=f"inside the loop: {len(calls) / steps:g} calls a step"))
+        other = sm["wall_time_s"] - sum(sum(times.get(k, ())) for k in TOP_STAGES)
+        figs.append(Figure(f"{name}.per_frame.loop_other", "ms", (1e3 * other / steps,),
+                           note="the loop's own time a step (mean): wall time less its stages"))
+        return figs
 
 
 _closed_loop_case("closed_loop.paper_sim1", "paper-sim1", "n/a", Target(">=", 50, "issue 2"))
@@ -642,10 +713,82 @@ _closed_loop_case("closed_loop.formation_22", "formation-22", "n/a", Target(">="
 
 # -- cases: offline tracking -----------------------------------------------------------------
 
-@case("offline_tracking")
-def _offline(b: Budget) -> list[Figure]:
-    import visform.io.sources  # noqa: F401
-    raise Skip("visform.io.sources exists but the bench does not measure it yet")
+def _write_video(path: Path, frames: list, fourcc: str, fps: float = 30.0) -> None:
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (w, h))
+    if not writer.isOpened():
+        raise Skip(f"this OpenCV cannot write {fourcc} video")
+    for f in frames:
+        writer.write(f)
+    writer.release()
+
+
+def offline_passes(source: str, markers: Path, out: Path, b: Budget) -> tuple[list[float], list[float]]:
+    """Seconds per frame of decoding `source` alone (iterating its frame
+    source) and of ``visform track SOURCE --markers FILE --out DIR`` (decode,
+    track, filter, write poses.csv), the passes taking turns."""
+    import contextlib
+    import io
+
+    from visform.cli import build_parser
+    from visform.io.sources import open_source
+    from visform.offline import track_command
+    args = build_parser().parse_args(["track", source, "--markers", str(markers), "--out", str(out)])
+
+    def decode() -> int:
+        return sum(1 for _ in open_source(source))
+
+    def track() -> None:
+        with contextlib.redirect_stdout(io.StringIO()):
+            if track_command(args) != 0:
+                raise RuntimeError(f"visform track {source} failed")
+    try:                                       # warm-up of both
+        frames = decode()
+        track()
+    except InputError as exc:                  # the product says it cannot read this file (yet)
+        raise Skip(f"visform track {Path(source).suffix} file: {exc}") from None
+    dec, trk = [], []
+    for _ in range(max(3, b.loop_repeats)):
+        t0 = time.perf_counter()
+        decode()
+        t1 = time.perf_counter()
+        track()
+        t2 = time.perf_counter()
+        dec.append((t1 - t0) / frames)
+        trk.append((t2 - t1) / frames)
+    return dec, trk
+
+
+# (name, file suffix, fourcc): mp4v, the usual lab recording; FFV1, what `visform
+# run --record` writes (lossless, so noise makes it slow to decode: full suite only)
+OFFLINE_FORMATS = (("mp4v", ".mp4", "mp4v"), ("ffv1", ".mkv", "FFV1"))
+
+
+def _offline_case(label: str, suffix: str, fourcc: str):
+    name = f"offline_tracking.{label}"
+
+    @case(name)
+    def run(b: Budget) -> list[Figure]:
+        import visform.io.sources  # noqa: F401  (video files: skip cleanly until they are read)
+        if label == "ffv1" and b is QUICK:
+            return [Skipped(name, "--quick: run in the full suite only")]
+        frames, _, pairs = _tracker_sequence(640, 480, 3, 4 * b.frames)
+        with tempfile.TemporaryDirectory() as d:
+            video = Path(d) / f"recording{suffix}"
+            _write_video(video, frames, fourcc)
+            markers = Path(d) / "markers.json"
+            markers.write_text(json.dumps({"robots": [{"id": i + 1, "front": list(f), "back": list(k)}
+                                                      for i, (f, k) in enumerate(pairs)]}))
+            dec, trk = offline_passes(str(video), markers, Path(d) / "out", b)
+        base = f"{name}.decode_only"
+        return [times_ms(name, trk, baseline=base, note="visform track: decode, track, filter, poses.csv"),
+                times_ms(base, dec, note=f"{len(frames)} frames, 640x480, 3 robots, {fourcc} {suffix}"),
+                Figure(f"{name}.overhead", "%", tuple(100 * (t / d - 1) for t, d in zip(trk, dec)),
+                       target=Target("<=", 30, "issue 6"), note="tracking time on top of decoding alone")]
+
+
+for _fmt in OFFLINE_FORMATS:
+    _offline_case(*_fmt)
 
 
 # -- cases: memory ---------------------------------------------------------------------------
