@@ -80,10 +80,26 @@ def test_missing_module_is_skipped_and_a_broken_case_is_an_error(monkeypatch):
     assert res.skipped["t.slow.baseline"] == "--quick: too slow"
     assert res.errors == {"t.broken": "RuntimeError: boom"}
     assert [f.name for f in res.figures] == ["t.slow"]
-    text = bench.text_table(res)
+    machine = {"cpu": "cpu", "cores": 2, "load_average": [0.0], "platform": "p", "python": "3",
+               "numpy": "n", "opencv": "o", "pymunk": "m"}
+    out = json.loads(json.dumps(bench.to_json(res, "quick", machine, {"cv2_num_threads": 1},
+                                              "now", 0.0, None)))
+    assert out["t.slow.met"] is False and out["t.slow.gap"] == 2.0    # 2 ms against <= 1 ms
+    text = bench.text_table(out)
     assert "NO (2.00x short)" in text and "skipped  t.missing" in text and "ERROR    t.broken" in text
-    out = bench.to_json(res, "quick", {}, {}, "now", 0.0, None)
-    assert json.loads(json.dumps(out))["t.slow.met"] is False
+    assert "| `t.slow` | 2 |" in bench.markdown_table(out)
+
+
+def test_markdown_renders_a_saved_run_and_rejects_other_files(tmp_path):
+    p = _visform("bench", "--quick", "--json", "--only", "control_step.n30")
+    saved = tmp_path / "run.json"
+    saved.write_text(p.stdout)
+    md = _visform("bench", "--markdown", str(saved))
+    assert md.returncode == 0 and "| `control_step.n30` |" in md.stdout
+    other = tmp_path / "other.json"
+    other.write_text("{}")
+    bad = _visform("bench", "--markdown", str(other))
+    assert bad.returncode == 2 and "format" in bad.stderr
 
 
 def test_per_call_times_only_the_call(monkeypatch):

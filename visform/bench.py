@@ -302,13 +302,12 @@ def _all_effects(s):
 
 
 @cache
-def _experiment_frames(frames: int) -> tuple:
-    """paper-experiment's camera: poses and the rendered frames (scenario effects)."""
+def _experiment_frames(frames: int) -> list:
+    """paper-experiment's camera frames (its effects) of `_pose_sequence`."""
     s = _scenario(EXPERIMENT)
-    poses = _pose_sequence(s, frames)
     r = _renderer(s)
     dt = s.timing.control_dt
-    return poses, [r.render(p, k * dt).copy() for k, p in enumerate(poses)]
+    return [r.render(p, k * dt).copy() for k, p in enumerate(_pose_sequence(s, frames))]
 
 
 def _tracker(s):
@@ -363,7 +362,7 @@ _render_case("stage.render.all_effects", "all", Target("<=", 1.5, "issue 3"))
 def _classify(b: Budget) -> list[Figure]:
     from visform.vision.colours import classify
     s = _scenario(EXPERIMENT)
-    _, frames = _experiment_frames(b.frames)
+    frames = _experiment_frames(b.frames)
     lut = _tracker(s).lut
     return [times_ms("stage.classify", per_call(Cycle(frames, lambda f: classify(f, lut)), b),
                      note="full frame, all marker colours in one lookup")]
@@ -374,7 +373,7 @@ def _blobs(b: Budget) -> list[Figure]:
     from visform.vision.blobs import blobs
     from visform.vision.colours import classify
     s = _scenario(EXPERIMENT)
-    _, frames = _experiment_frames(b.frames)
+    frames = _experiment_frames(b.frames)
     t = _tracker(s)
     classes = np.unique(t.cls)
     masks = [classify(f, t.lut)[None] == classes[:, None, None] for f in frames]
@@ -385,7 +384,7 @@ def _blobs(b: Budget) -> list[Figure]:
 @case("stage.track.tracked")
 def _track_tracked(b: Budget) -> list[Figure]:
     s = _scenario(EXPERIMENT)
-    _, frames = _experiment_frames(b.frames)
+    frames = _experiment_frames(b.frames)
     t = _tracker(s)
     for f in frames:
         t.update(f)
@@ -398,7 +397,7 @@ def _track_tracked(b: Budget) -> list[Figure]:
 @case("stage.track.acquire")
 def _track_acquire(b: Budget) -> list[Figure]:
     s = _scenario(EXPERIMENT)
-    _, frames = _experiment_frames(b.frames)
+    frames = _experiment_frames(b.frames)
     template = _tracker(s)
     template.update(frames[0])         # learned marker geometry, as after a first frame
     fresh = Cycle(frames, lambda f: (copy.deepcopy(template), f))
@@ -889,8 +888,9 @@ def _key_unit(unit: str) -> str:
 
 def to_json(res: Results, mode: str, machine: dict, threads: dict, started: str, elapsed: float,
             only: str | None) -> dict:
-    """One object: run information, then NAME.median_UNIT, .q1_UNIT, .q3_UNIT,
-    .min_UNIT, .max_UNIT, .runs, .target, .met, .ratio, .baseline, .note per figure."""
+    """One object: run information, then per figure NAME.median_UNIT, .q1_UNIT,
+    .q3_UNIT, .min_UNIT, .max_UNIT, .unit, .runs, .target, .met, .gap (times
+    too slow; below 1 the margin), .ratio (times faster than .baseline), .note."""
     out: dict = {"format": FORMAT, "mode": mode, "only": only,
                  "started": started, "elapsed_s": round(elapsed, 2),
                  "machine": machine, "threads": threads}
@@ -901,9 +901,10 @@ def to_json(res: Results, mode: str, machine: dict, threads: dict, started: str,
         base = by_name.get(f.baseline) if f.baseline else None
         out.update({f"{f.name}.median_{u}": f.median, f"{f.name}.q1_{u}": q1, f"{f.name}.q3_{u}": q3,
                     f"{f.name}.min_{u}": min(f.values), f"{f.name}.max_{u}": max(f.values),
-                    f"{f.name}.runs": len(f.values),
+                    f"{f.name}.unit": f.unit, f"{f.name}.runs": len(f.values),
                     f"{f.name}.target": f.target.text(f.unit) if f.target else None,
                     f"{f.name}.met": f.target.met(f.median) if f.target else None,
+                    f"{f.name}.gap": f.target.gap(f.median) if f.target else None,
                     f"{f.name}.ratio": f.speedup(base) if base else None,
                     f"{f.name}.baseline": f.baseline if base else None,
                     f"{f.name}.note": f.note})
@@ -917,47 +918,61 @@ def _num(x: float) -> str:
     return f"{x:.3g}" if abs(x) < 1000 else f"{x:,.0f}"
 
 
-def table_rows(res: Results) -> list[list[str]]:
-    by_name = {f.name: f for f in res.figures}
-    rows = []
-    for f in res.figures:
-        q1, q3 = f.quartiles
-        met = ""
-        if f.target:
-            met = "yes" if f.target.met(f.median) else f"NO ({f.target.gap(f.median):.2f}x short)"
-        base = by_name.get(f.baseline) if f.baseline else None
-        rows.append([f.name, _num(f.median), f"{_num(q1)}-{_num(q3)}" if len(f.values) > 1 else "",
-                     f.unit, f.target.text(f.unit) if f.target else "", met,
-                     f"{f.speedup(base):.3g}x" if base else ""])
-    return rows
-
-
 HEADER = ["figure", "median", "q1-q3", "unit", "target", "met", "vs baseline"]
 
 
-def text_table(res: Results) -> str:
-    rows = [HEADER] + table_rows(res)
+def table_rows(out: dict) -> list[list[str]]:
+    """The table's rows from a :func:`to_json` object, in the order measured."""
+    rows = []
+    for name in (k[:-len(".runs")] for k in out if k.endswith(".runs")):
+        unit = out[f"{name}.unit"]
+        med, q1, q3 = (out[f"{name}.{k}_{_key_unit(unit)}"] for k in ("median", "q1", "q3"))
+        met, ratio = out[f"{name}.met"], out[f"{name}.ratio"]
+        rows.append([name, _num(med), f"{_num(q1)}-{_num(q3)}" if out[f"{name}.runs"] > 1 else "",
+                     unit, out[f"{name}.target"] or "",
+                     "" if met is None else "yes" if met else f"NO ({out[f'{name}.gap']:.2f}x short)",
+                     f"{ratio:.3g}x" if ratio else ""])
+    return rows
+
+
+def machine_line(out: dict) -> str:
+    m, t = out["machine"], out["threads"]
+    return (f"{m['cpu']}, {m['cores']} cores (load {m['load_average']}), {m['platform']}; Python "
+            f"{m['python']}, numpy {m['numpy']}, OpenCV {m['opencv']}, pymunk {m['pymunk']}; one "
+            f"thread (OpenCV {t['cv2_num_threads']}, BLAS/OpenMP by environment); {out['mode']} run "
+            f"of {out['started']}, {out['elapsed_s']:.0f} s")
+
+
+def text_table(out: dict) -> str:
+    rows = [HEADER] + table_rows(out)
     widths = [max(len(r[i]) for r in rows) for i in range(len(HEADER))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
-    for name, why in res.skipped.items():
-        lines.append(f"skipped  {name}: {why}")
-    for name, why in res.errors.items():
-        lines.append(f"ERROR    {name}: {why}")
-    return "\n".join(lines)
+    lines += [f"skipped  {name}: {why}" for name, why in out["skipped"].items()]
+    lines += [f"ERROR    {name}: {why}" for name, why in out["errors"].items()]
+    return "\n".join(lines + ["", machine_line(out)])
 
 
-def markdown_table(res: Results) -> str:
-    rows = table_rows(res)
-    out = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
-    out += ["| " + " | ".join(f"`{r[0]}`" if i == 0 else c for i, c in enumerate(r)) + " |"
-            for r in rows]
-    for name, why in res.skipped.items():
-        out.append(f"| `{name}` | skipped: {why} | | | | | |")
-    return "\n".join(out)
+def markdown_table(out: dict) -> str:
+    lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
+    lines += ["| `" + r[0] + "` | " + " | ".join(r[1:]) + " |" for r in table_rows(out)]
+    lines += [f"| `{name}` | skipped: {why} | | | | | |" for name, why in out["skipped"].items()]
+    lines += [f"| `{name}` | ERROR: {why} | | | | | |" for name, why in out["errors"].items()]
+    return "\n".join(lines + ["", machine_line(out)])
+
+
+def _saved(path: str) -> dict:
+    from visform.io.tables import load_json
+    out = load_json(path)
+    if not isinstance(out, dict) or out.get("format") != FORMAT:
+        raise InputError(f"{path}: format: expected {FORMAT!r} (the output of visform bench --json)")
+    return out
 
 
 def bench_command(args) -> int:
+    if args.markdown:               # render a saved run, measure nothing
+        print(markdown_table(_saved(args.markdown)))
+        return 0
     b = QUICK if args.quick else FULL
     names = select(args.only)
     threads = limit_threads()
@@ -968,16 +983,12 @@ def bench_command(args) -> int:
     res = run_suite(names, b, (lambda n: sys.stderr.write(f"\rbench: {n:<48}")) if show else (lambda _: None))
     if show:
         sys.stderr.write("\r" + " " * 56 + "\r")
-    elapsed = time.perf_counter() - t0
+    out = to_json(res, "quick" if args.quick else "full", machine, threads, started,
+                  time.perf_counter() - t0, args.only)
     if args.json:
-        print(json.dumps(to_json(res, "quick" if args.quick else "full", machine, threads, started,
-                                 elapsed, args.only), indent=1))
-    elif getattr(args, "markdown", False):
-        print(markdown_table(res))
+        print(json.dumps(out, indent=1))
+    elif args.markdown == "":
+        print(markdown_table(out))
     else:
-        print(text_table(res))
-        print(f"\n{machine['cpu']}, {machine['cores']} cores, Python {machine['python']}, "
-              f"numpy {machine['numpy']}, OpenCV {machine['opencv']}, pymunk {machine['pymunk']}; "
-              f"one thread (OpenCV {threads['cv2_num_threads']}, BLAS/OpenMP via environment); "
-              f"{'quick' if args.quick else 'full'} run, {elapsed:.0f} s")
+        print(text_table(out))
     return 1 if res.errors else 0

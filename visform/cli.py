@@ -109,13 +109,26 @@ def build_parser() -> argparse.ArgumentParser:
     mk.add_argument("scenario", help="built-in name or TOML path")
     mk.add_argument("--out", required=True, metavar="DIR", help="dataset folder to write")
     mk.add_argument("--frames", type=_positive_int, default=100, metavar="N", help="frames (default 100)")
+    mk.add_argument("--seed", type=_nonnegative_int, metavar="N", help="random seed (default: the scenario's)")
+    fx = mk.add_argument_group("effects (override the scenario's [effects])")
+    fx.add_argument("--noise", type=float, metavar="SIGMA", help="Gaussian sensor noise, grey levels")
+    fx.add_argument("--blur", type=float, metavar="SIGMA", help="Gaussian blur, px")
+    fx.add_argument("--gradient", type=float, metavar="F", help="lighting ramp across the frame, fraction")
+    fx.add_argument("--vignette", type=float, metavar="F", help="darkening at the corners, fraction")
+    fx.add_argument("--brightness", type=float, metavar="F", help="global brightness oscillation, fraction")
+    fx.add_argument("--jpeg", type=_nonnegative_int, metavar="Q", help="JPEG quality 1-100 (0: off)")
+    fx.add_argument("--distractors", type=_nonnegative_int, metavar="N", help="marker-coloured clutter objects")
+    fx.add_argument("--occluders", type=_nonnegative_int, metavar="N",
+                    help="N random rectangles crossing the view (replace the scenario's)")
+    fx.add_argument("--floor", metavar="KIND", help="plain, texture, or an image file")
     mk.set_defaults(handler="visform.io.dataset_make:make_command")
 
     bench = sub.add_parser("bench", help="the performance suite")
     bench.add_argument("--quick", action="store_true", help="short runs (under a minute)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--only", metavar="NAME", help="run only the benchmarks whose name contains NAME")
-    bench.add_argument("--markdown", action="store_true", help="print the table as Markdown (benchmarks/README.md)")
+    bench.add_argument("--markdown", nargs="?", const="", metavar="FILE.json",
+                       help="print the table as Markdown; given a saved --json output, render it without measuring")
     bench.set_defaults(handler="visform.bench:bench_command")
     return p
 
