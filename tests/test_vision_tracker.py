@@ -5,8 +5,6 @@ shared colours, the frame edge and re-acquisition."""
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 
@@ -17,14 +15,12 @@ from visform.vision.tracker import Tracker
 
 PALETTE = [(220, 40, 40), (235, 215, 40), (40, 90, 220), (40, 200, 60), (230, 120, 30),
            (200, 50, 200), (40, 200, 210)]
-PAIRS = list(itertools.permutations(range(len(PALETTE)), 2))
 
 
 def pick_colours(rng, n, shared_front=False):
     if shared_front:
         return [(PALETTE[0], PALETTE[1 + i]) for i in range(n)]
-    sel = rng.choice(len(PAIRS), n, replace=False)
-    return [(PALETTE[PAIRS[i][0]], PALETTE[PAIRS[i][1]]) for i in sel]
+    return sy.colour_pairs(rng, PALETTE, n)
 
 
 def robots(colours):
@@ -138,19 +134,28 @@ def test_fully_occluded_robot_is_not_reported_and_comes_back():
             assert np.hypot(*(d.uv[0] - uv[k, 0])) < 0.3
 
 
-def test_partly_occluded_bar_still_within_match_radius():
+@pytest.mark.parametrize("hidden_px", [4.0, 7.0])
+def test_partly_occluded_bar_is_rebuilt_from_its_partner(hidden_px):
+    # a grey box hides the end of the front bar (4 or 7 px of its 20 px); the
+    # raw centroid would be off by about hidden_px / 4 and the heading by degrees
     size = (300, 200)
     colours = [(PALETTE[0], PALETTE[1])]
     tracker = Tracker(robots(colours), size)
-    uv, hd = np.array([[150.0, 100.0]]), np.array([0.0])
-    for k in range(5):
+    uv, hd = np.array([[150.0, 100.0]]), np.array([0.3])
+    look = sy.RobotLook()
+    for k in range(8):
+        uv = uv + [1.0, 0.5]
         frame = sy.floor(size)
         sy.draw_robots(frame, uv, hd, colours)
-        if k >= 2:            # hide a fifth of the front bar's length
-            f, _ = sy.bar_centres(uv, hd, sy.RobotLook())
-            sy.fill(frame, [(sy.rectangle(f[0] + [0.0, 8.0], 10, 5, 0.0), (90, 80, 70))])
+        if k >= 4:
+            f, _ = sy.bar_centres(uv, hd, look)
+            n = np.array([-np.sin(hd[0]), np.cos(hd[0])])
+            end = f[0] + n * (look.bar_length / 2 - hidden_px / 2 + 3)
+            sy.fill(frame, [(sy.rectangle(end, 12, hidden_px + 6, hd[0]), (90, 80, 70))])
         d = tracker.update(frame)
-        assert d.detected[0] and np.hypot(*(d.uv[0] - uv[0])) < 3.0
+        assert d.detected[0], k
+        assert np.hypot(*(d.uv[0] - uv[0])) < 0.3, k
+        assert abs(d.heading[0] - hd[0]) < np.radians(1.0), k
 
 
 def test_robot_leaving_and_reentering_the_frame():

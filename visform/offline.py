@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.errors import InputError
+from visform.io.dataset import Dataset, read_dataset
 from visform.io.tables import Table, load_json, load_toml
 from visform.vision.colours import ColourClasses, MarkerColours, robots_from_json
 from visform.vision.tracker import Detections, Tracker
@@ -78,20 +79,17 @@ class ImageFolder:
 class DatasetFrames:
     """The frames of a labelled-frames dataset, read through its reader."""
 
-    dataset: object             # visform.io.dataset's dataset
+    dataset: "Dataset"
     size: tuple[int, int]
     fps: float
 
     def __iter__(self) -> Iterator[tuple[int, float, Frame]]:
-        for i, frame in enumerate(self.dataset.frames()):
+        for i, frame in enumerate(self.dataset):
             yield i, i / self.fps, frame
 
 
-def open_dataset(folder: str | Path):
-    """A labelled-frames dataset (visform.io.dataset.read_dataset), its frame
-    source and its robots' colours."""
-    from visform.io.dataset import read_dataset
-
+def open_dataset(folder: str | Path) -> tuple["Dataset", DatasetFrames, tuple[MarkerColours, ...]]:
+    """A labelled-frames dataset, its frame source and its robots' colours."""
     ds = read_dataset(folder)
     robots = tuple(MarkerColours(r.id, tuple(r.front), tuple(r.back)) for r in ds.robots)
     return ds, DatasetFrames(ds, (ds.width, ds.height), ds.fps), robots

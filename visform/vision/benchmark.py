@@ -15,7 +15,6 @@ OpenCV is held to one thread while timing (one core).
 
 from __future__ import annotations
 
-import itertools
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -53,9 +52,7 @@ def make_scene(size: tuple[int, int], n: int, frames: int, seed: int = 0, aruco:
     """`n` robots with distinct colour pairs driving for `frames` frames; with
     `aruco`, the same motion with ArUco markers (id = robot index) instead of bars."""
     rng = np.random.default_rng(seed)
-    pairs = list(itertools.permutations(range(len(PALETTE)), 2))
-    sel = rng.choice(len(pairs), n, replace=False)
-    colours = [(PALETTE[pairs[i][0]], PALETTE[pairs[i][1]]) for i in sel]
+    colours = sy.colour_pairs(rng, PALETTE, n)
     uv, hd = sy.trajectories(rng, size, n, frames, border=look.body_length)
     background = sy.floor(size)
     if aruco:

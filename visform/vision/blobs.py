@@ -82,7 +82,7 @@ def second_moments(b: Blobs) -> NDArray[np.float64]:
     """(m, 3) central second moments (uu, vv, uv) of each blob, px^2."""
     w = b.labels.shape[1]
     nz = np.flatnonzero(b.labels)
-    lab = b.labels.ravel()[nz] - 1
+    lab = b.labels.ravel()[nz].astype(np.intp) - 1
     v, u = np.divmod(nz, w)
     m = len(b.area)
     n = np.maximum(np.bincount(lab, minlength=m), 1)

@@ -62,6 +62,21 @@ def score(detected: NDArray, uv: NDArray, heading: NDArray, label_uv: NDArray,
     }
 
 
+def label_arrays(labels, frames: int, ids) -> tuple[NDArray, NDArray, NDArray]:
+    """A dataset's label rows as arrays in robot order: uv (F, n, 2), heading
+    (F, n), visible (F, n) (NaN and not visible where a row is missing)."""
+    col = {rid: i for i, rid in enumerate(ids)}
+    uv = np.full((frames, len(ids), 2), np.nan)
+    heading = np.full((frames, len(ids)), np.nan)
+    visible = np.zeros((frames, len(ids)), bool)
+    f = np.asarray(labels.frame)
+    r = np.array([col[int(x)] for x in labels.robot], dtype=np.intp)
+    uv[f, r, 0], uv[f, r, 1] = labels.u, labels.v
+    heading[f, r] = labels.heading
+    visible[f, r] = labels.visible
+    return uv, heading, visible
+
+
 def track_all(tracker: Tracker, frames) -> tuple[NDArray, NDArray, NDArray, float]:
     """Run `tracker` over an iterable of BGR frames: detected (F, n), uv (F, n, 2),
     heading (F, n), and the tracker's own frames per second (only its
@@ -84,7 +99,7 @@ def evaluate(folder) -> dict:
     from visform.offline import open_dataset
 
     ds, source, robots = open_dataset(folder)
-    label_uv, label_heading, visible = ds.label_arrays()
+    label_uv, label_heading, visible = label_arrays(ds.labels, ds.n_frames, [r.id for r in robots])
     tracker = Tracker(robots, source.size)
     detected, uv, heading, fps = track_all(tracker, (frame for _, _, frame in source))
     out = score(detected, uv, heading, label_uv, label_heading, visible)

@@ -221,3 +221,15 @@ def render_sequence(uv: NDArray, heading: NDArray, colours: Sequence[tuple], bac
             f = lighting(f, gradient, gain)
         out.append(degrade(f, rng, noise, blur, jpeg))
     return out
+
+
+def colour_pairs(rng: np.random.Generator, palette: Sequence[tuple], n: int) -> list[tuple]:
+    """`n` distinct (front, back) colour pairs from `palette`, none the reverse of
+    another (reversed pairs look alike up to 180 degrees)."""
+    k = len(palette)
+    options = [(a, b) for a in range(k) for b in range(a + 1, k)]
+    if n > len(options):
+        raise ValueError(f"a palette of {k} colours gives at most {len(options)} pairs")
+    pick = rng.choice(len(options), n, replace=False)
+    flip = rng.random(n) < 0.5
+    return [(palette[options[i][f]], palette[options[i][1 - f]]) for i, f in zip(pick, flip.astype(int))]

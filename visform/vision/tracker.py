@@ -75,6 +75,8 @@ class TrackerParams:
     ratio_tol_prior: float = 2.0      # acquisition before learning: spacing ratio within prior x/÷ this
     ratio_tol: float = 1.35           # acquisition after learning: within the learned ratio x/÷ this
     bar_area_ratio: float = 2.2       # acquisition: the two bars' areas within this factor
+    whole_fraction: float = 0.85      # a bar with less of its learned area is partly hidden
+    hidden_fraction: float = 0.7      # both bars below this fraction of their learned area: not reported
     edge_fraction: float = 0.3        # a bar cut by the frame edge keeps this much of its partner's area
     learn_rate: float = 0.3           # EMA weight of a new measurement of spacing, area, extent
 
@@ -190,6 +192,22 @@ class Tracker:
             pc, pp = 2 * one + b, 2 * one + 1 - b
             soft[pc] = _complete(soft[pc], soft[pp], weights[pp], origins[pp], side, self.size)
             ok[one] &= area[one, b] >= p.edge_fraction * area[one, 1 - b]
+        # bars partly hidden (by an occluder, another robot, a hand): against the learned
+        # areas, both much smaller -> not reported; one smaller -> rebuilt from its
+        # partner's axis and the learned spacing
+        learned = self.geom[robots]
+        frac = area / np.where(np.isfinite(learned[:, 1:3]), learned[:, 1:3], area)
+        damaged = (frac < p.whole_fraction) & (frac < 0.9 * frac[:, ::-1]) & ~cut
+        ok &= ~(frac < p.hidden_fraction).all(axis=1)
+        one = np.flatnonzero(damaged.any(axis=1) & ~damaged.all(axis=1) & ok & np.isfinite(learned[:, 0]))
+        if len(one):
+            b = damaged[one].argmax(axis=1)
+            pc, pp = 2 * one + b, 2 * one + 1 - b
+            across = _axis(weights[pp], side) + np.pi / 2
+            normal = np.column_stack([np.cos(across), np.sin(across)])
+            sign = np.where(np.einsum("kc,kc->k", soft[pc] - soft[pp], normal) < 0, -1.0, 1.0)
+            soft[pc] = soft[pp] + (sign * learned[one, 0])[:, None] * normal
+        partial = cut.any(axis=1) | damaged.any(axis=1)
         bars = soft.reshape(m, 2, 2)
         fb = bars[:, 0] - bars[:, 1]
         spacing = np.hypot(fb[:, 0], fb[:, 1])
@@ -197,7 +215,9 @@ class Tracker:
                & (np.abs(wrap(np.arctan2(fb[:, 1], fb[:, 0]) - heading)) <= turn_gate))
         bars[~ok] = np.nan
         extent = np.where(have, found.extent[c], np.nan).reshape(m, 2).max(axis=1)
-        return ok, bars, np.column_stack([spacing, area, extent])
+        geometry = np.column_stack([spacing, area, extent])
+        geometry[partial] = np.nan           # nothing to learn from a partly seen marker
+        return ok, bars, geometry
 
     def _clashes(self, bars: Bars, found: Mask) -> Mask:
         """Robots with a bar within 2 px of another robot's bar of the same class."""
@@ -227,7 +247,7 @@ class Tracker:
         classes = np.unique(self.cls[lost])
         masks = np.zeros((len(classes), small.shape[0] + 1, small.shape[1]), bool)
         masks[:, :-1] = small[None] == classes[:, None, None]
-        b = bl.blobs(masks, small=False)
+        b = bl.blobs(masks, small=np.count_nonzero(masks) < 65535)   # one patch per colour class
         if len(b.area) < 2:
             return
         ev = _eigen(bl.second_moments(b) * (s * s))
@@ -288,7 +308,8 @@ class Tracker:
         self.pose = np.where(f, pose, self.pose)
         self.tracked = found
         old = self.geom
-        self.geom = np.where(f, np.where(np.isfinite(old), (1 - a) * old + a * meas, meas), old)
+        new = np.where(np.isfinite(old), (1 - a) * old + a * meas, meas)
+        self.geom = np.where(f & np.isfinite(meas), new, old)
 
 
 def _complete(seen: Points, partner: Points, weights: NDArray, origins: NDArray[np.intp], side: int,
@@ -310,6 +331,20 @@ def _complete(seen: Points, partner: Points, weights: NDArray, origins: NDArray[
         centroid = np.stack([(inside * uu).sum(axis=1), (inside * vv).sum(axis=1)], axis=1) / total[:, None]
         t = t + (seen - centroid)
     return partner + t
+
+
+def _axis(weights: NDArray, side: int) -> Vector:
+    """Image angle (k,) of the long axis of each bar given by its pixel weights
+    (k, (side + 1) side), from the weighted second moments."""
+    g = bl.moment_grid(side + 1, side).astype(float)
+    w = weights.astype(float)
+    total = w.sum(axis=1)
+    u = (w @ g[:, 1]) / total
+    v = (w @ g[:, 2]) / total
+    uu = (w @ (g[:, 1] ** 2)) / total - u * u
+    vv = (w @ (g[:, 2] ** 2)) / total - v * v
+    uv = (w @ (g[:, 1] * g[:, 2])) / total - u * v
+    return 0.5 * np.arctan2(2 * uv, uu - vv)
 
 
 def _sample(frame: Frame, pts: Points) -> NDArray[np.float64]:
