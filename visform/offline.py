@@ -91,7 +91,7 @@ class DatasetFrames:
 def open_dataset(folder: str | Path) -> tuple["Dataset", DatasetFrames, tuple[MarkerColours, ...]]:
     """A labelled-frames dataset, its frame source and its robots' colours."""
     ds = read_dataset(folder)
-    robots = tuple(MarkerColours(r.id, tuple(r.front), tuple(r.back)) for r in ds.robots)
+    robots = robots_from_json(ds.meta["robots"], f"{Path(folder) / 'meta.json'}: robots")
     return ds, DatasetFrames(ds, (ds.width, ds.height), ds.fps), robots
 
 

@@ -12,6 +12,7 @@ classifying a pixel is one table read whatever the number of classes.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -131,6 +132,9 @@ class ColourClasses:
 
     def lut(self) -> Lut:
         """The lookup table of class numbers over all quantised BGR colours."""
+        return _lut(self)
+
+    def _build_lut(self) -> Lut:
         q = np.arange(1 << BITS, dtype=float) * (1 << _SHIFT) + ((1 << _SHIFT) - 1) / 2.0
         b, g, r = np.meshgrid(q, q, q, indexing="ij")
         cells = np.stack([r.ravel(), g.ravel(), b.ravel()], axis=1)       # RGB of each cell
@@ -152,6 +156,13 @@ class ColourClasses:
         d = np.where(np.linalg.norm(chroma, axis=1, keepdims=True) > 20.0, chroma, bgr)
         d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
         return np.vstack([np.zeros((1, 3)), d])
+
+
+@functools.lru_cache(maxsize=32)
+def _lut(classes: ColourClasses) -> Lut:
+    table = classes._build_lut()
+    table.flags.writeable = False
+    return table
 
 
 def lut_index(pixels: Image) -> NDArray[np.uint16]:

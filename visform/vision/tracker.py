@@ -232,17 +232,28 @@ class Tracker:
 
     def _acquire(self, frame: Frame, lost: NDArray[np.intp], found: Mask, bars: Bars,
                  meas: NDArray) -> None:
-        """Full-frame search for the `lost` robots; fills their rows in place."""
+        """Full-frame search for the `lost` robots; fills their rows in place.
+        The frame is decimated by a third of the learned bar width; before
+        anything is learned, by 2 and, if that finds nothing, not at all."""
         p = self.params
         known = np.isfinite(self.geom).all(axis=1)
         if known.any():
             g = self.geom[known]
             ratio = float(np.median(g[:, 0] / np.sqrt(g[:, 1:3].mean(axis=1))))
-            ratio_tol = p.ratio_tol
             amin = max(p.min_area_px, p.area_lo * float(g[:, 1:3].min()))
             s = int(np.clip(np.min(g[:, 1:3].mean(axis=1) / g[:, 3]) // 3, 1, 4))   # bar width / 3
-        else:
-            ratio, ratio_tol, amin, s = SPACING_RATIO_PRIOR, p.ratio_tol_prior, p.min_area_px, 1
+            self._search(frame, lost, found, bars, meas, s, ratio, p.ratio_tol, amin)
+            return
+        for s in (2, 1):
+            self._search(frame, lost, found, bars, meas, s, SPACING_RATIO_PRIOR, p.ratio_tol_prior,
+                         p.min_area_px)
+            if found[lost].any():
+                return
+
+    def _search(self, frame: Frame, lost: NDArray[np.intp], found: Mask, bars: Bars, meas: NDArray,
+                s: int, ratio: float, ratio_tol: float, amin: float) -> None:
+        """One full-frame search at decimation `s` (see :meth:`_acquire`)."""
+        p = self.params
         small = classify(frame[::s, ::s], self.lut)
         classes = np.unique(self.cls[lost])
         masks = np.zeros((len(classes), small.shape[0] + 1, small.shape[1]), bool)
