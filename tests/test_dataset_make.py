@@ -1,0 +1,223 @@
+"""`visform dataset make` and the shipped datasets: labels agree with the frames
+by an independent colour measurement (io/dataset_make.py, datasets/)."""
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from visform import scenario
+from visform.camera import homography as hg
+from visform.camera.effects import occluder_box
+from visform.cli import main
+from visform.io.dataset import read_dataset
+from visform.io.dataset_make import Wander
+
+ROOT = Path(__file__).resolve().parents[1]
+SPECS = ROOT / "datasets" / "specs"
+SHIPPED = ["clean", "noisy", "shared-front", "occlusion", "distractors", "hd"]
+
+
+_CHROMA = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, -2.0]]) / np.array([[np.sqrt(2)], [np.sqrt(6)]])
+
+
+def bar_measurement(frame, uv, heading, scale, front_rgb, back_rgb):
+    """Centre and heading of a robot measured from its two colour bars alone.
+    Window: the inside of the robot's dark body (75 x 65 mm box inset by 1 mm),
+    placed by the label and split across its heading into a front and a back
+    half.  A pixel's amount of a bar colour is its chromatic part (RGB minus
+    grey, a 2-vector) projected on that colour's: linear in the bar coverage,
+    zero on the grey body, scaled but not turned by lighting gain, vignetting
+    and brightness.  The amounts' centroids give the bar centres; their
+    midpoint the centre, back to front the heading."""
+    c, s = np.cos(heading), np.sin(heading)
+    half_along, half_across = 0.0365 * scale, 0.0315 * scale
+    r = int(np.ceil(np.hypot(half_along, half_across))) + 1
+    u0, v0 = int(round(uv[0])), int(round(uv[1]))
+    h, w = frame.shape[:2]
+    x0, y0, x1, y1 = max(u0 - r, 0), max(v0 - r, 0), min(u0 + r + 1, w), min(v0 + r + 1, h)
+    v, u = np.mgrid[y0:y1, x0:x1].astype(float)
+    along = (u - uv[0]) * c + (v - uv[1]) * s
+    inside = (np.abs(along) <= half_along) & (np.abs(-(u - uv[0]) * s + (v - uv[1]) * c) <= half_across)
+    chroma = frame[y0:y1, x0:x1, ::-1].astype(float) @ _CHROMA.T              # (h, w, 2)
+    centres = []
+    for rgb, half in ((front_rgb, along > 0), (back_rgb, along < 0)):
+        d = _CHROMA @ np.array(rgb, float)
+        a = np.clip(chroma @ d / (d @ d), 0.0, None) * (inside & half)
+        a = np.where(a > 0.2 * a.max(), a, 0.0)          # drop the noise floor of the dark body
+        if a.sum() <= 0:
+            return None
+        centres.append(np.array([np.sum(a * u), np.sum(a * v)]) / a.sum())
+    f, b = centres
+    return (f + b) / 2, np.arctan2(f[1] - b[1], f[0] - b[0])
+
+
+def label_errors(ds, frames, occluders=()):
+    """Centre (px) and heading (deg) errors of the labels against bar_measurement,
+    for every visible robot whose body lies wholly in the frame and clear of the
+    occluders (a partly hidden bar moves its centroid)."""
+    H = np.array(ds.meta["homography"])
+    colours = {r.id: (r.front, r.back) for r in ds.robots}
+    L = ds.labels
+    centre_err, heading_err = [], []
+    for i in frames:
+        img = ds.frame(i)
+        t = i / ds.fps
+        boxes = [b for b in (occluder_box(o, t) for o in occluders) if b is not None]
+        for k in range(L.rows(i).start, L.rows(i).stop):
+            xy = np.array([[L.x[k], L.y[k]]])
+            scale = hg.local_scale(H, xy, np.array([L.theta[k]]))[0]
+            reach = 0.05 * scale + 2                           # body half-diagonal plus blur, px
+            u, v = L.u[k], L.v[k]
+            if not L.visible[k] or not (reach <= u <= ds.width - reach and reach <= v <= ds.height - reach):
+                continue
+            if any(b[0] - reach < u < b[2] + reach and b[1] - reach < v < b[3] + reach for b in boxes):
+                continue
+            got = bar_measurement(img, (u, v), L.heading[k], scale, *colours[int(L.robot[k])])
+            assert got is not None, f"frame {i} robot {L.robot[k]}: bars not found"
+            centre_err.append(np.hypot(got[0][0] - u, got[0][1] - v))
+            heading_err.append(abs(np.degrees(np.angle(np.exp(1j * (got[1] - L.heading[k]))))))
+    return np.array(centre_err), np.array(heading_err)
+
+
+def test_wander_is_seeded_bounded_and_smooth():
+    a = Wander.random(4, np.random.default_rng(3), u_max=6.0)
+    b = Wander.random(4, np.random.default_rng(3), u_max=6.0)
+    t = np.linspace(0, 20, 2001)
+    ua = np.array([a(x) for x in t])
+    assert np.array_equal(ua, np.array([b(x) for x in t]))
+    assert ua.shape == (2001, 4, 2) and np.abs(ua).max() <= 6.0
+    # slope bound: sum of 2 pi f A over the tones (each motor gets half of u+ +/- u-)
+    bound = np.max(np.sum(2 * np.pi * a.freq * a.amp, axis=(1, 2)))
+    assert np.abs(np.diff(ua, axis=0)).max() / 0.01 <= bound + 1e-9
+    # robots drive mostly forwards and turn both ways
+    common = ua.sum(axis=2)
+    assert (common > 0).mean() > 0.8 and (np.diff(ua, axis=2) > 0).any() and (np.diff(ua, axis=2) < 0).any()
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    out = tmp_path_factory.mktemp("make") / "ds"
+    assert main(["dataset", "make", str(SPECS / "clean.toml"), "--out", str(out), "--frames", "12"]) == 0
+    return out
+
+
+def test_make_writes_a_readable_dataset_with_true_labels(small):
+    ds = read_dataset(small)
+    s = scenario.load(str(SPECS / "clean.toml"))
+    assert ds.n_frames == 12 and (ds.width, ds.height, ds.fps) == (640, 480, 15.0)
+    assert [(r.id, r.front, r.back) for r in ds.robots] == [(r.id, r.front, r.back) for r in s.robots]
+    assert np.allclose(ds.homography, s.camera.homography())
+    L = ds.labels
+    assert len(L) == 12 * 3 and L.x is not None
+    # frame 0 shows the scenario's start poses; labels project the world pose
+    assert np.allclose(np.column_stack([L.x[:3], L.y[:3], L.theta[:3]]), [r.pose for r in s.robots], atol=1e-6)
+    H = s.camera.homography()
+    xy = np.column_stack([L.x, L.y])
+    assert np.allclose(np.column_stack([L.u, L.v]), hg.project(H, xy), atol=1e-4)
+    assert np.allclose(np.angle(np.exp(1j * (L.heading - hg.project_heading(H, xy, L.theta)))), 0, atol=1e-6)
+    # robots move: 12 frames at 15 fps of the wander pattern
+    assert np.all(np.hypot(*(xy[-3:] - xy[:3]).T) > 0.01)
+    # clean frames: the bars' colour centroids give the label to 0.1 px, 0.75 degree
+    # (measured on all of datasets/clean: 0.05 px, 0.42 deg at most)
+    centre, heading = label_errors(ds, range(12))
+    assert len(centre) >= 20 and centre.max() < 0.1 and heading.max() < 0.75
+
+
+def test_same_seed_same_dataset_other_seed_differs(small, tmp_path):
+    again = tmp_path / "again"
+    assert main(["dataset", "make", str(SPECS / "clean.toml"), "--out", str(again), "--frames", "12"]) == 0
+    assert (again / "labels.csv").read_bytes() == (small / "labels.csv").read_bytes()
+    assert (again / "frames" / "000011.png").read_bytes() == (small / "frames" / "000011.png").read_bytes()
+    other = tmp_path / "other"
+    assert main(["dataset", "make", str(SPECS / "clean.toml"), "--out", str(other), "--frames", "12",
+                 "--seed", "99"]) == 0
+    assert (other / "labels.csv").read_bytes() != (small / "labels.csv").read_bytes()
+
+
+def test_effect_options_override_the_scenario(tmp_path):
+    out = tmp_path / "fx"
+    args = ["dataset", "make", str(SPECS / "clean.toml"), "--out", str(out), "--frames", "3",
+            "--noise", "4", "--blur", "1", "--gradient", "-0.2", "--vignette", "0.1", "--brightness", "0.1",
+            "--jpeg", "70", "--distractors", "5", "--occluders", "2", "--floor", "texture", "--seed", "5"]
+    assert main(args) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    fx = meta["generator"]["effects"]
+    assert (fx["noise_sigma"], fx["blur_sigma"], fx["gradient"], fx["vignette"], fx["brightness_amplitude"],
+            fx["jpeg_quality"], fx["distractors"], fx["occluders"], fx["floor"]) == \
+        (4.0, 1.0, -0.2, 0.1, 0.1, 70, 5, 2, "texture")
+    assert meta["generator"]["seed"] == 5
+    frame = read_dataset(out).frame(0)
+    assert frame.astype(float).std() > 5             # textured, noisy, not the plain floor
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--gradient", "2"], "--gradient: must be <= 0.9"),
+    (["--noise", "-1"], "--noise: must be >= 0"),
+    (["--floor", "nowhere.png"], "nowhere.png: no such image file"),
+], ids=["gradient", "noise", "floor"])
+def test_bad_options_exit_2(tmp_path, capsys, extra, message):
+    code = main(["dataset", "make", str(SPECS / "clean.toml"), "--out", str(tmp_path / "x"),
+                 "--frames", "2"] + extra)
+    assert code == 2 and message in capsys.readouterr().err
+
+
+def test_unknown_scenario_exits_2(tmp_path, capsys):
+    assert main(["dataset", "make", "no-such", "--out", str(tmp_path / "x")]) == 2
+    assert "neither a built-in" in capsys.readouterr().err
+
+
+def test_floor_image_relative_to_the_scenario_file(tmp_path):
+    img = np.full((120, 160, 3), (60, 120, 180), np.uint8)
+    cv2.rectangle(img, (20, 20), (140, 100), (200, 200, 200), -1)
+    cv2.imwrite(str(tmp_path / "floor.png"), img)
+    text = (SPECS / "clean.toml").read_text().replace(
+        "[effects]", '[effects]\nfloor = "floor.png"')
+    (tmp_path / "s.toml").write_text(text)
+    out = tmp_path / "ds"
+    assert main(["dataset", "make", str(tmp_path / "s.toml"), "--out", str(out), "--frames", "1"]) == 0
+    frame = read_dataset(out).frame(0)
+    # the arena's corner region shows the image's border colour (BGR 60, 120, 180)
+    assert np.all(np.abs(frame[5, 5].astype(int) - (60, 120, 180)) <= 2)
+
+
+# -- the shipped datasets --------------------------------------------------------
+
+def test_shipped_datasets_fit_in_20_mb():
+    total = sum(p.stat().st_size for name in SHIPPED for p in (ROOT / "datasets" / name).rglob("*")
+                if p.is_file())
+    assert total <= 20e6
+
+
+# Tolerances: the independent measurement's own errors over every frame of each
+# set (sharp sets: <= 0.085 px and 0.42 deg; `noisy`, where noise 3 and JPEG q75
+# disturb the chroma: 0.27 px, 1.8 deg) with some margin.  A labels file one
+# frame off would show as ~3 px and ~5 deg on the moving robots.
+@pytest.mark.parametrize("name,tol_px,tol_deg,robots", [
+    ("clean", 0.15, 0.75, 3), ("noisy", 0.5, 3.0, 4), ("shared-front", 0.15, 0.75, 5),
+    ("occlusion", 0.15, 0.75, 4), ("distractors", 0.15, 0.75, 4), ("hd", 0.15, 0.75, 9),
+])
+def test_shipped_dataset_labels_agree_with_frames(name, tol_px, tol_deg, robots):
+    ds = read_dataset(ROOT / "datasets" / name)
+    assert 30 <= ds.n_frames <= 60 and len(ds.robots) == robots
+    assert len(ds.labels) == ds.n_frames * robots
+    occluders = scenario.load(str(SPECS / f"{name}.toml")).effects.occluders
+    sample = [0, ds.n_frames // 3, 2 * ds.n_frames // 3, ds.n_frames - 1]
+    centre, heading = label_errors(ds, sample, occluders)
+    assert len(centre) >= robots
+    assert centre.max() < tol_px and heading.max() < tol_deg
+    assert np.median(centre) < 0.4 * tol_px and np.median(heading) < 0.5 * tol_deg
+
+
+def test_shipped_sets_have_what_their_names_say():
+    fronts = [r.front for r in read_dataset(ROOT / "datasets" / "shared-front").robots]
+    assert len(fronts) >= 4 and len(set(fronts)) == 1
+    hd = read_dataset(ROOT / "datasets" / "hd")
+    assert (hd.width, hd.height) == (1280, 720) and len(hd.robots) >= 8
+    occ = read_dataset(ROOT / "datasets" / "occlusion").labels
+    assert 0.05 < 1 - occ.visible.mean() < 0.6              # some robots hidden, not most
+    for name in SHIPPED:
+        assert (ROOT / "datasets" / "specs" / f"{name}.toml").is_file()
+        assert f"datasets/specs/{name}.toml" in (ROOT / "datasets" / "README.md").read_text()

@@ -1,0 +1,157 @@
+"""`visform dataset make`: drive a scenario's world with a seeded, smooth random
+'wander' voltage pattern, render every camera frame and write a labelled-frames
+dataset whose labels come from the world's truth through the camera."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from visform import scenario as scenarios
+from visform.camera.effects import random_occluders
+from visform.camera.render import Renderer
+from visform.camera.spec import EffectsSpec
+from visform.io.dataset import Labels, write_dataset
+from visform.io.tables import check_number
+
+Poses = NDArray[np.float64]        # (n, 3)
+Voltages = NDArray[np.float64]     # (n, 2) [uR, uL]
+
+WANDER_TONES = 3                   # sinusoids summed per robot and channel
+
+
+@dataclass(frozen=True)
+class Wander:
+    """Smooth random voltages: per robot, common u+ = uR + uL and differential
+    u- = uR - uL, each a mean plus a sum of sinusoids of random frequency
+    (0.05-0.5 Hz), phase and weight; per-motor voltages clipped to u_max."""
+
+    mean: NDArray[np.float64]      # (n, 2) means of u+, u- (V)
+    amp: NDArray[np.float64]       # (n, 2, K) amplitudes (V)
+    freq: NDArray[np.float64]      # (n, 2, K) Hz
+    phase: NDArray[np.float64]     # (n, 2, K) rad
+    u_max: float
+
+    @classmethod
+    def random(cls, n: int, rng: np.random.Generator, u_max: float,
+               forward: float = 8.0, spread: float = 7.0, turn: float = 7.0) -> "Wander":
+        """u+ around `forward` V (+/- `spread`: robots mostly drive forwards, now
+        and then back up), u- within +/- `turn` V."""
+        w = rng.dirichlet(np.ones(WANDER_TONES), size=(n, 2))               # weights sum to 1
+        amp = w * np.array([spread, turn])[None, :, None]
+        mean = np.column_stack([np.full(n, forward), np.zeros(n)])
+        return cls(mean, amp, rng.uniform(0.05, 0.5, (n, 2, WANDER_TONES)),
+                   rng.uniform(0, 2 * np.pi, (n, 2, WANDER_TONES)), u_max)
+
+    def __call__(self, t: float) -> Voltages:
+        s = self.mean + np.sum(self.amp * np.sin(2 * np.pi * self.freq * t + self.phase), axis=-1)
+        u = 0.5 * np.column_stack([s[:, 0] + s[:, 1], s[:, 0] - s[:, 1]])   # [uR, uL]
+        return np.clip(u, -self.u_max, self.u_max)
+
+
+def simulate(s: scenarios.Scenario, frames: int, seed: int) -> tuple[NDArray, Poses]:
+    """Frame times (F,) and true poses (F, n, 3) of the scenario's world driven
+    by a Wander pattern, sampled at the camera's frame rate."""
+    from visform.world import World
+
+    world = World.from_scenario(replace(s, seed=seed))
+    wander = Wander.random(s.n, np.random.default_rng([seed, 1]), s.controller.u_max)
+    times = np.arange(frames) / s.camera.fps
+    poses = np.empty((frames, s.n, 3))
+    for k, t in enumerate(times):
+        poses[k] = world.poses
+        world.step_to(wander(t), (k + 1) / s.camera.fps)
+    return times, poses
+
+
+def frame_labels(renderer: Renderer, times: NDArray, poses: Poses, ids: list[int]) -> Labels:
+    """Labels of every frame: projected centre and heading, visibility, world pose."""
+    F, n = poses.shape[:2]
+    uv, heading, visible = zip(*(renderer.labels(p, t) for p, t in zip(poses, times)))
+    flat = poses.reshape(-1, 3)
+    return Labels(np.repeat(np.arange(F), n), np.tile(ids, F), np.concatenate(uv)[:, 0],
+                  np.concatenate(uv)[:, 1], np.concatenate(heading), np.concatenate(visible),
+                  flat[:, 0], flat[:, 1], flat[:, 2])
+
+
+def make_dataset(s: scenarios.Scenario, out: str | Path, frames: int, effects: EffectsSpec,
+                 seed: int) -> int:
+    """Render `frames` frames of scenario `s` with `effects` into dataset `out`."""
+    times, poses = simulate(s, frames, seed)
+    colours = [(r.front, r.back) for r in s.robots]
+    renderer = Renderer(s.camera, s.markers, colours, effects, seed, arena=s.arena)
+    ids = [r.id for r in s.robots]
+    labels = frame_labels(renderer, times, poses, ids)
+    meta = {
+        "width": s.camera.width, "height": s.camera.height_px, "fps": s.camera.fps,
+        "homography": s.camera.homography(), "world_units": "m",
+        "robots": [{"id": r.id, "front": list(r.front), "back": list(r.back)} for r in s.robots],
+        "generator": {"command": "visform dataset make", "scenario": s.name, "seed": seed,
+                      "frames": frames, "effects": _describe(effects)},
+    }
+    bar = tqdm(total=frames, unit="frame", desc="dataset", disable=not sys.stderr.isatty())
+    with bar:
+        def rendered():
+            for p, t in zip(poses, times):
+                yield renderer.render(p, t)
+                bar.update()
+        return write_dataset(out, meta, rendered(), labels)
+
+
+def _describe(e: EffectsSpec) -> dict:
+    d = {k: getattr(e, k) for k in e.__dataclass_fields__ if k != "occluders"}
+    d["occluders"] = len(e.occluders)
+    return d
+
+
+# -- command line ----------------------------------------------------------------
+
+# option -> (EffectsSpec field, low, high): the ranges EffectsSpec.from_table allows
+EFFECT_OPTIONS = {
+    "noise": ("noise_sigma", 0.0, 100.0),
+    "blur": ("blur_sigma", 0.0, 20.0),
+    "gradient": ("gradient", -0.9, 0.9),
+    "vignette": ("vignette", 0.0, 0.9),
+    "brightness": ("brightness_amplitude", 0.0, 0.9),
+    "jpeg": ("jpeg_quality", 0, 100),
+    "distractors": ("distractors", 0, 1000),
+}
+
+
+def effects_from_args(s: scenarios.Scenario, args: argparse.Namespace, seed: int) -> EffectsSpec:
+    """The scenario's [effects] with the command-line overrides."""
+    e = s.effects
+    changes = {}
+    for option, (name, low, high) in EFFECT_OPTIONS.items():
+        value = getattr(args, option, None)
+        if value is not None:
+            changes[name] = type(getattr(e, name))(check_number(value, f"--{option}", low=low, high=high))
+    floor = getattr(args, "floor", None)
+    if floor is None and e.floor not in ("plain", "texture") and s.source:
+        path = Path(e.floor)
+        if not path.is_absolute() and not path.exists():      # relative to the scenario file
+            changes["floor"] = str(Path(s.source).parent / path)
+    elif floor is not None:
+        changes["floor"] = floor
+    if getattr(args, "occluders", None) is not None:
+        w, h = s.camera.size
+        changes["occluders"] = random_occluders(args.occluders, w, h, args.frames / s.camera.fps,
+                                                np.random.default_rng([seed, 2]))
+    return replace(e, **changes)
+
+
+def make_command(args: argparse.Namespace) -> int:
+    s = scenarios.load(args.scenario)
+    seed = s.seed if args.seed is None else args.seed
+    effects = effects_from_args(s, args, seed)
+    count = make_dataset(s, args.out, args.frames, effects, seed)
+    size = sum(p.stat().st_size for p in Path(args.out).rglob("*") if p.is_file())
+    print(f"{args.out}: {count} frames, {s.n} robots, {s.camera.width}x{s.camera.height_px}, "
+          f"{size / 1e6:.1f} MB")
+    return 0
