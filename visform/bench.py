@@ -722,42 +722,6 @@ def _write_video(path: Path, frames: list, fourcc: str, fps: float = 30.0) -> No
     writer.release()
 
 
-def offline_passes(source: str, markers: Path, out: Path, b: Budget) -> tuple[list[float], list[float]]:
-    """Seconds per frame of decoding `source` alone (iterating its frame
-    source) and of ``visform track SOURCE --markers FILE --out DIR`` (decode,
-    track, filter, write poses.csv), the passes taking turns."""
-    import contextlib
-    import io
-
-    from visform.cli import build_parser
-    from visform.io.sources import open_source
-    from visform.offline import track_command
-    args = build_parser().parse_args(["track", source, "--markers", str(markers), "--out", str(out)])
-
-    def decode() -> int:
-        return sum(1 for _ in open_source(source))
-
-    def track() -> None:
-        with contextlib.redirect_stdout(io.StringIO()):
-            if track_command(args) != 0:
-                raise RuntimeError(f"visform track {source} failed")
-    try:                                       # warm-up of both
-        frames = decode()
-        track()
-    except InputError as exc:                  # the product says it cannot read this file (yet)
-        raise Skip(f"visform track {Path(source).suffix} file: {exc}") from None
-    dec, trk = [], []
-    for _ in range(max(3, b.loop_repeats)):
-        t0 = time.perf_counter()
-        decode()
-        t1 = time.perf_counter()
-        track()
-        t2 = time.perf_counter()
-        dec.append((t1 - t0) / frames)
-        trk.append((t2 - t1) / frames)
-    return dec, trk
-
-
 # (name, file suffix, fourcc): mp4v, the usual lab recording; FFV1, what `visform
 # run --record` writes (lossless, so noise makes it slow to decode: full suite only)
 OFFLINE_FORMATS = (("mp4v", ".mp4", "mp4v"), ("ffv1", ".mkv", "FFV1"))
@@ -768,19 +732,27 @@ def _offline_case(label: str, suffix: str, fourcc: str):
 
     @case(name)
     def run(b: Budget) -> list[Figure]:
-        import visform.io.sources  # noqa: F401  (video files: skip cleanly until they are read)
+        from visform.io.sources import VideoFile
+        from visform.offline_bench import decode_seconds, track_seconds
+        from visform.vision.tracker import MarkerColours
         if label == "ffv1" and b is QUICK:
             return [Skipped(name, "--quick: run in the full suite only")]
         frames, _, pairs = _tracker_sequence(640, 480, 3, 4 * b.frames)
+        robots = [MarkerColours(i + 1, f, k) for i, (f, k) in enumerate(pairs)]
         with tempfile.TemporaryDirectory() as d:
-            video = Path(d) / f"recording{suffix}"
-            _write_video(video, frames, fourcc)
-            markers = Path(d) / "markers.json"
-            markers.write_text(json.dumps({"robots": [{"id": i + 1, "front": list(f), "back": list(k)}
-                                                      for i, (f, k) in enumerate(pairs)]}))
-            dec, trk = offline_passes(str(video), markers, Path(d) / "out", b)
+            path = Path(d) / f"recording{suffix}"
+            _write_video(path, frames, fourcc)
+            video = VideoFile.open(path)
+            decode_seconds(video)                 # warm-up of both passes
+            track_seconds(video, robots)
+            dec, trk = [], []
+            for _ in range(max(3, b.loop_repeats)):   # the passes take turns
+                count, sec = decode_seconds(video)
+                dec.append(sec / count)
+                count, sec, _ = track_seconds(video, robots)
+                trk.append(sec / count)
         base = f"{name}.decode_only"
-        return [times_ms(name, trk, baseline=base, note="visform track: decode, track, filter, poses.csv"),
+        return [times_ms(name, trk, baseline=base, note="decode, tracker and pose filter, per frame"),
                 times_ms(base, dec, note=f"{len(frames)} frames, 640x480, 3 robots, {fourcc} {suffix}"),
                 Figure(f"{name}.overhead", "%", tuple(100 * (t / d - 1) for t, d in zip(trk, dec)),
                        target=Target("<=", 30, "issue 6"), note="tracking time on top of decoding alone")]
