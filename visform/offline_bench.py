@@ -1,0 +1,63 @@
+"""What tracking adds on top of decoding, measured on one video file in one run
+(issue 6's target: at most 30 %).
+
+Two passes over the same file take turns: decoding alone (iterating the
+source), and decoding plus the tracker and the pose filter (what `visform
+track` does per frame, less writing poses.csv). The overhead is their ratio
+less one; each figure is the median over `repeats` turns.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from visform.estimation.spec import EstimationSpec
+from visform.io.sources import VideoFile
+from visform.vision.colours import MarkerColours
+from visform.vision.tracker import Tracker
+
+
+def decode_seconds(video: VideoFile) -> tuple[int, float]:
+    """(frames, seconds) of one decoding pass."""
+    t0 = time.perf_counter()
+    frames = sum(1 for _ in video)
+    return frames, time.perf_counter() - t0
+
+
+def track_seconds(video: VideoFile, robots: Sequence[MarkerColours]) -> tuple[int, float, int]:
+    """(frames, seconds, detections) of one pass decoding, tracking and filtering."""
+    t0 = time.perf_counter()
+    tracker = Tracker(robots, video.size)
+    filt = EstimationSpec().pose_filter(len(robots), 1.0 / video.fps)
+    frames = seen = 0
+    for _, _, frame in video:
+        det = tracker.update(frame)
+        filt.update(np.column_stack([det.uv, det.heading]), det.detected)
+        frames += 1
+        seen += int(det.detected.sum())
+    return frames, time.perf_counter() - t0, seen
+
+
+def tracking_overhead(path: str | Path, robots: Sequence[MarkerColours], repeats: int = 5) -> dict:
+    """Decode-only and decode+track seconds per frame of the file at `path`
+    (medians over `repeats` alternating passes, after one warm-up of each), and
+    ``overhead`` = track / decode - 1 (0.3 is the 30 % target)."""
+    video = VideoFile.open(path)
+    decode_seconds(video)
+    track_seconds(video, robots)
+    dec, trk = [], []
+    frames = seen = 0
+    for _ in range(repeats):
+        frames, s = decode_seconds(video)
+        dec.append(s / frames)
+        frames, s, seen = track_seconds(video, robots)
+        trk.append(s / frames)
+    d, t = float(np.median(dec)), float(np.median(trk))
+    return {"file": str(path), "codec": video.codec, "size": list(video.size), "frames": frames,
+            "detections": seen, "decode_ms_per_frame": 1e3 * d, "track_ms_per_frame": 1e3 * t,
+            "tracking_ms_per_frame": 1e3 * (t - d), "overhead": t / d - 1.0,
+            "overhead_per_repeat": [b / a - 1.0 for a, b in zip(dec, trk)]}
