@@ -11,7 +11,7 @@ import pytest
 from visform.vision import synthetic as sy
 from visform.vision.colours import MarkerColours
 from visform.vision.evaluate import score, track_all
-from visform.vision.tracker import Tracker
+from visform.vision.tracker import Tracker, wrap
 
 PALETTE = [(220, 40, 40), (235, 215, 40), (40, 90, 220), (40, 200, 60), (230, 120, 30),
            (200, 50, 200), (40, 200, 210)]
@@ -92,6 +92,28 @@ def test_shared_front_colours_close_together():
     frames = sy.render_sequence(uv, hd, colours, sy.floor(size))
     d, u, h, _ = track_all(Tracker(robots(colours), size), frames)
     check(score(d, u, h, uv, hd, np.ones(d.shape, bool)), **CLEAN)
+
+
+@pytest.mark.parametrize("start", [0.0, 0.7, 2.0])
+def test_reversed_twins_are_resolved_by_forward_motion(start):
+    # robot 1 (red, yellow) and robot 2 (yellow, red) look alike up to 180 deg in a
+    # single frame; once they have driven forwards (2 px/frame, spacing 16 px) the
+    # ids must be right and stay right, whatever the first guess was
+    size = (320, 240)
+    colours = [(PALETTE[0], PALETTE[1]), (PALETTE[1], PALETTE[0])]
+    tracker = Tracker(robots(colours), size)
+    hd = np.array([start, start + 2.5])
+    uv = np.array([[70.0, 60.0], [250.0, 180.0]])     # far apart: 50 px of driving cannot join them
+    for k in range(25):
+        hd = hd + 0.01
+        uv = uv + 2.0 * np.column_stack([np.cos(hd), np.sin(hd)])
+        frame = sy.floor(size)
+        sy.draw_robots(frame, uv, hd, colours)
+        d = tracker.update(frame)
+        assert d.detected.all()
+        if k >= 6:
+            assert np.hypot(*(d.uv - uv).T).max() < 0.3, k
+            assert np.abs(wrap(d.heading - hd)).max() < np.radians(1), k
 
 
 def test_distractors_and_a_fake_pair_are_never_reported():

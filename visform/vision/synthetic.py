@@ -177,11 +177,13 @@ def degrade(frame: Frame, rng: np.random.Generator, noise: float = 0.0, blur: fl
 
 
 def trajectories(rng: np.random.Generator, size: tuple[int, int], n: int, frames: int,
-                 speed: float = 2.0, turn: float = 0.05, border: float = 30.0) -> tuple[NDArray, NDArray]:
+                 speed: float = 2.0, turn: float = 0.05, border: float = 30.0,
+                 gap: float = 42.0) -> tuple[NDArray, NDArray]:
     """Smooth random motions of `n` robots: centres (F, n, 2) and image headings
     (F, n). Robots start on a jittered grid, drive forward at `speed` px/frame
-    with a turn rate wandering within +-`turn` rad/frame, and bounce off a
-    `border` px margin."""
+    with a turn rate wandering within +-`turn` rad/frame, bounce off a `border`
+    px margin, and wait and turn rather than come closer than `gap` px to
+    another robot (bodies never overlap)."""
     w, h = size
     cols = int(np.ceil(np.sqrt(n * w / h)))
     rows = int(np.ceil(n / cols))
@@ -197,7 +199,12 @@ def trajectories(rng: np.random.Generator, size: tuple[int, int], n: int, frames
         uv[k], hd[k] = p, np.pi - np.mod(np.pi - a, 2 * np.pi)
         rate = np.clip(rate + rng.normal(0, turn / 5, n), -turn, turn)
         a = a + rate
-        p = p + speed * np.stack([np.cos(a), np.sin(a)], axis=1)
+        q = p + speed * np.stack([np.cos(a), np.sin(a)], axis=1)
+        d = np.hypot(*(q[:, None] - q[None]).transpose(2, 0, 1)) + np.eye(n) * 1e9
+        blocked = (d < gap).any(axis=1) & (d < np.hypot(*(p[:, None] - p[None]).transpose(2, 0, 1))
+                                           + np.eye(n) * 1e9).any(axis=1)
+        p = np.where(blocked[:, None], p, q)
+        a = a + np.where(blocked, 0.3, 0.0)
         out_u = (p[:, 0] < border) | (p[:, 0] > w - border)
         out_v = (p[:, 1] < border) | (p[:, 1] > h - border)
         a = np.where(out_u, np.pi - a, a)

@@ -25,9 +25,14 @@ Blobs that are not part of a valid pair are never reported, so distractors and
 fully hidden robots give no detection; two robots claiming the same blob both
 drop to the full-frame search, which assigns blobs uniquely.
 
-Known limit: two robots whose colours are each other's reversed (front A back
-B, and front B back A) look alike up to 180 degrees; tracking keeps them apart
-by heading continuity, but a first acquisition of both may swap them.
+Reversed twins -- two robots whose colours are each other's reversed (front A
+back B, and front B back A) -- look alike up to 180 degrees in any one frame.
+Tracking keeps them apart by heading continuity, but a first sighting is a
+guess. Robots mostly drive forwards, so the guess is checked against motion:
+a twin that has travelled backwards (along its assumed heading) by half its
+bar spacing since it was acquired is taken to be the other twin, turned round
+(both swap when both are seen). Until then a wrong guess is reported as it
+is; avoid reversed twins in marker sets where that matters.
 """
 
 from __future__ import annotations
@@ -112,6 +117,9 @@ class Tracker:
         self.pose = np.full((n, 3), np.nan)      # last u, v, heading
         self.rate = np.zeros((n, 3))             # change per frame, while tracked
         self.geom = np.full((n, 4), np.nan)      # learned spacing, front area, back area, bar extent (px)
+        twin = (flat[0::2][:, None] == flat[1::2][None]) & (flat[1::2][:, None] == flat[0::2][None])
+        self._twins = [(int(i), int(k)) for i, k in zip(*np.nonzero(np.triu(twin)))]
+        self.travel = np.zeros(n)                # px driven along the heading since acquisition
 
     # -- per frame --------------------------------------------------------------------------
     def update(self, frame: Frame) -> Detections:
@@ -149,6 +157,11 @@ class Tracker:
         d = bars[:, 0] - bars[:, 1]
         heading = np.arctan2(d[:, 1], d[:, 0])
         self._learn(found, uv, heading, meas)
+        if self._twins:
+            self._untwin()
+            found = self.tracked.copy()
+            uv = np.where(found[:, None], self.pose[:, :2], np.nan)
+            heading = np.where(found, self.pose[:, 2], np.nan)
         return Detections(found, uv, heading)
 
     # -- stages -----------------------------------------------------------------------------
@@ -314,13 +327,30 @@ class Tracker:
         pose = np.column_stack([uv, heading])
         step = pose - self.pose
         step[:, 2] = wrap(step[:, 2])
-        self.rate = np.where((found & self.tracked)[:, None], step, 0.0)
+        cont = found & self.tracked
+        self.rate = np.where(cont[:, None], step, 0.0)
+        self.travel = np.where(cont, self.travel + step[:, 0] * np.cos(self.pose[:, 2])
+                               + step[:, 1] * np.sin(self.pose[:, 2]), 0.0)
         f = found[:, None]
         self.pose = np.where(f, pose, self.pose)
         self.tracked = found
         old = self.geom
         new = np.where(np.isfinite(old), (1 - a) * old + a * meas, meas)
         self.geom = np.where(f & np.isfinite(meas), new, old)
+
+
+    def _untwin(self) -> None:
+        """Relabel reversed twins that drove backwards (see the module docstring)."""
+        back = self.tracked & (self.travel < -0.5 * self.geom[:, 0])
+        for i, k in self._twins:
+            if not (back[i] and (back[k] or not self.tracked[k])) and not (back[k] and not self.tracked[i]):
+                continue
+            for a in (self.pose, self.rate, self.geom, self.tracked, self.travel):
+                a[[i, k]] = a[[k, i]]
+            for r in (i, k):
+                self.pose[r, 2] = wrap(self.pose[r, 2] + np.pi)
+                self.geom[r, 1:3] = self.geom[r, 2:0:-1].copy()
+                self.travel[r] = -self.travel[r]
 
 
 def _complete(seen: Points, partner: Points, weights: NDArray, origins: NDArray[np.intp], side: int,
