@@ -64,7 +64,9 @@ NOISY = dict(pos_median=0.3, pos_p95=1.0, head_p95=3.0)
     (4, {"gain": 0.55, "gradient": 0.35}),                           # dim light with a ramp
     (5, {"gain": 1.2}),                                              # bright light
     (6, {"texture": 15.0}),                                          # textured floor
-], ids=["nominal", "small", "large", "dim-ramp", "bright", "texture"])
+    (8, {"n": 6, "tint": (1.12, 1.0, 0.85)}),                        # warm light, six robots
+    (9, {"n": 6, "tint": (0.88, 1.0, 1.12), "gain": 0.8}),           # cool, dimmer light
+], ids=["nominal", "small", "large", "dim-ramp", "bright", "texture", "warm", "cool"])
 def test_clean_accuracy(seed, kw):
     check(run(seed, **kw), **CLEAN)
 

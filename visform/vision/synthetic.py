@@ -155,11 +155,14 @@ def draw_distractors(frame: Frame, rng: np.random.Generator, count: int, rgbs: S
         fill(frame, [(poly, rgb)], ss)
 
 
-def lighting(frame: Frame, gradient: float = 0.0, gain: float = 1.0) -> Frame:
-    """Multiply by `gain` and a left-to-right ramp from (1 - gradient) to (1 + gradient)."""
+def lighting(frame: Frame, gradient: float = 0.0, gain: float = 1.0,
+             tint: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> Frame:
+    """Multiply by `gain`, a left-to-right ramp from (1 - gradient) to (1 +
+    gradient) and per-channel RGB factors `tint` (a light's colour cast)."""
     w = frame.shape[1]
     ramp = gain * (1.0 + gradient * np.linspace(-1, 1, w, dtype=np.float32))
-    return np.clip(frame * ramp[None, :, None], 0, 255).astype(np.uint8)
+    cast = np.array(tint[::-1], np.float32)
+    return np.clip(frame * ramp[None, :, None] * cast, 0, 255).astype(np.uint8)
 
 
 def degrade(frame: Frame, rng: np.random.Generator, noise: float = 0.0, blur: float = 0.0,
@@ -216,16 +219,16 @@ def trajectories(rng: np.random.Generator, size: tuple[int, int], n: int, frames
 def render_sequence(uv: NDArray, heading: NDArray, colours: Sequence[tuple], background: Frame,
                     look: RobotLook = RobotLook(), rng: np.random.Generator | None = None,
                     noise: float = 0.0, blur: float = 0.0, jpeg: int = 0, gradient: float = 0.0,
-                    gain: float = 1.0) -> list[Frame]:
+                    gain: float = 1.0, tint: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> list[Frame]:
     """Frames of robots at `uv` (F, n, 2), `heading` (F, n) over `background`, then
-    lighting (ramp, gain) and degradations (blur, noise, JPEG)."""
+    lighting (ramp, gain, tint) and degradations (blur, noise, JPEG)."""
     rng = rng or np.random.default_rng(0)
     out = []
     for k in range(len(uv)):
         f = background.copy()
         draw_robots(f, uv[k], heading[k], colours, look)
-        if gradient or gain != 1.0:
-            f = lighting(f, gradient, gain)
+        if gradient or gain != 1.0 or tint != (1.0, 1.0, 1.0):
+            f = lighting(f, gradient, gain, tint)
         out.append(degrade(f, rng, noise, blur, jpeg))
     return out
 

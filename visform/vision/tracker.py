@@ -391,10 +391,9 @@ def _axis(weights: NDArray, side: int) -> Vector:
 def _sample(frame: Frame, pts: Points) -> NDArray[np.float64]:
     """BGR (m, 3) of the pixels nearest `pts` (m, 2), clipped to the frame (NaN: pixel 0, 0)."""
     h, w = frame.shape[:2]
-    pts = np.rint(np.where(np.isfinite(pts), pts, 0.0))
-    u = np.clip(pts[:, 0], 0, w - 1).astype(np.intp)
-    v = np.clip(pts[:, 1], 0, h - 1).astype(np.intp)
-    return frame[v, u].astype(float)
+    q = np.nan_to_num(pts, nan=0.0).round().astype(np.intp)
+    np.clip(q, 0, [w - 1, h - 1], out=q)
+    return frame[q[:, 1], q[:, 0]].astype(float)
 
 
 def _eigen(cov: NDArray) -> NDArray:
