@@ -34,6 +34,9 @@ RGB = tuple[int, int, int]
 VISIBLE_FRACTION = 0.75          # spec: markers at least three quarters unoccluded
 JPEG_BANK = 8                    # compressed noisy floors kept when JPEG and noise are on
 _LINES = [cv2.LINE_8, cv2.LINE_AA, cv2.LINE_AA]   # body, front bar, back bar
+_SPLIT = [3, 0, 3, 1, 3, 2, 0, 3, 1, 4, 2, 5]      # BGRA -> (A, A, A), (B, G, R)
+_KEEP = (1.0 - np.arange(256, dtype=np.float32) / 255).reshape(1, 256)   # alpha -> 1 - coverage
+_FLOAT = np.arange(256, dtype=np.float32).reshape(1, 256)
 _BAR_SAMPLES = (8, 16)           # quadrature grid over each bar (along, across) for `visible`
 
 
@@ -53,11 +56,14 @@ def _view(img: NDArray, r: Rect, origin: tuple[int, int] = (0, 0)) -> NDArray:
 
 class Renderer:
     """Renders robots (dark body, front and back colour bars) on a floor seen by
-    `camera`, with `effects`.  `colours[i]` is robot i's (front, back) RGB pair,
-    in the order of the poses given to `render`.  `arena` [xmin, xmax, ymin,
-    ymax] (m), when given, bounds the floor texture and darkens what lies
-    beyond.  All randomness comes from `seed`: the same seed and the same
-    sequence of calls give the same frames."""
+    `camera`, with `effects`.  `colours[i]` is robot i's (front, back) RGB
+    pair, in the order of the poses given to `render` (which may give fewer:
+    the first robots).  `arena` [xmin, xmax, ymin, ymax] (m), when given,
+    bounds the floor texture and darkens what lies beyond.  All randomness comes from `seed`: the same seed and the same
+    sequence of calls give the same frames.  Sensor noise is read from a bank
+    two frames long at a random offset per frame; with JPEG on as well, from
+    JPEG_BANK precompressed noisy floors (so the background's noise repeats
+    among 8 patterns)."""
 
     def __init__(self, camera: CameraSpec, markers: MarkerGeometry,
                  colours: Sequence[tuple[RGB, RGB]], effects: EffectsSpec, seed: int,
@@ -89,9 +95,8 @@ class Renderer:
                               self.arena, distractor_rng)
         self._gain = None
         if effects.gradient or effects.vignette:
-            self._gain = fx.lighting(w, h, effects.gradient, effects.vignette,
-                                     light_rng.uniform(-np.pi, np.pi))
-            self._gain = np.repeat(self._gain, 3, axis=2)      # (H, W, 3): no broadcasting per frame
+            gain = fx.lighting(w, h, effects.gradient, effects.vignette, light_rng.uniform(-np.pi, np.pi))
+            self._gain = np.repeat(gain, 3, axis=2)           # (H, W, 3): no broadcasting per frame
             floor *= self._gain
         self._floor = floor                                   # lit, sharp, float32
         self._radius = int(ceil(3 * effects.blur_sigma)) if effects.blur_sigma > 0 else 0
@@ -132,24 +137,29 @@ class Renderer:
             return int(self._rng.integers(self._noise.offsets)), None
         return None, None
 
-    def _robot_sprites(self, poses: Poses) -> list[Sprite]:
+    def _robot_shapes(self, poses: Poses) -> list[tuple[int, Rect, NDArray[np.int32]]]:
+        """(robot index, clipped pixel rectangle, fixed-point corners (12, 2) of
+        body, front and back bar in that rectangle) of each robot in view."""
         n = len(poses)
+        if n > len(self._colours):
+            raise ValueError(f"Renderer: {n} poses for {len(self._colours)} robots' colours")
         # world corners as complex numbers: centre + local corner * exp(i phi)
         z = (poses[:, 0] + 1j * poses[:, 1])[:, None] + self._local * np.exp(1j * poses[:, 2])[:, None]
         P = z.view(np.float64).reshape(n, 12, 2) @ self._Hxy + self._Hw     # (n, 12, 3)
         uv = P[..., :2] / P[..., 2:]
         ahead = (P[..., 2].min(axis=1) > 0) if self._sign > 0 else (P[..., 2].max(axis=1) < 0)
-        rects = np.clip(bounding_rects(uv), 0, self._clip)
+        rects = np.minimum(np.maximum(bounding_rects(uv), 0), self._clip)
         polys = to_fixed(uv, rects[:, None, :2])
+        return [(i, tuple(r), polys[i]) for i, r in enumerate(rects.tolist())
+                if ahead[i] and r[0] < r[2] and r[1] < r[3]]
+
+    def _robot_sprites(self, poses: Poses) -> list[Sprite]:
         sprites = []
-        for i, r in enumerate(rects.tolist()):
-            if not (ahead[i] and r[0] < r[2] and r[1] < r[3]):
-                continue
-            p = polys[i]
+        for i, r, p in self._robot_shapes(poses):
             f, b = self._colours[i]
             patch = draw_patch([p[:4], p[4:8], p[8:]], [BODY_BGR, f, b], (r[3] - r[1], r[2] - r[0]),
                                line_types=_LINES)
-            sprites.append(self._sprite(tuple(r), patch))
+            sprites.append(self._sprite(r, patch))
         return sprites
 
     def _occluder_boxes(self, t: float) -> list[tuple[float, float, float, float]]:
@@ -171,10 +181,11 @@ class Renderer:
         return sprites
 
     def _sprite(self, r: Rect, patch: NDArray[np.uint8]) -> Sprite:
-        """A sprite from a premultiplied BGRA patch."""
-        keep = cv2.cvtColor(np.ascontiguousarray(patch[..., 3]), cv2.COLOR_GRAY2BGR)
-        keep = 1.0 - keep * np.float32(1 / 255)
-        return Sprite(r, keep, self._lit(r, patch[..., :3].astype(np.float32)))
+        """A sprite from a premultiplied BGRA patch (uint8 -> float32 by lookup tables)."""
+        alpha3 = np.empty(patch.shape[:2] + (3,), np.uint8)
+        colour = np.empty_like(alpha3)
+        cv2.mixChannels([patch], [alpha3, colour], _SPLIT)
+        return Sprite(r, cv2.LUT(alpha3, _KEEP), self._lit(r, cv2.LUT(colour, _FLOAT)))
 
     def _lit(self, r: Rect, colour: NDArray[np.float32]) -> NDArray[np.float32]:
         return colour if self._gain is None else colour * _view(self._gain, r)

@@ -107,8 +107,8 @@ class CameraSpec:
 
 @dataclass(frozen=True)
 class Occluder:
-    """A rectangle (pixels) that moves over the scene from `start` at `velocity`,
-    visible during [t_on, t_off)."""
+    """A rectangle (pixels) that moves over the scene from `start` (its centre
+    at t_on) at `velocity` (px/s), visible during [t_on, t_off)."""
 
     size: tuple[float, float]
     start: tuple[float, float]
