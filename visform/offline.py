@@ -1,10 +1,27 @@
 """`visform track SOURCE`: the tracker and the pose filter over recorded frames.
 
-Sources are iterables of ``(frame_index, t seconds, BGR frame)`` with a `size`
-(width, height) and an `fps`; this module opens image folders and
-labelled-frames dataset folders (video files and cameras plug in as further
-sources). Output: ``OUT/poses.csv`` as the spec fixes it, one row per frame and
-robot, flushed as written; with ``--video``, ``OUT/annotated.mp4``.
+Sources (visform.io.sources) are iterables of ``(frame_index, t seconds, BGR
+frame)`` with a `size` (width, height) and a nominal `fps`: video files, image
+folders, labelled-frames dataset folders and live cameras (``cam:N``).
+
+Outputs, all flushed as written so that a fault or an interrupt keeps every
+frame tracked before it:
+
+- ``OUT/poses.csv`` as the spec fixes it, one row per frame and robot; with a
+  homography (``--calibration``'s ``[camera]``, else a dataset's meta.json) the
+  world pose follows the spec's columns: ``x,y,theta`` from the raw
+  measurement and ``x_f,y_f,theta_f`` from the filtered one (m, rad);
+- with ``--video``, ``OUT/annotated.mp4``;
+- with ``--formation FILE`` (visform.io.formation_file), ``OUT/errors.csv``
+  (``frame,t,e1..e{2n}``, seed eq. (2) order, in the formation's units: the
+  filtered image positions for px, their world positions for m),
+  ``OUT/errors.png`` and ``OUT/trajectories.png``, as the seed's Figs. 10-11.
+
+The filter steps at the nominal frame period; when a frame's time says frames
+were dropped, it coasts over the missing periods first, so its rates stay true.
+Exit status: a truncated or corrupt file is an InputError (2) raised after the
+frames decoded before the fault are written; a camera that stops delivering
+ends cleanly (0) with a note; Ctrl-C keeps the outputs and returns 130.
 """
 
 from __future__ import annotations
@@ -13,102 +30,25 @@ import argparse
 import csv
 import math
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Protocol, Sequence
+from typing import Sequence
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from visform.errors import InputError
-from visform.io.dataset import Dataset, read_dataset
+from visform.io.sources import Source, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
 from visform.io.tables import Table, load_json, load_toml
 from visform.vision.colours import ColourClasses, MarkerColours, robots_from_json
 from visform.vision.tracker import Detections, Tracker
 
 Frame = NDArray[np.uint8]   # (H, W, 3) BGR
+Poses = NDArray[np.float64]  # (n, 3)
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 POSES_HEADER = ("frame", "t", "robot", "detected", "u", "v", "heading",
                 "u_f", "v_f", "heading_f", "du", "dv", "dheading")
-
-
-class FrameSource(Protocol):
-    """What the tracker reads: frames in order with their index and time."""
-
-    size: tuple[int, int]       # (width, height) px
-    fps: float
-
-    def __iter__(self) -> Iterator[tuple[int, float, Frame]]: ...
-
-
-def read_image(path: Path, size: tuple[int, int] | None = None) -> Frame:
-    """A BGR frame from an image file; InputError if unreadable or not `size`."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(f"{path}: cannot read as an image")
-    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
-        raise InputError(f"{path}: frame is {img.shape[1]}x{img.shape[0]}, expected {size[0]}x{size[1]}")
-    return img
-
-
-@dataclass(frozen=True)
-class ImageFolder:
-    """The images of a folder, in name order, at a nominal `fps`."""
-
-    files: tuple[Path, ...]
-    size: tuple[int, int]
-    fps: float = 30.0
-
-    @classmethod
-    def open(cls, folder: str | Path, fps: float = 30.0) -> "ImageFolder":
-        folder = Path(folder)
-        files = tuple(sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES))
-        if not files:
-            raise InputError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
-        first = read_image(files[0])
-        return cls(files, (first.shape[1], first.shape[0]), fps)
-
-    def __iter__(self) -> Iterator[tuple[int, float, Frame]]:
-        for i, f in enumerate(self.files):
-            yield i, i / self.fps, read_image(f, self.size)
-
-
-@dataclass(frozen=True)
-class DatasetFrames:
-    """The frames of a labelled-frames dataset, read through its reader."""
-
-    dataset: "Dataset"
-    size: tuple[int, int]
-    fps: float
-
-    def __iter__(self) -> Iterator[tuple[int, float, Frame]]:
-        for i, frame in enumerate(self.dataset):
-            yield i, i / self.fps, frame
-
-
-def open_dataset(folder: str | Path) -> tuple["Dataset", DatasetFrames, tuple[MarkerColours, ...]]:
-    """A labelled-frames dataset, its frame source and its robots' colours."""
-    ds = read_dataset(folder)
-    robots = robots_from_json(ds.meta["robots"], f"{Path(folder) / 'meta.json'}: robots")
-    return ds, DatasetFrames(ds, (ds.width, ds.height), ds.fps), robots
-
-
-def open_source(text: str) -> tuple[FrameSource, tuple[MarkerColours, ...] | None]:
-    """A source named on the command line, and the robots' colours if it carries them."""
-    p = Path(text)
-    if text.startswith("cam:"):
-        raise InputError(f"{text}: live cameras are not supported by this build of visform track")
-    if p.is_dir():
-        if (p / "meta.json").is_file():
-            _, frames, robots = open_dataset(p)
-            return frames, robots
-        return ImageFolder.open(p), None
-    if p.is_file():
-        raise InputError(f"{text}: video files are not supported by this build of visform track "
-                         "(give an image folder or a labelled-frames dataset folder)")
-    raise InputError(f"{text}: no such file or folder")
+WORLD_COLUMNS = ("x", "y", "theta", "x_f", "y_f", "theta_f")
 
 
 def load_markers(path: str | Path) -> tuple[MarkerColours, ...]:
@@ -127,33 +67,72 @@ def load_colour_classes(path: str | Path) -> ColourClasses | None:
     return ColourClasses.from_table(Table(data["colours"], f"{path}: colours"))
 
 
+def world_poses(H: NDArray, pose: Poses) -> Poses:
+    """Image poses (n, 3) [u, v, heading] to world poses (n, 3) [x, y, theta]
+    through the world-to-image homography H (NaN rows stay NaN)."""
+    from visform.camera.homography import unproject, unproject_heading
+
+    with np.errstate(invalid="ignore"):
+        return np.column_stack([unproject(H, pose[:, :2]), unproject_heading(H, pose[:, :2], pose[:, 2])])
+
+
 def _num(x: float) -> str:
     return "" if not math.isfinite(x) else f"{x:.4f}"
 
 
-class PosesWriter:
-    """Writes poses.csv rows, flushing after every frame."""
+def _num_world(x: float) -> str:
+    return "" if not math.isfinite(x) else f"{x:.6f}"
 
-    def __init__(self, path: Path, ids: Sequence[int]):
+
+class PosesWriter:
+    """Writes poses.csv rows, flushing after every frame; `world` adds the
+    WORLD_COLUMNS after the spec's."""
+
+    def __init__(self, path: Path, ids: Sequence[int], world: bool = False):
         self.fh = path.open("w", newline="", encoding="utf-8")
         self.csv = csv.writer(self.fh)
-        self.csv.writerow(POSES_HEADER)
+        self.csv.writerow(POSES_HEADER + (WORLD_COLUMNS if world else ()))
         self.ids = list(ids)
 
-    def write(self, frame: int, t: float, det: Detections, pose_f: NDArray, rates: NDArray) -> None:
+    def write(self, frame: int, t: float, det: Detections, pose_f: NDArray, rates: NDArray,
+              world: NDArray | None = None) -> None:
+        """One frame's rows; `world` (n, 6) raw and filtered world poses."""
         for i, rid in enumerate(self.ids):
             d = bool(det.detected[i])
             raw = [_num(det.uv[i, 0]), _num(det.uv[i, 1]), _num(det.heading[i])] if d else ["", "", ""]
+            extra = [] if world is None else [_num_world(x) for x in world[i]]
             self.csv.writerow([frame, f"{t:.6f}", rid, int(d), *raw,
-                               *(_num(x) for x in pose_f[i]), *(_num(x) for x in rates[i])])
+                               *(_num(x) for x in pose_f[i]), *(_num(x) for x in rates[i]), *extra])
         self.fh.flush()
 
     def close(self) -> None:
         self.fh.close()
 
 
-def _annotate(frame: Frame, det: Detections, ids: Sequence[int]) -> Frame:
+class ErrorsWriter:
+    """errors.csv: ``frame,t,e1..e{2n}``, flushed per frame; keeps the arrays for the figures."""
+
+    def __init__(self, path: Path, n: int):
+        self.fh = path.open("w", newline="", encoding="utf-8")
+        self.csv = csv.writer(self.fh)
+        self.csv.writerow(["frame", "t", *(f"e{k}" for k in range(1, 2 * n + 1))])
+        self.fh.flush()
+
+    def write(self, frame: int, t: float, e: NDArray) -> None:
+        self.csv.writerow([frame, f"{t:.6f}", *("" if not math.isfinite(x) else f"{x:.9g}" for x in e)])
+        self.fh.flush()
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+def _annotate(frame: Frame, det: Detections, ids: Sequence[int], desired: NDArray | None = None) -> Frame:
     out = frame.copy()
+    if desired is not None:
+        pts = np.round(desired).astype(np.int32)
+        cv2.polylines(out, [pts.reshape(-1, 1, 2)], True, (200, 200, 200), 1, cv2.LINE_AA)
+        for p in pts:
+            cv2.drawMarker(out, (int(p[0]), int(p[1])), (255, 255, 255), cv2.MARKER_TILTED_CROSS, 8, 1)
     for i in np.flatnonzero(det.detected):
         u, v = det.uv[i]
         a = det.heading[i]
@@ -166,41 +145,115 @@ def _annotate(frame: Frame, det: Detections, ids: Sequence[int]) -> Frame:
     return out
 
 
+def _homography(args: argparse.Namespace, source: Source) -> NDArray | None:
+    """World-to-image homography: --calibration's [camera], else the source's own."""
+    if args.calibration:
+        from visform.calibrate.file import read_calibration
+
+        cal = read_calibration(args.calibration)
+        if cal.camera is not None:
+            return cal.camera.homography
+    return getattr(source, "homography", None)
+
+
+def _write_figures(out: Path, form, t: NDArray, poses: NDArray, errors: NDArray, name: str) -> None:
+    from visform.report.figures import errors_figure, trajectories_figure
+
+    image = form.units == "px"
+    trajectories_figure(out / "trajectories.png", t, poses, form.at, form.units,
+                        f"{name}: formation evolution", image_plane=image, moving=form.moving)
+    errors_figure(out / "errors.png", t, errors, form.units, f"{name}: formation error")
+
+
 def track_command(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from visform.estimation.spec import EstimationSpec
+    from visform.formation.error_model import formation_error
+    from visform.io.formation_file import read_formation
+    from visform.report.overlay import open_writer
 
-    source, robots = open_source(args.source)
+    form = read_formation(args.formation) if args.formation else None
+    source = open_source(args.source)
+    robots = source.robots
     if args.markers:
         robots = load_markers(args.markers)
+    if robots is None and form is not None:
+        robots = form.robots
     if robots is None:
         raise InputError(f"{args.source}: --markers FILE is needed (an image folder carries no colours)")
+    ids = [r.id for r in robots]
     classes = load_colour_classes(args.calibration) if args.calibration else None
-    if args.formation:
-        sys.stderr.write("visform: note: --formation is not drawn by this build of visform track\n")
+    H = _homography(args, source)
+    if form is not None:
+        form = form.for_robots(ids)
+        if form.units == "m" and H is None:
+            raise InputError(f"{form.source}: units = \"m\": a world formation needs a homography "
+                             "(--calibration FILE with a [camera] table)")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tracker = Tracker(robots, source.size, colour_classes=classes)
-    filt = EstimationSpec().pose_filter(len(robots), 1.0 / source.fps)
-    writer = PosesWriter(out / "poses.csv", [r.id for r in robots])
-    video = None
-    if args.video:
-        video = cv2.VideoWriter(str(out / "annotated.mp4"), cv2.VideoWriter_fourcc(*"mp4v"),
-                                source.fps, source.size)
+    spec = EstimationSpec()
+    dt = 1.0 / source.fps
+    filt = spec.pose_filter(len(robots), dt)
+    max_gap = int(math.ceil(spec.max_coast / dt)) + 1      # coasting past max_coast changes nothing
+    missed = (np.full((len(robots), 3), np.nan), np.zeros(len(robots), bool))
+    writer = PosesWriter(out / "poses.csv", ids, world=H is not None)
+    errors = ErrorsWriter(out / "errors.csv", len(robots)) if form is not None else None
+    video = open_writer(out / "annotated.mp4", source.fps, source.size) if args.video else None
+    times, plane, errs = [], [], []
     frames = seen = 0
+    fault: InputError | None = None
+    interrupted = False
+    bar = tqdm(source, total=source.frames, disable=not sys.stderr.isatty(), unit="frame", desc="track",
+               leave=False)
     try:
-        for k, t, frame in tqdm(source, disable=not sys.stderr.isatty(), unit="frame", desc="track"):
+        t_prev = None
+        for k, t, frame in bar:
             det = tracker.update(frame)
+            if t_prev is not None:                      # frames dropped: coast over their periods
+                for _ in range(min(int(round((t - t_prev) / dt)) - 1, max_gap)):
+                    filt.update(*missed)
+            t_prev = t
             f = filt.update(np.column_stack([det.uv, det.heading]), det.detected)
-            writer.write(k, t, det, f.pose, f.rates)
+            world = None
+            if H is not None:
+                world = np.column_stack([world_poses(H, np.column_stack([det.uv, det.heading])),
+                                         world_poses(H, f.pose)])
+            writer.write(k, t, det, f.pose, f.rates, world)
+            desired = None
+            if form is not None:
+                pose = f.pose if form.units == "px" else world[:, 3:]
+                e = formation_error(pose[:, :2], form.at(t))
+                errors.write(k, t, e)
+                times.append(t)
+                plane.append(pose)
+                errs.append(e)
+                desired = form.at(t) if form.units == "px" else None
             if video is not None:
-                video.write(_annotate(frame, det, [r.id for r in robots]))
+                video.write(_annotate(frame, det, ids, desired))
             frames += 1
             seen += int(det.detected.sum())
+    except InputError as exc:                           # the source failed mid-way
+        fault = exc
+    except KeyboardInterrupt:
+        interrupted = True
     finally:
+        bar.close()
         writer.close()
+        if errors is not None:
+            errors.close()
         if video is not None:
             video.release()
+    if form is not None and frames >= 2:
+        _write_figures(out, form, np.array(times), np.array(plane), np.array(errs), Path(args.source).name)
+    if fault is not None:
+        raise InputError(f"{fault}; {out / 'poses.csv'} keeps the {frames} frames tracked before it")
     print(f"tracked {frames} frames, {len(robots)} robots, {seen} detections -> {out / 'poses.csv'}")
+    stopped = getattr(source, "stop_reason", None)
+    if stopped:
+        sys.stderr.write(f"visform: note: {stopped}; outputs keep every frame tracked\n")
+    if interrupted:
+        sys.stderr.write("visform: interrupted; outputs keep every frame tracked\n")
+        return 130
     return 0
