@@ -1,3 +1,11 @@
 """Camera stage: world-to-image homography (pure functions), the renderer of
 synthetic BGR frames and its image effects. In: true poses (n, 3). Out: frames
-(H, W, 3) uint8 and projected labels."""
+(H, W, 3) uint8 and projected labels.
+
+- `spec`: CameraSpec (pose or matrix -> homography), MarkerGeometry, EffectsSpec.
+- `homography`: project / unproject points and headings, Jacobian, J_v
+  (`local_scale`) and J_phi (`heading_rate_scale`).
+- `render`: `Renderer(camera, markers, colours, effects, seed, arena)` with
+  `render(poses, t)` and `labels(poses, t)`.
+- `raster`, `scene`, `effects`: sub-pixel AA drawing, the static floor and
+  distractors, the image effects."""
