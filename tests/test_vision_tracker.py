@@ -206,6 +206,31 @@ def test_robot_leaving_and_reentering_the_frame():
             assert np.hypot(*(d.uv[0] - uv[0])) < 3.0
 
 
+@pytest.mark.parametrize("heading", [0.0, 0.6, np.pi / 2, 2.8])
+def test_robot_first_seen_cut_by_the_edge(heading):
+    # the front bar is partly outside the frame from the first frame on; the cut
+    # bar is completed from its partner, and tracking goes on as it drives in
+    size = (320, 240)
+    colours = [(PALETTE[0], PALETTE[1])]
+    look = sy.RobotLook()
+    tracker = Tracker(robots(colours), size)
+    f_dir = np.array([np.cos(heading), np.sin(heading)])
+    centre = np.array([160.0, 120.0])
+    # distance from the centre along the heading to the last pixel centre inside
+    with np.errstate(divide="ignore"):
+        t = np.where(f_dir > 1e-9, (np.array(size) - 1 - centre) / f_dir,
+                     np.where(f_dir < -1e-9, -centre / f_dir, np.inf))
+    start = centre + f_dir * (t.min() - look.spacing / 2)    # front bar centre on the edge
+    for k in range(6):
+        uv = (start - f_dir * 1.5 * k)[None]
+        frame = sy.floor(size)
+        sy.draw_robots(frame, uv, np.array([heading]), colours, look)
+        d = tracker.update(frame)
+        assert d.detected[0], k
+        assert np.hypot(*(d.uv[0] - uv[0])) < 0.3, k
+        assert abs(wrap(d.heading[0] - heading)) < np.radians(1.0), k
+
+
 def test_reacquisition_after_a_jump():
     size = (640, 480)
     colours = [(PALETTE[0], PALETTE[1]), (PALETTE[3], PALETTE[2])]

@@ -23,22 +23,23 @@ _KERNEL = np.ones((3, 3), np.uint8)
 
 def patch_origins(centres: Points, side: int, size: tuple[int, int]) -> NDArray[np.intp]:
     """Top-left corners (b, 2) of `side`-px square patches centred near `centres`,
-    moved inside a frame of `size` (width, height) so that none is cut (one
-    more row below each patch is read too: see :func:`gather`)."""
-    hi = np.array([size[0] - side, size[1] - side - 1])
+    moved inside a frame of `size` (width, height) so that none is cut."""
+    hi = np.array([size[0] - side, size[1] - side])
     return np.clip(np.rint(np.asarray(centres) - (side - 1) / 2.0), 0, hi).astype(np.intp)
 
 
 def gather(frame: Frame, origins: NDArray[np.intp], side: int) -> Patches:
-    """The patches (b, side + 1, side, 3) at `origins` (b, 2), copied in one
-    indexing call. The extra row under each patch is a spacer: masks made from
-    the patches get it cleared, so that stacked patches stay apart in a mosaic."""
+    """The patches at `origins` (b, 2), copied in one indexing call, as (b, side
+    + 1, side, 3): a zero spacer row under each keeps stacked patches apart in
+    a mosaic."""
     frame = np.ascontiguousarray(frame)
     h, w = frame.shape[:2]
     s0, s1, s2 = frame.strides
-    win = np.ndarray((h - side, w - side + 1, side + 1, side, 3), np.uint8, frame,
+    win = np.ndarray((h - side + 1, w - side + 1, side, side, 3), np.uint8, frame,
                      strides=(s0, s1, s0, s1, s2))     # every window, as a view
-    return win[origins[:, 1], origins[:, 0]]
+    out = np.zeros((len(origins), side + 1, side, 3), np.uint8)
+    out[:, :side] = win[origins[:, 1], origins[:, 0]]
+    return out
 
 
 def mosaic(masks: NDArray) -> NDArray[np.uint8]:

@@ -40,6 +40,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -132,7 +133,9 @@ class Tracker:
         bars = np.full((self.n, 2, 2), np.nan)
         meas = np.full((self.n, 4), np.nan)
 
-        idx = np.flatnonzero(self.tracked)
+        # robots seen last frame, with a learned marker geometry (a marker first seen
+        # partly hidden or cut by the edge has none yet: it is searched for again)
+        idx = np.flatnonzero(self.tracked & np.isfinite(self.geom).all(axis=1))
         if len(idx):
             pred = self.pose[idx] + self.rate[idx]
             g = self.geom[idx]
@@ -267,7 +270,9 @@ class Tracker:
                 s: int, ratio: float, ratio_tol: float, amin: float) -> None:
         """One full-frame search at decimation `s` (see :meth:`_acquire`)."""
         p = self.params
-        small = classify(frame[::s, ::s], self.lut)
+        h, w = frame.shape[0] // s, frame.shape[1] // s       # frame[::s, ::s], without a strided read
+        small = classify(frame if s == 1 else cv2.resize(frame[:h * s, :w * s], (w, h),
+                                                         interpolation=cv2.INTER_NEAREST), self.lut)
         classes = np.unique(self.cls[lost])
         masks = np.zeros((len(classes), small.shape[0] + 1, small.shape[1]), bool)
         masks[:, :-1] = small[None] == classes[:, None, None]
@@ -279,7 +284,9 @@ class Tracker:
         centre = b.centroid * s
         barea = b.area * (s * s)
         fill = barea / np.maximum(12.0 * np.sqrt(ev[:, 0] * ev[:, 1]), 1e-9)
-        keep = (barea >= amin) & ((b.area < 15) | ((fill > 0.6) & (fill < 1.4)))
+        hs, ws = small.shape
+        edge = (b.box[:, 0] <= 0) | (b.box[:, 1] >= ws - 1) | (b.box[:, 2] <= 0) | (b.box[:, 3] >= hs - 1)
+        keep = (barea >= amin) & ((b.area < 15) | edge | ((fill > 0.6) & (fill < 1.4)))
         own = np.flatnonzero(found)              # blobs that robots found in this frame own
         if len(own):
             pts = bars[own].reshape(-1, 2)
@@ -291,7 +298,7 @@ class Tracker:
         if len(k) < 2:
             return
         centre, barea, bcls, ev = centre[k], barea[k], bcls[k], ev[k]
-        cost = _pair_cost(centre, barea, ev, ratio, ratio_tol, p.bar_area_ratio)
+        cost = _pair_cost(centre, barea, ev, edge[k], ratio, ratio_tol, p.bar_area_ratio)
         # robot r may take blob a as its front and blob b as its back
         allowed = ((bcls[None, :, None] == self.cls[lost, 0][:, None, None])
                    & (bcls[None, None, :] == self.cls[lost, 1][:, None, None]))
@@ -333,7 +340,7 @@ class Tracker:
                                + step[:, 1] * np.sin(self.pose[:, 2]), 0.0)
         f = found[:, None]
         self.pose = np.where(f, pose, self.pose)
-        self.tracked = found
+        self.tracked = found.copy()
         old = self.geom
         new = np.where(np.isfinite(old), (1 - a) * old + a * meas, meas)
         self.geom = np.where(f & np.isfinite(meas), new, old)
@@ -404,19 +411,22 @@ def _eigen(cov: NDArray) -> NDArray:
     return np.stack([mean + diff, np.maximum(mean - diff, 0.0), 0.5 * np.arctan2(2 * uv, uu - vv)], axis=1)
 
 
-def _pair_cost(centre: Points, area: Vector, ev: NDArray, ratio: float, ratio_tol: float,
+def _pair_cost(centre: Points, area: Vector, ev: NDArray, edge: Mask, ratio: float, ratio_tol: float,
                area_ratio: float) -> NDArray:
     """(m, m) cost of blob a as a front bar and blob b as the back bar of one
     robot (inf where implausible): spacing against `ratio` x sqrt(bar area),
-    similar areas, and, for elongated bars, parallel bars across the joining line."""
+    similar areas, and, for elongated bars, parallel bars across the joining
+    line. A blob touching the frame's `edge` may be a cut bar: its pairs are
+    judged by the other bar's area and skip the shape tests."""
     d = centre[None, :, :] - centre[:, None, :]
     dist = np.hypot(d[..., 0], d[..., 1])
     join = np.arctan2(d[..., 1], d[..., 0])
-    mean_area = (area[:, None] + area[None, :]) / 2
+    cut = edge[:, None] | edge[None, :]
+    ref_area = np.where(cut, np.maximum(area[:, None], area[None, :]), (area[:, None] + area[None, :]) / 2)
     with np.errstate(divide="ignore", invalid="ignore"):
-        log_ratio = np.abs(np.log(dist / np.sqrt(mean_area) / ratio))
-        log_area = np.abs(np.log(area[:, None] / area[None, :]))
-        elong = ev[:, 0] > 3.0 * ev[:, 1]          # axis ratio above sqrt(3)
+        log_ratio = np.abs(np.log(dist / np.sqrt(ref_area) / ratio))
+        log_area = np.where(cut, 0.0, np.abs(np.log(area[:, None] / area[None, :])))
+    elong = (ev[:, 0] > 3.0 * ev[:, 1]) & ~edge        # axis ratio above sqrt(3)
     axis = ev[:, 2]
     both = elong[:, None] & elong[None, :]
     par = np.abs(np.sin(axis[:, None] - axis[None, :]))
