@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from visform.offline import open_dataset
+from visform.io.sources import open_dataset
 from visform.vision.evaluate import label_arrays, score, track_all
 from visform.vision.tracker import Tracker
 

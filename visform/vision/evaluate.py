@@ -96,7 +96,7 @@ def track_all(tracker: Tracker, frames) -> tuple[NDArray, NDArray, NDArray, floa
 
 def evaluate(folder) -> dict:
     """Track a labelled-frames dataset and score it against its labels."""
-    from visform.offline import open_dataset
+    from visform.io.sources import open_dataset
 
     ds, source, robots = open_dataset(folder)
     label_uv, label_heading, visible = label_arrays(ds.labels, ds.n_frames, [r.id for r in robots])
