@@ -144,9 +144,9 @@ class Budget:
 
 
 QUICK = Budget(repeats=5, warmup_s=0.02, batch_s=0.01, figure_s=0.4, loop_duration=3.0,
-               loop_repeats=3, frames=12, dense_max_n=300, tracker_max_pixels=1280 * 720)
+               loop_repeats=3, frames=24, dense_max_n=300, tracker_max_pixels=1280 * 720)
 FULL = Budget(repeats=21, warmup_s=0.3, batch_s=0.05, figure_s=4.0, loop_duration=None,
-              loop_repeats=5, frames=32, dense_max_n=3000, tracker_max_pixels=1920 * 1080)
+              loop_repeats=5, frames=64, dense_max_n=3000, tracker_max_pixels=1920 * 1080)
 
 
 class Skip(Exception):
@@ -269,17 +269,18 @@ def _scenario(name: str):
     return scenario.load(name)
 
 
-def _pose_sequence(s, frames: int, step: float = 0.005, wobble: float = 0.2) -> NDArray[np.float64]:
-    """(frames, n, 3) world poses that loop after `frames`: each robot's centre
-    on a small circle through its start pose, `step` m a frame (2 px at
-    paper-experiment's 400 px/m), its heading swinging +-`wobble` rad."""
+def _pose_sequence(s, frames: int, step: float = 0.005) -> NDArray[np.float64]:
+    """(frames, n, 3) world poses that loop after `frames`: each robot drives
+    forward round a circle from its start pose, `step` m a frame (2 px at
+    paper-experiment's 400 px/m), turning 2 pi / frames a frame."""
     start = np.array([r.pose for r in s.robots])
-    a = 2 * np.pi * np.arange(frames) / frames
+    turn = 2 * np.pi * np.arange(frames) / frames
     radius = step * frames / (2 * np.pi)
-    out = np.repeat(start[None], frames, axis=0)
-    out[..., 0] += radius * (np.cos(a) - 1.0)[:, None]
-    out[..., 1] += radius * np.sin(a)[:, None]
-    out[..., 2] = np.angle(np.exp(1j * (start[None, :, 2] + wobble * np.sin(a)[:, None])))
+    h = start[None, :, 2] + turn[:, None]                       # heading; the centre is to the left
+    out = np.empty((frames,) + start.shape)
+    out[..., 0] = start[:, 0] + radius * (np.sin(h) - np.sin(start[:, 2]))
+    out[..., 1] = start[:, 1] - radius * (np.cos(h) - np.cos(start[:, 2]))
+    out[..., 2] = np.angle(np.exp(1j * h))
     return out
 
 
@@ -506,32 +507,32 @@ PALETTE = ((220, 40, 40), (235, 215, 40), (40, 90, 230), (40, 200, 60), (230, 12
 @cache
 def _tracker_sequence(width: int, height: int, n: int, frames: int) -> tuple:
     """Synthetic decoded frames: n robots (distinct colour pairs, no pair the
-    reverse of another up to 15 robots) on a grid, each on a small circle (3 px
-    a frame at 480 rows, one period over `frames`, heading swinging +-0.2 rad),
+    reverse of another up to 15 robots) on a grid, each driving forward round a
+    circle (2 px a frame at 480 rows, one lap over `frames`, either way round),
     paper-experiment's mild noise and blur. Robots scale with the frame height
     (20 px bars at 480 rows)."""
     from visform.vision import synthetic as syn
     rng = np.random.default_rng(n)
-    look = syn.RobotLook().scaled(height / 480)
+    scale = height / 480
+    look = syn.RobotLook().scaled(scale)
     pairs = [(PALETTE[i], PALETTE[j]) for i in range(6) for j in range(i + 1, 6)]
     pairs = (pairs + [(k, f) for f, k in pairs])[:n]     # reversed pairs only past 15 robots
     cols = math.ceil(math.sqrt(n * width / height))
     rows = math.ceil(n / cols)
     cell = np.array([width / cols, height / rows])
     centres = (np.array([(i % cols, i // cols) for i in range(n)]) + 0.5) * cell
-    scale = height / 480
-    radius = 3.0 * scale * frames / (2 * np.pi)
+    radius = 2.0 * scale * frames / (2 * np.pi)
     phase = rng.uniform(0, 2 * np.pi, n)
-    heading = rng.uniform(-np.pi, np.pi, n)
+    way = rng.choice([-1.0, 1.0], n)                     # counter-clockwise or clockwise
     floor = syn.floor((width, height), texture=4.0, rng=rng)
     # sensor noise, sigma 2: one field, a different window of it per frame
     noise = rng.standard_normal((height, width + frames, 3), dtype=np.float32) * 2.0
     seq, truth = [], []
     for k in range(frames):
-        a = phase + 2 * np.pi * k / frames
+        a = phase + way * 2 * np.pi * k / frames
         uv = centres + radius * np.column_stack([np.cos(a), np.sin(a)])
         f = floor.copy()
-        syn.draw_robots(f, uv, heading + 0.2 * np.sin(a), pairs, look, ss=4)
+        syn.draw_robots(f, uv, a + way * np.pi / 2, pairs, look, ss=4)
         f = syn.degrade(f, rng, blur=0.6) + noise[:, k:k + width]
         seq.append(np.clip(np.rint(f), 0, 255).astype(np.uint8))
         truth.append(uv)
@@ -737,7 +738,7 @@ def _offline_case(label: str, suffix: str, fourcc: str):
         from visform.vision.tracker import MarkerColours
         if label == "ffv1" and b is QUICK:
             return [Skipped(name, "--quick: run in the full suite only")]
-        frames, _, pairs = _tracker_sequence(640, 480, 3, 4 * b.frames)
+        frames, _, pairs = _tracker_sequence(640, 480, 3, 2 * b.frames)
         robots = [MarkerColours(i + 1, f, k) for i, (f, k) in enumerate(pairs)]
         with tempfile.TemporaryDirectory() as d:
             path = Path(d) / f"recording{suffix}"
@@ -823,6 +824,7 @@ class Results:
     skipped: dict[str, str] = field(default_factory=dict)
     errors: dict[str, str] = field(default_factory=dict)
     seconds: dict[str, float] = field(default_factory=dict)   # wall time of each case
+    cpu_share: dict[str, float] = field(default_factory=dict)  # CPU time / wall time of each case
 
 
 def select(only: str | None) -> list[str]:
@@ -836,7 +838,7 @@ def run_suite(names: list[str], b: Budget, progress: Callable[[str], None] = lam
     res = Results()
     for name in names:
         progress(name)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_seconds()
         try:
             for item in CASES[name](b):
                 if isinstance(item, Skipped):
@@ -850,8 +852,19 @@ def run_suite(names: list[str], b: Budget, progress: Callable[[str], None] = lam
         except Exception as exc:  # a broken case is reported, and makes the exit status 1
             res.errors[name] = f"{type(exc).__name__}: {exc}"
             traceback.print_exc(file=sys.stderr)
-        res.seconds[name] = round(time.perf_counter() - t0, 2)
+        wall = time.perf_counter() - t0
+        res.seconds[name] = round(wall, 2)
+        res.cpu_share[name] = round((_cpu_seconds() - c0) / max(wall, 1e-9), 2)
     return res
+
+
+def _cpu_seconds() -> float:
+    """CPU time of this process and its finished children (user + system), s."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+CONTENDED = 0.8   # a case that got less CPU than this share of its wall time was slowed by others
 
 
 def _key_unit(unit: str) -> str:
@@ -883,6 +896,7 @@ def to_json(res: Results, mode: str, machine: dict, threads: dict, started: str,
     out["skipped"] = res.skipped
     out["errors"] = res.errors
     out["case_seconds"] = res.seconds
+    out["cpu_share"] = res.cpu_share
     return out
 
 
@@ -922,7 +936,15 @@ def text_table(out: dict) -> str:
     lines.insert(1, "  ".join("-" * w for w in widths))
     lines += [f"skipped  {name}: {why}" for name, why in out["skipped"].items()]
     lines += [f"ERROR    {name}: {why}" for name, why in out["errors"].items()]
-    return "\n".join(lines + ["", machine_line(out)])
+    return "\n".join(lines + ["", machine_line(out)] + _contention(out))
+
+
+def _contention(out: dict) -> list[str]:
+    slow = {k: v for k, v in out.get("cpu_share", {}).items() if v < CONTENDED}
+    if not slow:
+        return []
+    return [f"warning: other processes took the CPU: these cases got less than {CONTENDED:.0%} of a "
+            "core and read slow: " + ", ".join(f"{k} ({v:.0%})" for k, v in slow.items())]
 
 
 def markdown_table(out: dict) -> str:
@@ -930,7 +952,7 @@ def markdown_table(out: dict) -> str:
     lines += ["| `" + r[0] + "` | " + " | ".join(r[1:]) + " |" for r in table_rows(out)]
     lines += [f"| `{name}` | skipped: {why} | | | | | |" for name, why in out["skipped"].items()]
     lines += [f"| `{name}` | ERROR: {why} | | | | | |" for name, why in out["errors"].items()]
-    return "\n".join(lines + ["", machine_line(out)])
+    return "\n".join(lines + ["", machine_line(out)] + _contention(out))
 
 
 def _saved(path: str) -> dict:
