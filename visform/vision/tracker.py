@@ -20,6 +20,12 @@ Each robot carries a front and a back colour bar. Per frame:
    (grown by one pixel) by their colour's projection on the class direction,
    i.e. by how much of the pixel the bar covers; the centre is the midpoint of
    the two centroids and the heading the angle of the back-to-front vector.
+4. **Partial markers**: a bar cut by the frame's edge is completed from its
+   partner (the partner's weight image, shifted until its visible part has the
+   measured centroid); a bar partly hidden by something in the scene (its area
+   well under the learned one) is rebuilt from its partner's long axis and the
+   learned spacing; a robot whose two bars are both mostly hidden is not
+   reported. Nothing is learned from partial markers.
 
 Blobs that are not part of a valid pair are never reported, so distractors and
 fully hidden robots give no detection; two robots claiming the same blob both
@@ -344,7 +350,6 @@ class Tracker:
         old = self.geom
         new = np.where(np.isfinite(old), (1 - a) * old + a * meas, meas)
         self.geom = np.where(f & np.isfinite(meas), new, old)
-
 
     def _untwin(self) -> None:
         """Relabel reversed twins that drove backwards (see the module docstring)."""
