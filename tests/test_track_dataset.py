@@ -76,6 +76,7 @@ def test_track_dataset_needs_no_markers(dataset, tmp_path, capsys):
         gone = i == 1 and 10 <= k < 15
         assert r["detected"] == ("0" if gone else "1")
         if not gone:
+            # clean frames: well under issue 4's p95 of 0.4 px
             assert np.hypot(float(r["u"]) - uv[k, i, 0], float(r["v"]) - uv[k, i, 1]) < 0.2
 
 

@@ -55,6 +55,11 @@ def check(m, pos_median, pos_p95, head_p95, head_median=None):
 CLEAN = dict(pos_median=0.15, pos_p95=0.4, head_p95=1.5, head_median=0.5)
 # ... noisy, compressed or cluttered: median 0.3 px, p95 1.0 px, heading p95 3 deg.
 NOISY = dict(pos_median=0.3, pos_p95=1.0, head_p95=3.0)
+# Single-frame checks on clean frames: every detection within 0.3 px and 1 deg,
+# below the clean p95 targets (0.4 px, 1.5 deg); 3 px is the spec's match radius.
+TIGHT_PX = 0.3
+TIGHT_RAD = np.radians(1.0)
+MATCH_PX = 3.0
 
 
 @pytest.mark.parametrize("seed,kw", [
@@ -114,8 +119,8 @@ def test_reversed_twins_are_resolved_by_forward_motion(start):
         d = tracker.update(frame)
         assert d.detected.all()
         if k >= 6:
-            assert np.hypot(*(d.uv - uv).T).max() < 0.3, k
-            assert np.abs(wrap(d.heading - hd)).max() < np.radians(1), k
+            assert np.hypot(*(d.uv - uv).T).max() < TIGHT_PX, k
+            assert np.abs(wrap(d.heading - hd)).max() < TIGHT_RAD, k
 
 
 def test_distractors_and_a_fake_pair_are_never_reported():
@@ -155,7 +160,7 @@ def test_fully_occluded_robot_is_not_reported_and_comes_back():
         assert d.detected[1]
         assert d.detected[0] == (k not in hidden), k
         if d.detected[0]:
-            assert np.hypot(*(d.uv[0] - uv[k, 0])) < 0.3
+            assert np.hypot(*(d.uv[0] - uv[k, 0])) < TIGHT_PX
 
 
 @pytest.mark.parametrize("hidden_px", [4.0, 7.0])
@@ -178,8 +183,8 @@ def test_partly_occluded_bar_is_rebuilt_from_its_partner(hidden_px):
             sy.fill(frame, [(sy.rectangle(end, 12, hidden_px + 6, hd[0]), (90, 80, 70))])
         d = tracker.update(frame)
         assert d.detected[0], k
-        assert np.hypot(*(d.uv[0] - uv[0])) < 0.3, k
-        assert abs(d.heading[0] - hd[0]) < np.radians(1.0), k
+        assert np.hypot(*(d.uv[0] - uv[0])) < TIGHT_PX, k
+        assert abs(d.heading[0] - hd[0]) < TIGHT_RAD, k
 
 
 def test_robot_leaving_and_reentering_the_frame():
@@ -199,11 +204,11 @@ def test_robot_leaving_and_reentering_the_frame():
         body_out = u - look.body_length / 2 - 1 > size[0]
         if body_in:           # fully inside, also just after re-entering
             assert d.detected[0], (k, u)
-            assert np.hypot(*(d.uv[0] - uv[0])) < 0.3
+            assert np.hypot(*(d.uv[0] - uv[0])) < TIGHT_PX
         if body_out:
             assert not d.detected[0], (k, u)
         if d.detected[0]:     # anything reported near the edge is still the right robot
-            assert np.hypot(*(d.uv[0] - uv[0])) < 3.0
+            assert np.hypot(*(d.uv[0] - uv[0])) < MATCH_PX
 
 
 @pytest.mark.parametrize("heading", [0.0, 0.6, np.pi / 2, 2.8])
@@ -227,8 +232,8 @@ def test_robot_first_seen_cut_by_the_edge(heading):
         sy.draw_robots(frame, uv, np.array([heading]), colours, look)
         d = tracker.update(frame)
         assert d.detected[0], k
-        assert np.hypot(*(d.uv[0] - uv[0])) < 0.3, k
-        assert abs(wrap(d.heading[0] - heading)) < np.radians(1.0), k
+        assert np.hypot(*(d.uv[0] - uv[0])) < TIGHT_PX, k
+        assert abs(wrap(d.heading[0] - heading)) < TIGHT_RAD, k
 
 
 def test_reacquisition_after_a_jump():
@@ -244,7 +249,7 @@ def test_reacquisition_after_a_jump():
         sy.draw_robots(frame, uv, hd, colours)
         d = tracker.update(frame)
         assert d.detected.all(), k
-        assert np.hypot(*(d.uv - uv).T).max() < 0.3
+        assert np.hypot(*(d.uv - uv).T).max() < TIGHT_PX
 
 
 def test_detections_are_nan_where_not_detected_and_shapes():
