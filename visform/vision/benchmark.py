@@ -10,7 +10,7 @@
 
 Frames come from the independent generator (:mod:`visform.vision.synthetic`)
 and are decoded before timing; every function returns plain numbers, and
-OpenCV is held to one thread while timing (one core).
+OpenCV is held to one thread while timing (one core, timed by CPU time).
 """
 
 from __future__ import annotations
@@ -80,16 +80,18 @@ def one_thread() -> Iterator[None]:
 
 
 def fps(make: Callable[[], Callable[[Frame], object]], frames: Sequence[Frame], repeats: int = 3) -> float:
-    """Best frames per second over `repeats` passes; `make()` gives a fresh
-    per-frame function for each pass (so a tracker starts from acquisition)."""
+    """Best frames per second over `repeats` passes, from the process's CPU time
+    (one thread, so one core; other work on a shared machine does not count);
+    `make()` gives a fresh per-frame function for each pass (so a tracker
+    starts from acquisition)."""
     best = 0.0
     with one_thread():
         for _ in range(repeats):
             step = make()
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             for f in frames:
                 step(f)
-            best = max(best, len(frames) / (time.perf_counter() - t0))
+            best = max(best, len(frames) / max(time.process_time() - t0, 1e-9))
     return best
 
 

@@ -203,9 +203,12 @@ class Tracker:
         soft, weights = bl.soft_centroids(found, chosen, pixels, dirs, levels)
         soft += origins
         area = np.where(have, found.area[c], np.nan).reshape(m, 2)
-        box = found.box[c] + np.repeat(origins, 2, axis=1)
-        cut = (have & ((box[:, 0] <= 0) | (box[:, 2] <= 0) | (box[:, 1] >= self.size[0] - 1)
-                       | (box[:, 3] >= self.size[1] - 1))).reshape(m, 2)
+        if (origins == 0).any() or (origins == np.subtract(self.size, side)).any():   # a patch at the edge
+            box = found.box[c] + np.repeat(origins, 2, axis=1)
+            cut = (have & ((box[:, 0] <= 0) | (box[:, 2] <= 0) | (box[:, 1] >= self.size[0] - 1)
+                           | (box[:, 3] >= self.size[1] - 1))).reshape(m, 2)
+        else:
+            cut = np.zeros((m, 2), bool)
         ok = (have.reshape(m, 2).all(axis=1) & ~cut.all(axis=1)
               & (body.max(axis=1) < p.body_dark * px[:2 * m].max(axis=1).reshape(m, 2).min(axis=1)))
         one = np.flatnonzero(cut.any(axis=1) & ok)
