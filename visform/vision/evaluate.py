@@ -79,14 +79,15 @@ def label_arrays(labels, frames: int, ids) -> tuple[NDArray, NDArray, NDArray]:
 
 def track_all(tracker: Tracker, frames) -> tuple[NDArray, NDArray, NDArray, float]:
     """Run `tracker` over an iterable of BGR frames: detected (F, n), uv (F, n, 2),
-    heading (F, n), and the tracker's own frames per second (only its
-    ``update`` calls are timed, so decoding does not count)."""
+    heading (F, n), and the tracker's own frames per second (the CPU time of
+    its ``update`` calls only, so neither decoding nor other work on the
+    machine counts)."""
     det, uv, hd = [], [], []
     busy = 0.0
     for frame in frames:
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         d = tracker.update(frame)
-        busy += time.perf_counter() - t0
+        busy += time.process_time() - t0
         det.append(d.detected)
         uv.append(d.uv)
         hd.append(d.heading)
