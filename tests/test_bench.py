@@ -26,8 +26,8 @@ def test_quick_json_runs_a_subset_with_stable_keys():
     assert set(out["threads"]["env"].values()) == {"1"} and out["threads"]["cv2_num_threads"] == 1
     for n in (3, 30, 300, 3000):
         name = f"control_step.n{n}"
-        for suffix in ("median_ms", "q1_ms", "q3_ms", "min_ms", "max_ms", "runs", "target",
-                       "met", "ratio", "baseline", "note"):
+        for suffix in ("median_ms", "q1_ms", "q3_ms", "min_ms", "max_ms", "wall_median_ms", "unit",
+                       "runs", "target", "met", "gap", "ratio", "baseline", "note"):
             assert f"{name}.{suffix}" in out
         assert out[f"{name}.q1_ms"] <= out[f"{name}.median_ms"] <= out[f"{name}.q3_ms"]
         assert out[f"{name}.runs"] >= 3
@@ -106,6 +106,7 @@ def test_per_call_times_only_the_call(monkeypatch):
     # a fake clock: each call of fn takes 1 s, each set-up 100 s
     clock = [0.0]
     monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(bench.time, "process_time", lambda: clock[0])
 
     def setup():
         clock[0] += 100.0
@@ -114,14 +115,15 @@ def test_per_call_times_only_the_call(monkeypatch):
         clock[0] += 1.0
     b = bench.Budget(repeats=4, warmup_s=0.0, batch_s=3.0, figure_s=100.0, loop_duration=1.0,
                      loop_repeats=1, frames=2, dense_max_n=3, tracker_max_pixels=1)
-    assert bench.per_call(fn, b) == pytest.approx([1.0] * 4)
-    assert bench.per_call(fn, b, setup=setup) == pytest.approx([1.0] * 4)
+    for t in (bench.per_call(fn, b), bench.per_call(fn, b, setup=setup)):
+        assert t.cpu == pytest.approx([1.0] * 4) and t.wall == pytest.approx([1.0] * 4)
 
 
 def test_per_call_many_takes_turns_and_keeps_figures_apart(monkeypatch):
     # fake clock: f takes 1 s, g takes 3 s; the log shows the repeats alternate
     clock, log = [0.0], []
     monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(bench.time, "process_time", lambda: clock[0])
 
     def f():
         clock[0] += 1.0
@@ -133,5 +135,5 @@ def test_per_call_many_takes_turns_and_keeps_figures_apart(monkeypatch):
     b = bench.Budget(repeats=3, warmup_s=0.0, batch_s=0.5, figure_s=100.0, loop_duration=1.0,
                      loop_repeats=1, frames=2, dense_max_n=3, tracker_max_pixels=1)
     tf, tg = bench.per_call_many([f, g], b)
-    assert tf == pytest.approx([1.0] * 3) and tg == pytest.approx([3.0] * 3)
+    assert tf.cpu == pytest.approx([1.0] * 3) and tg.cpu == pytest.approx([3.0] * 3)
     assert log[-4:] == ["f", "g", "f", "g"]

@@ -3,8 +3,12 @@
 Every figure is timed on one core (BLAS/OpenMP pools and OpenCV limited to one
 thread), after a warm-up, over repeated runs; it reports the median and the
 spread (quartiles, min, max) and, where a feature issue names one, the target
-and a baseline measured in the same run. A case whose module does not exist
-yet is reported as skipped with the ImportError, never faked.
+and a baseline measured in the same run. Figures are timed by the process's
+CPU clock, which on one thread is the core's time and which other processes
+on a shared machine disturb far less than the wall clock; the wall clock's
+median is kept beside it, and a case that got less than 80 % of a core is
+flagged. A case whose module does not exist yet is reported as skipped with
+the ImportError, never faked.
 
 Figures (``NAME.median_UNIT`` and friends in the JSON):
 
@@ -18,9 +22,10 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
   ``cv2.connectedComponentsWithStats``.
 - ``control_step.nN``: formation law and robot laws of N robots against the
   same step with a dense ``numpy.linalg.solve`` of J.
-- ``closed_loop.*``: simulated seconds per wall second of ``visform.loop.run``
-  (the loop's own ``wall_time_s``: physics, sensing, control and logging; no
-  figures, no video).
+- ``closed_loop.*``: simulated seconds per second of ``visform.loop.run``
+  (physics, sensing, control and logging; no figures, no video), by CPU time
+  less that of set-up, and by the loop's own ``wall_time_s``; plus the time
+  of each stage inside the loop.
 - ``offline_tracking``: decoding plus tracking one video file against decoding
   alone.
 - ``memory.closed_loop.*``: peak resident memory of a closed-loop run in a
@@ -55,7 +60,7 @@ from dataclasses import dataclass, field, replace  # noqa: E402
 from datetime import datetime, timezone  # noqa: E402
 from functools import cache  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Callable, Iterator  # noqa: E402
+from typing import Callable, Iterator, Sequence  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -101,6 +106,7 @@ class Figure:
     target: Target | None = None
     baseline: str | None = None
     note: str = ""
+    wall: tuple[float, ...] = ()    # the same by the wall clock, where it was kept
 
     @property
     def median(self) -> float:
@@ -117,13 +123,26 @@ class Figure:
         return r if self.lower_is_better else 1.0 / r
 
 
-def times_ms(name: str, seconds: list[float], **kw) -> Figure:
-    return Figure(name, "ms", tuple(1e3 * s for s in seconds), **kw)
+@dataclass(frozen=True)
+class Timing:
+    """Seconds per call, one value per timed repeat, by the process's CPU clock
+    (the figure) and by the wall clock."""
+
+    cpu: tuple[float, ...]
+    wall: tuple[float, ...]
 
 
-def rates(name: str, seconds: list[float], unit: str, **kw) -> Figure:
+def times_ms(name: str, t: Timing | Sequence[float], **kw) -> Figure:
+    """A time figure in ms from a Timing (or from plain seconds)."""
+    if isinstance(t, Timing):
+        return Figure(name, "ms", tuple(1e3 * x for x in t.cpu), wall=tuple(1e3 * x for x in t.wall), **kw)
+    return Figure(name, "ms", tuple(1e3 * x for x in t), **kw)
+
+
+def rates(name: str, t: Timing, unit: str, **kw) -> Figure:
     """A throughput figure (calls per second, e.g. frames/s)."""
-    return Figure(name, unit, tuple(1.0 / s for s in seconds), lower_is_better=False, **kw)
+    return Figure(name, unit, tuple(1.0 / x for x in t.cpu), lower_is_better=False,
+                  wall=tuple(1.0 / x for x in t.wall), **kw)
 
 
 # -- the harness -----------------------------------------------------------------------------
@@ -161,24 +180,26 @@ class Skipped:
     reason: str
 
 
-def _batch(fn: Callable, number: int, setup: Callable[[], object] | None) -> float:
-    """Seconds for `number` calls of fn (with `setup`: of fn(setup()), timing fn only)."""
+def _batch(fn: Callable, number: int, setup: Callable[[], object] | None) -> tuple[float, float]:
+    """CPU and wall seconds of `number` calls of fn (with `setup`: of
+    fn(setup()), timing fn only)."""
     if setup is None:
-        t0 = time.perf_counter()
+        c0, w0 = time.process_time(), time.perf_counter()
         for _ in range(number):
             fn()
-        return time.perf_counter() - t0
-    total = 0.0
+        return time.process_time() - c0, time.perf_counter() - w0
+    cpu = wall = 0.0
     for _ in range(number):
         state = setup()
-        t0 = time.perf_counter()
+        c0, w0 = time.process_time(), time.perf_counter()
         fn(state)
-        total += time.perf_counter() - t0
-    return total
+        cpu += time.process_time() - c0
+        wall += time.perf_counter() - w0
+    return cpu, wall
 
 
 def per_call_many(fns: list[Callable], b: Budget,
-                  setups: list[Callable[[], object] | None] | None = None) -> list[list[float]]:
+                  setups: list[Callable[[], object] | None] | None = None) -> list[Timing]:
     """Seconds per call of each of `fns`, one value per timed repeat.
 
     Each function is warmed up, then its batch size is doubled until a batch
@@ -194,21 +215,21 @@ def per_call_many(fns: list[Callable], b: Budget,
         while time.perf_counter() < end:
             _batch(fn, 1, setup)
         number, took = 1, _batch(fn, 1, setup)
-        while took < b.batch_s:
+        while took[1] < b.batch_s:
             number *= 2
             took = _batch(fn, number, setup)
         numbers.append(number)
         first.append(took)
-    repeats = [int(max(3, min(b.repeats, b.figure_s / t))) for t in first]
-    out = [[t / k] for t, k in zip(first, numbers)]
+    repeats = [int(max(3, min(b.repeats, b.figure_s / t[1]))) for t in first]
+    runs = [[t] for t in first]
     for r in range(1, max(repeats)):
         for i, (fn, setup) in enumerate(zip(fns, setups)):
             if r < repeats[i]:
-                out[i].append(_batch(fn, numbers[i], setup) / numbers[i])
-    return out
+                runs[i].append(_batch(fn, numbers[i], setup))
+    return [Timing(tuple(c / k for c, _ in rs), tuple(w / k for _, w in rs)) for rs, k in zip(runs, numbers)]
 
 
-def per_call(fn: Callable, b: Budget, setup: Callable[[], object] | None = None) -> list[float]:
+def per_call(fn: Callable, b: Budget, setup: Callable[[], object] | None = None) -> Timing:
     """Seconds per call of `fn`, one value per timed repeat (see `per_call_many`)."""
     return per_call_many([fn], b, [setup])[0]
 
@@ -641,8 +662,9 @@ TOP_STAGES = ("sense", "control", "physics", "log")
 
 @contextmanager
 def _stage_clock() -> Iterator[dict[str, list[float]]]:
-    """Time every call of the loop's stage functions (a wrapper: about 0.3 us a
-    call) for as long as the context lasts: seconds per call, by stage."""
+    """Time every call of the loop's stage functions by the thread's CPU clock
+    (a wrapper: about 1 us a call) for as long as the context lasts: seconds
+    per call, by stage."""
     times: dict[str, list[float]] = {}
     undo = []
     try:
@@ -657,11 +679,11 @@ def _stage_clock() -> Iterator[dict[str, list[float]]]:
             calls = times.setdefault(stage, [])
 
             def timed(*a, _fn=fn, _calls=calls, **k):
-                t0 = time.perf_counter()
+                t0 = time.thread_time()
                 try:
                     return _fn(*a, **k)
                 finally:
-                    _calls.append(time.perf_counter() - t0)
+                    _calls.append(time.thread_time() - t0)
             setattr(owner, attr, timed)
             undo.append((owner, attr, fn))
         yield times
@@ -682,26 +704,35 @@ def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Targe
             s = replace(s, effects=EffectsSpec())
         if b.loop_duration is not None:
             s = s.with_overrides(duration=min(b.loop_duration, s.timing.duration))
-        rtf = []
+        cpu, wall = [], []
         with tempfile.TemporaryDirectory() as d, _no_figures():
-            loop.run(s.with_overrides(duration=1.0), Path(d) / "warmup", video=False, progress=False)
+            def cpu_of(sc, out: str) -> tuple[float, dict]:
+                c0 = time.process_time()
+                sm = loop.run(sc, Path(d) / out, video=False, progress=False).summary
+                return time.process_time() - c0, sm
+            cpu_of(s.with_overrides(duration=1.0), "warmup")
+            # set-up, summary and one step, by CPU time: taken off each run's CPU time
+            one = s.with_overrides(duration=s.timing.control_dt)
+            fixed = min(cpu_of(one, f"one{k}")[0] for k in range(2))
             for k in range(b.loop_repeats):
-                sm = loop.run(s, Path(d) / f"r{k}", video=False, progress=False).summary
-                rtf.append(sm["duration"] / max(sm["wall_time_s"], 1e-3))
+                c, sm = cpu_of(s, f"r{k}")
+                cpu.append(sm["duration"] / max(c - fixed, 1e-6))
+                wall.append(sm["duration"] / max(sm["wall_time_s"], 1e-3))
             with _stage_clock() as times:      # one more run, instrumented: the split by stage
-                sm = loop.run(s, Path(d) / "stages", video=False, progress=False).summary
+                c, sm = cpu_of(s, "stages")
         note = f"{s.timing.duration:g} s simulated, n={s.n}"
         if s.plane == "image":
             note += f", effects {effects}"
-        figs = [Figure(name, "x", tuple(rtf), lower_is_better=False, target=target, note=note)]
+        figs = [Figure(name, "x", tuple(cpu), lower_is_better=False, target=target, note=note,
+                       wall=tuple(wall))]
         steps = sm["steps"]
         for stage, calls in times.items():
             if calls:
                 figs.append(times_ms(f"{name}.per_frame.{stage}", calls,
                                      note=f"inside the loop: {len(calls) / steps:g} calls a step"))
-        other = sm["wall_time_s"] - sum(sum(times.get(k, ())) for k in TOP_STAGES)
+        other = c - fixed - sum(sum(times.get(k, ())) for k in TOP_STAGES)
         figs.append(Figure(f"{name}.per_frame.loop_other", "ms", (1e3 * other / steps,),
-                           note="the loop's own time a step (mean): wall time less its stages"))
+                           note="the loop's own time a step (mean): its CPU time less its stages"))
         return figs
 
 
@@ -746,17 +777,21 @@ def _offline_case(label: str, suffix: str, fourcc: str):
             video = VideoFile.open(path)
             decode_seconds(video)                 # warm-up of both passes
             track_seconds(video, robots)
-            dec, trk = [], []
+            dec, trk = ([], []), ([], [])          # (cpu, wall) seconds per frame
             for _ in range(max(3, b.loop_repeats)):   # the passes take turns
-                count, sec = decode_seconds(video)
-                dec.append(sec / count)
-                count, sec, _ = track_seconds(video, robots)
-                trk.append(sec / count)
+                for out, run_pass in ((dec, lambda: decode_seconds(video)),
+                                      (trk, lambda: track_seconds(video, robots))):
+                    c0 = time.process_time()
+                    count, sec = run_pass()[:2]
+                    out[0].append((time.process_time() - c0) / count)   # all threads: decoder's too
+                    out[1].append(sec / count)
         base = f"{name}.decode_only"
-        return [times_ms(name, trk, baseline=base, note="decode, tracker and pose filter, per frame"),
-                times_ms(base, dec, note=f"{len(frames)} frames, 640x480, 3 robots, {fourcc} {suffix}"),
-                Figure(f"{name}.overhead", "%", tuple(100 * (t / d - 1) for t, d in zip(trk, dec)),
-                       target=Target("<=", 30, "issue 6"), note="tracking time on top of decoding alone")]
+        dec_t, trk_t = Timing(*map(tuple, dec)), Timing(*map(tuple, trk))
+        return [times_ms(name, trk_t, baseline=base, note="decode, tracker and pose filter, per frame"),
+                times_ms(base, dec_t, note=f"{len(frames)} frames, 640x480, 3 robots, {fourcc} {suffix}"),
+                Figure(f"{name}.overhead", "%", tuple(100 * (t / d - 1) for t, d in zip(trk_t.cpu, dec_t.cpu)),
+                       target=Target("<=", 30, "issue 6"), note="tracking time on top of decoding alone",
+                       wall=tuple(100 * (t / d - 1) for t, d in zip(trk_t.wall, dec_t.wall)))]
 
 
 for _fmt in OFFLINE_FORMATS:
@@ -838,7 +873,7 @@ def run_suite(names: list[str], b: Budget, progress: Callable[[str], None] = lam
     res = Results()
     for name in names:
         progress(name)
-        t0, c0 = time.perf_counter(), _cpu_seconds()
+        t0, c0, measured = time.perf_counter(), _cpu_seconds(), len(res.figures)
         try:
             for item in CASES[name](b):
                 if isinstance(item, Skipped):
@@ -854,7 +889,8 @@ def run_suite(names: list[str], b: Budget, progress: Callable[[str], None] = lam
             traceback.print_exc(file=sys.stderr)
         wall = time.perf_counter() - t0
         res.seconds[name] = round(wall, 2)
-        res.cpu_share[name] = round((_cpu_seconds() - c0) / max(wall, 1e-9), 2)
+        if len(res.figures) > measured:
+            res.cpu_share[name] = round((_cpu_seconds() - c0) / max(wall, 1e-9), 2)
     return res
 
 
@@ -874,8 +910,9 @@ def _key_unit(unit: str) -> str:
 def to_json(res: Results, mode: str, machine: dict, threads: dict, started: str, elapsed: float,
             only: str | None) -> dict:
     """One object: run information, then per figure NAME.median_UNIT, .q1_UNIT,
-    .q3_UNIT, .min_UNIT, .max_UNIT, .unit, .runs, .target, .met, .gap (times
-    too slow; below 1 the margin), .ratio (times faster than .baseline), .note."""
+    .q3_UNIT, .min_UNIT, .max_UNIT (process CPU time), .wall_median_UNIT (the
+    wall clock's median, or null), .unit, .runs, .target, .met, .gap (times too
+    slow; below 1 the margin), .ratio (times faster than .baseline), .note."""
     out: dict = {"format": FORMAT, "mode": mode, "only": only,
                  "started": started, "elapsed_s": round(elapsed, 2),
                  "machine": machine, "threads": threads}
@@ -886,6 +923,7 @@ def to_json(res: Results, mode: str, machine: dict, threads: dict, started: str,
         base = by_name.get(f.baseline) if f.baseline else None
         out.update({f"{f.name}.median_{u}": f.median, f"{f.name}.q1_{u}": q1, f"{f.name}.q3_{u}": q3,
                     f"{f.name}.min_{u}": min(f.values), f"{f.name}.max_{u}": max(f.values),
+                    f"{f.name}.wall_median_{u}": float(np.median(f.wall)) if f.wall else None,
                     f"{f.name}.unit": f.unit, f"{f.name}.runs": len(f.values),
                     f"{f.name}.target": f.target.text(f.unit) if f.target else None,
                     f"{f.name}.met": f.target.met(f.median) if f.target else None,
@@ -904,7 +942,7 @@ def _num(x: float) -> str:
     return f"{x:.3g}" if abs(x) < 1000 else f"{x:,.0f}"
 
 
-HEADER = ["figure", "median", "q1-q3", "unit", "target", "met", "vs baseline"]
+HEADER = ["figure", "median", "q1-q3", "wall", "unit", "target", "met", "vs baseline"]
 
 
 def table_rows(out: dict) -> list[list[str]]:
@@ -912,10 +950,11 @@ def table_rows(out: dict) -> list[list[str]]:
     rows = []
     for name in (k[:-len(".runs")] for k in out if k.endswith(".runs")):
         unit = out[f"{name}.unit"]
-        med, q1, q3 = (out[f"{name}.{k}_{_key_unit(unit)}"] for k in ("median", "q1", "q3"))
+        med, q1, q3, wall = (out[f"{name}.{k}_{_key_unit(unit)}"]
+                             for k in ("median", "q1", "q3", "wall_median"))
         met, ratio = out[f"{name}.met"], out[f"{name}.ratio"]
         rows.append([name, _num(med), f"{_num(q1)}-{_num(q3)}" if out[f"{name}.runs"] > 1 else "",
-                     unit, out[f"{name}.target"] or "",
+                     "" if wall is None else _num(wall), unit, out[f"{name}.target"] or "",
                      "" if met is None else "yes" if met else f"NO ({out[f'{name}.gap']:.2f}x short)",
                      f"{ratio:.3g}x" if ratio else ""])
     return rows
@@ -950,8 +989,9 @@ def _contention(out: dict) -> list[str]:
 def markdown_table(out: dict) -> str:
     lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
     lines += ["| `" + r[0] + "` | " + " | ".join(r[1:]) + " |" for r in table_rows(out)]
-    lines += [f"| `{name}` | skipped: {why} | | | | | |" for name, why in out["skipped"].items()]
-    lines += [f"| `{name}` | ERROR: {why} | | | | | |" for name, why in out["errors"].items()]
+    pad = " |" * (len(HEADER) - 2)
+    lines += [f"| `{name}` | skipped: {why}{pad}" for name, why in out["skipped"].items()]
+    lines += [f"| `{name}` | ERROR: {why}{pad}" for name, why in out["errors"].items()]
     return "\n".join(lines + ["", machine_line(out)] + _contention(out))
 
 
