@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from visform.calibrate.colours import classes_from_calibration
 from visform.camera.homography import unproject
 from visform.camera.render import Renderer
 from visform.errors import InputError
@@ -38,7 +39,8 @@ class CameraSensing:
         J_v0, J_phi0 = self._priors(calibration)
         colours = [(r.front, r.back) for r in s.robots]
         self.renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena)
-        self.tracker = Tracker([MarkerColours(r.id, r.front, r.back) for r in s.robots], cam.size)
+        self.tracker = Tracker([MarkerColours(r.id, r.front, r.back) for r in s.robots], cam.size,
+                               colour_classes=classes_from_calibration(calibration))   # [colours], if any
         dt = s.timing.control_dt
         self.filter = self.est.pose_filter(s.n, dt)
         models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in s.robots])

@@ -94,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     col = calsub.add_parser("colours", help="colour classes for the lighting seen")
     col.add_argument("source", help="dataset folder, or frames (folder or video)")
     col.add_argument("--clicks", metavar="CSV", help="frame,robot,u,v rough robot positions")
+    col.add_argument("--markers", metavar="FILE", help="JSON file with the robots' colours (frames carry none)")
     col.add_argument("--out", required=True, metavar="FILE", help="calibration TOML to write")
     col.set_defaults(handler="visform.calibrate.colours:calibrate_colours_command")
     dyn = calsub.add_parser("dynamics", help="motor-model constants from a step-test log")

@@ -110,12 +110,12 @@ def texture(spec: BoardSpec, px_per_square: int = 32) -> tuple[NDArray[np.uint8]
     return img, spec.local_to_world() @ tex_to_local
 
 
-def render_board(spec: BoardSpec, H: Matrix3, size: tuple[int, int],
-                 background: NDArray[np.uint8] | tuple[int, int, int] = (145, 150, 150),
-                 supersample: int = 3) -> NDArray[np.uint8]:
-    """A BGR frame (height, width, 3) of the board seen through the homography
-    `H` (world metres to pixels) over `background` (a frame or a BGR colour),
-    anti-aliased by rendering `supersample` times larger and area-averaging."""
+def board_layer(spec: BoardSpec, H: Matrix3, size: tuple[int, int],
+                supersample: int = 3) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The board seen through the homography `H` (world metres to pixels) in a
+    frame of `size` (width, height): its grey level (height, width) and its
+    coverage alpha (height, width, 1), anti-aliased by rendering `supersample`
+    times larger and area-averaging. Composite as ``bg (1 - alpha) + grey alpha``."""
     width, height = size
     tex, tex_to_world = texture(spec, px_per_square=max(16, int(2 * supersample * _px_per_square(spec, H))))
     k = supersample
@@ -126,6 +126,17 @@ def render_board(spec: BoardSpec, H: Matrix3, size: tuple[int, int],
     mask = cv2.warpPerspective(np.full(tex.shape, 255, np.uint8), M, big, flags=cv2.INTER_LINEAR, borderValue=0)
     board = cv2.resize(board, size, interpolation=cv2.INTER_AREA).astype(np.float32)
     alpha = cv2.resize(mask, size, interpolation=cv2.INTER_AREA).astype(np.float32)[..., None] / 255.0
+    return board, alpha
+
+
+def render_board(spec: BoardSpec, H: Matrix3, size: tuple[int, int],
+                 background: NDArray[np.uint8] | tuple[int, int, int] = (145, 150, 150),
+                 supersample: int = 3) -> NDArray[np.uint8]:
+    """A BGR frame (height, width, 3) of the board seen through the homography
+    `H` (world metres to pixels) over `background` (a frame or a BGR colour);
+    see :func:`board_layer`."""
+    width, height = size
+    board, alpha = board_layer(spec, H, size, supersample)
     if isinstance(background, np.ndarray):
         bg = background.astype(np.float32)
     else:

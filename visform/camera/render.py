@@ -59,7 +59,10 @@ class Renderer:
     `camera`, with `effects`.  `colours[i]` is robot i's (front, back) RGB
     pair, in the order of the poses given to `render` (which may give fewer:
     the first robots).  `arena` [xmin, xmax, ymin, ymax] (m), when given,
-    bounds the floor texture and darkens what lies beyond.  All randomness comes from `seed`: the same seed and the same
+    bounds the floor texture and darkens what lies beyond.  `board` (a
+    :class:`visform.calibrate.board.BoardSpec`), when given, is a calibration
+    chessboard lying on the floor at its world pose, under the same light and
+    effects.  All randomness comes from `seed`: the same seed and the same
     sequence of calls give the same frames.  Sensor noise is read from a bank
     two frames long at a random offset per frame; with JPEG on as well, from
     JPEG_BANK precompressed noisy floors (so the background's noise repeats
@@ -67,7 +70,7 @@ class Renderer:
 
     def __init__(self, camera: CameraSpec, markers: MarkerGeometry,
                  colours: Sequence[tuple[RGB, RGB]], effects: EffectsSpec, seed: int,
-                 arena: Sequence[float] | None = None):
+                 arena: Sequence[float] | None = None, board=None):
         self.camera, self.markers, self.effects = camera, markers, effects
         self.H = camera.homography()
         self.size = camera.size
@@ -89,6 +92,12 @@ class Renderer:
 
         floor = floor_image(self.H, self.size, effects.floor, effects.floor_colour,
                             self.arena, floor_rng)
+        if board is not None:
+            from visform.calibrate.board import board_layer
+
+            grey, alpha = board_layer(board, self.H, self.size)
+            floor *= 1.0 - alpha
+            floor += grey[..., None] * alpha
         if effects.distractors:
             palette = sorted({c for pair in self._colours for c in pair})
             paint_distractors(floor, self.H, effects.distractors, markers, palette,

@@ -79,21 +79,27 @@ def chromaticity(rgb: NDArray) -> NDArray[np.float64]:
 class ColourClasses:
     """Colour classes: `rgb` (K, 3) class centres (nominal marker colours, or
     colours learned by calibration), a chromaticity `radius` and a `min_value`;
-    `nominal` names the marker colour each class stands for (default: `rgb`).
+    `nominal` names the marker colour each class stands for (default: `rgb`);
+    `background` colours (e.g. the floor under the rig's light, learned by
+    calibration) compete as "no class", like the grey point.
 
-    In a calibration file::
+    In a calibration file (`visform calibrate colours` writes it)::
 
         [colours]
         classes = [[231, 52, 47], [240, 209, 60]]   # learned centres, RGB
         nominal = [[220, 40, 40], [235, 215, 40]]   # the marker colours they are
+        background = [[170, 150, 120]]              # optional
         radius = 0.16
         min_value = 60
+
+        [colours.fit]      # optional, informational (how the classes were fitted)
     """
 
     rgb: tuple[RGB, ...]
     radius: float = 0.16
     min_value: int = 60
     nominal: tuple[RGB, ...] | None = None
+    background: tuple[RGB, ...] = ()
 
     @classmethod
     def from_table(cls, t: Table) -> "ColourClasses":
@@ -107,10 +113,27 @@ class ColourClasses:
             if not isinstance(raw, list) or len(raw) != len(rgb):
                 raise InputError(f"{t.where}.nominal: expected {len(rgb)} RGB triples, one per class")
             nominal = tuple(check_rgb(c, f"{t.where}.nominal[{i}]") for i, c in enumerate(raw))
+        raw = t.raw("background", [])
+        if not isinstance(raw, list):
+            raise InputError(f"{t.where}.background: expected a list of RGB triples")
+        background = tuple(check_rgb(c, f"{t.where}.background[{i}]") for i, c in enumerate(raw))
+        if t.has("fit"):
+            t.table("fit")          # informational: not read
         spec = cls(rgb, t.float("radius", 0.16, positive=True, high=1.0),
-                   t.int("min_value", 60, low=0, high=255), nominal)
+                   t.int("min_value", 60, low=0, high=255), nominal, background)
         t.done()
         return spec
+
+    def to_table(self) -> dict:
+        """The ``[colours]`` table that :meth:`from_table` reads back."""
+        table = {"classes": [list(c) for c in self.rgb]}
+        if self.nominal is not None:
+            table["nominal"] = [list(c) for c in self.nominal]
+        if self.background:
+            table["background"] = [list(c) for c in self.background]
+        table["radius"] = float(self.radius)
+        table["min_value"] = int(self.min_value)
+        return table
 
     @classmethod
     def from_robots(cls, robots: Sequence[MarkerColours]) -> "ColourClasses":
@@ -139,7 +162,8 @@ class ColourClasses:
         b, g, r = np.meshgrid(q, q, q, indexing="ij")
         cells = np.stack([r.ravel(), g.ravel(), b.ravel()], axis=1)       # RGB of each cell
         chroma = chromaticity(cells)
-        centres = np.vstack([chromaticity(np.array(self.rgb)), np.full((1, 3), 1.0 / 3.0)])
+        centres = np.vstack([chromaticity(np.array(self.rgb)), np.full((1, 3), 1.0 / 3.0),
+                             chromaticity(np.array(self.background, float).reshape(-1, 3))])
         d = np.linalg.norm(chroma[:, None, :] - centres[None, :, :], axis=2)   # (cells, K+1)
         nearest = d.argmin(axis=1)
         ok = ((nearest < len(self.rgb)) & (d[np.arange(len(d)), nearest] <= self.radius)

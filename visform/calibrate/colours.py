@@ -1,0 +1,468 @@
+"""`visform calibrate colours`: the tracker's colour classes for the light a rig
+actually has, learned from frames and where the robots are in them.
+
+Where the robots are: a labelled-frames dataset's labels (centre and heading,
+visible robots only), or rough clicks, a CSV ``frame,robot,u,v`` (frame index
+in SOURCE, robot id, pixel) over frames from a folder or a video. The markers'
+nominal colours come from the dataset or from ``--markers FILE`` (the JSON of
+`visform track`); they name the classes and tell the front bar from the back.
+
+Per sighting (`find_bars`): in a window around the position, pixels whose
+chromaticity lies away from the window border's (the floor's) and that are
+not dark are bar candidates; of their connected components, the pair that best
+fits a robot -- midpoint near the position, similar areas, a darker body
+between, heading (when known) and nominal colours after white-balancing by the
+floor -- is its front and back bar. The window grows (WINDOWS) until the pair
+lies inside it. Each bar's core (the component eroded by one pixel, so blurred
+edges do not count), the body between the bars and the floor around the robot
+are sampled.
+
+Fit (`fit_colours`): each class centre is the median chromaticity of its bar
+cores; the floor's median colour becomes a "no class" competitor; `min_value`
+lies above the dark body and below the bars. The chromaticity radius: of the
+radii at which the bar and floor samples are classified as well as any radius
+allows, 1.5x the smallest, but not below the tracker's default (a wider radius
+keeps the bars' blurred edge pixels, which weigh in the sub-pixel centroids)
+nor above the largest. The report is the
+confusion of the samples through the learned lookup table (and, for
+comparison, through the nominal one): per class the rate of its core pixels
+given another class or none, and the worst-confused pair.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from visform.calibrate.file import write_table
+from visform.errors import InputError
+from visform.io.tables import Table
+from visform.vision.colours import ColourClasses, MarkerColours, chromaticity, classify
+from visform.vision.tracker import wrap
+
+Frame = NDArray[np.uint8]        # (H, W, 3) BGR
+Pixels = NDArray[np.uint8]       # (m, 3) BGR
+RGB = tuple[int, int, int]
+
+WINDOWS = (24, 48, 96, 192)      # half-sides of the search windows tried, px
+CHROMA_MIN = 0.07                # bar candidate: chromaticity this far from the floor's
+VALUE_MIN = 0.4                  # ... and brightest channel above this fraction of the floor's
+COLOUR_GATE = 0.3                # white-balanced chromaticity within this of the nominal colour
+TURN_GATE = np.radians(35.0)     # known heading: back-to-front direction within this
+AREA_RATIO = 4.0                 # the two bars' areas within this factor
+BODY_DARK = 0.6                  # body brightest channel below this fraction of the dimmer bar's
+MIN_AREA = 3                     # px, smallest bar component
+BACKGROUND_PER_SIGHTING = 1500   # floor pixels kept per sighting, at most
+MAX_FRAMES = 60                  # dataset labels: frames used at most (evenly spaced)
+RADII = np.round(np.arange(0.03, 0.401, 0.01), 3)   # chromaticity radii searched
+RADIUS_MARGIN = 1.5
+PLATEAU = 1e-3                   # radii within this of the best objective count as best
+MIN_VALUE_FRACTION = 60 / 220    # min_value against the bars' brightness, as nominal 60 is of a 220 bar
+
+
+@dataclass(frozen=True)
+class Sighting:
+    """Where robot `robot` (id) is in frame `frame`: `uv` px, `heading` image
+    radians (NaN when unknown, e.g. a click); `where` names it in messages."""
+
+    frame: int
+    robot: int
+    uv: tuple[float, float]
+    heading: float = float("nan")
+    where: str = ""
+
+
+@dataclass(frozen=True)
+class BarSample:
+    """The pixels sampled around one sighting (BGR) and its bar centroids (px)."""
+
+    sighting: Sighting
+    front: Pixels
+    back: Pixels
+    body: Pixels
+    background: Pixels
+    centres: NDArray[np.float64]     # (2, 2) front, back
+
+
+@dataclass(frozen=True)
+class ColourFit:
+    """Learned classes and how well they separate the samples. Confusion rows
+    are the true class (0: floor, k: class k), columns the class given, as
+    fractions of the row's pixels."""
+
+    classes: ColourClasses
+    nominal: ColourClasses
+    pixels: NDArray[np.int64]            # (K + 1,) samples per row
+    confusion: NDArray[np.float64]       # (K + 1, K + 1) learned classes
+    confusion_nominal: NDArray[np.float64]
+    bars: int
+    frames: int
+
+    @property
+    def misclassified(self) -> NDArray[np.float64]:
+        """(K + 1,) per row, the fraction of pixels given another class (row 0:
+        floor pixels given any class)."""
+        return 1.0 - np.diag(self.confusion)
+
+    @property
+    def misclassified_nominal(self) -> NDArray[np.float64]:
+        return 1.0 - np.diag(self.confusion_nominal)
+
+    def worst(self) -> tuple[int, int, float]:
+        """The worst-confused pair (true row, given column, fraction)."""
+        off = self.confusion * (1.0 - np.eye(len(self.confusion)))
+        i, j = np.unravel_index(np.argmax(off), off.shape)
+        return int(i), int(j), float(off[i, j])
+
+
+# -- where the robots are -------------------------------------------------------------------
+
+def read_clicks(path: str | Path, robot_ids: Iterable[int], size: tuple[int, int]) -> list[Sighting]:
+    """Sightings from a CSV ``frame,robot,u,v``; InputError naming the line for
+    a bad header or value, an unknown robot, a click off the frame or a repeat."""
+    path = Path(path)
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read: {exc}") from None
+    numbered = [(k, r) for k, r in enumerate(rows, start=1) if any(c.strip() for c in r)]
+    if not numbered:
+        raise InputError(f"{path}: empty file, expected a header frame,robot,u,v")
+    header = [c.strip() for c in numbered[0][1]]
+    if header != ["frame", "robot", "u", "v"]:
+        raise InputError(f"{path}: header must be frame,robot,u,v, got {','.join(header)}")
+    ids, (w, h) = set(robot_ids), size
+    out, seen = [], set()
+    for line, r in numbered[1:]:
+        where = f"{path}: line {line}"
+        if len(r) != 4:
+            raise InputError(f"{where}: expected 4 values, got {len(r)}")
+        try:
+            frame, robot = int(r[0]), int(r[1])
+        except ValueError:
+            raise InputError(f"{where}: frame and robot must be integers, got {r[0]!r}, {r[1]!r}") from None
+        try:
+            u, v = float(r[2]), float(r[3])
+        except ValueError:
+            raise InputError(f"{where}: u, v must be numbers, got {r[2]!r}, {r[3]!r}") from None
+        if frame < 0:
+            raise InputError(f"{where}: frame {frame}: must be >= 0")
+        if robot not in ids:
+            raise InputError(f"{where}: robot {robot}: unknown (the markers name robots "
+                             f"{', '.join(map(str, sorted(ids)))})")
+        if not (np.isfinite(u) and np.isfinite(v) and -0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5):
+            raise InputError(f"{where}: ({u:g}, {v:g}) is off the {w}x{h} frame")
+        if (frame, robot) in seen:
+            raise InputError(f"{where}: robot {robot} clicked twice in frame {frame}")
+        seen.add((frame, robot))
+        out.append(Sighting(frame, robot, (u, v), where=f"{where} (frame {frame}, robot {robot})"))
+    if not out:
+        raise InputError(f"{path}: no clicks after the header")
+    return out
+
+
+def sightings_from_labels(labels, where: str, max_frames: int = MAX_FRAMES) -> list[Sighting]:
+    """The visible robots of a dataset's labels, on at most `max_frames` frames
+    spread evenly over the set."""
+    vis = np.asarray(labels.visible, bool)
+    frames = np.unique(np.asarray(labels.frame)[vis])
+    if len(frames) > max_frames:
+        frames = frames[np.unique(np.linspace(0, len(frames) - 1, max_frames).round().astype(int))]
+    keep = vis & np.isin(labels.frame, frames)
+    return [Sighting(int(f), int(r), (float(u), float(v)), float(a), f"{where}: frame {int(f)}, robot {int(r)}")
+            for f, r, u, v, a in zip(labels.frame[keep], labels.robot[keep], labels.u[keep],
+                                     labels.v[keep], labels.heading[keep])]
+
+
+# -- sampling one robot's bars -------------------------------------------------------------
+
+def _crop(frame: Frame, centre: tuple[float, float], half: int) -> tuple[Frame, int, int, tuple[bool, ...]]:
+    """Window of half-side `half` around `centre`, its origin, and which of its
+    sides (left, right, top, bottom) are the frame's own edges."""
+    h, w = frame.shape[:2]
+    cu, cv = int(round(centre[0])), int(round(centre[1]))
+    x0, x1, y0, y1 = max(cu - half, 0), min(cu + half + 1, w), max(cv - half, 0), min(cv + half + 1, h)
+    return frame[y0:y1, x0:x1], x0, y0, (x0 == 0, x1 == w, y0 == 0, y1 == h)
+
+
+def _ring(win: Frame) -> Pixels:
+    """The outer two-pixel frame of a window."""
+    m = np.ones(win.shape[:2], bool)
+    m[2:-2, 2:-2] = False
+    return win[m]
+
+
+def find_bars(frame: Frame, s: Sighting, front: RGB, back: RGB) -> BarSample:
+    """Sample the bars, body and floor of the robot sighted at `s` whose nominal
+    colours are `front` and `back`; InputError when no bar pair is found."""
+    nominal = chromaticity(np.array([front[::-1], back[::-1]], float))      # BGR order, like the frame
+    for k, half in enumerate(WINDOWS):
+        win, x0, y0, edge = _crop(frame, s.uv, half)
+        found = _pair(win, np.array(s.uv) - (x0, y0), s.heading, nominal, edge, last=k == len(WINDOWS) - 1)
+        if found is not None:
+            break
+    else:
+        raise InputError(f"{s.where}: no {list(front)} front and {list(back)} back bar pair found near "
+                         f"({s.uv[0]:.1f}, {s.uv[1]:.1f})")
+    labels, i, j, cand, centres = found
+    kernel = np.ones((3, 3), np.uint8)
+    cores = []
+    for c in (i, j):
+        comp = (labels == c).astype(np.uint8)
+        core = cv2.erode(comp, kernel).astype(bool)
+        cores.append(win[core if core.any() else comp.astype(bool)])
+    mid = centres.mean(axis=0)
+    spacing = float(np.hypot(*(centres[0] - centres[1])))
+    vv, uu = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    near_mid = np.hypot(uu - mid[0], vv - mid[1]) <= max(1.0, 0.15 * spacing)
+    body = win[near_mid & ~cand]
+    # the floor around the robot: a window three bar spacings out, robot and bar candidates removed
+    big, bx, by, _ = _crop(frame, (mid[0] + x0, mid[1] + y0), max(half, int(np.ceil(3 * spacing))))
+    fv, fu = np.mgrid[0:big.shape[0], 0:big.shape[1]]
+    far = np.hypot(fu + bx - x0 - mid[0], fv + by - y0 - mid[1]) > 1.5 * spacing
+    floor = big[far & ~_candidates(big, _floor_colour(big))]
+    step = max(1, int(np.ceil(len(floor) / BACKGROUND_PER_SIGHTING)))
+    return BarSample(s, cores[0], cores[1], body, floor[::step], centres + (x0, y0))
+
+
+def _floor_colour(win: Frame) -> NDArray[np.float64]:
+    return np.median(_ring(win).astype(float), axis=0)
+
+
+def _candidates(win: Frame, floor: NDArray) -> NDArray[np.bool_]:
+    """Bar candidates of a window: chromaticity away from the floor's, not dark."""
+    px = win.astype(float)
+    d = np.linalg.norm(chromaticity(px) - chromaticity(floor), axis=2)
+    return (d > CHROMA_MIN) & (px.max(axis=2) > VALUE_MIN * floor.max())
+
+
+def _pair(win: Frame, click: NDArray, heading: float, nominal: NDArray, edge: tuple[bool, ...],
+          last: bool):
+    """The (labels, front component, back component, candidate mask, centroids
+    (2, 2)) of the best bar pair in a window, or None (then a larger window is
+    tried; a pair touching the window's inner sides counts only in the last)."""
+    floor = _floor_colour(win)
+    cand = _candidates(win, floor)
+    count, labels, stats, cents = cv2.connectedComponentsWithStats(cand.astype(np.uint8), connectivity=8)
+    area = stats[:, cv2.CC_STAT_AREA].astype(float)
+    ok = np.flatnonzero(area >= MIN_AREA)
+    ok = ok[ok > 0]
+    if len(ok) < 2:
+        return None
+    flat = labels.ravel()
+    px = win.reshape(-1, 3).astype(float)
+    sums = np.stack([np.bincount(flat, px[:, c], count) for c in range(3)], axis=1)
+    mean = sums[ok] / area[ok, None]
+    balanced = chromaticity(mean * (floor.mean() / np.maximum(floor, 1.0)))   # von Kries by the floor
+    d_front = np.linalg.norm(balanced - nominal[0], axis=1)
+    d_back = np.linalg.norm(balanced - nominal[1], axis=1)
+    c, a = cents[ok], area[ok]
+    fb = c[:, None, :] - c[None, :, :]                       # [i, j]: front i minus back j
+    dist = np.hypot(fb[..., 0], fb[..., 1])
+    mid = (c[:, None, :] + c[None, :, :]) / 2
+    off = np.hypot(mid[..., 0] - click[0], mid[..., 1] - click[1])
+    log_area = np.abs(np.log(a[:, None] / a[None, :]))
+    mid_px, bright = (win[np.clip(np.rint(p[..., 1]).astype(int), 0, win.shape[0] - 1),
+                          np.clip(np.rint(p[..., 0]).astype(int), 0, win.shape[1] - 1)].max(axis=-1)
+                      for p in (mid, c))      # brightest channel at the midpoint and at the bars' centres
+    good = ((d_front[:, None] <= COLOUR_GATE) & (d_back[None, :] <= COLOUR_GATE) & (dist >= 3.0)
+            & (off <= dist + 2.0) & (log_area <= np.log(AREA_RATIO))
+            & (mid_px < BODY_DARK * np.minimum(bright[:, None], bright[None, :])))
+    if np.isfinite(heading):
+        good &= np.abs(wrap(np.arctan2(fb[..., 1], fb[..., 0]) - heading)) <= TURN_GATE
+    np.fill_diagonal(good, False)
+    if not good.any():
+        return None
+    cost = np.where(good, d_front[:, None] + d_back[None, :] + off / np.maximum(dist, 1.0) + 0.5 * log_area,
+                    np.inf)
+    i, j = np.unravel_index(np.argmin(cost), cost.shape)
+    if not last:
+        h, w = labels.shape
+        for k in (ok[i], ok[j]):
+            x, y, bw, bh = (stats[k, q] for q in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
+                                                  cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+            if ((x == 0 and not edge[0]) or (x + bw == w and not edge[1])
+                    or (y == 0 and not edge[2]) or (y + bh == h and not edge[3])):
+                return None
+    return labels, ok[i], ok[j], cand, np.array([c[i], c[j]])
+
+
+# -- fitting the classes -------------------------------------------------------------------
+
+def _confusion(classes: ColourClasses, groups: Sequence[Pixels]) -> NDArray[np.float64]:
+    """(K + 1, K + 1) fractions of each group's pixels (row 0 the floor) given each class."""
+    lut = classes.lut()
+    k = len(classes.rgb) + 1
+    rows = [np.bincount(classify(g.reshape(-1, 1, 3), lut).ravel(), minlength=k)[:k] / max(len(g), 1)
+            for g in groups]
+    return np.array(rows, float)
+
+
+def _scaled(chroma: NDArray) -> RGB:
+    """An RGB triple of chromaticity `chroma` (RGB), brightest channel 255."""
+    c = np.asarray(chroma, float)
+    return tuple(int(x) for x in np.clip(np.rint(c * 255.0 / c.max()), 0, 255))
+
+
+def fit_colours(samples: Sequence[BarSample], robots: Sequence[MarkerColours]) -> ColourFit:
+    """Colour classes from the bar samples of `robots` (classes in the order of
+    :meth:`ColourClasses.from_robots`)."""
+    nominal = ColourClasses.from_robots(robots)
+    colours = {r.id: r for r in robots}
+    pools: dict[RGB, list[Pixels]] = {c: [] for c in nominal.rgb}
+    for s in samples:
+        r = colours[s.sighting.robot]
+        pools[tuple(r.front)].append(s.front)
+        pools[tuple(r.back)].append(s.back)
+    for c, pool in pools.items():
+        if not pool:
+            users = ", ".join(f"robot {r.id} {'front' if tuple(r.front) == c else 'back'}"
+                              for r in robots if c in (tuple(r.front), tuple(r.back)))
+            raise InputError(f"colour {list(c)} ({users}): no bar of this colour was sampled; "
+                             "give frames or clicks where such a robot is seen")
+    bars = [np.concatenate(pools[c]) for c in nominal.rgb]               # BGR
+    floor = np.concatenate([s.background for s in samples])
+    body = np.concatenate([s.body for s in samples])
+    learned = tuple(_scaled(np.median(chromaticity(b[:, ::-1].astype(float)), axis=0)) for b in bars)
+    background = (_scaled(np.median(floor[:, ::-1].astype(float), axis=0)),) if len(floor) else ()
+    bar_max = np.concatenate(bars).max(axis=1).astype(float)
+    body_max = float(np.percentile(body.max(axis=1), 99)) if len(body) else 0.0
+    min_value = int(np.clip(round(max(body_max + 10.0, MIN_VALUE_FRACTION * float(np.median(bar_max)))),
+                            10, 0.8 * float(np.percentile(bar_max, 1))))
+    groups = [floor] + bars
+
+    def classes(radius: float) -> ColourClasses:
+        return ColourClasses(learned, float(radius), min_value, nominal.rgb, background)
+
+    conf = [_confusion(classes(r), groups) for r in RADII]
+    objective = np.array([np.mean(1.0 - np.diag(c)[1:]) + (1.0 - c[0, 0]) for c in conf])
+    best = np.flatnonzero(objective <= objective.min() + PLATEAU)
+    radius = float(min(max(nominal.radius, RADIUS_MARGIN * RADII[best[0]]), RADII[best[-1]]))
+    fit = classes(round(radius, 3))
+    return ColourFit(fit, nominal, np.array([len(g) for g in groups]), _confusion(fit, groups),
+                     _confusion(nominal, groups), len(samples),
+                     len({s.sighting.frame for s in samples}))
+
+
+def calibrate_colours(frames: Mapping[int, Frame], sightings: Sequence[Sighting],
+                      robots: Sequence[MarkerColours]) -> ColourFit:
+    """Sample every sighting in its frame and fit the classes."""
+    colours = {r.id: r for r in robots}
+    samples = []
+    for s in sightings:
+        r = colours[s.robot]
+        samples.append(find_bars(frames[s.frame], s, tuple(r.front), tuple(r.back)))
+    if not samples:
+        raise InputError("no robots to sample: no visible robot in the labels or clicks")
+    return fit_colours(samples, robots)
+
+
+def classes_from_calibration(calibration) -> ColourClasses | None:
+    """The tracker's classes from a :class:`visform.calibrate.file.Calibration`'s
+    ``[colours]``, or None when it has none."""
+    if calibration is None or calibration.colours is None:
+        return None
+    return ColourClasses.from_table(Table(calibration.colours, f"{calibration.path}: colours"))
+
+
+# -- command line --------------------------------------------------------------------------
+
+def _frames(source, wanted: set[int], where: str) -> dict[int, Frame]:
+    """The frames of `source` with the indices in `wanted`."""
+    dataset = getattr(source, "dataset", None)
+    if dataset is not None:
+        missing = sorted(i for i in wanted if i >= dataset.n_frames)
+        if missing:
+            raise InputError(f"{where}: frame {missing[0]}: the source has {dataset.n_frames} frames (0-"
+                             f"{dataset.n_frames - 1})")
+        return {i: dataset.frame(i) for i in sorted(wanted)}
+    out, last, count = {}, max(wanted), 0
+    for k, _, frame in source:
+        count = k + 1
+        if k in wanted:
+            out[k] = frame.copy()
+        if k >= last:
+            break
+    missing = sorted(wanted - set(out))
+    if missing:
+        raise InputError(f"{where}: frame {missing[0]}: the source has {count} frames")
+    return out
+
+
+def _rgb(c) -> str:
+    return "[" + ", ".join(f"{int(x):3d}" for x in c) + "]"
+
+
+def report(fit: ColourFit) -> str:
+    """The table printed by the command."""
+    rate = lambda x: f"{100 * x:7.2f} %"  # noqa: E731
+    lines = [f"{'class':<6}{'nominal RGB':>16}{'learned RGB':>17}{'pixels':>9}"
+             f"{'misclassified':>15}{'(nominal classes)':>19}"]
+    names = ["floor"] + [_rgb(c) for c in fit.nominal.rgb]
+    bg = _rgb(fit.classes.background[0]) if fit.classes.background else "-"
+    for k in range(len(names)):
+        nom, learned = ("-", bg) if k == 0 else (names[k], _rgb(fit.classes.rgb[k - 1]))
+        lines.append(f"{k:<6d}{nom:>16}{learned:>17}{fit.pixels[k]:9d}"
+                     f"{rate(fit.misclassified[k]):>15}{rate(fit.misclassified_nominal[k]):>19}")
+    i, j, x = fit.worst()
+    if x > 0:
+        given = "no class" if j == 0 else f"class {j} {names[j]}"
+        lines.append(f"worst-confused pair: {'floor' if i == 0 else f'class {i} {names[i]}'} pixels given "
+                     f"{given}: {100 * x:.2f} %")
+    else:
+        lines.append("worst-confused pair: none (every sampled pixel given its own class)")
+    lines.append(f"radius {fit.classes.radius:g} (nominal {fit.nominal.radius:g}), min_value "
+                 f"{fit.classes.min_value} (nominal {fit.nominal.min_value}); {fit.bars} bar pairs in "
+                 f"{fit.frames} frames")
+    return "\n".join(lines)
+
+
+def colours_table(fit: ColourFit, source: str) -> dict:
+    """``[colours]`` with its informational ``[colours.fit]``."""
+    table = fit.classes.to_table()
+    i, j, x = fit.worst()
+    table["fit"] = {
+        "source": source, "frames": fit.frames, "bars": fit.bars,
+        "pixels": [int(p) for p in fit.pixels],
+        "misclassified": [round(float(m), 6) for m in fit.misclassified],
+        "misclassified_nominal": [round(float(m), 6) for m in fit.misclassified_nominal],
+        "worst": [i, j, round(x, 6)] if x > 0 else [],      # true row, given column, fraction
+    }
+    return table
+
+
+def calibrate_colours_command(args: argparse.Namespace) -> int:
+    """`visform calibrate colours SOURCE [--clicks CSV] [--markers FILE] --out FILE`."""
+    from visform.io.sources import open_source
+    from visform.offline import load_markers
+
+    source = open_source(args.source)
+    robots = load_markers(args.markers) if getattr(args, "markers", None) else source.robots
+    if robots is None:
+        raise InputError(f"{args.source}: --markers FILE is needed (these frames carry no marker colours)")
+    if args.clicks:
+        sightings = read_clicks(args.clicks, [r.id for r in robots], source.size)
+        where = str(args.clicks)
+    elif getattr(source, "dataset", None) is not None:
+        sightings = sightings_from_labels(source.dataset.labels, str(args.source))
+        if not sightings:
+            raise InputError(f"{args.source}: labels.csv: no visible robot to sample")
+        where = f"{args.source}: labels.csv"
+    else:
+        raise InputError(f"{args.source}: --clicks CSV is needed (frame,robot,u,v: where the robots are)")
+    frames = _frames(source, {s.frame for s in sightings}, where)
+    fit = calibrate_colours(frames, sightings, robots)
+    print(report(fit))
+    write_table(args.out, "colours", colours_table(fit, str(args.source)))
+    print(f"wrote [colours] to {args.out}")
+    return 0
