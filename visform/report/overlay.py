@@ -33,13 +33,14 @@ def draw_overlay(frame: np.ndarray, detected: np.ndarray, uv: np.ndarray, headin
         for d in desired:
             cv2.drawMarker(img, (int(round(d[0])), int(round(d[1]))), (255, 255, 255),
                            cv2.MARKER_TILTED_CROSS, 8, 1, cv2.LINE_AA)
+    colour = (255, 255, 0)   # cyan: not one of the usual marker colours
     for i in np.nonzero(detected)[0]:
         c = uv[i]
-        tip = c + 18.0 * np.array([np.cos(heading[i]), np.sin(heading[i])])
-        cv2.circle(img, _pt(c), 12 * _SCALE, (0, 255, 255), 1, cv2.LINE_AA, _SHIFT)
-        cv2.line(img, _pt(c), _pt(tip), (0, 255, 255), 1, cv2.LINE_AA, _SHIFT)
-        cv2.putText(img, str(i + 1), (int(c[0]) + 13, int(c[1]) - 13), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.45, (0, 255, 255), 1, cv2.LINE_AA)
+        tip = c + 24.0 * np.array([np.cos(heading[i]), np.sin(heading[i])])
+        cv2.circle(img, _pt(c), 17 * _SCALE, colour, 1, cv2.LINE_AA, _SHIFT)
+        cv2.line(img, _pt(c), _pt(tip), colour, 1, cv2.LINE_AA, _SHIFT)
+        cv2.putText(img, str(i + 1), (int(c[0]) + 15, int(c[1]) - 15), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.45, colour, 1, cv2.LINE_AA)
     if label:
         cv2.putText(img, label, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
                     cv2.LINE_AA)
