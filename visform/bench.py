@@ -956,7 +956,7 @@ def table_rows(out: dict) -> list[list[str]]:
         rows.append([name, _num(med), f"{_num(q1)}-{_num(q3)}" if out[f"{name}.runs"] > 1 else "",
                      "" if wall is None else _num(wall), unit, out[f"{name}.target"] or "",
                      "" if met is None else "yes" if met else f"NO ({out[f'{name}.gap']:.2f}x short)",
-                     f"{ratio:.3g}x" if ratio else ""])
+                     "" if not ratio else f"{ratio:,.0f}x" if ratio >= 1000 else f"{ratio:.3g}x"])
     return rows
 
 
@@ -987,9 +987,11 @@ def _contention(out: dict) -> list[str]:
 
 
 def markdown_table(out: dict) -> str:
-    lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
-    lines += ["| `" + r[0] + "` | " + " | ".join(r[1:]) + " |" for r in table_rows(out)]
-    pad = " |" * (len(HEADER) - 2)
+    """The table with each figure's note, as Markdown."""
+    lines = ["| " + " | ".join(HEADER + ["note"]) + " |", "|" + "---|" * (len(HEADER) + 1)]
+    lines += ["| `" + r[0] + "` | " + " | ".join(r[1:] + [out[f"{r[0]}.note"]]) + " |"
+              for r in table_rows(out)]
+    pad = " |" * (len(HEADER) - 1)
     lines += [f"| `{name}` | skipped: {why}{pad}" for name, why in out["skipped"].items()]
     lines += [f"| `{name}` | ERROR: {why}{pad}" for name, why in out["errors"].items()]
     return "\n".join(lines + ["", machine_line(out)] + _contention(out))
