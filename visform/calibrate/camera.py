@@ -10,7 +10,6 @@ the known position); the RMS over the inliers goes into ``[camera]``.
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from numpy.typing import NDArray
 from visform.calibrate.board import BoardSpec, corners_world, square_centres_world
 from visform.calibrate.file import write_table
 from visform.errors import InputError
-from visform.io.tables import Table, load_toml
+from visform.io.tables import Table, load_csv_rows, load_toml
 
 Points = NDArray[np.float64]   # (N, 2)
 Matrix3 = NDArray[np.float64]  # (3, 3)
@@ -45,13 +44,7 @@ class HomographyFit:
 def read_points_csv(path: str | Path) -> tuple[Points, Points]:
     """World points (N, 2) m and image points (N, 2) px from a CSV with header x,y,u,v."""
     path = Path(path)
-    try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            rows = list(csv.reader(fh))
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read: {exc}") from None
+    rows = load_csv_rows(path)
     rows = [r for r in rows if any(c.strip() for c in r)]
     if not rows:
         raise InputError(f"{path}: empty file, expected a header x,y,u,v")

@@ -32,7 +32,6 @@ given another class or none, and the worst-confused pair.
 from __future__ import annotations
 
 import argparse
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
@@ -43,7 +42,7 @@ from numpy.typing import NDArray
 
 from visform.calibrate.file import write_table
 from visform.errors import InputError
-from visform.io.tables import Table
+from visform.io.tables import Table, load_csv_rows
 from visform.vision.colours import ColourClasses, MarkerColours, chromaticity, classify
 from visform.vision.tracker import wrap
 
@@ -128,13 +127,7 @@ def read_clicks(path: str | Path, robot_ids: Iterable[int], size: tuple[int, int
     """Sightings from a CSV ``frame,robot,u,v``; InputError naming the line for
     a bad header or value, an unknown robot, a click off the frame or a repeat."""
     path = Path(path)
-    try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            rows = list(csv.reader(fh))
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read: {exc}") from None
+    rows = load_csv_rows(path)
     numbered = [(k, r) for k, r in enumerate(rows, start=1) if any(c.strip() for c in r)]
     if not numbered:
         raise InputError(f"{path}: empty file, expected a header frame,robot,u,v")

@@ -24,7 +24,6 @@ t_{k+1}. The camera's filter lag and latency are not modelled.
 
 from __future__ import annotations
 
-import csv
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +36,7 @@ from scipy.signal import lfilter
 from visform.camera.homography import unproject, unproject_heading
 from visform.calibrate.file import read_calibration, write_table
 from visform.errors import InputError
+from visform.io.tables import load_csv_rows
 from visform.estimation.alphabeta import wrap
 from visform.scenario import MotorModel
 
@@ -191,13 +191,7 @@ def read_step_log(path: str | Path, calibration: str | None = None) -> StepLog:
     path = Path(path)
     if path.is_dir():
         path = path / "log.csv"
-    try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            rows = list(csv.reader(fh))
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read: {exc}") from None
+    rows = load_csv_rows(path)
     if not rows:
         raise InputError(f"{path}: empty log")
     header = [h.strip() for h in rows[0]]

@@ -3,6 +3,7 @@ unknown key reported, every error naming the file and the field."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import tomllib
@@ -44,6 +45,20 @@ def load_json(path: str | Path) -> Any:
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: malformed JSON: {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read: {exc}") from None
+
+
+def load_csv_rows(path: str | Path) -> list[list[str]]:
+    """All rows of a CSV file, turning every read failure into an InputError."""
+    path = Path(path)
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            return list(csv.reader(fh))
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, expected a CSV file") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise InputError(f"{path}: cannot read: {exc}") from None
 
 
@@ -131,7 +146,8 @@ class Table:
     def done(self) -> None:
         unknown = sorted(set(self.data) - self.seen)
         if unknown:
-            raise InputError(f"{self._name(unknown[0])}: unknown key")
+            key = unknown[0] if unknown[0].isprintable() else repr(unknown[0])
+            raise InputError(f"{self._name(key)}: unknown key")
 
 
 def check_number(value: Any, name: str, *, positive: bool = False, nonnegative: bool = False,
