@@ -3,8 +3,8 @@
 Pipeline (physical order): scene (floor, distractors, robots, occluders) times
 the lighting gain -> Gaussian blur -> rounding to 8 bits -> sensor noise ->
 JPEG -> global brightness.  Everything static is done once: the lit floor,
-its blurred 8-bit version and, with JPEG on, a small bank of compressed noisy
-floors.  Per frame the renderer copies the static frame and recomputes only the
+its blurred 8-bit version and, with noise or JPEG on, a small bank of noisy
+(compressed) floors.  Per frame the renderer copies the static frame and recomputes only the
 rectangles the moving objects touch (plus the blur margin, widened to whole
 16-px JPEG blocks), so a frame costs little more than the copy.  Those
 rectangles are computed from the complete scene, so the fast frame equals the
@@ -33,6 +33,7 @@ RGB = tuple[int, int, int]
 
 VISIBLE_FRACTION = 0.75          # spec: markers at least three quarters unoccluded
 JPEG_BANK = 8                    # compressed noisy floors kept when JPEG and noise are on
+NOISE_BANK = 8                   # noisy floors kept when noise is on without JPEG
 _LINES = [cv2.LINE_8, cv2.LINE_AA, cv2.LINE_AA]   # body, front bar, back bar
 _SPLIT = [3, 0, 3, 1, 3, 2, 0, 3, 1, 4, 2, 5]      # BGRA -> (A, A, A), (B, G, R)
 _KEEP = (1.0 - np.arange(256, dtype=np.float32) / 255).reshape(1, 256)   # alpha -> 1 - coverage
@@ -64,9 +65,10 @@ class Renderer:
     chessboard lying on the floor at its world pose, under the same light and
     effects.  All randomness comes from `seed`: the same seed and the same
     sequence of calls give the same frames.  Sensor noise is read from a bank
-    two frames long at a random offset per frame; with JPEG on as well, from
-    JPEG_BANK precompressed noisy floors (so the background's noise repeats
-    among 8 patterns)."""
+    two frames long at a random offset: the background comes from NOISE_BANK
+    noisy floors (with JPEG on, JPEG_BANK precompressed ones) made once and
+    picked at random per frame, so its noise repeats among 8 patterns, and the
+    moving objects' rectangles get the same offset's noise afresh."""
 
     def __init__(self, camera: CameraSpec, markers: MarkerGeometry,
                  colours: Sequence[tuple[RGB, RGB]], effects: EffectsSpec, seed: int,
@@ -114,11 +116,13 @@ class Renderer:
         self._noise = fx.NoiseBank((h, w, 3), effects.noise_sigma, noise_rng) \
             if effects.noise_sigma > 0 else None
         self._bases: list[tuple[int, Frame]] = []
-        if effects.jpeg_quality:
-            count = JPEG_BANK if self._noise is not None else 1
+        if effects.jpeg_quality or self._noise is not None:
+            count = (JPEG_BANK if effects.jpeg_quality else NOISE_BANK) if self._noise is not None else 1
             for offset in noise_rng.integers(0, self._noise.offsets if self._noise else 1, count):
-                self._bases.append((int(offset), fx.jpeg(self._add_noise(self._floor_u8.copy(),
-                                                                         int(offset)), effects.jpeg_quality)))
+                base = self._add_noise(self._floor_u8.copy(), int(offset))
+                if effects.jpeg_quality:
+                    base = fx.jpeg(base, effects.jpeg_quality)
+                self._bases.append((int(offset), base))
         self._out = np.empty((h, w, 3), np.uint8)
 
     # -- per-frame pieces ---------------------------------------------------
@@ -138,7 +142,7 @@ class Renderer:
         return fx.add_noise(img, (pos, neg), dst=img)
 
     def _pick(self) -> tuple[int | None, Frame | None]:
-        """This frame's noise offset and, with JPEG, its compressed base frame."""
+        """This frame's noise offset and its noisy (compressed) base frame, if any."""
         if self._bases:
             offset, base = self._bases[int(self._rng.integers(len(self._bases)))]
             return offset if self._noise is not None else None, base
@@ -230,8 +234,6 @@ class Renderer:
         gain = self._gain_at(t)
         if base is None:
             base = self._floor_u8
-            if offset is not None:
-                base = fx.add_noise(base, self._noise.frame(offset), dst=out)
         if gain != 1.0:
             cv2.convertScaleAbs(base, dst=out, alpha=gain)
         elif base is not out:
