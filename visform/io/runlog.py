@@ -9,6 +9,7 @@ Rows are flushed as written, so an interrupted run keeps every finished step.
 from __future__ import annotations
 
 import csv
+from math import isfinite
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ def log_header(n: int) -> list[str]:
 
 
 def _fmt(x: float) -> str:
-    return "" if not np.isfinite(x) else f"{x:.9g}"
+    return f"{x:.9g}" if isfinite(x) else ""
 
 
 class RunLog:
@@ -46,7 +47,7 @@ class RunLog:
         """truth, measured (n, 3); voltages (n, 2) [uR, uL]; error (2n,). NaN in
         `measured` is written as an empty field."""
         per_robot = np.concatenate([truth, measured, voltages], axis=1)  # (n, 8)
-        row = [_fmt(t)] + [_fmt(v) for v in per_robot.ravel()] + [_fmt(v) for v in error]
+        row = [_fmt(v) for v in [float(t), *per_robot.ravel().tolist(), *np.ravel(error).tolist()]]
         self._csv.writerow(row)
         self._fh.flush()
         self.t.append(t)
