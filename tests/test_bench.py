@@ -1,10 +1,12 @@
 """The performance suite runs and reports honestly (issue 8). Speed itself is
-never asserted here: the suite measures it, these tests check the harness."""
+never asserted here: the suite measures it, these tests check the harness
+and the 22-robot scenario it runs."""
 
 import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from visform import bench
@@ -137,3 +139,23 @@ def test_per_call_many_takes_turns_and_keeps_figures_apart(monkeypatch):
     tf, tg = bench.per_call_many([f, g], b)
     assert tf.cpu == pytest.approx([1.0] * 3) and tg.cpu == pytest.approx([3.0] * 3)
     assert log[-4:] == ["f", "g", "f", "g"]
+
+
+def test_formation_22_scenario_is_the_stated_ring_and_converges(tmp_path):
+    from visform import loop, scenario
+    s = scenario.load("formation-22")
+    # the file's comments: seed sim 1 gains (section IV), its robot 1's constants
+    assert s.n == 22 and s.plane == "world"
+    assert list(s.controller.kg) == [30.0] * 42 + [15.0] * 2 and s.controller.a == 50.0
+    assert all(list(r.gains) == [1.0, 1.3, 2.7] for r in s.robots)
+    assert {(r.motor.Kv, r.motor.Tv, r.motor.Kphi, r.motor.Tphi) for r in s.robots} == {
+        (0.0119, 0.132, 0.17, 0.365)}
+    # a ring of radius 0.75 m about the origin (4 decimals in the file), slots 0.214 m apart
+    d = s.formation.desired
+    assert abs(d.mean(axis=0)).max() < 1e-4
+    assert abs(abs(d[:, 0] + 1j * d[:, 1]) - 0.75).max() < 1e-4
+    gaps = abs(np.diff(d[:, 0] + 1j * d[:, 1], append=d[:1, 0] + 1j * d[:1, 1]))
+    assert abs(gaps - 2 * 0.75 * np.sin(np.pi / 22)).max() < 2e-4
+    # it forms: the error norm ends under 1 mm (as paper-sim1's test asks of sim 1)
+    r = loop.run(s, tmp_path, video=False, progress=False)
+    assert r.summary["error_norm_final"] < 1e-3 < r.summary["error_norm_initial"]
