@@ -149,6 +149,25 @@ def test_local_rendering_equals_the_full_frame_pipeline(effects):
         assert d.max() <= 1 and np.count_nonzero(d) < 20
 
 
+@pytest.mark.parametrize("effects", [EffectsSpec(), EffectsSpec(noise_sigma=2.0, blur_sigma=0.6),
+                                     EffectsSpec(noise_sigma=2.0, jpeg_quality=85)],
+                         ids=["none", "noise-blur", "noise-jpeg"])
+def test_frames_redrawn_in_the_renderers_own_buffers_leave_no_trace(effects):
+    """The renderer restores in its buffers only what earlier frames drew: robots
+    jumping across the frame for 40 frames (every base buffer reused several
+    times) must still give the full-frame pipeline's frames."""
+    fast = _renderer(effects, seed=5)
+    slow = _renderer(effects, seed=5)
+    rng = np.random.default_rng(7)
+    for k in range(40):
+        poses = np.column_stack([rng.uniform(-0.6, 0.6, 3), rng.uniform(-0.4, 0.4, 3), rng.uniform(-3, 3, 3)])
+        a = fast.render(poses[: k % 4], k / 30)          # 0 to 3 robots: a buffer may lose them all
+        b = slow.render_reference(poses[: k % 4], k / 30)
+        d = np.abs(a.astype(int) - b)
+        # same bound as the local-rendering test above: float order may flip a rounding
+        assert d.max() <= 1 and np.count_nonzero(d) < 20
+
+
 def test_noise_has_the_configured_sigma():
     clean = _renderer().render(POSES, 0.0).astype(float)
     noisy = _renderer(EffectsSpec(noise_sigma=4.0)).render(POSES, 0.0).astype(float)

@@ -4,9 +4,12 @@ Pipeline (physical order): scene (floor, distractors, robots, occluders) times
 the lighting gain -> Gaussian blur -> rounding to 8 bits -> sensor noise ->
 JPEG -> global brightness.  Everything static is done once: the lit floor,
 its blurred 8-bit version and, with noise or JPEG on, a small bank of noisy
-(compressed) floors.  Per frame the renderer copies the static frame and recomputes only the
+(compressed) floors.  Per frame the renderer recomputes only the
 rectangles the moving objects touch (plus the blur margin, widened to whole
-16-px JPEG blocks), so a frame costs little more than the copy.  Those
+16-px JPEG blocks) over the static frame: in its own buffer (one per base
+frame) it restores the rectangles the last frame drawn there changed, so a
+frame costs the moving objects alone; into a caller's buffer, or under a
+brightness change, it writes the whole static frame first.  Those
 rectangles are computed from the complete scene, so the fast frame equals the
 full-frame pipeline (`render_reference`) up to float rounding.
 """
@@ -123,7 +126,8 @@ class Renderer:
                 if effects.jpeg_quality:
                     base = fx.jpeg(base, effects.jpeg_quality)
                 self._bases.append((int(offset), base))
-        self._out = np.empty((h, w, 3), np.uint8)
+        self._out = np.empty((h, w, 3), np.uint8)      # frames under a brightness change
+        self._held: dict[int, tuple[Frame, list[Rect]]] = {}   # base index -> its frame, rects drawn
 
     # -- per-frame pieces ---------------------------------------------------
 
@@ -141,14 +145,14 @@ class Renderer:
             pos, neg = _view(pos, r), _view(neg, r)
         return fx.add_noise(img, (pos, neg), dst=img)
 
-    def _pick(self) -> tuple[int | None, Frame | None]:
-        """This frame's noise offset and its noisy (compressed) base frame, if any."""
+    def _pick(self) -> tuple[int, int | None, Frame]:
+        """This frame's base: its index (-1: the clean floor), its noise offset
+        (None without noise) and its pixels."""
         if self._bases:
-            offset, base = self._bases[int(self._rng.integers(len(self._bases)))]
-            return offset if self._noise is not None else None, base
-        if self._noise is not None:
-            return int(self._rng.integers(self._noise.offsets)), None
-        return None, None
+            k = int(self._rng.integers(len(self._bases)))
+            offset, base = self._bases[k]
+            return k, offset if self._noise is not None else None, base
+        return -1, None, self._floor_u8
 
     def _robot_shapes(self, poses: Poses) -> list[tuple[int, Rect, NDArray[np.int32]]]:
         """(robot index, clipped pixel rectangle, fixed-point corners (12, 2) of
@@ -227,17 +231,24 @@ class Renderer:
 
     def render(self, poses: Poses, t: float, out: Frame | None = None) -> Frame:
         """The frame (H, W, 3) uint8 BGR for world poses (n, 3) at time t (s).
-        Without `out` it is written into an internal buffer that the next call
+        Without `out` it is written into an internal buffer that a later call
         overwrites: copy it to keep it."""
-        out = self._out if out is None else out
-        offset, base = self._pick()
+        k, offset, base = self._pick()
         gain = self._gain_at(t)
-        if base is None:
-            base = self._floor_u8
-        if gain != 1.0:
+        dirty: list[Rect] | None = None
+        if out is None and gain != 1.0:
+            out = self._out
+        if out is not None and gain != 1.0:
             cv2.convertScaleAbs(base, dst=out, alpha=gain)
-        elif base is not out:
+        elif out is not None:
             np.copyto(out, base)
+        else:   # one buffer per base: restore only what the last frame drawn on it changed
+            if k not in self._held:
+                self._held[k] = (base.copy(), [])
+            out, dirty = self._held[k]
+            for r in dirty:
+                _view(out, r)[...] = _view(base, r)
+            dirty.clear()
         sprites = self._robot_sprites(np.asarray(poses, float)) + self._occluder_sprites(t)
         jpeg = bool(self.effects.jpeg_quality)
         for s in sprites:
@@ -253,12 +264,14 @@ class Renderer:
                 cv2.convertScaleAbs(patch, dst=_view(out, paste), alpha=gain)
             else:
                 _view(out, paste)[...] = patch
+            if dirty is not None:
+                dirty.append(paste)
         return out
 
     def render_reference(self, poses: Poses, t: float) -> Frame:
         """The same frame through the plain full-frame pipeline (slow; for
         checking `render`).  Draws the same random numbers as `render`."""
-        offset, _ = self._pick()
+        _, offset, _ = self._pick()
         sprites = self._robot_sprites(np.asarray(poses, float)) + self._occluder_sprites(t)
         whole = (0, 0, *self.size)
         return cv2.convertScaleAbs(self._finish(sprites, whole, whole, offset), alpha=self._gain_at(t))
