@@ -68,14 +68,15 @@ def blobs(masks: NDArray, small: bool = True) -> Blobs:
     h = masks.shape[1] - 1
     _, labels, stats, cents = cv2.connectedComponentsWithStats(
         mosaic(masks), connectivity=8, ltype=cv2.CV_16U if small else cv2.CV_32S)
-    stats, cents = stats[1:], cents[1:]
-    patch = stats[:, cv2.CC_STAT_TOP] // (h + 1)
-    centroid = cents - np.stack([np.zeros(len(patch)), patch * (h + 1.0)], axis=1)
-    x, y, w, hh = (stats[:, k].astype(np.intp) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
-                                                         cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+    stats = stats[1:].astype(np.intp)
+    x, y, w, hh = (stats[:, k] for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
+                                         cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+    patch = y // (h + 1)
+    centroid = cents[1:].copy()
+    centroid[:, 1] -= patch * (h + 1.0)
     y = y - patch * (h + 1)
     box = np.stack([x, x + w - 1, y, y + hh - 1], axis=1)
-    return Blobs(labels, patch.astype(np.intp), stats[:, cv2.CC_STAT_AREA].astype(float), centroid,
+    return Blobs(labels, patch, stats[:, cv2.CC_STAT_AREA].astype(float), centroid,
                  np.maximum(w, hh).astype(float), box)
 
 
@@ -125,7 +126,7 @@ def soft_centroids(b: Blobs, chosen: NDArray[np.intp], pixels: Patches, directio
     support = cv2.dilate(support.view(np.uint8).reshape(npatch * h1, w), _KERNEL).reshape(npatch, h1, w)
     support[:, -1] = 0
     weights = (pixels.reshape(npatch, h1 * w, 3).astype(np.float32)
-               @ directions.astype(np.float32)[:, :, None])[:, :, 0]
+               @ directions.astype(np.float32, copy=False)[:, :, None])[:, :, 0]
     weights -= levels.astype(np.float32)[:, None]
     weights *= support.reshape(npatch, h1 * w)
     m = weights @ moment_grid(h1, w)

@@ -203,28 +203,32 @@ class Tracker:
         soft, weights = bl.soft_centroids(found, chosen, pixels, dirs, levels)
         soft += origins
         area = np.where(have, found.area[c], np.nan).reshape(m, 2)
-        if (origins == 0).any() or (origins == np.subtract(self.size, side)).any():   # a patch at the edge
+        ok = (have.reshape(m, 2).all(axis=1)
+              & (body.max(axis=1) < p.body_dark * px[:2 * m].max(axis=1).reshape(m, 2).min(axis=1)))
+        edge = bool((origins == 0).any() or (origins == np.subtract(self.size, side)).any())
+        if edge:        # a patch at the frame's edge: bars cut by it
             box = found.box[c] + np.repeat(origins, 2, axis=1)
             cut = (have & ((box[:, 0] <= 0) | (box[:, 2] <= 0) | (box[:, 1] >= self.size[0] - 1)
                            | (box[:, 3] >= self.size[1] - 1))).reshape(m, 2)
-        else:
-            cut = np.zeros((m, 2), bool)
-        ok = (have.reshape(m, 2).all(axis=1) & ~cut.all(axis=1)
-              & (body.max(axis=1) < p.body_dark * px[:2 * m].max(axis=1).reshape(m, 2).min(axis=1)))
-        one = np.flatnonzero(cut.any(axis=1) & ok)
-        if len(one):    # a bar cut by the frame's edge: complete it from its partner
-            b = cut[one].argmax(axis=1)
-            pc, pp = 2 * one + b, 2 * one + 1 - b
-            soft[pc] = _complete(soft[pc], soft[pp], weights[pp], origins[pp], side, self.size)
-            ok[one] &= area[one, b] >= p.edge_fraction * area[one, 1 - b]
+            ok &= ~cut.all(axis=1)
+            one = np.flatnonzero(cut.any(axis=1) & ok)
+            if len(one):    # a bar cut by the frame's edge: complete it from its partner
+                b = cut[one].argmax(axis=1)
+                pc, pp = 2 * one + b, 2 * one + 1 - b
+                soft[pc] = _complete(soft[pc], soft[pp], weights[pp], origins[pp], side, self.size)
+                ok[one] &= area[one, b] >= p.edge_fraction * area[one, 1 - b]
         # bars partly hidden (by an occluder, another robot, a hand): against the learned
         # areas, both much smaller -> not reported; one smaller -> rebuilt from its
         # partner's axis and the learned spacing
         learned = self.geom[robots]
         frac = area / np.where(np.isfinite(learned[:, 1:3]), learned[:, 1:3], area)
-        damaged = (frac < p.whole_fraction) & (frac < 0.9 * frac[:, ::-1]) & ~cut
+        damaged = (frac < p.whole_fraction) & (frac < 0.9 * frac[:, ::-1])
+        if edge:
+            damaged &= ~cut
         ok &= ~(frac < p.hidden_fraction).all(axis=1)
-        one = np.flatnonzero(damaged.any(axis=1) & ~damaged.all(axis=1) & ok & np.isfinite(learned[:, 0]))
+        partial = damaged.any(axis=1)
+        one = np.flatnonzero(partial & ~damaged.all(axis=1) & ok & np.isfinite(learned[:, 0])) \
+            if partial.any() else ()
         if len(one):
             b = damaged[one].argmax(axis=1)
             pc, pp = 2 * one + b, 2 * one + 1 - b
@@ -232,7 +236,8 @@ class Tracker:
             normal = np.column_stack([np.cos(across), np.sin(across)])
             sign = np.where(np.einsum("kc,kc->k", soft[pc] - soft[pp], normal) < 0, -1.0, 1.0)
             soft[pc] = soft[pp] + (sign * learned[one, 0])[:, None] * normal
-        partial = cut.any(axis=1) | damaged.any(axis=1)
+        if edge:
+            partial |= cut.any(axis=1)
         bars = soft.reshape(m, 2, 2)
         fb = bars[:, 0] - bars[:, 1]
         spacing = np.hypot(fb[:, 0], fb[:, 1])
@@ -406,7 +411,7 @@ def _axis(weights: NDArray, side: int) -> Vector:
 def _sample(frame: Frame, pts: Points) -> NDArray[np.float64]:
     """BGR (m, 3) of the pixels nearest `pts` (m, 2), clipped to the frame (NaN: pixel 0, 0)."""
     h, w = frame.shape[:2]
-    q = np.nan_to_num(pts, nan=0.0).round().astype(np.intp)
+    q = np.rint(np.where(np.isnan(pts), 0.0, pts)).astype(np.intp)
     np.clip(q, 0, [w - 1, h - 1], out=q)
     return frame[q[:, 1], q[:, 0]].astype(float)
 
