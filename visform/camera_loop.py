@@ -21,17 +21,21 @@ from visform.loop import Measurement
 from visform.report.overlay import draw_overlay, open_writer
 from visform.scenario import Scenario
 from visform.vision.colours import MarkerColours
-from visform.vision.tracker import Tracker
+from visform.vision.tracker import Detections, Tracker
 
 
 class CameraSensing:
     """Measurement for image-plane runs, with the optional annotated video
-    and lossless recording of the camera stream."""
+    and lossless recording of the camera stream. `faults` (a
+    :class:`visform.faults.FaultInjector`) alters what the camera sees and which
+    frames reach the tracker."""
 
     def __init__(self, s: Scenario, world, out: Path, video: bool = True, record: str | None = None,
-                 calibration=None):
+                 calibration=None, faults=None):
         self.s = s
         self.world = world
+        self.faults = faults
+        self.missed = Detections(np.zeros(s.n, bool), np.full((s.n, 2), np.nan), np.full(s.n, np.nan))
         cam = s.camera
         self.homography = cam.homography()
         self.est = EstimationSpec.from_table(Table(s.extra.get("estimation", {}),
@@ -72,13 +76,17 @@ class CameraSensing:
         return jv, jphi
 
     def measure(self, t: float) -> Measurement:
-        frame = self.renderer.render(self.world.poses, t)
+        poses = self.world.poses
+        frame = self.renderer.render(poses, t)
+        if self.faults is not None:
+            frame = self.faults.camera(frame, poses, t)      # occluders, lighting, noise bursts
         self.frames += 1
         if self.record is not None:
             self.record.write(frame)
         self.queue.append(frame if self.queue.maxlen == 1 else frame.copy())
         seen = self.queue[0]
-        det = self.tracker.update(seen)
+        delivered = seen if self.faults is None else self.faults.deliver(seen, t)
+        det = self.missed if delivered is None else self.tracker.update(delivered)   # dropped: coast
         z = np.column_stack([det.uv, det.heading])
         f = self.filter.update(z, det.detected)
         speed, turn = image_rates(f.pose, f.rates)
@@ -89,9 +97,10 @@ class CameraSensing:
         if self.video is not None:
             desired = self.s.formation.at(t)[0]
             label = f"t = {t:5.2f} s   J_v = {np.nanmean(J_v):.0f} px/m"
-            self.video.write(draw_overlay(seen, det.detected, det.uv, det.heading, desired, label))
+            self.video.write(draw_overlay(seen if delivered is None else delivered, det.detected,
+                                          det.uv, det.heading, desired, label))
         pose = np.where(np.isfinite(f.pose), f.pose, np.nan)
-        return Measurement(pose, speed, turn, J_v, J_phi)
+        return Measurement(pose, speed, turn, J_v, J_phi, f.coasting, f.age > self.est.max_coast)
 
     def applied(self, voltages: np.ndarray) -> None:
         self.last_u = voltages

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 import traceback
 
 from visform.errors import InputError
@@ -143,13 +145,22 @@ def scenarios_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _terminate(signum, frame):  # noqa: ARG001
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     module, func = args.handler.split(":")
+    # SIGTERM ends every subcommand as Ctrl-C does: outputs closed, exit 130 (an
+    # ignored SIGTERM stays ignored; signals are only caught in the main thread).
+    catch = (threading.current_thread() is threading.main_thread()
+             and signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN)
+    previous = signal.signal(signal.SIGTERM, _terminate) if catch else None
     try:
         return int(getattr(importlib.import_module(module), func)(args) or 0)
     except InputError as exc:
-        sys.stderr.write(f"visform: error: {exc}\n")
+        sys.stderr.write("visform: error: {}\n".format(str(exc).replace("\n", "\\n")))   # one line
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("visform: interrupted\n")
@@ -160,6 +171,9 @@ def main(argv: list[str] | None = None) -> int:
         traceback.print_exc()
         sys.stderr.write("visform: internal error (exit 1); please report it with the traceback above\n")
         return 1
+    finally:
+        if catch:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 if __name__ == "__main__":

@@ -13,8 +13,10 @@ Two kinds of sensing share one loop:
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, replace
 from datetime import datetime
@@ -25,6 +27,7 @@ from tqdm import tqdm
 
 from visform import scenario as scenario_mod
 from visform.errors import InputError
+from visform.faults import FaultInjector
 from visform.formation.controller import control_step
 from visform.formation.error_model import formation_error
 from visform.formation.robot_laws import RobotLaws
@@ -44,6 +47,8 @@ class Measurement:
     turn_rate: np.ndarray   # (n,) heading rate
     J_v: np.ndarray | None = None     # (n,) image Jacobians (image plane only)
     J_phi: np.ndarray | None = None
+    coasting: np.ndarray | None = None  # (n,) bool: estimate extrapolated this step (image plane)
+    stale: np.ndarray | None = None     # (n,) bool: not seen for longer than the estimator coasts
 
 
 class IdealSensing:
@@ -85,8 +90,38 @@ class StepSchedule:
         return np.tile(u, (self.n, 1))
 
 
-class Interrupted(Exception):
-    """SIGTERM during a run: treated like Ctrl-C."""
+MAX_STEPS = 1e9   # control steps a run may have (a year at 30 frames/s): beyond, a typo
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM outside the control loop: treated like Ctrl-C (exit 130)."""
+
+
+class _StopSignals:
+    """While installed, SIGINT and SIGTERM only note that a stop was asked for:
+    the loop ends after the step in progress and the outputs are written whole
+    (no half row, no half summary). Main thread only; an ignored signal stays
+    ignored."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.asked = False
+        self._old: dict = {}
+
+    def _note(self, signum, frame):  # noqa: ARG002
+        self.asked = True
+
+    def __enter__(self) -> "_StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                if signal.getsignal(sig) is not signal.SIG_IGN:
+                    self._old[sig] = signal.signal(sig, self._note)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, signal.SIG_DFL if old is None else old)
 
 
 @dataclass
@@ -100,21 +135,28 @@ def _raise_interrupted(signum, frame):  # noqa: ARG001
 
 
 def make_sensing(s: Scenario, world: World, out: Path, video: bool, record: str | None,
-                 calibration):
+                 calibration, faults: FaultInjector | None = None):
     if s.plane == "world":
         return IdealSensing(world)
     from visform.camera_loop import CameraSensing
 
-    return CameraSensing(s, world, out, video=video, record=record, calibration=calibration)
+    return CameraSensing(s, world, out, video=video, record=record, calibration=calibration,
+                         faults=faults)
 
 
 def run(s: Scenario, out: Path, video: bool = True, record: str | None = None,
         calibration=None, progress: bool | None = None) -> RunResult:
-    """Run scenario `s`, writing log.csv, summary.json and the figures into `out`."""
+    """Run scenario `s`, writing log.csv, summary.json and the figures into `out`.
+    SIGINT or SIGTERM ends the run after the step in progress (summary
+    ``"interrupted": true``)."""
+    if not s.timing.duration / s.timing.control_dt <= MAX_STEPS:
+        raise InputError(f"{Path(s.source).name or s.name}: duration: {s.timing.duration:g} s is more "
+                         f"than {MAX_STEPS:g} control steps of {s.timing.control_dt:g} s")
+    faults = FaultInjector.from_scenario(s)
     out.mkdir(parents=True, exist_ok=True)
     world = World.from_scenario(s)
     laws = RobotLaws.from_scenario(s)
-    sensing = make_sensing(s, world, out, video, record, calibration)
+    sensing = make_sensing(s, world, out, video, record, calibration, faults)
     dt = s.timing.control_dt
     steps = int(round(s.timing.duration / dt))
     kg, a = s.controller.kg, s.controller.a
@@ -126,32 +168,46 @@ def run(s: Scenario, out: Path, video: bool = True, record: str | None = None,
     wall0 = time.perf_counter()
     show = sys.stderr.isatty() if progress is None else progress
     bar = tqdm(total=steps, desc=s.name, unit="step", disable=not show, leave=False)
-    try:
-        for k in range(steps):
-            t = k * dt
-            m = sensing.measure(t)
-            xi_d, xi_d_dot = s.formation.at(t)
-            if schedule is None and np.all(np.isfinite(m.pose)):
-                u, e = control_step(laws, m.pose[:, :2], m.pose[:, 2], m.speed, m.turn_rate,
-                                    xi_d, xi_d_dot, kg, a, m.J_v, m.J_phi)
-            else:
-                # Open-loop schedule, or a robot never acquired yet: the formation
-                # law couples all robots through J^-1, so they wait in place.
-                e = formation_error(m.pose[:, :2], xi_d)
-                u = zero if schedule is None else schedule.voltages(t)
-            log.write(t, world.poses, m.pose, u, e)
-            sensing.applied(u)
-            world.step_to(u, (k + 1) * dt)
-            bar.update()
-    except (KeyboardInterrupt, Interrupted):
-        interrupted = True
-    finally:
-        bar.close()
-        log.close()
-        extra = sensing.close()
-    summary = summarise(s, log, time.perf_counter() - wall0, interrupted, extra)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    write_figures(s, log, out)
+    with _StopSignals() as stop:
+        try:
+            for k in range(steps):
+                if stop.asked:
+                    interrupted = True
+                    break
+                t = k * dt
+                faults.world(world, t)
+                m = sensing.measure(t)
+                xi_d, xi_d_dot = s.formation.at(t)
+                if schedule is None and np.all(np.isfinite(m.pose)):
+                    u, e = control_step(laws, m.pose[:, :2], m.pose[:, 2], m.speed, m.turn_rate,
+                                        xi_d, xi_d_dot, kg, a, m.J_v, m.J_phi)
+                else:
+                    # Open-loop schedule, or a robot never acquired yet: the formation
+                    # law couples all robots through J^-1, so they wait in place.
+                    e = formation_error(m.pose[:, :2], xi_d)
+                    u = zero if schedule is None else schedule.voltages(t)
+                u = faults.guard(u)      # last guard: non-finite -> 0 V, |u| <= u_max, counted
+                if m.stale is not None and m.stale.any():
+                    u = np.where(m.stale[:, None], 0.0, u)   # long unseen: stopped, not driven blind
+                faults.observe(t, m.coasting, m.stale)
+                truth = world.poses
+                log.write(t, truth, m.pose, u, e)
+                sensing.applied(u)
+                world.step_to(faults.actuate(u, truth, t), (k + 1) * dt)
+                bar.update()
+        except KeyboardInterrupt:        # how signals arrive outside the main thread
+            interrupted = True
+        finally:
+            bar.close()
+            log.close()
+            extra = sensing.close()
+        arr = log.arrays()
+        extra.update(faults.report(arr["t"], arr["truth"]))
+        summary = summarise(s, log, time.perf_counter() - wall0, interrupted, extra)
+        tmp = out / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(tmp, out / "summary.json")    # never a half-written summary
+        write_figures(s, log, out)
     return RunResult(summary, out)
 
 
@@ -165,8 +221,8 @@ def summarise(s: Scenario, log: RunLog, wall: float, interrupted: bool, extra: d
         "n": s.n,
         "duration": float(len(arr["t"]) * s.timing.control_dt),
         "steps": int(len(arr["t"])),
-        "error_norm_initial": float(norms[0]) if len(norms) else None,
-        "error_norm_final": float(norms[-1]) if len(norms) else None,
+        "error_norm_initial": float(norms[0]) if len(norms) and np.isfinite(norms[0]) else None,
+        "error_norm_final": float(norms[-1]) if len(norms) and np.isfinite(norms[-1]) else None,
         "settle_time": settle_time(arr["t"], norms),
         "max_abs_voltage": float(np.max(np.abs(arr["voltages"]))) if len(arr["t"]) else 0.0,
         "wall_time_s": round(wall, 3),
@@ -226,8 +282,9 @@ def run_command(args) -> int:
         signal.signal(signal.SIGTERM, previous)
     sm = result.summary
     settle = "never" if sm["settle_time"] is None else f"{sm['settle_time']:.2f} s"
+    norms = [("-" if sm[k] is None else f"{sm[k]:.4g}") for k in ("error_norm_initial", "error_norm_final")]
     print(f"{s.name}: {sm['steps']} steps, {sm['duration']:.1f} s simulated in {sm['wall_time_s']:.1f} s; "
-          f"error norm {sm['error_norm_initial']:.4g} -> {sm['error_norm_final']:.4g} {sm['units']}, "
+          f"error norm {norms[0]} -> {norms[1]} {sm['units']}, "
           f"settled (1 %) at {settle}; max |u| {sm['max_abs_voltage']:.2f} V")
     print(f"outputs in {out}/")
     if sm["interrupted"]:

@@ -97,12 +97,14 @@ class PosesWriter:
     def write(self, frame: int, t: float, det: Detections, pose_f: NDArray, rates: NDArray,
               world: NDArray | None = None) -> None:
         """One frame's rows; `world` (n, 6) raw and filtered world poses."""
+        rows = []
         for i, rid in enumerate(self.ids):
             d = bool(det.detected[i])
             raw = [_num(det.uv[i, 0]), _num(det.uv[i, 1]), _num(det.heading[i])] if d else ["", "", ""]
             extra = [] if world is None else [_num_world(x) for x in world[i]]
-            self.csv.writerow([frame, f"{t:.6f}", rid, int(d), *raw,
-                               *(_num(x) for x in pose_f[i]), *(_num(x) for x in rates[i]), *extra])
+            rows.append([frame, f"{t:.6f}", rid, int(d), *raw,
+                         *(_num(x) for x in pose_f[i]), *(_num(x) for x in rates[i]), *extra])
+        self.csv.writerows(rows)   # one call: an interrupt never leaves half a frame
         self.fh.flush()
 
     def close(self) -> None:

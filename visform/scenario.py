@@ -148,12 +148,16 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
     ids = [r.id for r in robots]
     if len(set(ids)) != n:
         raise InputError(f"{filename}: robots: duplicate id")
+    same = [r.id for r in robots if r.front == r.back]
+    if same:
+        raise InputError(f"{filename}: robots: robot {same[0]}'s front and back colours are equal "
+                         "(its heading would be ambiguous)")
     pairs = [(r.front, r.back) for r in robots]
     if len(set(pairs)) != n:
         raise InputError(f"{filename}: robots: two robots share the same (front, back) colours")
 
     timing_t = top.table("timing")
-    physics_dt = timing_t.float("physics_dt", 0.002, positive=True)
+    physics_dt = timing_t.float("physics_dt", 0.002, positive=True, low=1e-5)  # finer: endless runs
     control_dt = timing_t.float("control_dt", 0.02, positive=True)
     timing_t.done()
     if control_dt < physics_dt:
