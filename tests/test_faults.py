@@ -361,8 +361,20 @@ def test_faults_are_deterministic(tmp_path):
 
 
 def test_builtin_fault_demo_parses():
-    s = scenario.load("paper-experiment-faults")
+    s = scenario.load("experiment-faults")
     faults, tol = parse_faults(s.extra["faults"], s)
     assert [f.kind for f in faults] == ["occlusion", "frame_drops", "noise", "lighting", "push", "latency",
                                         "motor"]                          # in order of t_on
     assert tol == 2.0
+
+
+@pytest.mark.slow
+def test_builtin_fault_demo_recovers_from_every_fault(tmp_path):
+    # Seven faults in one 36 s run; measured recoveries 2.5 s (occlusion), 2.1 s
+    # (push), 5.1 s (weak motors), 0 for the rest; bound 7 s each.
+    res = run(scenario.load("experiment-faults"), tmp_path, video=False, progress=False)
+    sm = res.summary
+    assert len(sm["faults"]) == 7
+    for rec in sm["faults"]:
+        assert rec["recovery_s"] is not None and rec["recovery_s"] <= 7.0, rec
+    assert sm["voltage_guard"] == {"nonfinite": 0, "clipped": 0} and sm["max_abs_voltage"] <= 12.0
