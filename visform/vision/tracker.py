@@ -61,6 +61,7 @@ Vector = NDArray[np.float64]    # (n,)
 Mask = NDArray[np.bool_]        # (n,)
 
 _G = MarkerGeometry()
+_FRONT_BACK = np.array([1.0, -1.0])[None, :, None]   # (1, 2, 1): +half for the front bar, -half the back
 SPACING_RATIO_PRIOR = 2 * _G.bar_offset / np.sqrt(_G.bar_length * _G.bar_width)  # spacing / sqrt(bar area)
 
 
@@ -127,6 +128,8 @@ class Tracker:
         twin = (flat[0::2][:, None] == flat[1::2][None]) & (flat[1::2][:, None] == flat[0::2][None])
         self._twins = [(int(i), int(k)) for i, k in zip(*np.nonzero(np.triu(twin)))]
         self.travel = np.zeros(n)                # px driven along the heading since acquisition
+        self._nan_bars, self._nan_meas = np.full((n, 2, 2), np.nan), np.full((n, 4), np.nan)
+        self._log_tol, self._turn_gate = np.log1p(params.spacing_tol), np.radians(params.turn_gate_deg)
 
     # -- per frame --------------------------------------------------------------------------
     def update(self, frame: Frame) -> Detections:
@@ -136,8 +139,8 @@ class Tracker:
                              f"got shape {frame.shape} {frame.dtype}")
         p = self.params
         found = np.zeros(self.n, bool)
-        bars = np.full((self.n, 2, 2), np.nan)
-        meas = np.full((self.n, 4), np.nan)
+        bars = self._nan_bars.copy()
+        meas = self._nan_meas.copy()
 
         # robots seen last frame, with a learned marker geometry (a marker first seen
         # partly hidden or cut by the edge has none yet: it is searched for again)
@@ -145,13 +148,16 @@ class Tracker:
         if len(idx):
             pred = self.pose[idx] + self.rate[idx]
             g = self.geom[idx]
-            half = (g[:, 0] / 2)[:, None] * np.column_stack([np.cos(pred[:, 2]), np.sin(pred[:, 2])])
-            targets = np.stack([pred[:, :2] + half, pred[:, :2] - half], axis=1)
+            half = np.empty((len(idx), 1, 2))
+            np.cos(pred[:, 2], out=half[:, 0, 0])
+            np.sin(pred[:, 2], out=half[:, 0, 1])
+            half *= (g[:, 0] / 2)[:, None, None]
+            targets = pred[:, None, :2] + half * _FRONT_BACK          # front = centre + half, back = - half
             turn = np.abs(self.rate[idx, 2])
             margin = p.margin_px + float(np.max(np.hypot(self.rate[idx, 0], self.rate[idx, 1])
                                                 + g[:, 0] / 2 * turn))
-            ok, b, mm = self._measure(frame, idx, targets, margin, g, np.log1p(p.spacing_tol),
-                                      pred[:, 2], np.radians(p.turn_gate_deg) + 2 * turn)
+            ok, b, mm = self._measure(frame, idx, targets, margin, g, self._log_tol,
+                                      pred[:, 2], self._turn_gate + 2 * turn)
             found[idx], bars[idx], meas[idx] = ok, b, mm
             if len(self._same[0]):
                 clash = self._clashes(bars, found)
@@ -162,7 +168,7 @@ class Tracker:
         if len(lost):
             self._acquire(frame, lost, found, bars, meas)
 
-        uv = bars.mean(axis=1)
+        uv = (bars[:, 0] + bars[:, 1]) / 2
         d = bars[:, 0] - bars[:, 1]
         heading = np.arctan2(d[:, 1], d[:, 0])
         self._learn(found, uv, heading, meas)
@@ -245,7 +251,7 @@ class Tracker:
                & (np.abs(wrap(np.arctan2(fb[:, 1], fb[:, 0]) - heading)) <= turn_gate))
         bars[~ok] = np.nan
         extent = np.where(have, found.extent[c], np.nan).reshape(m, 2).max(axis=1)
-        geometry = np.column_stack([spacing, area, extent])
+        geometry = np.concatenate([spacing[:, None], area, extent[:, None]], axis=1)
         geometry[partial] = np.nan           # nothing to learn from a partly seen marker
         return ok, bars, geometry
 
@@ -345,7 +351,7 @@ class Tracker:
     def _learn(self, found: Mask, uv: Points, heading: Vector, meas: NDArray) -> None:
         """Motion and the learned marker geometry from this frame."""
         a = self.params.learn_rate
-        pose = np.column_stack([uv, heading])
+        pose = np.concatenate([uv, heading[:, None]], axis=1)
         step = pose - self.pose
         step[:, 2] = wrap(step[:, 2])
         cont = found & self.tracked
