@@ -122,7 +122,9 @@ def soft_centroids(b: Blobs, chosen: NDArray[np.intp], pixels: Patches, directio
     proportional to the bar's coverage of an anti-aliased pixel, so edge pixels
     count by the part of them the bar covers."""
     npatch, h1, w = pixels.shape[:3]
-    support = (b.labels.reshape(npatch, h1, w) == np.where(chosen >= 0, chosen + 1, -1)[:, None, None])
+    # label k + 1 of blob k; -1 (65535 in 16-bit labels, of which there are fewer) matches none
+    target = np.where(chosen >= 0, chosen + 1, -1).astype(b.labels.dtype)
+    support = b.labels.reshape(npatch, h1, w) == target[:, None, None]
     support = cv2.dilate(support.view(np.uint8).reshape(npatch * h1, w), _KERNEL).reshape(npatch, h1, w)
     support[:, -1] = 0
     weights = (pixels.reshape(npatch, h1 * w, 3).astype(np.float32)
