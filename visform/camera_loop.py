@@ -42,7 +42,8 @@ class CameraSensing:
                                                    f"{Path(s.source).name or s.name}: estimation"))
         J_v0, J_phi0 = self._priors(calibration)
         colours = [(r.front, r.back) for r in s.robots]
-        self.renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena)
+        self.renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena,
+                                 board=s.board)
         self.tracker = Tracker([MarkerColours(r.id, r.front, r.back) for r in s.robots], cam.size,
                                colour_classes=classes_from_calibration(calibration))   # [colours], if any
         dt = s.timing.control_dt

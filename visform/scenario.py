@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from visform.calibrate.board import BoardSpec
 from visform.camera.spec import CameraSpec, EffectsSpec, MarkerGeometry
 from visform.errors import InputError
 from visform.io.tables import Table, check_rgb, load_toml
@@ -92,6 +93,7 @@ class Scenario:
     effects: EffectsSpec
     source: str = ""    # where it was read from
     extra: dict = field(default_factory=dict)   # tables owned by later stages (estimation, faults)
+    board: BoardSpec | None = None   # a calibration chessboard lying on the floor, if any
 
     @property
     def n(self) -> int:
@@ -185,6 +187,7 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
     camera = CameraSpec.from_table(top.table("camera"))
     effects = EffectsSpec.from_table(top.table("effects"))
     extra = {k: top.raw(k) for k in ("estimation", "faults", "step_test") if top.has(k)}
+    board = BoardSpec.from_table(top.table("board")) if top.has("board") else None
     top.done()
 
     if plane == "image":
@@ -193,7 +196,7 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
         timing = Timing(duration, physics_dt, control_dt)
     return Scenario(name, description, plane, seed, timing, controller,
                     FormationSpec(desired, velocity), arena, robots, markers, camera,
-                    effects, source, extra)
+                    effects, source, extra, board)
 
 
 def _robot(t: Table) -> RobotSpec:

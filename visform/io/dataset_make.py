@@ -85,7 +85,7 @@ def make_dataset(s: scenarios.Scenario, out: str | Path, frames: int, effects: E
     """Render `frames` frames of scenario `s` with `effects` into dataset `out`."""
     times, poses = simulate(s, frames, seed)
     colours = [(r.front, r.back) for r in s.robots]
-    renderer = Renderer(s.camera, s.markers, colours, effects, seed, arena=s.arena)
+    renderer = Renderer(s.camera, s.markers, colours, effects, seed, arena=s.arena, board=s.board)
     ids = [r.id for r in s.robots]
     labels = frame_labels(renderer, times, poses, ids)
     meta = {
