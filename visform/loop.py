@@ -93,10 +93,6 @@ class StepSchedule:
 MAX_STEPS = 1e9   # control steps a run may have (a year at 30 frames/s): beyond, a typo
 
 
-class Interrupted(KeyboardInterrupt):
-    """SIGTERM outside the control loop: treated like Ctrl-C (exit 130)."""
-
-
 class _StopSignals:
     """While installed, SIGINT and SIGTERM only note that a stop was asked for:
     the loop ends after the step in progress and the outputs are written whole
@@ -128,10 +124,6 @@ class _StopSignals:
 class RunResult:
     summary: dict
     out: Path
-
-
-def _raise_interrupted(signum, frame):  # noqa: ARG001
-    raise Interrupted()
 
 
 def make_sensing(s: Scenario, world: World, out: Path, video: bool, record: str | None,
@@ -275,11 +267,8 @@ def run_command(args) -> int:
         raise InputError(f"--record: scenario {s.name} is a world-plane run and has no camera")
     out = Path(args.out) if args.out else Path("runs") / f"{s.name}-{datetime.now():%Y%m%d-%H%M%S}"
     _check_writable(out)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupted)
-    try:
-        result = run(s, out, video=not args.no_video, record=args.record, calibration=calibration)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    # SIGTERM before the loop starts is Ctrl-C (cli.main); inside it, run() ends the step first.
+    result = run(s, out, video=not args.no_video, record=args.record, calibration=calibration)
     sm = result.summary
     settle = "never" if sm["settle_time"] is None else f"{sm['settle_time']:.2f} s"
     norms = [("-" if sm[k] is None else f"{sm[k]:.4g}") for k in ("error_norm_initial", "error_norm_final")]
