@@ -25,7 +25,7 @@ def patch_origins(centres: Points, side: int, size: tuple[int, int]) -> NDArray[
     """Top-left corners (b, 2) of `side`-px square patches centred near `centres`,
     moved inside a frame of `size` (width, height) so that none is cut."""
     hi = np.array([size[0] - side, size[1] - side])
-    return np.clip(np.rint(np.asarray(centres) - (side - 1) / 2.0), 0, hi).astype(np.intp)
+    return np.minimum(np.maximum(np.rint(np.asarray(centres) - (side - 1) / 2.0), 0), hi).astype(np.intp)
 
 
 def gather(frame: Frame, origins: NDArray[np.intp], side: int) -> Patches:

@@ -418,7 +418,7 @@ def _sample(frame: Frame, pts: Points) -> NDArray[np.float64]:
     """BGR (m, 3) of the pixels nearest `pts` (m, 2), clipped to the frame (NaN: pixel 0, 0)."""
     h, w = frame.shape[:2]
     q = np.rint(np.where(np.isnan(pts), 0.0, pts)).astype(np.intp)
-    np.clip(q, 0, [w - 1, h - 1], out=q)
+    np.minimum(np.maximum(q, 0, out=q), (w - 1, h - 1), out=q)      # np.clip, without its overhead
     return frame[q[:, 1], q[:, 0]].astype(float)
 
 
