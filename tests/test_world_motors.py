@@ -12,7 +12,8 @@ from scipy.integrate import quad
 
 from visform.camera.spec import MarkerGeometry
 from visform.scenario import MotorModel, RobotSpec
-from visform.world import World, lag_coefficients, wrap_angle
+from visform.angles import wrap_angle
+from visform.world import World, lag_coefficients
 
 DT = 0.002      # s physics step
 CONTROL = 0.02  # s between reads

@@ -37,7 +37,7 @@ from visform.camera.homography import unproject, unproject_heading
 from visform.calibrate.file import read_calibration, write_table
 from visform.errors import InputError
 from visform.io.tables import load_csv_rows
-from visform.estimation.alphabeta import wrap
+from visform.angles import wrap_angle as wrap
 from visform.scenario import MotorModel
 
 Series = NDArray[np.float64]    # (T,)

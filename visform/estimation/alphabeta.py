@@ -36,6 +36,7 @@ import numpy as np
 from filterpy.gh import GHFilter
 from numpy.typing import ArrayLike, NDArray
 
+from visform.angles import wrap_angle as wrap
 from visform.io.tables import Table
 
 Poses = NDArray[np.float64]    # (n, 3) [u, v, heading]
@@ -44,11 +45,6 @@ Mask = NDArray[np.bool_]       # (n,)
 Vector = NDArray[np.float64]   # (n,)
 
 HEADING = 2  # column of the angle
-
-
-def wrap(a: ArrayLike) -> NDArray[np.float64]:
-    """Angles wrapped to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
 
 
 def gains_critically_damped(theta: float) -> tuple[float, float]:

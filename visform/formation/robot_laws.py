@@ -40,20 +40,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from visform.angles import wrap_angle
+
 PerRobot = NDArray[np.float64]    # (n,)
 Mask = NDArray[np.bool_]          # (n,)
 Velocities = NDArray[np.float64]  # (n, 2) reference velocities xi_ri'
 Voltages = NDArray[np.float64]    # (n, 2) [uR, uL]
 
-_TWO_PI = 2.0 * np.pi
 _STATE = ("_phi_r", "_phi_r_dot", "_phi_r_ddot", "_v_r", "_v_r_dot", "_held", "_started")
-
-
-def wrap_angle(x: ArrayLike) -> NDArray[np.float64]:
-    """Angles wrapped to (-pi, pi]."""
-    x = np.asarray(x, dtype=np.float64)
-    w = x - _TWO_PI * np.round(x / _TWO_PI)            # [-pi, pi], faster than np.mod
-    return np.where(w <= -np.pi, w + _TWO_PI, w)
 
 
 def heading_voltage(phi_err: PerRobot, phi_err_dot: PerRobot, phi_r_ddot: PerRobot,

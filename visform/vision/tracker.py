@@ -51,6 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.camera.spec import MarkerGeometry
+from visform.angles import wrap_angle as wrap
 from visform.vision import blobs as bl
 from visform.vision.colours import ColourClasses, MarkerColours, classify
 
@@ -92,11 +93,6 @@ class TrackerParams:
     hidden_fraction: float = 0.7      # both bars below this fraction of their learned area: not reported
     edge_fraction: float = 0.3        # a bar cut by the frame edge keeps this much of its partner's area
     learn_rate: float = 0.3           # EMA weight of a new measurement of spacing, area, extent
-
-
-def wrap(a: NDArray) -> NDArray:
-    """Angles to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
 
 
 class Tracker:

@@ -14,7 +14,7 @@ both lags of eq. (6) (``motors.lag_coefficients``) and drops any sideways
 velocity.  ``poses``, ``velocities`` and ``time`` read the truth; ``push`` and
 ``set_motor`` inject faults.  Same inputs, same trajectory, to the bit."""
 
-from visform.world.motors import lag_coefficients, wrap_angle
+from visform.world.motors import lag_coefficients
 from visform.world.space import ROBOT_MASS, World, footprint, robot_moment
 
-__all__ = ["World", "ROBOT_MASS", "robot_moment", "footprint", "lag_coefficients", "wrap_angle"]
+__all__ = ["World", "ROBOT_MASS", "robot_moment", "footprint", "lag_coefficients"]

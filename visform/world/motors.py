@@ -35,6 +35,3 @@ def common_differential(voltages: Voltages) -> tuple[NDArray[np.float64], NDArra
     return voltages[:, 0] + voltages[:, 1], voltages[:, 0] - voltages[:, 1]
 
 
-def wrap_angle(phi: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Angles wrapped to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - phi, 2.0 * np.pi)

@@ -12,10 +12,11 @@ import pymunk
 from numpy.typing import NDArray
 from pymunk import batch
 
+from visform.angles import wrap_angle
 from visform.camera.spec import MarkerGeometry
 from visform.errors import InputError
 from visform.scenario import MotorModel, RobotSpec, Scenario
-from visform.world.motors import Voltages, common_differential, lag_coefficients, wrap_angle
+from visform.world.motors import Voltages, common_differential, lag_coefficients
 
 Poses = NDArray[np.float64]        # (n, 3) x, y (m), phi (rad) in (-pi, pi]
 Velocities = NDArray[np.float64]   # (n, 2) forward speed v (m/s), yaw rate omega (rad/s)
