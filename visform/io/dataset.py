@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from visform.errors import InputError
 from visform.io.tables import Table, check_rgb, load_json
+from visform.vision.colours import MarkerColours
 
 FORMAT = "visform-labelled-frames/1"
 DEFAULT_PATTERN = "frames/{frame:06d}.png"
@@ -32,17 +33,7 @@ LABEL_COLUMNS = ("frame", "robot", "u", "v", "heading", "visible")
 POSE_COLUMNS = ("x", "y", "theta")
 PNG_LEVEL = 9                     # zlib level of the PNG frames written (lossless either way)
 
-RGB = tuple[int, int, int]
 Frame = NDArray[np.uint8]         # (H, W, 3) BGR
-
-
-@dataclass(frozen=True)
-class RobotColours:
-    """A robot's id and nominal marker colours (RGB)."""
-
-    id: int
-    front: RGB
-    back: RGB
 
 
 @dataclass(frozen=True)
@@ -87,7 +78,7 @@ class Dataset:
     width: int
     height: int
     fps: float
-    robots: tuple[RobotColours, ...]
+    robots: tuple[MarkerColours, ...]
     homography: NDArray[np.float64] | None
     labels: Labels
     n_frames: int
@@ -186,7 +177,7 @@ def _parse_meta(meta: Any, where: str) -> dict:
         raise InputError(f"{where} homography: singular matrix")
     robots = []
     for r in t.tables("robots"):
-        robots.append(RobotColours(r.int("id", low=1), check_rgb(r.raw("front"), f"{r.where}.front"),
+        robots.append(MarkerColours(r.int("id", low=1), check_rgb(r.raw("front"), f"{r.where}.front"),
                                    check_rgb(r.raw("back"), f"{r.where}.back")))
     ids = [r.id for r in robots]
     if len(set(ids)) != len(ids):
