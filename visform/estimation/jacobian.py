@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from visform.camera.homography import heading_rate_scale, local_scale
 from visform.errors import InputError
 from visform.io.tables import Table
 
@@ -65,20 +66,12 @@ def zoh_step(rate: Vector, gain: Vector, tau: Vector, u: Vector, dt: float) -> t
 
 
 def homography_jacobians(H: Matrix3, xy: ArrayLike, phi: ArrayLike) -> tuple[Vector, Vector]:
-    """Local J_v = |A d| and J_phi = det(A) / |A d|^2 at world points `xy` (n, 2)
-    with headings `phi` (n,), A the 2x2 derivative of the homography there and
-    ``d = (cos phi, sin phi)``.  J_phi is the heading-rate ratio of a robot
-    turning on the spot (the image heading's derivative with respect to phi)."""
+    """The true local J_v (px/m along the heading) and J_phi (image heading rate
+    per heading rate) of homography `H` at world points `xy` (n, 2) with headings
+    `phi` (n,): the prior from a calibration, and the truth in tests."""
     xy = np.atleast_2d(np.asarray(xy, dtype=float))
     phi = np.atleast_1d(np.asarray(phi, dtype=float))
-    ph = np.column_stack([xy, np.ones(len(xy))]) @ H.T
-    w = ph[:, 2]
-    q = ph[:, :2] / w[:, None]
-    A = (H[None, :2, :2] - q[:, :, None] * H[None, 2, :2][:, None, :]) / w[:, None, None]
-    d = np.column_stack([np.cos(phi), np.sin(phi)])
-    Ad = np.einsum("nij,nj->ni", A, d)
-    s2 = np.einsum("ni,ni->n", Ad, Ad)
-    return np.sqrt(s2), np.linalg.det(A) / s2
+    return local_scale(H, xy, phi), heading_rate_scale(H, xy, phi)
 
 
 def image_rates(pose: ArrayLike, rates: ArrayLike) -> tuple[Vector, Vector]:
