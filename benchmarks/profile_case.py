@@ -19,8 +19,8 @@ import pstats
 from visform import bench
 
 # (module, attribute): the calls inside which the suite measures
-MEASURED = (("visform.bench", "per_call_many"), ("visform.loop", "run"),
-            ("visform.offline_bench", "decode_seconds"), ("visform.offline_bench", "track_seconds"))
+MEASURED = (("visform.apps.bench.suite", "per_call_many"), ("visform.sim.loop", "run"),
+            ("visform.apps.bench.offline", "decode_seconds"), ("visform.apps.bench.offline", "track_seconds"))
 
 
 def main() -> None:

@@ -19,12 +19,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from visform import scenario
-from visform.calibrate.board import BoardSpec, render_board
+from visform.sim import scenario
+from visform.camera.board import BoardSpec, render_board
 from visform.camera.render import Renderer
 from visform.camera.spec import CameraSpec
-from visform.io.dataset_make import simulate
-from visform.io.tables import Table, load_toml
+from visform.apps.dataset_make import simulate
+from visform.common.tables import Table, load_toml
 
 HERE = Path(__file__).resolve().parent
 

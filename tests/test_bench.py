@@ -9,11 +9,11 @@ import sys
 import numpy as np
 import pytest
 
-from visform import bench
+from visform.apps.bench import suite as bench
 
 
 def _visform(*args):
-    return subprocess.run([sys.executable, "-m", "visform.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "visform.apps.cli", *args], capture_output=True,
                           text=True, timeout=120)
 
 
@@ -142,7 +142,7 @@ def test_per_call_many_takes_turns_and_keeps_figures_apart(monkeypatch):
 
 
 def test_formation_22_scenario_is_the_stated_ring_and_converges(tmp_path):
-    from visform import loop, scenario
+    from visform.sim import loop, scenario
     s = scenario.load("formation-22")
     # the file's comments: seed sim 1 gains (section IV), its robot 1's constants
     assert s.n == 22 and s.plane == "world"

@@ -7,13 +7,18 @@ import cv2
 import numpy as np
 import pytest
 
-from visform import cli
-from visform.calibrate.board import BoardSpec, corners_world, render_board, texture
-from visform.calibrate.camera import check_correspondences, find_board, fit_homography, read_points_csv
+from visform.apps import cli
+from visform.calibrate.camera import (
+    check_correspondences,
+    find_board,
+    fit_homography,
+    read_points_csv,
+)
 from visform.calibrate.file import read_calibration
+from visform.camera.board import BoardSpec, corners_world, render_board, texture
 from visform.camera.spec import CameraSpec
-from visform.errors import InputError
-from visform.io.tables import Table
+from visform.common.errors import InputError
+from visform.common.tables import Table
 
 CALIBRATION = Path(__file__).resolve().parents[1] / "calibration"
 SIZE = (640, 480)

@@ -15,14 +15,14 @@ import cv2
 import numpy as np
 import pytest
 
+from visform.apps.cli import main
+from visform.apps.evaluate import label_arrays, score, track_all
 from visform.calibrate import colours as cc
 from visform.calibrate.file import read_calibration, write_table
-from visform.cli import main
-from visform.errors import InputError
+from visform.common.errors import InputError
+from visform.common.tables import Table
 from visform.io.sources import open_dataset
-from visform.io.tables import Table
 from visform.vision.colours import ColourClasses, classify
-from visform.vision.evaluate import label_arrays, score, track_all
 from visform.vision.tracker import Tracker
 
 NOISY = Path(__file__).resolve().parents[1] / "datasets" / "noisy"

@@ -8,11 +8,11 @@ import tomllib
 import numpy as np
 import pytest
 
-from visform import cli
+from visform.apps import cli
 from visform.calibrate.dynamics import fit_motor_model, simulate_poses
 from visform.camera.spec import CameraSpec
-from visform.errors import InputError
-from visform.scenario import MotorModel
+from visform.common.errors import InputError
+from visform.common.specs import MotorModel
 
 # Seed, section IV: robots 1 and 2, and robot 3 (K_v in m/(s V), SI throughout).
 SEED = [MotorModel(0.0119, 0.132, 0.17, 0.365), MotorModel(0.0119, 0.132, 0.17, 0.365),

@@ -15,16 +15,16 @@ import cv2
 import numpy as np
 import pytest
 
-from visform import scenario
+from visform.apps.cli import main
+from visform.apps.dataset_make import simulate
 from visform.calibrate import colours as cc
-from visform.calibrate.board import BoardSpec, corners_world, render_board
 from visform.calibrate.camera import find_board
 from visform.calibrate.file import read_calibration, write_table
+from visform.camera.board import BoardSpec, corners_world, render_board
 from visform.camera.homography import project
 from visform.camera.render import Renderer
 from visform.camera.spec import EffectsSpec
-from visform.cli import main
-from visform.io.dataset_make import simulate
+from visform.sim import scenario
 from visform.vision.colours import MarkerColours
 
 SPEC = Path(__file__).resolve().parents[1] / "datasets" / "specs" / "noisy.toml"
@@ -149,7 +149,7 @@ def test_run_hands_calibrated_colours_to_the_closed_loop(tmp_path, monkeypatch):
     fit = cc.calibrate_colours({0: frame}, [cc.Sighting(0, r.id, tuple(p)) for r, p in zip(s.robots, uv)], robots)
     cal = tmp_path / "rig.toml"
     write_table(cal, "colours", fit.classes.to_table())
-    import visform.camera_loop as camera_loop
+    import visform.sim.camera_sensing as camera_loop
 
     seen = []
     real = camera_loop.Tracker

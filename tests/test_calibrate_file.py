@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from visform.calibrate.file import dumps, read_calibration, write_table
-from visform.errors import InputError
+from visform.common.errors import InputError
 
 H = [[400.0, 0.0, 319.5], [0.0, -400.0, 239.5], [0.0, 0.0, 1.0]]
 MOTOR = {"Kv": 0.0119, "Tv": 0.132, "Kphi": 0.17, "Tphi": 0.365}

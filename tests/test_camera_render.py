@@ -10,8 +10,9 @@ from visform.camera import homography as hg
 from visform.camera.raster import robot_quads
 from visform.camera.render import Renderer
 from visform.camera.scene import BODY_BGR
-from visform.camera.spec import CameraSpec, EffectsSpec, MarkerGeometry, Occluder
-from visform.errors import InputError
+from visform.camera.spec import CameraSpec, EffectsSpec, Occluder
+from visform.common.errors import InputError
+from visform.common.specs import MarkerGeometry
 
 MARKERS = MarkerGeometry()
 RED, YELLOW, BLUE, GREEN = (220, 40, 40), (235, 215, 40), (40, 90, 230), (40, 200, 60)

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from visform.errors import InputError
+from visform.common.errors import InputError
 from visform.io.dataset import FORMAT, Labels, read_dataset, write_dataset
 
 W, H = 64, 48

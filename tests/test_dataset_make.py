@@ -8,12 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from visform import scenario
+from visform.apps.cli import main
+from visform.apps.dataset_make import Wander
 from visform.camera import homography as hg
 from visform.camera.effects import occluder_box
-from visform.cli import main
 from visform.io.dataset import read_dataset
-from visform.io.dataset_make import Wander
+from visform.sim import scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = ROOT / "datasets" / "specs"

@@ -3,12 +3,16 @@
 import numpy as np
 import pytest
 
-from visform.errors import InputError
+from visform.common.errors import InputError
+from visform.common.tables import Table
 from visform.estimation.alphabeta import (
-    GainRule, PoseFilter, gains_benedict_bordner, gains_critically_damped, gains_kalata,
+    GainRule,
+    PoseFilter,
+    gains_benedict_bordner,
+    gains_critically_damped,
+    gains_kalata,
     wrap,
 )
-from visform.io.tables import Table
 
 DT = 1.0 / 30.0
 

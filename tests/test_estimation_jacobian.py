@@ -6,7 +6,11 @@ import pytest
 from visform.camera.spec import CameraSpec
 from visform.estimation.alphabeta import PoseFilter, gains_critically_damped
 from visform.estimation.jacobian import (
-    JacobianEstimator, JacobianSettings, homography_jacobians, image_rates, zoh_step,
+    JacobianEstimator,
+    JacobianSettings,
+    homography_jacobians,
+    image_rates,
+    zoh_step,
 )
 
 FPS = 30.0

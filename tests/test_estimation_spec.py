@@ -2,10 +2,10 @@
 
 import pytest
 
-from visform.errors import InputError
+from visform.common.errors import InputError
+from visform.common.tables import Table
 from visform.estimation.alphabeta import gains_critically_damped
 from visform.estimation.spec import EstimationSpec
-from visform.io.tables import Table
 
 
 def test_defaults_and_overrides():

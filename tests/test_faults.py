@@ -5,7 +5,7 @@ with its measured recovery asserted against a stated bound.
 The matrix starts the robots on the desired formation (through the true
 camera, headings along the formation's motion) so that each run is short: the
 loop has settled to a deviation of about 0.3 px by t = 2 s, when the fault
-begins. Recovery (as `visform.faults` defines it): seconds after the fault
+begins. Recovery (as `visform.sim.faults` defines it): seconds after the fault
 ends until the largest distance of a robot from its desired position is back
 within 2 px through the true camera and stays there to the end of the run.
 The bounds are the recoveries measured here (seeded, deterministic) with
@@ -22,12 +22,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from visform import scenario
 from visform.camera.homography import unproject
-from visform.errors import InputError
-from visform.faults import (FaultInjector, box_gap, deviation, guard_voltages, parse_faults,
-                            pursuit_voltages, recovery_time)
-from visform.loop import run
+from visform.common.errors import InputError
+from visform.sim import scenario
+from visform.sim.faults import (
+    FaultInjector,
+    box_gap,
+    deviation,
+    guard_voltages,
+    parse_faults,
+    pursuit_voltages,
+    recovery_time,
+)
+from visform.sim.loop import run
 
 # -- helpers ----------------------------------------------------------------------------------
 
@@ -117,7 +124,7 @@ def test_camera_fault_on_world_plane_is_rejected():
 
 
 def test_bad_faults_table_is_exit_2_before_the_run(tmp_path, capsys):
-    from visform.cli import main
+    from visform.apps.cli import main
 
     text = (scenario.builtin_path("paper-sim1").read_text()
             + "\n[[faults.push]]\nrobot = 1\nt = -1.0\nimpulse = [0, 0]\n")

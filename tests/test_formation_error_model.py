@@ -3,8 +3,13 @@
 import numpy as np
 import pytest
 
-from visform.formation.error_model import (apply_jacobian, formation_error, jacobian,
-                                           output, solve_jacobian)
+from visform.formation.error_model import (
+    apply_jacobian,
+    formation_error,
+    jacobian,
+    output,
+    solve_jacobian,
+)
 
 
 def test_output_hand_example():

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.special import lambertw
 
-from visform import scenario
 from visform.formation.error_model import formation_error
 from visform.formation.law import reference_velocity, saturating_gain
+from visform.sim import scenario
 
 A = 50.0
 KG = np.array([30.0, 30, 30, 30, 15, 15])   # seed section IV, sim 1

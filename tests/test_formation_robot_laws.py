@@ -8,11 +8,11 @@ of the pymunk world.
 import numpy as np
 import pytest
 
-from visform import scenario
 from visform.formation.controller import control_step
 from visform.formation.error_model import formation_error
 from visform.formation.law import reference_velocity
 from visform.formation.robot_laws import RobotLaws, saturate, wrap_angle
+from visform.sim import scenario
 
 # Seed section IV, robot 1 of the experiment (the seed's simulations give no constants).
 KV, TV, KPHI, TPHI = 0.0119, 0.132, 0.17, 0.365

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import pytest
 
-from visform.offline import POSES_HEADER
+from visform.apps.track import POSES_HEADER
 from visform.io.runlog import log_header
 from visform.vision import synthetic as sy
 
@@ -30,7 +30,7 @@ def _start(args: list[str]) -> subprocess.Popen:
     # A child started from a non-interactive shell may inherit SIGINT ignored
     # (POSIX background-job rule, which visform respects); restore the default
     # so that the child's Python turns SIGINT into KeyboardInterrupt.
-    return subprocess.Popen([sys.executable, "-m", "visform.cli", *args], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "visform.apps.cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
@@ -129,7 +129,7 @@ def test_interrupted_track_keeps_whole_frames(tmp_path, long_folder, sig):
 def test_unwritable_output_directory_is_reported_before_the_run(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
-    proc = subprocess.run([sys.executable, "-m", "visform.cli", "run", "paper-sim1", "--no-video",
+    proc = subprocess.run([sys.executable, "-m", "visform.apps.cli", "run", "paper-sim1", "--no-video",
                            "--out", str(blocker / "out")], capture_output=True, text=True, timeout=WAIT_S)
     assert proc.returncode == 2
     assert proc.stderr.startswith("visform: error: --out ") and proc.stderr.count("\n") == 1

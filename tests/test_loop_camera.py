@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from visform import scenario
 from visform.camera.homography import unproject
 from visform.estimation.jacobian import homography_jacobians
-from visform.loop import run
+from visform.sim import scenario
+from visform.sim.loop import run
 
 
 def _log(d, n=3):

@@ -6,9 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from visform import scenario
-from visform.cli import main
-from visform.loop import run
+from visform.apps.cli import main
+from visform.sim import scenario
+from visform.sim.loop import run
 
 
 def _group_settle(t, errors, cols, fraction=0.02):
@@ -102,8 +102,8 @@ def test_cli_run_bad_scenario_exits_2(tmp_path, capsys):
 
 
 def test_calibration_sets_the_controllers_belief_not_the_world(tmp_path):
+    from visform.apps.run import with_calibrated_models
     from visform.calibrate.file import read_calibration
-    from visform.loop import with_calibrated_models
 
     cal = tmp_path / "rig.toml"
     cal.write_text("[robots.2]\nKv = 0.01\nTv = 0.2\nKphi = 0.2\nTphi = 0.3\n")

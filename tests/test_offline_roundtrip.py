@@ -26,10 +26,10 @@ import csv
 import numpy as np
 import pytest
 
-import visform.camera_loop as camera_loop
-from visform import scenario
-from visform.cli import main
+import visform.sim.camera_sensing as camera_loop
+from visform.apps.cli import main
 from visform.io.sources import VideoFile
+from visform.sim import scenario
 from visform.vision.colours import MarkerColours
 from visform.vision.tracker import Tracker
 

@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from visform.cli import main
+from visform.apps.cli import main
+from visform.apps.track import POSES_HEADER, WORLD_COLUMNS
 from visform.io import sources as src_mod
-from visform.offline import POSES_HEADER, WORLD_COLUMNS
 from visform.vision import synthetic as sy
 
 RED, YELLOW, BLUE, GREEN = (220, 40, 40), (235, 215, 40), (40, 90, 220), (40, 200, 60)
@@ -164,7 +164,7 @@ def test_world_formation_is_judged_in_metres(video, tmp_path, capsys):
 def test_scenario_as_formation_supplies_the_markers(tmp_path, capsys):
     # paper-experiment's robots (ids 1-3, their colours) drawn at its desired
     # pixel formation: no --markers needed, and the error is about zero.
-    from visform import scenario
+    from visform.sim import scenario
 
     s = scenario.load("paper-experiment")
     d = tmp_path / "frames"
@@ -215,7 +215,7 @@ def test_truncated_video_keeps_the_poses_decoded_before_the_fault(video, tmp_pat
 
 
 def iter_until_fault(path):
-    from visform.errors import InputError
+    from visform.common.errors import InputError
     try:
         yield from src_mod.VideoFile.open(path)
     except InputError:

@@ -1,6 +1,6 @@
 """Property tests (issue 9): malformed and random input to every loader ends in a
 clean InputError that names the file, or exit 2 with one stderr line through
-`visform.cli.main`; never another exception, never a traceback.
+`visform.apps.cli.main`; never another exception, never a traceback.
 
 Inputs are valid files with one to three random mutations (a value replaced by a
 random TOML/JSON value or an edge number, a key deleted, an unknown key added, a
@@ -27,13 +27,13 @@ from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 from hypothesis.control import currently_in_test_context
 
-from visform import scenario
+from visform.apps.cli import main
+from visform.apps.track import load_colour_classes, load_markers
 from visform.calibrate.file import dumps, read_calibration
-from visform.cli import main
-from visform.errors import InputError
-from visform.faults import parse_faults
-from visform.loop import run
-from visform.offline import load_colour_classes, load_markers
+from visform.common.errors import InputError
+from visform.sim import scenario
+from visform.sim.faults import parse_faults
+from visform.sim.loop import run
 from visform.vision import synthetic as sy
 
 
@@ -363,7 +363,7 @@ FORMATION = {"desired": [70, 109, 31, 31, 109, 31], "velocity": [10.0, 8.1], "un
 @profile(150)
 @given(mutated(FORMATION))
 def test_formation_file_random_values(data):
-    ff = pytest.importorskip("visform.io.formation_file")
+    ff = pytest.importorskip("visform.apps.formation_file")
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "form.toml"
         path.write_text(dumps(data))

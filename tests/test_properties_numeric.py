@@ -16,12 +16,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from visform import loop, scenario
 from visform.estimation.alphabeta import PoseFilter
 from visform.estimation.jacobian import JacobianEstimator
-from visform.faults import guard_voltages
 from visform.formation.controller import control_step
 from visform.formation.robot_laws import RobotLaws
+from visform.sim import loop, scenario
+from visform.sim.faults import guard_voltages
+
 
 @pytest.fixture(autouse=True)
 def _quiet_overflow():

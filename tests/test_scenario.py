@@ -2,8 +2,8 @@
 
 import pytest
 
-from visform import scenario
-from visform.errors import InputError
+from visform.common.errors import InputError
+from visform.sim import scenario
 
 
 def test_builtin_sim1_matches_seed_values():

@@ -5,10 +5,10 @@ import json
 
 import numpy as np
 
-from visform import scenario
+from visform.apps.cli import main
 from visform.calibrate.file import read_calibration
 from visform.camera.homography import project
-from visform.cli import main
+from visform.sim import scenario
 
 
 def test_board_scenario_renders_a_board_that_calibrates_the_camera(tmp_path):

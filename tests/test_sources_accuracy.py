@@ -15,10 +15,10 @@ import cv2
 import numpy as np
 import pytest
 
-from visform import scenario
 from visform.camera.render import Renderer
 from visform.camera.spec import EffectsSpec
 from visform.io.sources import VideoFile
+from visform.sim import scenario
 from visform.vision.colours import MarkerColours
 from visform.vision.tracker import Tracker, wrap
 

@@ -223,6 +223,6 @@ def test_h264_mp4_cut_before_its_index_is_a_clear_error(tmp_path):
     write_h264_mp4(path, frames, [33] * 12)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    from visform.errors import InputError
+    from visform.common.errors import InputError
     with pytest.raises(InputError, match="cut short|damaged"):
         VideoFile.open(path)

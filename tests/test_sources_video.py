@@ -16,10 +16,17 @@ import cv2
 import numpy as np
 import pytest
 
-from visform.errors import InputError
+from visform.common.errors import InputError
 from visform.io import sources as src_mod
-from visform.io.sources import (DEFAULT_FPS, CameraSource, DatasetFrames, ImageFolder, VideoFile,
-                                next_time, open_source)
+from visform.io.sources import (
+    DEFAULT_FPS,
+    CameraSource,
+    DatasetFrames,
+    ImageFolder,
+    VideoFile,
+    next_time,
+    open_source,
+)
 from visform.vision import synthetic as sy
 
 SIZE = (160, 120)

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from visform.cli import main
-from visform.offline import POSES_HEADER
+from visform.apps.cli import main
+from visform.apps.track import POSES_HEADER
 from visform.vision import synthetic as sy
 
 RED, YELLOW, BLUE, GREEN = (220, 40, 40), (235, 215, 40), (40, 90, 220), (40, 200, 60)

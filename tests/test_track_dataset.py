@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from visform.cli import main
+from visform.apps.cli import main
 from visform.io.dataset import Labels, write_dataset
 from visform.vision import synthetic as sy
 

@@ -6,9 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from visform.errors import InputError
-from visform.io.tables import Table
-from visform.vision.colours import ColourClasses, MarkerColours, classify, robots_from_json
+from visform.common.errors import InputError
+from visform.common.tables import Table
+from visform.vision.colours import (
+    ColourClasses,
+    MarkerColours,
+    classify,
+    robots_from_json,
+)
 
 RED, YELLOW, BLUE, GREEN = (220, 40, 40), (235, 215, 40), (40, 90, 220), (40, 200, 60)
 

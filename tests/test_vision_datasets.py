@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from visform.apps.evaluate import label_arrays, score, track_all
 from visform.io.sources import open_dataset
-from visform.vision.evaluate import label_arrays, score, track_all
 from visform.vision.tracker import Tracker
 
 DATASETS = Path(__file__).resolve().parent.parent / "datasets"

@@ -8,12 +8,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from visform.apps.evaluate import score, track_all
 from visform.camera import homography as hg
 from visform.camera.render import Renderer
-from visform.camera.spec import CameraSpec, EffectsSpec, MarkerGeometry, Occluder
+from visform.camera.spec import CameraSpec, EffectsSpec, Occluder
+from visform.common.specs import MarkerGeometry
 from visform.vision import synthetic as sy
 from visform.vision.colours import MarkerColours
-from visform.vision.evaluate import score, track_all
 from visform.vision.tracker import Tracker
 
 PALETTE = [(220, 40, 40), (235, 215, 40), (40, 90, 220), (40, 200, 60), (230, 120, 30),

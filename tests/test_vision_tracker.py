@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from visform.apps.evaluate import score, track_all
 from visform.vision import synthetic as sy
 from visform.vision.colours import MarkerColours
-from visform.vision.evaluate import score, track_all
 from visform.vision.tracker import Tracker, wrap
 
 PALETTE = [(220, 40, 40), (235, 215, 40), (40, 90, 220), (40, 200, 60), (230, 120, 30),

@@ -7,10 +7,9 @@ import tomllib
 import numpy as np
 import pytest
 
-from visform import scenario
-from visform.camera.spec import MarkerGeometry
-from visform.errors import InputError
-from visform.scenario import MotorModel, RobotSpec
+from visform.common.errors import InputError
+from visform.common.specs import MarkerGeometry, MotorModel, RobotSpec
+from visform.sim import scenario
 from visform.world import World, footprint
 
 SEED_ROBOT1 = MotorModel(0.0119, 0.132, 0.17, 0.365)   # seed robot 1, SI units

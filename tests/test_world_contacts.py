@@ -6,8 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from visform.camera.spec import MarkerGeometry
-from visform.scenario import MotorModel, RobotSpec
+from visform.common.specs import MarkerGeometry, MotorModel, RobotSpec
 from visform.world import ROBOT_MASS, World, footprint, lag_coefficients
 from visform.world.space import COLLISION_SLOP
 

@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from visform.camera.spec import MarkerGeometry
-from visform.scenario import MotorModel, RobotSpec
-from visform.angles import wrap_angle
+from visform.common.angles import wrap_angle
+from visform.common.specs import MarkerGeometry, MotorModel, RobotSpec
 from visform.world import World, lag_coefficients
 
 DT = 0.002      # s physics step

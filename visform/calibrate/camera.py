@@ -17,10 +17,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.calibrate.board import BoardSpec, corners_world, square_centres_world
 from visform.calibrate.file import write_table
-from visform.errors import InputError
-from visform.io.tables import Table, load_csv_rows, load_toml
+from visform.camera.board import BoardSpec, corners_world, square_centres_world
+from visform.common.errors import InputError
+from visform.common.tables import Table, load_csv_rows, load_toml
 
 Points = NDArray[np.float64]   # (N, 2)
 Matrix3 = NDArray[np.float64]  # (3, 3)

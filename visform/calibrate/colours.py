@@ -41,10 +41,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.calibrate.file import write_table
-from visform.errors import InputError
-from visform.io.tables import Table, load_csv_rows
+from visform.common.angles import wrap_angle as wrap
+from visform.common.errors import InputError
+from visform.common.tables import Table, load_csv_rows
 from visform.vision.colours import ColourClasses, MarkerColours, chromaticity, classify
-from visform.vision.tracker import wrap
 
 Frame = NDArray[np.uint8]        # (H, W, 3) BGR
 Pixels = NDArray[np.uint8]       # (m, 3) BGR
@@ -436,8 +436,8 @@ def colours_table(fit: ColourFit, source: str) -> dict:
 
 def calibrate_colours_command(args: argparse.Namespace) -> int:
     """`visform calibrate colours SOURCE [--clicks CSV] [--markers FILE] --out FILE`."""
+    from visform.io.markers import load_markers
     from visform.io.sources import open_source
-    from visform.offline import load_markers
 
     source = open_source(args.source)
     robots = load_markers(args.markers) if getattr(args, "markers", None) else source.robots

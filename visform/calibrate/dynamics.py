@@ -33,12 +33,12 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.signal import lfilter
 
-from visform.camera.homography import unproject, unproject_heading
 from visform.calibrate.file import read_calibration, write_table
-from visform.errors import InputError
-from visform.io.tables import load_csv_rows
-from visform.angles import wrap_angle as wrap
-from visform.scenario import MotorModel
+from visform.camera.homography import unproject, unproject_heading
+from visform.common.angles import wrap_angle as wrap
+from visform.common.errors import InputError
+from visform.common.specs import MotorModel
+from visform.common.tables import load_csv_rows
 
 Series = NDArray[np.float64]    # (T,)
 Matrix3 = NDArray[np.float64]   # (3, 3)

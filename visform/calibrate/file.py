@@ -38,9 +38,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.errors import InputError
-from visform.io.tables import Table, load_toml
-from visform.scenario import MotorModel
+from visform.common.errors import InputError
+from visform.common.specs import MotorModel
+from visform.common.tables import Table, load_toml
 
 Matrix3 = NDArray[np.float64]  # (3, 3)
 

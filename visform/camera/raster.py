@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.camera.spec import MarkerGeometry
+from visform.common.specs import MarkerGeometry
 
 Quads = NDArray[np.float64]     # (..., 4, 2) corners, in order around the quad
 Poses = NDArray[np.float64]     # (n, 3) x, y, phi

@@ -25,10 +25,25 @@ from numpy.typing import NDArray
 
 from visform.camera import effects as fx
 from visform.camera import homography as hg
-from visform.camera.raster import (AA_GROWTH, Rect, Sprite, bounding_rects, box_coverage, draw_patch,
-                                   robot_quads, to_fixed)
-from visform.camera.scene import BODY_BGR, bgr, floor_image, front_sign, paint_distractors
-from visform.camera.spec import CameraSpec, EffectsSpec, MarkerGeometry
+from visform.camera.raster import (
+    AA_GROWTH,
+    Rect,
+    Sprite,
+    bounding_rects,
+    box_coverage,
+    draw_patch,
+    robot_quads,
+    to_fixed,
+)
+from visform.camera.scene import (
+    BODY_BGR,
+    bgr,
+    floor_image,
+    front_sign,
+    paint_distractors,
+)
+from visform.camera.spec import CameraSpec, EffectsSpec
+from visform.common.specs import MarkerGeometry
 
 Poses = NDArray[np.float64]      # (n, 3) x, y in m, phi in rad
 Frame = NDArray[np.uint8]        # (H, W, 3) BGR
@@ -64,7 +79,7 @@ class Renderer:
     pair, in the order of the poses given to `render` (which may give fewer:
     the first robots).  `arena` [xmin, xmax, ymin, ymax] (m), when given,
     bounds the floor texture and darkens what lies beyond.  `board` (a
-    :class:`visform.calibrate.board.BoardSpec`), when given, is a calibration
+    :class:`visform.camera.board.BoardSpec`), when given, is a calibration
     chessboard lying on the floor at its world pose, under the same light and
     effects.  All randomness comes from `seed`: the same seed and the same
     sequence of calls give the same frames.  Sensor noise is read from a bank
@@ -98,7 +113,7 @@ class Renderer:
         floor = floor_image(self.H, self.size, effects.floor, effects.floor_colour,
                             self.arena, floor_rng)
         if board is not None:
-            from visform.calibrate.board import board_layer
+            from visform.camera.board import board_layer
 
             grey, alpha = board_layer(board, self.H, self.size)
             floor *= 1.0 - alpha

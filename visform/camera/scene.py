@@ -11,9 +11,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.camera import homography as hg
-from visform.camera.raster import AA_GROWTH, bounding_rects, draw_patch, inset, rectangles, to_fixed
-from visform.camera.spec import MarkerGeometry
-from visform.errors import InputError
+from visform.camera.raster import (
+    AA_GROWTH,
+    bounding_rects,
+    draw_patch,
+    inset,
+    rectangles,
+    to_fixed,
+)
+from visform.common.errors import InputError
+from visform.common.specs import MarkerGeometry
 
 Floor = NDArray[np.float32]       # (H, W, 3) BGR, 0-255
 Matrix3 = NDArray[np.float64]

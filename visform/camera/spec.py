@@ -7,32 +7,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.errors import InputError
-from visform.io.tables import Table, check_rgb
+from visform.common.errors import InputError
+from visform.common.tables import Table, check_rgb
 
 Matrix3 = NDArray[np.float64]  # (3, 3)
-
-
-@dataclass(frozen=True)
-class MarkerGeometry:
-    """Robot body and colour bars, metres. Bars are rectangles centred on the
-    robot's heading axis at +/- bar_offset from the robot's centre, `bar_length`
-    across the heading and `bar_width` along it."""
-
-    body_length: float = 0.075
-    body_width: float = 0.065
-    bar_length: float = 0.05
-    bar_width: float = 0.016
-    bar_offset: float = 0.02
-
-    @classmethod
-    def from_table(cls, t: Table) -> "MarkerGeometry":
-        d = cls()
-        g = cls(**{k: t.float(k, getattr(d, k), positive=True) for k in d.__dataclass_fields__})
-        t.done()
-        if g.bar_offset * 2 < g.bar_width:
-            raise InputError(f"{t.where}.bar_offset: bars overlap (2*bar_offset < bar_width)")
-        return g
 
 
 @dataclass(frozen=True)

@@ -36,8 +36,8 @@ import numpy as np
 from filterpy.gh import GHFilter
 from numpy.typing import ArrayLike, NDArray
 
-from visform.angles import wrap_angle as wrap
-from visform.io.tables import Table
+from visform.common.angles import wrap_angle as wrap
+from visform.common.tables import Table
 
 Poses = NDArray[np.float64]    # (n, 3) [u, v, heading]
 Rates = NDArray[np.float64]    # (n, 3) [du, dv, dheading] per second

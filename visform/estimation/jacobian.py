@@ -49,8 +49,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from visform.camera.homography import heading_rate_scale, local_scale
-from visform.errors import InputError
-from visform.io.tables import Table
+from visform.common.errors import InputError
+from visform.common.tables import Table
 
 Vector = NDArray[np.float64]      # (n,)
 Voltages = NDArray[np.float64]    # (n, 2) [uR, uL]

@@ -22,10 +22,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from visform.common.errors import InputError
+from visform.common.tables import Table
 from visform.estimation.alphabeta import GainRule, PoseFilter
 from visform.estimation.jacobian import JacobianSettings
-from visform.errors import InputError
-from visform.io.tables import Table
 
 
 @dataclass(frozen=True)

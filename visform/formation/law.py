@@ -3,7 +3,7 @@
 ``xi_r' = J^-1 (yd' + K(e))`` with ``yd' = J xi_d'`` and the saturating gain
 ``K(e) = diag(kg_i / (a + |e_i|)) e``.  The desired formation is any function of
 time returning positions and velocities (a ``DesiredFormation``), for example
-``visform.scenario.FormationSpec.at`` (a formation whose centroid moves).
+``visform.sim.scenario.FormationSpec.at`` (a formation whose centroid moves).
 """
 
 from __future__ import annotations
@@ -13,8 +13,13 @@ from typing import Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from visform.formation.error_model import (Outputs, Positions, apply_jacobian,
-                                           formation_error, solve_jacobian)
+from visform.formation.error_model import (
+    Outputs,
+    Positions,
+    apply_jacobian,
+    formation_error,
+    solve_jacobian,
+)
 
 DesiredFormation = Callable[[float], tuple[Positions, Positions]]   # t -> (xi_d, xi_d') each (n, 2)
 

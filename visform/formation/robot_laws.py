@@ -40,7 +40,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from visform.angles import wrap_angle
+from visform.common.angles import wrap_angle
 
 PerRobot = NDArray[np.float64]    # (n,)
 Mask = NDArray[np.bool_]          # (n,)

@@ -23,8 +23,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.errors import InputError
-from visform.io.tables import Table, check_rgb, load_json
+from visform.common.errors import InputError
+from visform.common.tables import Table, check_rgb, load_json
 from visform.vision.colours import MarkerColours
 
 FORMAT = "visform-labelled-frames/1"

@@ -42,7 +42,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from visform.errors import InputError  # noqa: E402
+from visform.common.errors import InputError  # noqa: E402
 from visform.vision.colours import MarkerColours, robots_from_json  # noqa: E402
 
 if TYPE_CHECKING:

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from visform.errors import InputError
+from visform.common.errors import InputError
 
 _SHIFT = 4          # fractional bits for sub-pixel drawing
 _SCALE = 1 << _SHIFT

@@ -19,8 +19,8 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.errors import InputError
-from visform.io.tables import Table, check_rgb
+from visform.common.errors import InputError
+from visform.common.tables import Table, check_rgb
 
 RGB = tuple[int, int, int]
 Lut = NDArray[np.uint8]        # (2**15,) class index (0: none), indexed by quantised BGR

@@ -50,8 +50,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.camera.spec import MarkerGeometry
-from visform.angles import wrap_angle as wrap
+from visform.common.angles import wrap_angle as wrap
+from visform.common.specs import MarkerGeometry
 from visform.vision import blobs as bl
 from visform.vision.colours import ColourClasses, MarkerColours, classify
 

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.scenario import MotorModel
+from visform.common.specs import MotorModel
 
 Voltages = NDArray[np.float64]   # (n, 2) [uR, uL], V
 Lags = NDArray[np.float64]       # (n, 4) [a_v, b_v, a_w, b_w] per robot, see lag_coefficients

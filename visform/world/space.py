@@ -6,16 +6,20 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pymunk
 from numpy.typing import NDArray
 from pymunk import batch
 
-from visform.angles import wrap_angle
-from visform.camera.spec import MarkerGeometry
-from visform.errors import InputError
-from visform.scenario import MotorModel, RobotSpec, Scenario
+from visform.common.angles import wrap_angle
+from visform.common.errors import InputError
+from visform.common.specs import MarkerGeometry, MotorModel, RobotSpec
+
+if TYPE_CHECKING:   # the world is built from a scenario but never imports that layer
+    from visform.sim.scenario import Scenario
+
 from visform.world.motors import Voltages, common_differential, lag_coefficients
 
 Poses = NDArray[np.float64]        # (n, 3) x, y (m), phi (rad) in (-pi, pi]

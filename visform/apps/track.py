@@ -12,7 +12,7 @@ frame tracked before it:
   world pose follows the spec's columns: ``x,y,theta`` from the raw
   measurement and ``x_f,y_f,theta_f`` from the filtered one (m, rad);
 - with ``--video``, ``OUT/annotated.mp4``;
-- with ``--formation FILE`` (visform.io.formation_file), ``OUT/errors.csv``
+- with ``--formation FILE`` (visform.apps.formation_file), ``OUT/errors.csv``
   (``frame,t,e1..e{2n}``, seed eq. (2) order, in the formation's units: the
   filtered image positions for px, their world positions for m),
   ``OUT/errors.png`` and ``OUT/trajectories.png``, as the seed's Figs. 10-11.
@@ -37,10 +37,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.errors import InputError
+from visform.common.errors import InputError
+from visform.common.tables import Table, load_toml
+from visform.io.markers import load_markers
 from visform.io.sources import Source, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
-from visform.io.tables import Table, load_json, load_toml
-from visform.vision.colours import ColourClasses, MarkerColours, robots_from_json
+from visform.vision.colours import ColourClasses
 from visform.vision.tracker import Detections, Tracker
 
 Frame = NDArray[np.uint8]   # (H, W, 3) BGR
@@ -49,14 +50,6 @@ Poses = NDArray[np.float64]  # (n, 3)
 POSES_HEADER = ("frame", "t", "robot", "detected", "u", "v", "heading",
                 "u_f", "v_f", "heading_f", "du", "dv", "dheading")
 WORLD_COLUMNS = ("x", "y", "theta", "x_f", "y_f", "theta_f")
-
-
-def load_markers(path: str | Path) -> tuple[MarkerColours, ...]:
-    """The ``robots`` list of a --markers JSON file."""
-    data = load_json(path)
-    if not isinstance(data, dict) or "robots" not in data:
-        raise InputError(f"{path}: robots: missing (expected {{\"robots\": [{{\"id\", \"front\", \"back\"}}, ...]}})")
-    return robots_from_json(data["robots"], f"{path}: robots")
 
 
 def load_colour_classes(path: str | Path) -> ColourClasses | None:
@@ -170,9 +163,9 @@ def _write_figures(out: Path, form, t: NDArray, poses: NDArray, errors: NDArray,
 def track_command(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from visform.apps.formation_file import read_formation
     from visform.estimation.spec import EstimationSpec
     from visform.formation.error_model import formation_error
-    from visform.io.formation_file import read_formation
     from visform.report.overlay import open_writer
 
     form = read_formation(args.formation) if args.formation else None

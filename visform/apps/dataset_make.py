@@ -13,12 +13,12 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from visform import scenario as scenarios
 from visform.camera.effects import random_occluders
 from visform.camera.render import Renderer
 from visform.camera.spec import EffectsSpec
+from visform.common.tables import check_number
 from visform.io.dataset import Labels, write_dataset
-from visform.io.tables import check_number
+from visform.sim import scenario as scenarios
 
 Poses = NDArray[np.float64]        # (n, 3)
 Voltages = NDArray[np.float64]     # (n, 2) [uR, uL]

@@ -22,7 +22,7 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
   ``cv2.connectedComponentsWithStats``.
 - ``control_step.nN``: formation law and robot laws of N robots against the
   same step with a dense ``numpy.linalg.solve`` of J.
-- ``closed_loop.*``: simulated seconds per second of ``visform.loop.run``
+- ``closed_loop.*``: simulated seconds per second of ``visform.sim.loop.run``
   (physics, sensing, control and logging; no figures, no video), by CPU time
   less that of set-up, and by the loop's own ``wall_time_s``; plus the time
   of each stage inside the loop.
@@ -66,7 +66,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from visform.errors import InputError  # noqa: E402
+from visform.common.errors import InputError  # noqa: E402
 
 FORMAT = "visform-bench/1"
 
@@ -286,7 +286,7 @@ EXPERIMENT = "paper-experiment"
 
 @cache
 def _scenario(name: str):
-    from visform import scenario
+    from visform.sim import scenario
     return scenario.load(name)
 
 
@@ -565,7 +565,7 @@ def _tracker_case(width: int, height: int, n: int, target: Target | None):
 
     @case(name)
     def run(b: Budget) -> list[Figure]:
-        from visform.vision.benchmark import Scene, inrange_step
+        from visform.apps.bench.vision import Scene, inrange_step
         from visform.vision.tracker import MarkerColours, Tracker
         if width * height > b.tracker_max_pixels:
             return [Skipped(name, "--quick: run in the full suite only")]
@@ -635,7 +635,7 @@ for _n, _t in ((3, None), (30, None), (300, None), (3000, Target("<=", 0.5, "iss
 def _no_figures() -> Iterator[None]:
     """The loop's figures are drawn after its clock stops (summary's
     wall_time_s); skipping them only saves the suite's time."""
-    from visform import loop
+    from visform.sim import loop
     saved = loop.write_figures
     loop.write_figures = lambda *a, **k: None
     try:
@@ -647,13 +647,13 @@ def _no_figures() -> Iterator[None]:
 # What the loop calls once a control step, by stage: (stage, module, function);
 # "sense" holds render, track, filter and jacobian in camera runs.
 LOOP_STAGES = (
-    ("sense", "visform.loop", "IdealSensing.measure"),
-    ("sense", "visform.camera_loop", "CameraSensing.measure"),
+    ("sense", "visform.sim.loop", "IdealSensing.measure"),
+    ("sense", "visform.sim.camera_sensing", "CameraSensing.measure"),
     ("render", "visform.camera.render", "Renderer.render"),
     ("track", "visform.vision.tracker", "Tracker.update"),
     ("filter", "visform.estimation.alphabeta", "PoseFilter.update"),
     ("jacobian", "visform.estimation.jacobian", "JacobianEstimator.update"),
-    ("control", "visform.loop", "control_step"),
+    ("control", "visform.sim.loop", "control_step"),
     ("physics", "visform.world.space", "World.step_to"),
     ("log", "visform.io.runlog", "RunLog.write"),
 )
@@ -695,10 +695,10 @@ def _stage_clock() -> Iterator[dict[str, list[float]]]:
 def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Target):
     @case(name)
     def run(b: Budget) -> list[Figure]:
-        from visform import loop
+        from visform.sim import loop
         s = _scenario(scenario_name)
         if s.plane == "image":
-            import visform.camera_loop  # noqa: F401  (skip cleanly while it cannot load)
+            import visform.sim.camera_sensing  # noqa: F401  (skip cleanly while it cannot load)
         if effects == "off":
             from visform.camera.spec import EffectsSpec
             s = replace(s, effects=EffectsSpec())
@@ -764,8 +764,8 @@ def _offline_case(label: str, suffix: str, fourcc: str):
 
     @case(name)
     def run(b: Budget) -> list[Figure]:
+        from visform.apps.bench.offline import decode_seconds, track_seconds
         from visform.io.sources import VideoFile
-        from visform.offline_bench import decode_seconds, track_seconds
         from visform.vision.tracker import MarkerColours
         if label == "ffv1" and b is QUICK:
             return [Skipped(name, "--quick: run in the full suite only")]
@@ -816,10 +816,10 @@ def peak_rss_mb() -> float:
 def memory_probe(scenario_name: str, duration: float) -> None:
     """Child process of the memory case: run one closed loop (no video, no
     figures) and print its peak RSS after set-up and after the run, MB, as JSON."""
-    from visform import loop
+    from visform.sim import loop
     s = _scenario(scenario_name).with_overrides(duration=duration)
     if s.plane == "image":
-        import visform.camera_loop  # noqa: F401
+        import visform.sim.camera_sensing  # noqa: F401
     before = peak_rss_mb()
     with tempfile.TemporaryDirectory() as d, _no_figures():
         loop.run(s, Path(d), video=False, progress=False)
@@ -833,7 +833,7 @@ def _memory_case(scenario_name: str):
     def run(b: Budget) -> list[Figure]:
         s = _scenario(scenario_name)
         duration = s.timing.duration if b.loop_duration is None else min(b.loop_duration, s.timing.duration)
-        code = f"from visform.bench import memory_probe; memory_probe({scenario_name!r}, {duration!r})"
+        code = f"from visform.apps.bench.suite import memory_probe; memory_probe({scenario_name!r}, {duration!r})"
         p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
         if p.returncode != 0:
             last = (p.stderr.strip().splitlines() or ["no output"])[-1]
@@ -998,7 +998,7 @@ def markdown_table(out: dict) -> str:
 
 
 def _saved(path: str) -> dict:
-    from visform.io.tables import load_json
+    from visform.common.tables import load_json
     out = load_json(path)
     if not isinstance(out, dict) or out.get("format") != FORMAT:
         raise InputError(f"{path}: format: expected {FORMAT!r} (the output of visform bench --json)")

@@ -17,39 +17,13 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.calibrate.board import BoardSpec
-from visform.camera.spec import CameraSpec, EffectsSpec, MarkerGeometry
-from visform.errors import InputError
-from visform.io.tables import Table, check_rgb, load_toml
+from visform.camera.board import BoardSpec
+from visform.camera.spec import CameraSpec, EffectsSpec
+from visform.common.errors import InputError
+from visform.common.specs import MarkerGeometry, MotorModel, RobotSpec
+from visform.common.tables import Table, check_rgb, load_toml
 
 Vector = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class MotorModel:
-    """Seed eq. (6) constants, SI units: Kv m/(s V), Tv s, Kphi rad/(s V), Tphi s."""
-
-    Kv: float
-    Tv: float
-    Kphi: float
-    Tphi: float
-
-    @classmethod
-    def from_table(cls, t: Table) -> "MotorModel":
-        m = cls(**{k: t.float(k, positive=True) for k in ("Kv", "Tv", "Kphi", "Tphi")})
-        t.done()
-        return m
-
-
-@dataclass(frozen=True)
-class RobotSpec:
-    id: int
-    pose: Vector            # (3,) x, y in m, phi in rad: the world's initial pose
-    gains: Vector           # (3,) k1, k2, k3 of seed eqs. (7), (9)
-    motor: MotorModel       # the world's true constants
-    model: MotorModel       # the controller's belief (defaults to `motor`)
-    front: tuple[int, int, int]   # RGB marker colours
-    back: tuple[int, int, int]
 
 
 @dataclass(frozen=True)

@@ -18,23 +18,21 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
-from datetime import datetime
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from visform import scenario as scenario_mod
-from visform.errors import InputError
-from visform.faults import FaultInjector
+from visform.common.errors import InputError
+from visform.common.tables import Table, check_vector
 from visform.formation.controller import control_step
 from visform.formation.error_model import formation_error
 from visform.formation.robot_laws import RobotLaws
 from visform.io.runlog import RunLog, settle_time
-from visform.io.tables import Table, check_vector
 from visform.report.figures import errors_figure, trajectories_figure
-from visform.scenario import Scenario
+from visform.sim.faults import FaultInjector
+from visform.sim.scenario import Scenario
 from visform.world import World
 
 
@@ -130,7 +128,7 @@ def make_sensing(s: Scenario, world: World, out: Path, video: bool, record: str 
                  calibration, faults: FaultInjector | None = None):
     if s.plane == "world":
         return IdealSensing(world)
-    from visform.camera_loop import CameraSensing
+    from visform.sim.camera_sensing import CameraSensing
 
     return CameraSensing(s, world, out, video=video, record=record, calibration=calibration,
                          faults=faults)
@@ -236,47 +234,3 @@ def write_figures(s: Scenario, log: RunLog, out: Path) -> None:
                         s.units, f"{s.name}: formation evolution", image_plane=image, moving=moving)
     errors_figure(out / "errors.png", arr["t"], arr["errors"], s.units,
                   f"{s.name}: formation error")
-
-
-def with_calibrated_models(s: Scenario, calibration) -> Scenario:
-    """The controller's motor model (its belief) from a calibration file's
-    `[robots.N]` tables, where it has them; the world's truth is untouched."""
-    robots = tuple(replace(r, model=calibration.robots.get(r.id, r.model)) for r in s.robots)
-    return replace(s, robots=robots)
-
-
-def _check_writable(out: Path) -> None:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".visform-write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        raise InputError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
-
-
-def run_command(args) -> int:
-    s = scenario_mod.load(args.scenario).with_overrides(args.duration, args.seed)
-    calibration = None
-    if args.calibration:
-        from visform.calibrate.file import read_calibration
-
-        calibration = read_calibration(args.calibration)
-        s = with_calibrated_models(s, calibration)
-    if args.record and s.plane != "image":
-        raise InputError(f"--record: scenario {s.name} is a world-plane run and has no camera")
-    out = Path(args.out) if args.out else Path("runs") / f"{s.name}-{datetime.now():%Y%m%d-%H%M%S}"
-    _check_writable(out)
-    # SIGTERM before the loop starts is Ctrl-C (cli.main); inside it, run() ends the step first.
-    result = run(s, out, video=not args.no_video, record=args.record, calibration=calibration)
-    sm = result.summary
-    settle = "never" if sm["settle_time"] is None else f"{sm['settle_time']:.2f} s"
-    norms = [("-" if sm[k] is None else f"{sm[k]:.4g}") for k in ("error_norm_initial", "error_norm_final")]
-    print(f"{s.name}: {sm['steps']} steps, {sm['duration']:.1f} s simulated in {sm['wall_time_s']:.1f} s; "
-          f"error norm {norms[0]} -> {norms[1]} {sm['units']}, "
-          f"settled (1 %) at {settle}; max |u| {sm['max_abs_voltage']:.2f} V")
-    print(f"outputs in {out}/")
-    if sm["interrupted"]:
-        sys.stderr.write("visform: interrupted; outputs hold every completed step\n")
-        return 130
-    return 0

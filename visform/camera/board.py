@@ -31,8 +31,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.errors import InputError
-from visform.io.tables import Table
+from visform.common.errors import InputError
+from visform.common.tables import Table
 
 Points = NDArray[np.float64]   # (N, 2)
 Matrix3 = NDArray[np.float64]  # (3, 3)

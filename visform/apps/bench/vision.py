@@ -24,9 +24,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from visform.apps.evaluate import score, track_all
 from visform.vision import synthetic as sy
 from visform.vision.colours import MarkerColours
-from visform.vision.evaluate import score, track_all
 from visform.vision.tracker import Tracker
 
 Frame = NDArray[np.uint8]

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from visform.errors import InputError
+from visform.common.errors import InputError
 
 _MISSING = object()
 

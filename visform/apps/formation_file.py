@@ -24,9 +24,9 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from visform import scenario as scenario_mod
-from visform.errors import InputError
-from visform.io.tables import Table, check_vector, load_toml
+from visform.common.errors import InputError
+from visform.common.tables import Table, check_vector, load_toml
+from visform.sim import scenario as scenario_mod
 from visform.vision.colours import MarkerColours
 
 Positions = NDArray[np.float64]   # (n, 2)

@@ -13,13 +13,17 @@ import numpy as np
 from visform.calibrate.colours import classes_from_calibration
 from visform.camera.homography import unproject
 from visform.camera.render import Renderer
-from visform.errors import InputError
-from visform.estimation.jacobian import JacobianEstimator, homography_jacobians, image_rates
+from visform.common.errors import InputError
+from visform.common.tables import Table
+from visform.estimation.jacobian import (
+    JacobianEstimator,
+    homography_jacobians,
+    image_rates,
+)
 from visform.estimation.spec import EstimationSpec
-from visform.io.tables import Table
-from visform.loop import Measurement
 from visform.report.overlay import draw_overlay, open_writer
-from visform.scenario import Scenario
+from visform.sim.loop import Measurement
+from visform.sim.scenario import Scenario
 from visform.vision.colours import MarkerColours
 from visform.vision.tracker import Detections, Tracker
 
@@ -27,7 +31,7 @@ from visform.vision.tracker import Detections, Tracker
 class CameraSensing:
     """Measurement for image-plane runs, with the optional annotated video
     and lossless recording of the camera stream. `faults` (a
-    :class:`visform.faults.FaultInjector`) alters what the camera sees and which
+    :class:`visform.sim.faults.FaultInjector`) alters what the camera sees and which
     frames reach the tracker."""
 
     def __init__(self, s: Scenario, world, out: Path, video: bool = True, record: str | None = None,

@@ -90,9 +90,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.camera.homography import project
-from visform.errors import InputError
-from visform.io.tables import Table, check_rgb
-from visform.scenario import Scenario
+from visform.common.errors import InputError
+from visform.common.tables import Table, check_rgb
+from visform.sim.scenario import Scenario
 from visform.world import footprint
 
 Frame = NDArray[np.uint8]        # (H, W, 3) BGR

@@ -14,7 +14,7 @@ import sys
 import threading
 import traceback
 
-from visform.errors import InputError
+from visform.common.errors import InputError
 
 
 def _positive_float(text: str) -> float:
@@ -65,10 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--calibration", metavar="FILE", help="calibration TOML file")
     run.add_argument("--duration", type=_positive_float, metavar="S", help="simulated seconds")
     run.add_argument("--seed", type=_nonnegative_int, metavar="N", help="random seed")
-    run.set_defaults(handler="visform.loop:run_command")
+    run.set_defaults(handler="visform.apps.run:run_command")
 
     scen = sub.add_parser("scenarios", help="list the built-in scenarios")
-    scen.set_defaults(handler="visform.cli:scenarios_command")
+    scen.set_defaults(handler="visform.apps.cli:scenarios_command")
 
     track = sub.add_parser("track", help="track robots in a video, image folder, dataset or camera")
     track.add_argument("source", help="video file, image folder, dataset folder, or cam:N")
@@ -77,12 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument("--formation", metavar="FILE", help="desired formation (scenario or TOML)")
     track.add_argument("--out", default="track-out", help="output directory (default track-out)")
     track.add_argument("--video", action="store_true", help="write annotated.mp4")
-    track.set_defaults(handler="visform.offline:track_command")
+    track.set_defaults(handler="visform.apps.track:track_command")
 
     ev = sub.add_parser("eval", help="score the tracker on a labelled-frames dataset")
     ev.add_argument("dataset", help="labelled-frames dataset folder")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
-    ev.set_defaults(handler="visform.vision.evaluate:eval_command")
+    ev.set_defaults(handler="visform.apps.evaluate:eval_command")
 
     cal = sub.add_parser("calibrate", help="camera, colour and motor-model calibration")
     calsub = cal.add_subparsers(dest="what", required=True, parser_class=_Parser)
@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     fx.add_argument("--occluders", type=_nonnegative_int, metavar="N",
                     help="N random rectangles crossing the view (replace the scenario's)")
     fx.add_argument("--floor", metavar="KIND", help="plain, texture, or an image file")
-    mk.set_defaults(handler="visform.io.dataset_make:make_command")
+    mk.set_defaults(handler="visform.apps.dataset_make:make_command")
 
     bench = sub.add_parser("bench", help="the performance suite")
     bench.add_argument("--quick", action="store_true", help="short runs (under a minute)")
@@ -132,12 +132,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--only", metavar="NAME", help="run only the benchmarks whose name contains NAME")
     bench.add_argument("--markdown", nargs="?", const="", metavar="FILE.json",
                        help="print the table as Markdown; given a saved --json output, render it without measuring")
-    bench.set_defaults(handler="visform.bench:bench_command")
+    bench.set_defaults(handler="visform.apps.bench.suite:bench_command")
     return p
 
 
 def scenarios_command(args: argparse.Namespace) -> int:
-    from visform import scenario
+    from visform.sim import scenario
 
     for name in scenario.builtin_names():
         s = scenario.load(name)

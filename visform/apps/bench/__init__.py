@@ -1,0 +1,1 @@
+"""`visform bench`: the performance suite."""
