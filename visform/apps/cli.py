@@ -44,6 +44,20 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _port(text: str) -> int:
+    value = _nonnegative_int(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"must be a port 0..65535, got {text!r}")
+    return value
+
+
+def _percent(text: str) -> int:
+    value = _positive_int(text)
+    if value > 100:
+        raise argparse.ArgumentTypeError(f"must be 1..100, got {text!r}")
+    return value
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse, but usage errors are one line and exit 2."""
 
@@ -125,6 +139,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="N random rectangles crossing the view (replace the scenario's)")
     fx.add_argument("--floor", metavar="KIND", help="plain, texture, or an image file")
     mk.set_defaults(handler="visform.apps.dataset_make:make_command")
+
+    rig = sub.add_parser("rig", help="the simulator as a rig: real-time world, MJPEG camera, robot link")
+    rig.add_argument("scenario", help="built-in name or TOML path (an image-plane scenario)")
+    rig.add_argument("--port", type=_port, default=8080, help="camera HTTP port on 127.0.0.1 (0: any free; default 8080)")
+    rig.add_argument("--link", default="udp://127.0.0.1:9000", metavar="URL",
+                     help="where the robots listen: udp://HOST:PORT (default udp://127.0.0.1:9000), "
+                          "serial://DEVICE?baud=N, or serial://pty (a new pseudo-terminal)")
+    rig.add_argument("--duration", type=_positive_float, metavar="S", help="wall seconds (default: until Ctrl-C)")
+    rig.add_argument("--out", metavar="DIR", help="write truth.csv and rig.json there")
+    rig.add_argument("--jpeg-quality", type=_percent, default=90, metavar="Q", help="camera JPEG quality (default 90)")
+    rig.set_defaults(handler="visform.apps.rig:rig_command")
 
     bench = sub.add_parser("bench", help="the performance suite")
     bench.add_argument("--quick", action="store_true", help="short runs (under a minute)")

@@ -1,0 +1,223 @@
+"""`visform rig SCENARIO`: the simulator as a stand-in for a real rig.
+
+The scenario's pymunk world steps in real time; its camera is served as MJPEG
+over HTTP on 127.0.0.1 (``http://127.0.0.1:PORT/stream.mjpg``, read by OpenCV
+as an IP camera is); the robots' voltages arrive over the wire protocol
+(visform.io.robot_link) by UDP or serial, and the robots obey the firmware's
+rule: a robot with no valid command for WATCHDOG_S has its motors off.
+
+Optional outputs (``--out DIR``), never read by ``visform live``:
+``truth.csv`` (per camera frame: ``wall`` = the monotonic clock, ``t``, each
+robot's true ``x,y,phi`` and the applied ``uR,uL``) and ``rig.json`` (packet
+counters, watchdog trips, frames, overruns).
+
+The first line on stdout says where the camera and the link are:
+``rig: camera http://127.0.0.1:PORT/stream.mjpg link udp://HOST:PORT``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import select
+import socket
+import sys
+import threading
+import time
+import tty
+from pathlib import Path
+
+import numpy as np
+
+from visform.camera.render import Renderer
+from visform.common.errors import InputError
+from visform.io.robot_link import MAX_PACKET, CommandState, SlipDecoder, open_serial, parse_link
+from visform.io.stream_server import StreamServer
+from visform.sim import scenario as scenario_mod
+from visform.sim.scenario import Scenario
+from visform.world import World
+
+CHUNK_S = 0.002          # the world takes new voltages this often (s of simulated time)
+MAX_LAG_S = 0.25         # further behind the wall clock than this: re-anchor (an overrun)
+
+
+class Receiver:
+    """Feeds every datagram or SLIP frame from the link into a CommandState,
+    from a daemon thread, under a lock the world's loop shares."""
+
+    def __init__(self, spec: str, state: CommandState):
+        self.state, self.lock = state, threading.Lock()
+        self._stop = threading.Event()
+        kind, opt = parse_link(spec, listening=True)
+        self._sock = self._serial = None
+        self._pty = None
+        if kind == "udp":
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                self._sock.bind((opt["host"], opt["port"]))
+            except OSError as exc:
+                raise InputError(f"--link {spec}: cannot listen there: {exc.strerror or exc}") from None
+            self._sock.settimeout(0.1)
+            host, port = self._sock.getsockname()
+            self.where = f"udp://{host}:{port}"
+            target = self._udp
+        elif kind == "serial" and opt["device"] == "pty":
+            master, slave = os.openpty()
+            tty.setraw(slave)
+            self._pty = (master, slave)
+            self.where = f"serial://{os.ttyname(slave)}?baud={opt['baud']}"
+            target = self._serial_loop
+        elif kind == "serial":
+            self._serial = open_serial(opt["device"], opt["baud"], timeout=0.1)
+            self.where = f"serial://{opt['device']}?baud={opt['baud']}"
+            target = self._serial_loop
+        else:
+            raise InputError(f"--link {spec}: the rig listens on udp://HOST:PORT or serial://...")
+        self.slip = SlipDecoder()
+        self._thread = threading.Thread(target=target, name="rig-link", daemon=True)
+        self._thread.start()
+
+    def _feed(self, data: bytes) -> None:
+        with self.lock:
+            self.state.feed(data, time.monotonic())
+
+    def _udp(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self._sock.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            self._feed(data)
+
+    def _read_serial(self) -> bytes:
+        if self._pty is not None:
+            ready, _, _ = select.select([self._pty[0]], [], [], 0.1)
+            return os.read(self._pty[0], 4096) if ready else b""
+        return self._serial.read(max(1, self._serial.in_waiting))
+
+    def _serial_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self._read_serial()
+            except OSError:
+                return
+            for frame in self.slip.feed(data):
+                self._feed(frame)
+
+    def volts(self, now: float) -> np.ndarray:
+        with self.lock:
+            return self.state.volts(now)
+
+    def close(self) -> dict:
+        self._stop.set()
+        self._thread.join(timeout=1)
+        for h in (self._sock, self._serial):
+            if h is not None:
+                h.close()
+        if self._pty is not None:
+            for fd in self._pty:
+                os.close(fd)
+        with self.lock:
+            counts = dict(self.state.counts)
+            counts["oversized"] += self.slip.oversized
+            lat = np.array(self.state.latency_us, float) / 1000.0
+            return {"link": self.where, "counts": counts,
+                    "watchdog_trips": [{"wall": w, "robot": r} for w, r in self.state.trips],
+                    "link_latency_ms_median": float(np.median(lat)) if len(lat) else None}
+
+
+class TruthLog:
+    """truth.csv: wall, t, then x,y,phi,uR,uL per robot; flushed per row."""
+
+    def __init__(self, path: Path, n: int):
+        self._fh = path.open("w", newline="", encoding="utf-8")
+        self._csv = csv.writer(self._fh)
+        self._csv.writerow(["wall", "t"] + [f"{c}{i}" for i in range(1, n + 1)
+                                            for c in ("x", "y", "phi", "uR", "uL")])
+
+    def write(self, wall: float, t: float, poses: np.ndarray, u: np.ndarray) -> None:
+        per = np.concatenate([poses, u], axis=1).ravel()
+        self._csv.writerow([f"{wall:.6f}", f"{t:.6f}", *(f"{x:.9g}" for x in per)])
+        self._fh.flush()
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path | None,
+            jpeg_quality: int = 90, announce=print) -> dict:
+    """Run the rig until `duration` wall seconds have passed (None: until
+    interrupted); returns what rig.json holds."""
+    world = World.from_scenario(s)
+    cam = s.camera
+    renderer = Renderer(cam, s.markers, [(r.front, r.back) for r in s.robots], s.effects, s.seed,
+                        arena=s.arena, board=s.board)
+    state = CommandState([r.id for r in s.robots], u_max=s.controller.u_max)
+    server = StreamServer(port, jpeg_quality=jpeg_quality)
+    try:
+        receiver = Receiver(link, state)
+    except Exception:
+        server.close()
+        raise
+    truth = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        truth = TruthLog(out / "truth.csv", s.n)
+    announce(f"rig: camera {server.url}/stream.mjpg link {receiver.where}")
+    period = 1.0 / cam.fps
+    chunk = max(1, round(CHUNK_S / s.timing.physics_dt)) * s.timing.physics_dt
+    frames = overruns = 0
+    t = next_frame = 0.0
+    interrupted = False
+    wall0 = time.monotonic()
+    try:
+        while duration is None or time.monotonic() - wall0 < duration:
+            now = time.monotonic()
+            u = receiver.volts(now)
+            if t >= next_frame - 1e-9:
+                poses = world.poses
+                server.publish_frame(renderer.render(poses, t))
+                if truth is not None:
+                    truth.write(now, t, poses, u)
+                frames += 1
+                next_frame += period
+            t += chunk
+            world.step_to(u, t)
+            lag = time.monotonic() - (wall0 + t)
+            if lag < 0:
+                time.sleep(-lag)
+            elif lag > MAX_LAG_S:           # the machine could not keep up: the world waits
+                overruns += 1
+                wall0 += lag
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        report = receiver.close()
+        server.close()
+        if truth is not None:
+            truth.close()
+    report.update({"scenario": s.name, "frames": frames, "seconds_simulated": round(t, 6),
+                   "overruns": overruns, "interrupted": interrupted})
+    if out is not None:
+        tmp = out / "rig.json.tmp"
+        tmp.write_text(json.dumps(report, indent=2) + "\n")
+        os.replace(tmp, out / "rig.json")
+    return report
+
+
+def rig_command(args) -> int:
+    s = scenario_mod.load(args.scenario)
+    if s.plane != "image":
+        raise InputError(f"{args.scenario}: a rig needs a camera: plane = \"image\" scenarios only")
+    report = run_rig(s, args.port, args.link, args.duration, Path(args.out) if args.out else None,
+                     args.jpeg_quality, announce=lambda line: print(line, flush=True))
+    counts = ", ".join(f"{k} {v}" for k, v in report["counts"].items() if v) or "no packets"
+    print(f"rig: {report['frames']} frames; {counts}; {len(report['watchdog_trips'])} watchdog stops, "
+          f"{report['overruns']} overruns", flush=True)
+    if report["interrupted"]:
+        sys.stderr.write("visform: rig interrupted\n")
+        return 130
+    return 0
