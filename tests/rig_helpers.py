@@ -6,9 +6,11 @@ from __future__ import annotations
 import csv
 import json
 import re
+import signal
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +19,7 @@ LINE = re.compile(r"rig: camera (\S+) link (\S+)")
 
 
 class Rig:
-    def __init__(self, out: Path, *args: str, duration: float = 5.0, scenario: str = "paper-experiment"):
+    def __init__(self, out: Path, *args: str, duration: float = 30.0, scenario: str = "paper-experiment"):
         self.out = out
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "visform", "rig", scenario, "--port", "0", "--duration", str(duration),
@@ -30,10 +32,26 @@ class Rig:
             raise AssertionError(f"rig did not start: {line!r} {self.proc.stderr.read()}")
         self.camera, self.link = m.group(1), m.group(2)
 
-    def wait(self, timeout: float = 30.0) -> dict:
-        """Wait for the rig's own end; its rig.json."""
-        out, err = self.proc.communicate(timeout=timeout)
-        assert self.proc.returncode == 0, err
+    def status(self) -> dict:
+        with urllib.request.urlopen(self.camera.replace("/stream.mjpg", "/status.json"), timeout=5) as r:
+            return json.loads(r.read())
+
+    def wait_for(self, predicate, timeout: float = 20.0) -> dict:
+        """The rig's status once predicate(status) holds (AssertionError after timeout)."""
+        end = time.monotonic() + timeout
+        while True:
+            st = self.status()
+            if predicate(st):
+                return st
+            if time.monotonic() > end or self.proc.poll() is not None:
+                raise AssertionError(f"rig status never matched: {st}")
+            time.sleep(0.05)
+
+    def stop(self, timeout: float = 30.0) -> dict:
+        """SIGTERM (the rig ends as on Ctrl-C, exit 130); its rig.json."""
+        self.proc.send_signal(signal.SIGTERM)
+        _, err = self.proc.communicate(timeout=timeout)
+        assert self.proc.returncode == 130, err
         return json.loads((self.out / "rig.json").read_text())
 
     def truth(self) -> dict[str, np.ndarray]:
@@ -45,12 +63,3 @@ class Rig:
         if self.proc.poll() is None:
             self.proc.kill()
             self.proc.communicate()
-
-
-def wait_until(predicate, timeout: float, step: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(step)
-    return predicate()

@@ -3,16 +3,15 @@ link. All traffic on 127.0.0.1; every rig stops by itself (--duration)."""
 
 from __future__ import annotations
 
-import os
 import socket
 import time
 
 import cv2
 import numpy as np
 import pytest
+from rig_helpers import Rig
 
 from visform.io import robot_link as rl
-from rig_helpers import Rig
 
 pytestmark = pytest.mark.slow
 
@@ -53,7 +52,7 @@ def _fuzz(rng: np.random.Generator) -> tuple[list[bytes], dict[str, int]]:
 
 
 def test_rig_serves_its_camera_drops_bad_packets_and_stops_robots_by_watchdog(tmp_path):
-    rig = Rig(tmp_path, "--link", "udp://127.0.0.1:0", duration=4.0)
+    rig = Rig(tmp_path, "--link", "udp://127.0.0.1:0")
     try:
         cap = cv2.VideoCapture(rig.camera, cv2.CAP_FFMPEG)    # as any IP camera
         ok, frame = cap.read()
@@ -71,7 +70,9 @@ def test_rig_serves_its_camera_drops_bad_packets_and_stops_robots_by_watchdog(tm
             sock.sendto(rl.encode(seq, int(time.monotonic() * 1e6), [1, 2, 3], u), addr)
             time.sleep(1 / 30)
         last = time.monotonic()
-        report = rig.wait()
+        rig.wait_for(lambda st: len(st["watchdog_trips"]) == 3 and st["counts"]["packets"] == len(packets) + 30)
+        time.sleep(0.1)
+        report = rig.stop()
     finally:
         rig.kill()
     c = report["counts"]
@@ -92,21 +93,23 @@ def test_rig_serves_its_camera_drops_bad_packets_and_stops_robots_by_watchdog(tm
 
 def test_rig_receives_over_serial_through_a_pseudo_terminal(tmp_path):
     pytest.importorskip("serial")
-    rig = Rig(tmp_path, "--link", "serial://pty?baud=115200", duration=2.5)
+    rig = Rig(tmp_path, "--link", "serial://pty?baud=115200")
     try:
         link = rl.RobotLink(rig.link, [1, 2, 3])
         assert rig.link.startswith("serial:///dev/")
         port = link._port
-        port.write(rl.SLIP_END + os.urandom(500) + rl.SLIP_END)    # line noise between frames
+        noise = np.random.default_rng(3).integers(0, 256, 500).astype(np.uint8).tobytes()
+        port.write(rl.SLIP_END + noise + rl.SLIP_END)    # line noise between frames
         for _ in range(20):
             link.send(np.full((3, 2), 1.5))
             time.sleep(0.02)
         link.close()
-        report = rig.wait()
+        rig.wait_for(lambda st: st["counts"]["accepted"] == 3 * 23)
+        report = rig.stop()
     finally:
         rig.kill()
     c = report["counts"]
     assert c["accepted"] == 3 * 23                     # 20 commands + 3 stops, every robot
-    assert c["packets"] - c["accepted"] // 3 >= 1      # the noise frame, counted and dropped
+    assert c["packets"] > 23 and c["packets"] - 23 == sum(c[k] for k in rl.PacketError.REASONS)   # noise: dropped
     truth = rig.truth()
     assert np.max(truth["uL3"]) == 1.5

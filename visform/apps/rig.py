@@ -11,7 +11,8 @@ Optional outputs (``--out DIR``), never read by ``visform live``:
 robot's true ``x,y,phi`` and the applied ``uR,uL``) and ``rig.json`` (packet
 counters, watchdog trips, frames, overruns).
 
-The first line on stdout says where the camera and the link are:
+``http://127.0.0.1:PORT/status.json`` (and ``/events``) give the counters
+live. The first line on stdout says where the camera and the link are:
 ``rig: camera http://127.0.0.1:PORT/stream.mjpg link udp://HOST:PORT``.
 """
 
@@ -32,7 +33,12 @@ import numpy as np
 
 from visform.camera.render import Renderer
 from visform.common.errors import InputError
-from visform.io.robot_link import MAX_PACKET, CommandState, SlipDecoder, open_serial, parse_link
+from visform.io.robot_link import (
+    CommandState,
+    SlipDecoder,
+    open_serial,
+    parse_link,
+)
 from visform.io.stream_server import StreamServer
 from visform.sim import scenario as scenario_mod
 from visform.sim.scenario import Scenario
@@ -111,6 +117,15 @@ class Receiver:
         with self.lock:
             return self.state.volts(now)
 
+    def report(self) -> dict:
+        """Packet counters and watchdog stops so far."""
+        with self.lock:
+            counts = dict(self.state.counts)
+            counts["oversized"] += self.slip.oversized     # frames too long to be a packet
+            counts["packets"] += self.slip.oversized
+            return {"link": self.where, "counts": counts,
+                    "watchdog_trips": [{"wall": w, "robot": r} for w, r in self.state.trips]}
+
     def close(self) -> dict:
         self._stop.set()
         self._thread.join(timeout=1)
@@ -120,13 +135,8 @@ class Receiver:
         if self._pty is not None:
             for fd in self._pty:
                 os.close(fd)
-        with self.lock:
-            counts = dict(self.state.counts)
-            counts["oversized"] += self.slip.oversized
-            lat = np.array(self.state.latency_us, float) / 1000.0
-            return {"link": self.where, "counts": counts,
-                    "watchdog_trips": [{"wall": w, "robot": r} for w, r in self.state.trips],
-                    "link_latency_ms_median": float(np.median(lat)) if len(lat) else None}
+        lat = np.array(self.state.latency_us, float) / 1000.0     # sender clock = ours on one machine
+        return {**self.report(), "link_latency_ms_median": float(np.median(lat)) if len(lat) else None}
 
 
 class TruthLog:
@@ -183,6 +193,7 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
                 if truth is not None:
                     truth.write(now, t, poses, u)
                 frames += 1
+                server.publish_status({"t": t, "frames": frames, "overruns": overruns, **receiver.report()})
                 next_frame += period
             t += chunk
             world.step_to(u, t)

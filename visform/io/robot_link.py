@@ -29,8 +29,8 @@ import struct
 import sys
 import time
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
@@ -264,7 +264,7 @@ def parse_link(spec: str, listening: bool = False) -> tuple[str, dict]:
 
 def _no_more(spec: str, query: dict) -> None:
     if query:
-        raise InputError(f"{spec}: unknown option {sorted(query)[0]!r}")
+        raise InputError(f"{spec}: unknown option {min(query)!r}")
 
 
 def open_serial(device: str, baud: int, timeout: float | None = 0.0):
@@ -338,7 +338,7 @@ class RobotLink:
             if self.errors == 1:
                 sys.stderr.write(f"visform: warning: {self.spec}: send failed: {exc}\n")
 
-    def apply(self, u: NDArray, t_next: float) -> None:  # noqa: ARG002 -- real robots run on their own clock
+    def apply(self, u: NDArray, t_next: float) -> None:
         self.send(u)
 
     def stop(self, times: int = 3) -> None:

@@ -99,10 +99,10 @@ class _Handler(BaseHTTPRequestHandler):
     server_ref: StreamServer
     protocol_version = "HTTP/1.0"
 
-    def log_message(self, format, *args):  # noqa: A002 -- quiet: no per-request lines on stderr
+    def log_message(self, format, *args):
         pass
 
-    def do_GET(self):  # noqa: N802 -- http.server's name
+    def do_GET(self):
         srv = self.server_ref
         path = self.path.split("?", 1)[0]
         try:
@@ -131,7 +131,7 @@ class _Handler(BaseHTTPRequestHandler):
         self.wfile.write(body)
 
     def _one(self, latest: Latest, ctype: str) -> None:
-        version, value = latest.wait_newer(0, timeout=2.0)
+        _, value = latest.wait_newer(0, timeout=2.0)
         if value is None:
             self._reply(503, "text/plain", b"nothing published yet\n")
         else:
