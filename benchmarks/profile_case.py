@@ -19,7 +19,7 @@ import pstats
 from visform import bench
 
 # (module, attribute): the calls inside which the suite measures
-MEASURED = (("visform.apps.bench.suite", "per_call_many"), ("visform.sim.loop", "run"),
+MEASURED = (("visform.apps.bench.harness", "per_call_many"), ("visform.sim.loop", "run"),
             ("visform.apps.bench.offline", "decode_seconds"), ("visform.apps.bench.offline", "track_seconds"))
 
 

@@ -1,4 +1,4 @@
-"""The performance suite runs and reports honestly (issue 8). Speed itself is
+"""The performance suite runs and reports honestly. Speed itself is
 never asserted here: the suite measures it, these tests check the harness
 and the 22-robot scenario it runs."""
 
@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from visform.apps.bench import suite as bench
+from visform.apps.bench import harness, report
 
 
 def _visform(*args):
@@ -33,7 +33,7 @@ def test_quick_json_runs_a_subset_with_stable_keys():
             assert f"{name}.{suffix}" in out
         assert out[f"{name}.q1_ms"] <= out[f"{name}.median_ms"] <= out[f"{name}.q3_ms"]
         assert out[f"{name}.runs"] >= 3
-    # issue 2's target is on n = 3000; its dense baseline is too slow for --quick
+    # the control-step target is on n = 3000; its dense baseline is too slow for --quick
     assert out["control_step.n3000.target"].startswith("<= 0.5 ms")
     assert isinstance(out["control_step.n3000.met"], bool)
     assert "control_step.n3000.dense_solve" in out["skipped"]
@@ -49,20 +49,20 @@ def test_only_matching_nothing_is_bad_input():
 
 
 def test_figure_statistics_and_ratio():
-    f = bench.Figure("a", "ms", (5.0, 1.0, 4.0, 2.0, 3.0))
+    f = harness.Figure("a", "ms", (5.0, 1.0, 4.0, 2.0, 3.0))
     # numpy's linear-interpolation percentiles of 1..5: q1 = 2, median 3, q3 = 4
     assert f.median == 3.0 and f.quartiles == (2.0, 4.0)
-    assert f.speedup(bench.Figure("b", "ms", (12.0,))) == 4.0          # 12 ms / 3 ms
-    fast = bench.Figure("c", "fps", (100.0,), lower_is_better=False)
-    assert fast.speedup(bench.Figure("d", "fps", (20.0,), lower_is_better=False)) == 5.0
+    assert f.speedup(harness.Figure("b", "ms", (12.0,))) == 4.0          # 12 ms / 3 ms
+    fast = harness.Figure("c", "fps", (100.0,), lower_is_better=False)
+    assert fast.speedup(harness.Figure("d", "fps", (20.0,), lower_is_better=False)) == 5.0
 
 
 def test_target_met_and_gap():
-    at_least = bench.Target(">=", 30.0, "issue 2")
+    at_least = harness.Target(">=", 30.0)
     assert at_least.met(30.0) and not at_least.met(15.0) and at_least.gap(15.0) == 2.0
-    at_most = bench.Target("<=", 0.5, "issue 2")
+    at_most = harness.Target("<=", 0.5)
     assert at_most.met(0.5) and not at_most.met(1.0) and at_most.gap(1.0) == 2.0
-    assert at_most.text("ms") == "<= 0.5 ms (issue 2)"
+    assert at_most.text("ms") == "<= 0.5 ms"
 
 
 def test_missing_module_is_skipped_and_a_broken_case_is_an_error(monkeypatch):
@@ -73,23 +73,23 @@ def test_missing_module_is_skipped_and_a_broken_case_is_an_error(monkeypatch):
         raise RuntimeError("boom")
 
     def slow(b):
-        return [bench.Figure("t.slow", "ms", (2.0, 2.0, 2.0), target=bench.Target("<=", 1.0, "x")),
-                bench.Skipped("t.slow.baseline", "--quick: too slow")]
+        return [harness.Figure("t.slow", "ms", (2.0, 2.0, 2.0), target=harness.Target("<=", 1.0)),
+                harness.Skipped("t.slow.baseline", "--quick: too slow")]
     for name, fn in (("t.missing", missing), ("t.broken", broken), ("t.slow", slow)):
-        monkeypatch.setitem(bench.CASES, name, fn)
-    res = bench.run_suite(["t.missing", "t.broken", "t.slow"], bench.QUICK)
+        monkeypatch.setitem(harness.CASES, name, fn)
+    res = harness.run_suite(["t.missing", "t.broken", "t.slow"], harness.QUICK)
     assert res.skipped["t.missing"].startswith("ModuleNotFoundError")
     assert res.skipped["t.slow.baseline"] == "--quick: too slow"
     assert res.errors == {"t.broken": "RuntimeError: boom"}
     assert [f.name for f in res.figures] == ["t.slow"]
     machine = {"cpu": "cpu", "cores": 2, "load_average": [0.0], "platform": "p", "python": "3",
                "numpy": "n", "opencv": "o", "pymunk": "m"}
-    out = json.loads(json.dumps(bench.to_json(res, "quick", machine, {"cv2_num_threads": 1},
+    out = json.loads(json.dumps(report.to_json(res, "quick", machine, {"cv2_num_threads": 1},
                                               "now", 0.0, None)))
     assert out["t.slow.met"] is False and out["t.slow.gap"] == 2.0    # 2 ms against <= 1 ms
-    text = bench.text_table(out)
+    text = report.text_table(out)
     assert "NO (2.00x short)" in text and "skipped  t.missing" in text and "ERROR    t.broken" in text
-    assert "| `t.slow` | 2 |" in bench.markdown_table(out)
+    assert "| `t.slow` | 2 |" in report.markdown_table(out)
 
 
 def test_markdown_renders_a_saved_run_and_rejects_other_files(tmp_path):
@@ -107,25 +107,25 @@ def test_markdown_renders_a_saved_run_and_rejects_other_files(tmp_path):
 def test_per_call_times_only_the_call(monkeypatch):
     # a fake clock: each call of fn takes 1 s, each set-up 100 s
     clock = [0.0]
-    monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
-    monkeypatch.setattr(bench.time, "process_time", lambda: clock[0])
+    monkeypatch.setattr(harness.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(harness.time, "process_time", lambda: clock[0])
 
     def setup():
         clock[0] += 100.0
 
     def fn(state=None):
         clock[0] += 1.0
-    b = bench.Budget(repeats=4, warmup_s=0.0, batch_s=3.0, figure_s=100.0, loop_duration=1.0,
+    b = harness.Budget(repeats=4, warmup_s=0.0, batch_s=3.0, figure_s=100.0, loop_duration=1.0,
                      loop_repeats=1, frames=2, dense_max_n=3, tracker_max_pixels=1)
-    for t in (bench.per_call(fn, b), bench.per_call(fn, b, setup=setup)):
+    for t in (harness.per_call(fn, b), harness.per_call(fn, b, setup=setup)):
         assert t.cpu == pytest.approx([1.0] * 4) and t.wall == pytest.approx([1.0] * 4)
 
 
 def test_per_call_many_takes_turns_and_keeps_figures_apart(monkeypatch):
     # fake clock: f takes 1 s, g takes 3 s; the log shows the repeats alternate
     clock, log = [0.0], []
-    monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
-    monkeypatch.setattr(bench.time, "process_time", lambda: clock[0])
+    monkeypatch.setattr(harness.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(harness.time, "process_time", lambda: clock[0])
 
     def f():
         clock[0] += 1.0
@@ -134,9 +134,9 @@ def test_per_call_many_takes_turns_and_keeps_figures_apart(monkeypatch):
     def g():
         clock[0] += 3.0
         log.append("g")
-    b = bench.Budget(repeats=3, warmup_s=0.0, batch_s=0.5, figure_s=100.0, loop_duration=1.0,
+    b = harness.Budget(repeats=3, warmup_s=0.0, batch_s=0.5, figure_s=100.0, loop_duration=1.0,
                      loop_repeats=1, frames=2, dense_max_n=3, tracker_max_pixels=1)
-    tf, tg = bench.per_call_many([f, g], b)
+    tf, tg = harness.per_call_many([f, g], b)
     assert tf.cpu == pytest.approx([1.0] * 3) and tg.cpu == pytest.approx([3.0] * 3)
     assert log[-4:] == ["f", "g", "f", "g"]
 

@@ -24,17 +24,16 @@ import pytest
 
 from visform.camera.homography import unproject
 from visform.common.errors import InputError
+from visform.common.tables import Table
 from visform.sim import scenario
-from visform.sim.faults import (
-    FaultInjector,
-    box_gap,
-    deviation,
-    guard_voltages,
-    parse_faults,
-    pursuit_voltages,
-    recovery_time,
-)
+from visform.sim.camera_sensing import simulated_camera
+from visform.sim.faults.camera import DeliveryFaults, SceneFaults
+from visform.sim.faults.recovery import deviation, recovery_time, true_deviations
+from visform.sim.faults.spec import FaultsSpec
+from visform.sim.faults.world import box_gap, pursuit_voltages
 from visform.sim.loop import run
+from visform.sim.safety import guard_voltages
+from visform.world import World
 
 # -- helpers ----------------------------------------------------------------------------------
 
@@ -54,7 +53,26 @@ def near_formation(duration: float, faults: dict, name: str = "paper-experiment"
     phi = np.arctan2(ahead[:, 1], ahead[:, 0]) if np.any(f.velocity) else np.zeros(s.n)
     robots = tuple(replace(r, pose=np.array([*p, a])) for r, p, a in zip(s.robots, xy, phi))
     return replace(s, robots=robots, timing=replace(s.timing, duration=duration),
-                   extra={**s.extra, "faults": faults})
+                   faults=parse_faults(faults, s))
+
+
+def parse_faults(table: dict, s) -> FaultsSpec:
+    """The ``[faults]`` table `table` as scenario `s`'s file would give it."""
+    return FaultsSpec.from_table(Table(table, f"{Path(s.source).name}: faults"), s.plane,
+                                 [r.id for r in s.robots], s.controller.u_max)
+
+
+class Frames:
+    """A frame source that returns the frames it is given, one per capture."""
+
+    def __init__(self, frames):
+        self.frames = iter(frames)
+
+    def capture(self, t):
+        return next(self.frames)
+
+    def close(self):
+        pass
 
 
 def log_rows(d: Path) -> list[dict]:
@@ -84,9 +102,9 @@ def test_parse_every_kind_with_defaults():
         "motor": [{"robot": 3, "kv_scale": 0.5}],
         "collision": [{"robot": 1, "into": 2, "t_on": 1.0}],
     })
-    faults, tol = parse_faults(s.extra["faults"], s)
-    assert tol == 1.5
-    by = {f.kind: f for f in faults}
+    spec = s.faults
+    assert spec.tolerance == 1.5
+    by = {f.kind: f for f in spec.faults}
     assert by["occlusion"].robot == 1 and by["occlusion"].params["margin"] == 8.0   # robot id 2 -> index 1
     assert by["frame_drops"].t_on == 0.0 and by["frame_drops"].t_off == float("inf")
     assert by["push"].t_on == by["push"].t_off == 1.0
@@ -111,16 +129,14 @@ def test_parse_every_kind_with_defaults():
     ({"motor": "weak"}, "faults.motor: expected a non-empty array of tables"),
 ])
 def test_parse_errors_name_file_and_field(table, message):
-    s = _scenario(table)
     with pytest.raises(InputError) as exc:
-        parse_faults(s.extra["faults"], s)
+        _scenario(table)
     assert "paper-experiment.toml: " in str(exc.value) and message in str(exc.value)
 
 
 def test_camera_fault_on_world_plane_is_rejected():
-    s = _scenario({"occlusion": [{"robot": 1, "t_on": 0.0}]}, plane="world")
     with pytest.raises(InputError, match="paper-sim1.toml: faults.occlusion: a camera fault needs an image"):
-        parse_faults(s.extra["faults"], s)
+        _scenario({"occlusion": [{"robot": 1, "t_on": 0.0}]}, plane="world")
 
 
 def test_bad_faults_table_is_exit_2_before_the_run(tmp_path, capsys):
@@ -177,23 +193,23 @@ def test_recovery_time_definition():
 
 def test_drops_seeded_and_at_the_configured_rate():
     s = _scenario({"frame_drops": [{"probability": 0.3}]})
-    frame = np.zeros((4, 4, 3), np.uint8)
-    a, b = FaultInjector.from_scenario(s), FaultInjector.from_scenario(s)
-    got = [a.deliver(frame, k / 30) is None for k in range(3000)]
-    assert got == [b.deliver(frame, k / 30) is None for k in range(3000)]     # same seed, same drops
+
+    def drops(sc):
+        source, dropped = simulated_camera(sc, World.from_scenario(sc))
+        return [source.capture(k / 30) is None for k in range(3000)], dropped
+
+    got, dropped = drops(s)
+    assert got == drops(s)[0]                                  # same seed, same drops
     # Binomial(3000, 0.3): mean 900, sd 25; 4 sd
-    assert abs(sum(got) - 900) < 100 and a.dropped[0] == sum(got)
-    other = FaultInjector.from_scenario(replace(s, seed=s.seed + 1))
-    assert got != [other.deliver(frame, k / 30) is None for k in range(3000)]
+    assert abs(sum(got) - 900) < 100 and dropped[0] == sum(got)
+    assert got != drops(replace(s, seed=s.seed + 1))[0]
 
 
 def test_latency_delivers_the_frame_k_steps_old():
     s = _scenario({"latency": [{"frames": 3, "t_on": 1.0, "t_off": 2.0}]})
-    inj = FaultInjector.from_scenario(s)
-    seen = []
-    for k in range(90):
-        frame = np.full((2, 2, 3), k, np.uint8)
-        seen.append(int(inj.deliver(frame, k / 30)[0, 0, 0]))
+    source = DeliveryFaults(Frames(np.full((90, 2, 2, 3), np.arange(90)[:, None, None, None], np.uint8)),
+                            s.faults, np.random.default_rng(0))
+    seen = [int(source.capture(k / 30)[0, 0, 0]) for k in range(90)]
     assert seen[:30] == list(range(30))                       # before the window: no delay
     assert seen[30:60] == [k - 3 for k in range(30, 60)]      # in it: 3 frames old
     assert seen[60:] == list(range(60, 90))                   # after: back to the newest
@@ -203,18 +219,18 @@ def test_camera_effects_change_only_what_they_should():
     s = _scenario({"occlusion": [{"robot": 1, "t_on": 0.0, "t_off": 1.0, "colour": [10, 20, 30]}],
                    "lighting": [{"gain": 0.5, "t_on": 2.0}],
                    "noise": [{"sigma": 20.0, "t_on": 3.0, "t_off": 4.0}]})
-    inj = FaultInjector.from_scenario(s)
     frame = np.full((480, 640, 3), 100, np.uint8)
-    poses = np.array([r.pose for r in s.robots])
-    occluded = inj.camera(frame, poses, 0.5)
+    inj = SceneFaults(Frames([frame] * 10), s.faults, World.from_scenario(s), s.camera.homography(),
+                      np.random.default_rng(0))
+    occluded = inj.capture(0.5)
     changed = np.any(occluded != frame, axis=2)
     uv = s.formation.desired[0]                                # robot 1 sits on its desired position
     assert np.all(occluded[int(uv[1]), int(uv[0])] == [30, 20, 10])    # BGR of RGB (10, 20, 30)
     other = s.formation.desired[1].astype(int)
     assert changed.sum() < 60 * 60 and not changed[other[1], other[0]]
-    assert inj.camera(frame, poses, 1.5) is frame              # nothing active: the same array
-    assert np.all(inj.camera(frame, poses, 2.5) == 50)         # lighting x 0.5
-    noisy = inj.camera(frame, poses, 3.5).astype(float)
+    assert inj.capture(1.5) is frame              # nothing active: the same array
+    assert np.all(inj.capture(2.5) == 50)         # lighting x 0.5
+    noisy = inj.capture(3.5).astype(float)
     assert np.std(noisy - 50) == pytest.approx(20.0, rel=0.05)  # sigma 20 on top of the dimmed frame
 
 
@@ -272,7 +288,9 @@ def test_fault_matrix_recovers_within_bound(matrix_runs, key):
     # the formation converges again, within the bound, and stays
     assert rec["recovery_s"] is not None, rec
     assert rec["recovery_s"] <= bound, rec
-    dev = FaultInjector(res_scenario(key)).deviations(column(rows, "t"), _truth(rows))
+    sc = res_scenario(key)
+    dev = true_deviations(column(rows, "t"), _truth(rows), sc.formation,
+                          sc.camera.homography() if sc.plane == "image" else None)
     assert dev[-1] <= 2.0 and np.all(dev[column(rows, "t") >= rec["end"] + rec["recovery_s"]] <= 2.0)
     # the record in summary.json is the same
     assert json.loads((d / "summary.json").read_text())["faults"][0]["recovery_s"] == rec["recovery_s"]
@@ -369,7 +387,7 @@ def test_faults_are_deterministic(tmp_path):
 
 def test_builtin_fault_demo_parses():
     s = scenario.load("experiment-faults")
-    faults, tol = parse_faults(s.extra["faults"], s)
+    faults, tol = s.faults.faults, s.faults.tolerance
     assert [f.kind for f in faults] == ["occlusion", "frame_drops", "noise", "lighting", "push", "latency",
                                         "motor"]                          # in order of t_on
     assert tol == 2.0

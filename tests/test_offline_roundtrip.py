@@ -26,7 +26,7 @@ import csv
 import numpy as np
 import pytest
 
-import visform.sim.camera_sensing as camera_loop
+import visform.sim.perception as camera_loop
 from visform.apps.cli import main
 from visform.io.sources import VideoFile
 from visform.sim import scenario

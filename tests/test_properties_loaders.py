@@ -32,7 +32,6 @@ from visform.apps.track import load_colour_classes, load_markers
 from visform.calibrate.file import dumps, read_calibration
 from visform.common.errors import InputError
 from visform.sim import scenario
-from visform.sim.faults import parse_faults
 from visform.sim.loop import run
 from visform.vision import synthetic as sy
 
@@ -179,8 +178,6 @@ any_scenario = st.sampled_from(sorted(BASES)).flatmap(lambda n: mutated(BASES[n]
 def test_scenario_parse_random_values(data):
     try:
         s = scenario.parse(data, "fuzz.toml", "fuzz.toml")
-        if "faults" in s.extra:
-            parse_faults(s.extra["faults"], s)
     except InputError as exc:
         _clean(exc, "fuzz.toml")
         return

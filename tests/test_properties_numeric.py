@@ -21,7 +21,8 @@ from visform.estimation.jacobian import JacobianEstimator
 from visform.formation.controller import control_step
 from visform.formation.robot_laws import RobotLaws
 from visform.sim import loop, scenario
-from visform.sim.faults import guard_voltages
+from visform.sim.controller import SeedController
+from visform.sim.safety import guard_voltages
 
 
 @pytest.fixture(autouse=True)
@@ -171,22 +172,22 @@ def test_corrupted_measurements_never_reach_a_voltage(tmp_path, monkeypatch):
 def test_last_guard_zeroes_and_clips_and_counts(tmp_path, monkeypatch):
     # A controller gone wrong (NaN every 3rd step, 1000 V every 5th): the loop's
     # last guard sends 0 V for NaN and u_max for 1000 V, and counts them.
-    real = loop.control_step
-    calls = {"k": 0}
-
-    def broken(*args, **kwargs):
-        u, e = real(*args, **kwargs)
-        k = calls["k"] = calls["k"] + 1
-        u = u.copy()
-        if k % 3 == 0:
-            u[0, 0] = np.nan
-        if k % 5 == 0:
-            u[1, 1] = 1000.0
-        return u, e
-
-    monkeypatch.setattr(loop, "control_step", broken)
     s = scenario.load("paper-sim1").with_overrides(duration=1.0)     # 50 steps
-    res = loop.run(s, tmp_path, video=False, progress=False)
+
+    class Broken:
+        def __init__(self):
+            self.seed, self.k = SeedController.from_scenario(s), 0
+
+        def voltages(self, t, m, desired):
+            u = self.seed.voltages(t, m, desired).copy()
+            self.k += 1
+            if self.k % 3 == 0:
+                u[0, 0] = np.nan
+            if self.k % 5 == 0:
+                u[1, 1] = 1000.0
+            return u
+
+    res = loop.run(s, tmp_path, video=False, progress=False, controller=Broken())
     u = _voltages(tmp_path)
     assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= s.controller.u_max
     assert np.all(u[2::3, 0] == 0.0)                  # steps 3, 6, ...: uR1 was NaN

@@ -157,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--only", metavar="NAME", help="run only the benchmarks whose name contains NAME")
     bench.add_argument("--markdown", nargs="?", const="", metavar="FILE.json",
                        help="print the table as Markdown; given a saved --json output, render it without measuring")
-    bench.set_defaults(handler="visform.apps.bench.suite:bench_command")
+    bench.set_defaults(handler="visform.apps.bench:bench_command")
     return p
 
 

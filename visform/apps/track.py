@@ -33,7 +33,6 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -42,7 +41,7 @@ from visform.common.tables import Table, load_toml
 from visform.io.markers import load_markers
 from visform.io.sources import Source, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
 from visform.vision.colours import ColourClasses
-from visform.vision.tracker import Detections, Tracker
+from visform.vision.tracker import Detections
 
 Frame = NDArray[np.uint8]   # (H, W, 3) BGR
 Poses = NDArray[np.float64]  # (n, 3)
@@ -58,15 +57,6 @@ def load_colour_classes(path: str | Path) -> ColourClasses | None:
     if "colours" not in data:
         return None
     return ColourClasses.from_table(Table(data["colours"], f"{path}: colours"))
-
-
-def world_poses(H: NDArray, pose: Poses) -> Poses:
-    """Image poses (n, 3) [u, v, heading] to world poses (n, 3) [x, y, theta]
-    through the world-to-image homography H (NaN rows stay NaN)."""
-    from visform.camera.homography import unproject, unproject_heading
-
-    with np.errstate(invalid="ignore"):
-        return np.column_stack([unproject(H, pose[:, :2]), unproject_heading(H, pose[:, :2], pose[:, 2])])
 
 
 def _num(x: float) -> str:
@@ -121,25 +111,6 @@ class ErrorsWriter:
         self.fh.close()
 
 
-def _annotate(frame: Frame, det: Detections, ids: Sequence[int], desired: NDArray | None = None) -> Frame:
-    out = frame.copy()
-    if desired is not None:
-        pts = np.round(desired).astype(np.int32)
-        cv2.polylines(out, [pts.reshape(-1, 1, 2)], True, (200, 200, 200), 1, cv2.LINE_AA)
-        for p in pts:
-            cv2.drawMarker(out, (int(p[0]), int(p[1])), (255, 255, 255), cv2.MARKER_TILTED_CROSS, 8, 1)
-    for i in np.flatnonzero(det.detected):
-        u, v = det.uv[i]
-        a = det.heading[i]
-        c = (int(round(u)), int(round(v)))
-        cv2.circle(out, c, 12, (255, 255, 255), 1, cv2.LINE_AA)
-        cv2.line(out, c, (int(round(u + 18 * np.cos(a))), int(round(v + 18 * np.sin(a)))),
-                 (255, 255, 255), 1, cv2.LINE_AA)
-        cv2.putText(out, str(ids[i]), (c[0] + 12, c[1] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    (255, 255, 255), 1, cv2.LINE_AA)
-    return out
-
-
 def _homography(args: argparse.Namespace, source: Source) -> NDArray | None:
     """World-to-image homography: --calibration's [camera], else the source's own."""
     if args.calibration:
@@ -166,7 +137,8 @@ def track_command(args: argparse.Namespace) -> int:
     from visform.apps.formation_file import read_formation
     from visform.estimation.spec import EstimationSpec
     from visform.formation.error_model import formation_error
-    from visform.report.overlay import open_writer
+    from visform.report.overlay import draw_overlay, open_writer
+    from visform.sim.perception import Perception
 
     form = read_formation(args.formation) if args.formation else None
     source = open_source(args.source)
@@ -187,12 +159,8 @@ def track_command(args: argparse.Namespace) -> int:
                              "(--calibration FILE with a [camera] table)")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tracker = Tracker(robots, source.size, colour_classes=classes)
-    spec = EstimationSpec()
     dt = 1.0 / source.fps
-    filt = spec.pose_filter(len(robots), dt)
-    max_gap = int(math.ceil(spec.max_coast / dt)) + 1      # coasting past max_coast changes nothing
-    missed = (np.full((len(robots), 3), np.nan), np.zeros(len(robots), bool))
+    perception = Perception(robots, source.size, dt, EstimationSpec(), colour_classes=classes, homography=H)
     writer = PosesWriter(out / "poses.csv", ids, world=H is not None)
     errors = ErrorsWriter(out / "errors.csv", len(robots)) if form is not None else None
     video = open_writer(out / "annotated.mp4", source.fps, source.size) if args.video else None
@@ -205,20 +173,14 @@ def track_command(args: argparse.Namespace) -> int:
     try:
         t_prev = None
         for k, t, frame in bar:
-            det = tracker.update(frame)
-            if t_prev is not None:                      # frames dropped: coast over their periods
-                for _ in range(min(int(round((t - t_prev) / dt)) - 1, max_gap)):
-                    filt.update(*missed)
+            missing = 0 if t_prev is None else int(round((t - t_prev) / dt)) - 1   # frames dropped
             t_prev = t
-            f = filt.update(np.column_stack([det.uv, det.heading]), det.detected)
-            world = None
-            if H is not None:
-                world = np.column_stack([world_poses(H, np.column_stack([det.uv, det.heading])),
-                                         world_poses(H, f.pose)])
-            writer.write(k, t, det, f.pose, f.rates, world)
+            est = perception.update(frame, missing)
+            det, f = est.detections, est.filtered
+            writer.write(k, t, det, f.pose, f.rates, est.world)
             desired = None
             if form is not None:
-                pose = f.pose if form.units == "px" else world[:, 3:]
+                pose = f.pose if form.units == "px" else est.world[:, 3:]
                 e = formation_error(pose[:, :2], form.at(t))
                 errors.write(k, t, e)
                 times.append(t)
@@ -226,7 +188,7 @@ def track_command(args: argparse.Namespace) -> int:
                 errs.append(e)
                 desired = form.at(t) if form.units == "px" else None
             if video is not None:
-                video.write(_annotate(frame, det, ids, desired))
+                video.write(draw_overlay(frame, ids, det.detected, det.uv, det.heading, desired))
             frames += 1
             seen += int(det.detected.sum())
     except InputError as exc:                           # the source failed mid-way

@@ -22,7 +22,7 @@ class MotorModel:
 
     @classmethod
     def from_table(cls, t: Table) -> "MotorModel":
-        m = cls(**{k: t.float(k, positive=True) for k in ("Kv", "Tv", "Kphi", "Tphi")})
+        m = cls(**{k: t.float(k, positive=True, high=1e3) for k in ("Kv", "Tv", "Kphi", "Tphi")})
         t.done()
         return m
 

@@ -132,10 +132,11 @@ class Table:
         return value
 
     def vector(self, key: str, length: int | None = None, default: Any = _MISSING, *,
-               positive: bool = False, nonnegative: bool = False) -> np.ndarray:
+               positive: bool = False, nonnegative: bool = False,
+               bound: float | None = None) -> np.ndarray:
         value = self.raw(key, default)
         return check_vector(value, self._name(key), length, positive=positive,
-                            nonnegative=nonnegative)
+                            nonnegative=nonnegative, bound=bound)
 
     def matrix(self, key: str, shape: tuple[int, int], default: Any = _MISSING) -> np.ndarray:
         value = self.raw(key, default)
@@ -169,12 +170,15 @@ def check_number(value: Any, name: str, *, positive: bool = False, nonnegative: 
 
 
 def check_vector(value: Any, name: str, length: int | None = None, *, positive: bool = False,
-                 nonnegative: bool = False) -> np.ndarray:
+                 nonnegative: bool = False, bound: float | None = None) -> np.ndarray:
+    """A list of finite numbers; `bound`: each within +-bound (absurd values rejected)."""
     if not isinstance(value, (list, tuple)):
         raise InputError(f"{name}: expected a list of numbers, got {value!r}")
     if length is not None and len(value) != length:
         raise InputError(f"{name}: expected {length} numbers, got {len(value)}")
-    return np.array([check_number(v, f"{name}[{i}]", positive=positive, nonnegative=nonnegative)
+    low = None if bound is None else -bound
+    return np.array([check_number(v, f"{name}[{i}]", positive=positive, nonnegative=nonnegative,
+                                  low=low, high=bound)
                      for i, v in enumerate(value)], dtype=float)
 
 

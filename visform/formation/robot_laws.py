@@ -167,8 +167,9 @@ class RobotLaws:
         if xr.shape != (self.n, 2) or v.shape != phi.shape or v.shape != phi_dot.shape \
                 or v.shape != (self.n,):
             raise ValueError(f"expected xi_r_dot ({self.n}, 2) and v, phi, phi_dot ({self.n},)")
-        total = xr.sum() + v.sum() + phi.sum() + phi_dot.sum() + np.sum(jv) + np.sum(jphi)
-        if np.isfinite(total):
+        r = xr.ravel()
+        total = r.dot(r) + v.sum() + phi.sum() + phi_dot.sum() + np.sum(jv) + np.sum(jphi)
+        if np.isfinite(total):     # r.r: a reference beyond 1e154 would overflow v_r
             return self._step(xr, v, phi, phi_dot, jv, jphi)
         return self._step_missing(xr, v, phi, phi_dot, jv, jphi)
 
@@ -206,9 +207,10 @@ class RobotLaws:
 
     def _step_missing(self, xr: Velocities, v: PerRobot, phi: PerRobot, phi_dot: PerRobot,
                       jv: ArrayLike, jphi: ArrayLike) -> Voltages:
-        """Robots with a non-finite input get 0 V and keep their previous state."""
+        """Robots with a non-finite input (or a reference speed beyond 1e154) get 0 V
+        and keep their previous state."""
         jv_b, jphi_b = np.broadcast_to(jv, v.shape), np.broadcast_to(jphi, v.shape)
-        bad = ~(np.isfinite(xr).all(axis=1) & np.isfinite(v) & np.isfinite(phi)
+        bad = ~(np.isfinite((xr * xr).sum(axis=1)) & np.isfinite(v) & np.isfinite(phi)
                 & np.isfinite(phi_dot) & np.isfinite(jv_b) & np.isfinite(jphi_b))
         saved = {k: getattr(self, k).copy() for k in _STATE}
         clean = [np.where(bad, 0.0, x) for x in (v, phi, phi_dot)]

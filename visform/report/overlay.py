@@ -4,6 +4,7 @@ the desired formation drawn over it, written with OpenCV's video I/O."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -18,10 +19,11 @@ def _pt(p: np.ndarray) -> tuple[int, int]:
     return int(round(p[0] * _SCALE)), int(round(p[1] * _SCALE))
 
 
-def draw_overlay(frame: np.ndarray, detected: np.ndarray, uv: np.ndarray, heading: np.ndarray,
-                 desired: np.ndarray | None = None, label: str = "") -> np.ndarray:
-    """A copy of `frame` with each detected robot (circle, heading arrow, id),
-    the desired formation as a dotted polygon with crosses, and a text line."""
+def draw_overlay(frame: np.ndarray, ids: Sequence[int], detected: np.ndarray, uv: np.ndarray,
+                 heading: np.ndarray, desired: np.ndarray | None = None, label: str = "") -> np.ndarray:
+    """A copy of `frame` with each detected robot (circle, heading arrow, its
+    id), the desired formation as a dotted polygon with crosses, and a text line.
+    The one overlay of `visform run` and `visform track`."""
     img = frame.copy()
     if desired is not None:
         pts = np.vstack([desired, desired[:1]])
@@ -39,7 +41,7 @@ def draw_overlay(frame: np.ndarray, detected: np.ndarray, uv: np.ndarray, headin
         tip = c + 24.0 * np.array([np.cos(heading[i]), np.sin(heading[i])])
         cv2.circle(img, _pt(c), 17 * _SCALE, colour, 1, cv2.LINE_AA, _SHIFT)
         cv2.line(img, _pt(c), _pt(tip), colour, 1, cv2.LINE_AA, _SHIFT)
-        cv2.putText(img, str(i + 1), (int(c[0]) + 15, int(c[1]) - 15), cv2.FONT_HERSHEY_SIMPLEX,
+        cv2.putText(img, str(ids[i]), (int(c[0]) + 15, int(c[1]) - 15), cv2.FONT_HERSHEY_SIMPLEX,
                     0.45, colour, 1, cv2.LINE_AA)
     if label:
         cv2.putText(img, label, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,

@@ -1,12 +1,18 @@
-"""Image-plane sensing for the closed loop: render -> track -> filter ->
-Jacobians. The camera sees the world (it renders the true poses, as a real
-camera would); everything after the frame uses only the frame and the
-voltages the controller itself applied."""
+"""Image-plane sensing for the closed loop: a frame source -> perception ->
+online Jacobians. The simulated camera renders the world (as a real camera
+sees it); everything after the frame uses only the frame and the voltages the
+controller itself applied.
+
+The simulated camera's chain of frame sources (each ``capture(t) -> frame |
+None``): the renderer, scene faults (occlusion, lighting, noise), the lossless
+recording, the camera's known latency, delivery faults (extra latency, drops).
+"""
 
 from __future__ import annotations
 
 from collections import deque
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -14,106 +20,183 @@ from visform.calibrate.colours import classes_from_calibration
 from visform.camera.homography import unproject
 from visform.camera.render import Renderer
 from visform.common.errors import InputError
-from visform.common.tables import Table
+from visform.common.types import Frame, Voltages
 from visform.estimation.jacobian import (
     JacobianEstimator,
     homography_jacobians,
     image_rates,
 )
-from visform.estimation.spec import EstimationSpec
 from visform.report.overlay import draw_overlay, open_writer
-from visform.sim.loop import Measurement
+from visform.sim.faults.camera import DeliveryFaults, SceneFaults
+from visform.sim.perception import Perception
 from visform.sim.scenario import Scenario
+from visform.sim.sensing import Measurement
 from visform.vision.colours import MarkerColours
-from visform.vision.tracker import Detections, Tracker
+
+_STREAMS = 0xFA_0175   # entropy word that keeps fault randomness apart from the renderer's
+
+
+class FrameSource(Protocol):
+    def capture(self, t: float) -> Frame | None:
+        """The frame for control time t (s), or None when none arrived."""
+
+    def close(self) -> None:
+        """Release the source."""
+
+
+class RenderedCamera:
+    """The simulated camera: the renderer's view of the world's true poses."""
+
+    def __init__(self, renderer: Renderer, world):
+        self.renderer, self.world = renderer, world
+
+    def capture(self, t: float) -> Frame:
+        return self.renderer.render(self.world.poses, t)
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+class Recording:
+    """Writes every frame of `source` to a lossless (FFV1) video file."""
+
+    def __init__(self, source: FrameSource, path: Path, fps: float, size: tuple[int, int]):
+        self.source = source
+        self.writer = open_writer(path, fps, size, "FFV1")
+
+    def capture(self, t: float) -> Frame | None:
+        frame = self.source.capture(t)
+        if frame is not None:
+            self.writer.write(frame)
+        return frame
+
+    def close(self) -> None:
+        self.writer.release()
+        self.source.close()
+
+
+class KnownLatency:
+    """Frames of `source` delivered `frames` frames late: the camera's latency,
+    which the estimator knows of and compensates."""
+
+    def __init__(self, source: FrameSource, frames: int):
+        self.source = source
+        self.queue: deque[Frame] = deque(maxlen=frames + 1)
+
+    def capture(self, t: float) -> Frame | None:
+        frame = self.source.capture(t)
+        # the renderer reuses its buffers: a queue longer than one keeps copies
+        self.queue.append(frame if self.queue.maxlen == 1 else frame.copy())
+        return self.queue[0]
+
+    def close(self) -> None:
+        self.source.close()
 
 
 class CameraSensing:
-    """Measurement for image-plane runs, with the optional annotated video
-    and lossless recording of the camera stream. `faults` (a
-    :class:`visform.sim.faults.FaultInjector`) alters what the camera sees and which
-    frames reach the tracker."""
+    """Measurement for image-plane runs from any frame source: perception, then
+    speed and turn rate in the image and the online Jacobians J_v, J_phi
+    (seed eqs. 17-20) learnt from the voltages applied. Writes the annotated
+    video when given a `video` writer; `desired` (t -> (n, 2) px) is drawn on it."""
 
-    def __init__(self, s: Scenario, world, out: Path, video: bool = True, record: str | None = None,
-                 calibration=None, faults=None):
-        self.s = s
-        self.world = world
-        self.faults = faults
-        self.missed = Detections(np.zeros(s.n, bool), np.full((s.n, 2), np.nan), np.full(s.n, np.nan))
-        cam = s.camera
-        self.homography = cam.homography()
-        self.est = EstimationSpec.from_table(Table(s.extra.get("estimation", {}),
-                                                   f"{Path(s.source).name or s.name}: estimation"))
-        J_v0, J_phi0 = self._priors(calibration)
-        colours = [(r.front, r.back) for r in s.robots]
-        self.renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena,
-                                 board=s.board)
-        self.tracker = Tracker([MarkerColours(r.id, r.front, r.back) for r in s.robots], cam.size,
-                               colour_classes=classes_from_calibration(calibration))   # [colours], if any
-        dt = s.timing.control_dt
-        self.filter = self.est.pose_filter(s.n, dt)
-        models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in s.robots])
-        self.jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=J_v0, J_phi0=J_phi0,
-                                          settings=self.est.jacobian,
-                                          match_gains=self.filter.speed_turn_gains(),
-                                          delay=cam.latency_frames)
+    def __init__(self, source: FrameSource, perception: Perception, jacobian: JacobianEstimator,
+                 robot_ids, max_coast: float, homography=None, video=None, desired=None):
+        self.source, self.perception, self.jacobian = source, perception, jacobian
+        self.ids, self.max_coast = list(robot_ids), max_coast
+        self.homography, self.video, self.desired = homography, video, desired
+        n = len(self.ids)
         self.frames = 0
-        self.queue: deque[np.ndarray] = deque(maxlen=cam.latency_frames + 1)
-        self.last_u = np.zeros((s.n, 2))
-        self.video = open_writer(out / "video.mp4", cam.fps, cam.size) if video else None
-        self.record = open_writer(Path(record), cam.fps, cam.size, "FFV1") if record else None
+        self.last_u = np.zeros((n, 2))
+        self.last_frame: Frame | None = None
         self.J: tuple[np.ndarray, np.ndarray] | None = None
 
-    def _priors(self, calibration) -> tuple[np.ndarray, np.ndarray]:
-        """J_v and J_phi starting values: the configured guesses, else the local
-        Jacobians of a calibration homography at the image centre (never the
-        true camera, which only the renderer knows)."""
-        n, est = self.s.n, self.est
-        H = calibration.camera.homography if calibration is not None and calibration.camera else None
-        if H is None and (est.jv_prior is None or est.jphi_prior is None):
-            raise InputError(f"{self.s.name}: estimation.jv_prior and jphi_prior are needed when "
-                             "no --calibration file gives a camera homography")
-        if H is not None:
-            centre = unproject(H, np.array([[self.s.camera.width / 2, self.s.camera.height_px / 2]]))
-            jv, jphi = homography_jacobians(H, np.repeat(centre, n, axis=0), np.zeros(n))
-        jv = np.full(n, est.jv_prior) if est.jv_prior is not None else jv
-        jphi = np.full(n, est.jphi_prior) if est.jphi_prior is not None else jphi
-        return jv, jphi
-
     def measure(self, t: float) -> Measurement:
-        poses = self.world.poses
-        frame = self.renderer.render(poses, t)
-        if self.faults is not None:
-            frame = self.faults.camera(frame, poses, t)      # occluders, lighting, noise bursts
+        frame = self.source.capture(t)
         self.frames += 1
-        if self.record is not None:
-            self.record.write(frame)
-        self.queue.append(frame if self.queue.maxlen == 1 else frame.copy())
-        seen = self.queue[0]
-        delivered = seen if self.faults is None else self.faults.deliver(seen, t)
-        det = self.missed if delivered is None else self.tracker.update(delivered)   # dropped: coast
-        z = np.column_stack([det.uv, det.heading])
-        f = self.filter.update(z, det.detected)
+        est = self.perception.update(frame)           # None (dropped): the filter coasts
+        f, det = est.filtered, est.detections
         speed, turn = image_rates(f.pose, f.rates)
         # A re-acquired track's rates need a second to settle before they teach J.
         J_v, J_phi = self.jacobian.update(self.last_u, speed, turn,
                                           valid=~f.coasting & (f.track_age > 1.0))
         self.J = (J_v, J_phi)
         if self.video is not None:
-            desired = self.s.formation.at(t)[0]
-            label = f"t = {t:5.2f} s   J_v = {np.nanmean(J_v):.0f} px/m"
-            self.video.write(draw_overlay(seen if delivered is None else delivered, det.detected,
-                                          det.uv, det.heading, desired, label))
-        pose = np.where(np.isfinite(f.pose), f.pose, np.nan)
-        return Measurement(pose, speed, turn, J_v, J_phi, f.coasting, f.age > self.est.max_coast)
+            self.last_frame = frame if frame is not None else self.last_frame
+            if self.last_frame is not None:
+                desired = self.desired(t) if self.desired is not None else None
+                label = f"t = {t:5.2f} s   J_v = {np.nanmean(J_v):.0f} px/m"
+                self.video.write(draw_overlay(self.last_frame, self.ids, det.detected, det.uv,
+                                              det.heading, desired, label))
+        return Measurement(f.pose, speed, turn, J_v, J_phi, f.coasting, f.age > self.max_coast)
 
-    def applied(self, voltages: np.ndarray) -> None:
+    def applied(self, voltages: Voltages) -> None:
         self.last_u = voltages
 
     def close(self) -> dict:
-        for w in (self.video, self.record):
-            if w is not None:
-                w.release()
+        self.source.close()
+        if self.video is not None:
+            self.video.release()
         J_v, J_phi = self.J if self.J is not None else (None, None)
-        return {"homography": self.homography.tolist(), "frames": self.frames,
-                "jacobians_final": None if J_v is None else {"J_v": J_v.tolist(), "J_phi": J_phi.tolist()}}
+        out = {"frames": self.frames,
+               "jacobians_final": None if J_v is None else {"J_v": J_v.tolist(), "J_phi": J_phi.tolist()}}
+        if self.homography is not None:
+            out = {"homography": self.homography.tolist(), **out}
+        return out
+
+
+def jacobian_priors(s: Scenario, calibration) -> tuple[np.ndarray, np.ndarray]:
+    """J_v and J_phi starting values: the configured guesses, else the local
+    Jacobians of a calibration homography at the image centre (never the true
+    camera, which only the renderer knows)."""
+    n, est = s.n, s.estimation
+    H = calibration.camera.homography if calibration is not None and calibration.camera else None
+    if H is None and (est.jv_prior is None or est.jphi_prior is None):
+        raise InputError(f"{s.name}: estimation.jv_prior and jphi_prior are needed when "
+                         "no --calibration file gives a camera homography")
+    if H is not None:
+        centre = unproject(H, np.array([[s.camera.width / 2, s.camera.height_px / 2]]))
+        jv, jphi = homography_jacobians(H, np.repeat(centre, n, axis=0), np.zeros(n))
+    jv = np.full(n, est.jv_prior) if est.jv_prior is not None else jv
+    jphi = np.full(n, est.jphi_prior) if est.jphi_prior is not None else jphi
+    return jv, jphi
+
+
+def simulated_camera(s: Scenario, world, record: str | None = None) -> tuple[FrameSource, dict]:
+    """The simulated camera's chain of frame sources for scenario `s` watching
+    `world`, and its delivery-fault wrapper's drop counts (by fault index)."""
+    cam = s.camera
+    colours = [(r.front, r.back) for r in s.robots]
+    renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena, board=s.board)
+    drop_ss, noise_ss = np.random.SeedSequence([s.seed, _STREAMS]).spawn(2)
+    source: FrameSource = RenderedCamera(renderer, world)
+    if s.faults.of("occlusion", "lighting", "noise"):
+        source = SceneFaults(source, s.faults, world, cam.homography(), np.random.default_rng(noise_ss))
+    if record:
+        source = Recording(source, Path(record), cam.fps, cam.size)
+    source = KnownLatency(source, cam.latency_frames)
+    dropped: dict = {}
+    if s.faults.of("latency", "frame_drops"):
+        source = DeliveryFaults(source, s.faults, np.random.default_rng(drop_ss))
+        dropped = source.dropped
+    return source, dropped
+
+
+def camera_sensing(s: Scenario, world, out: Path, video: bool = True, record: str | None = None,
+                   calibration=None) -> tuple[CameraSensing, dict]:
+    """Camera-in-the-loop sensing of scenario `s` (the simulated camera, the
+    scenario's estimator, a calibration's colour classes and J priors), and the
+    frame-drop counts of its faults."""
+    cam, est, dt = s.camera, s.estimation, s.timing.control_dt
+    J_v0, J_phi0 = jacobian_priors(s, calibration)
+    source, dropped = simulated_camera(s, world, record)
+    robots = [MarkerColours(r.id, r.front, r.back) for r in s.robots]
+    perception = Perception(robots, cam.size, dt, est, colour_classes=classes_from_calibration(calibration))
+    models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in s.robots])
+    jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=J_v0, J_phi0=J_phi0, settings=est.jacobian,
+                                 match_gains=perception.filter.speed_turn_gains(),
+                                 delay=cam.latency_frames)
+    writer = open_writer(out / "video.mp4", cam.fps, cam.size) if video else None
+    sensing = CameraSensing(source, perception, jacobian, [r.id for r in s.robots], est.max_coast,
+                            homography=cam.homography(), video=writer,
+                            desired=lambda t: s.formation.at(t)[0])
+    return sensing, dropped

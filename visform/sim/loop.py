@@ -1,13 +1,17 @@
-"""The closed loop: world at its physics step, sensing at the control rate,
-formation law and robot laws, voltages back into the world.
+"""The closed loop: sensing at the control rate, the controller, the safety
+stages, and actuation holding the voltages until the next step.
 
-Two kinds of sensing share one loop:
-- world plane (the seed's simulations): ideal sensing of the true poses and
-  velocities, errors in metres;
-- image plane (the seed's experiment): the camera renders the world, the
-  tracker measures, the alpha-beta filters estimate poses, rates and the image
-  Jacobians; errors in pixels. The controller never reads the world's truth;
-  only the log records it.
+The seams (each one small object, replaceable on its own):
+
+- sensing (:mod:`visform.sim.sensing`): ideal sensing of the world's state on
+  the world plane (the seed's simulations, errors in m), or the camera in the
+  loop (:mod:`visform.sim.camera_sensing`; errors in px), which never reads
+  the world's truth: only the log records it;
+- controller (:mod:`visform.sim.controller`): the seed's laws by default;
+- safety (:mod:`visform.sim.safety`): the voltage guard, always last;
+- actuation (:mod:`visform.sim.actuation`): the simulated world's motors;
+- faults (:mod:`visform.sim.faults`): wrappers around the camera's frame
+  source and around the actuation.
 """
 
 from __future__ import annotations
@@ -20,75 +24,135 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
 
 from visform.common.errors import InputError
-from visform.common.tables import Table, check_vector
-from visform.formation.controller import control_step
+from visform.common.types import Voltages
 from visform.formation.error_model import formation_error
-from visform.formation.robot_laws import RobotLaws
 from visform.io.runlog import RunLog, settle_time
 from visform.report.figures import errors_figure, trajectories_figure
-from visform.sim.faults import FaultInjector
+from visform.sim.actuation import Actuation, WorldActuation
+from visform.sim.controller import Controller, SeedController
+from visform.sim.faults.recovery import fault_records, true_deviations
+from visform.sim.faults.world import FaultyActuation
+from visform.sim.safety import VoltageGuard
 from visform.sim.scenario import Scenario
+from visform.sim.sensing import IdealSensing, Measurement, Sensing
 from visform.world import World
+
+MAX_STEPS = 1e9   # control steps a run may have (a year at 30 frames/s): beyond, a typo
 
 
 @dataclass
-class Measurement:
-    """What the controller knows at a control step, in control-plane units."""
+class Parts:
+    """What a run is assembled from; `run` builds the defaults for a scenario."""
 
-    pose: np.ndarray        # (n, 3) position and heading used by the controller (NaN: unknown)
-    speed: np.ndarray       # (n,) signed speed along the heading
-    turn_rate: np.ndarray   # (n,) heading rate
-    J_v: np.ndarray | None = None     # (n,) image Jacobians (image plane only)
-    J_phi: np.ndarray | None = None
-    coasting: np.ndarray | None = None  # (n,) bool: estimate extrapolated this step (image plane)
-    stale: np.ndarray | None = None     # (n,) bool: not seen for longer than the estimator coasts
+    world: World
+    sensing: Sensing
+    controller: Controller
+    actuation: Actuation
+    guard: VoltageGuard
+    log: RunLog
+    dropped: dict            # frame drops per fault index (camera delivery faults)
 
 
-class IdealSensing:
-    """World-plane runs: the seed's simulations read the true state."""
+def build_parts(s: Scenario, out: Path, video: bool = True, record: str | None = None,
+                calibration=None, controller: Controller | None = None,
+                sensing: Callable[[Scenario, World], Sensing] | None = None) -> Parts:
+    """The default parts for scenario `s`: its world, ideal or camera sensing,
+    the seed's controller (or `controller`), the voltage guard and the world's
+    motors wrapped in the scenario's world faults, and the log `out`/log.csv.
+    `sensing`, if given, builds the sensing from the scenario and the world instead."""
+    world = World.from_scenario(s)
+    dropped: dict = {}
+    if sensing is not None:
+        sense = sensing(s, world)
+    elif s.plane == "world":
+        sense = IdealSensing(world)
+    else:
+        from visform.sim.camera_sensing import (
+            camera_sensing,  # OpenCV only for camera runs
+        )
 
-    def __init__(self, world: World):
-        self.world = world
+        sense, dropped = camera_sensing(s, world, out, video=video, record=record, calibration=calibration)
+    if controller is None:
+        controller = s.step_test.controller(s.n) if s.step_test else SeedController.from_scenario(s)
+    actuation: Actuation = WorldActuation(world)
+    if s.faults.of("push", "motor", "collision"):
+        actuation = FaultyActuation(actuation, s.faults, s.robots)
+    return Parts(world, sense, controller, actuation, VoltageGuard(s.controller.u_max),
+                 RunLog(out / "log.csv", s.n), dropped)
 
-    def measure(self, t: float) -> Measurement:
-        v = self.world.velocities
-        return Measurement(self.world.poses, v[:, 0], v[:, 1])
 
-    def applied(self, voltages: np.ndarray) -> None:
-        """Ideal sensing needs no model of the applied voltages."""
+@dataclass
+class StepRecord:
+    """One control step as the log keeps it."""
+
+    t: float
+    measurement: Measurement
+    voltages: Voltages
+    error: np.ndarray    # (2n,) formation error, seed eq. (2) order, control-plane units
+
+
+class ClosedLoop:
+    """The fixed-step loop over assembled `parts`: ``step()`` runs one control
+    step (or applies the given voltages in place of the controller's), writes
+    its log row and returns its record."""
+
+    def __init__(self, s: Scenario, parts: Parts):
+        self.s, self.parts, self.log = s, parts, parts.log
+        self.dt = s.timing.control_dt
+        self.k = 0
+        self.flags: list[tuple[np.ndarray, np.ndarray]] = []    # per step: coasting, stale
+        self._none = np.zeros(s.n, bool)
+        parts.actuation.start(0.0)
+
+    def step(self, voltages: Voltages | None = None) -> StepRecord:
+        p, t = self.parts, self.k * self.dt
+        m = p.sensing.measure(t)
+        desired = self.s.formation.at(t)
+        e = formation_error(m.pose[:, :2], desired[0])
+        u = p.controller.voltages(t, m, desired) if voltages is None else voltages
+        u = p.guard(u, m.stale)   # last: non-finite -> 0 V, |u| <= u_max, long unseen -> 0 V
+        self.flags.append((self._none if m.coasting is None else m.coasting,
+                           self._none if m.stale is None else m.stale))
+        self.log.write(t, p.world.poses, m.pose, u, e)
+        p.sensing.applied(u)
+        self.k += 1
+        p.actuation.apply(u, t, self.k * self.dt)
+        return StepRecord(t, m, u, e)
 
     def close(self) -> dict:
-        return {}
+        """Close the parts and the log; the summary's extra keys from every stage."""
+        p = self.parts
+        self.log.close()
+        extra = p.sensing.close()
+        extra.update(p.actuation.close())
+        arr = self.log.arrays()
+        extra.update(self._fault_report(arr["t"], arr["truth"]))
+        extra.update(p.guard.report())
+        return extra
 
-
-class StepSchedule:
-    """Open-loop voltages for motor identification (the `[step_test]` table):
-    `schedule = [[t_start, uR, uL], ...]`, each pair held until the next start.
-    Every robot gets the same schedule."""
-
-    def __init__(self, table: Table, n: int):
-        rows = table.raw("schedule")
-        if not isinstance(rows, list) or not rows:
-            raise InputError(f"{table.where}.schedule: expected a non-empty list of [t, uR, uL]")
-        sched = np.stack([check_vector(r, f"{table.where}.schedule[{i}]", 3) for i, r in enumerate(rows)])
-        table.done()
-        if np.any(np.diff(sched[:, 0]) <= 0):
-            raise InputError(f"{table.where}.schedule: start times must increase")
-        self.starts, self.u = sched[:, 0], sched[:, 1:]
-        self.n = n
-
-    def voltages(self, t: float) -> np.ndarray:
-        k = np.searchsorted(self.starts, t + 1e-9, side="right") - 1
-        u = self.u[k] if k >= 0 else np.zeros(2)
-        return np.tile(u, (self.n, 1))
-
-
-MAX_STEPS = 1e9   # control steps a run may have (a year at 30 frames/s): beyond, a typo
+    def _fault_report(self, t: np.ndarray, truth: np.ndarray) -> dict:
+        s, n = self.s, self.s.n
+        coast = np.array([c for c, _ in self.flags], bool).reshape(-1, n)
+        stale = np.array([st for _, st in self.flags], bool).reshape(-1, n)
+        out: dict = {}
+        if s.faults.faults:
+            H = s.camera.homography() if s.plane == "image" else None
+            dev = true_deviations(t, truth, s.formation, H)
+            t_run = float(t[-1]) + s.timing.control_dt if len(t) else 0.0
+            runaways = self.parts.actuation if isinstance(self.parts.actuation, FaultyActuation) else None
+            out["faults"] = fault_records(s.faults, tuple(r.id for r in s.robots), s.units, t, dev,
+                                          t_run, coast, stale, self.parts.dropped, runaways)
+        else:
+            out["faults"] = []
+        out["coasting_frames"] = [int(c) for c in coast.sum(axis=0)]
+        out["stopped_frames"] = [int(c) for c in stale.sum(axis=0)]
+        return out
 
 
 class _StopSignals:
@@ -124,80 +188,48 @@ class RunResult:
     out: Path
 
 
-def make_sensing(s: Scenario, world: World, out: Path, video: bool, record: str | None,
-                 calibration, faults: FaultInjector | None = None):
-    if s.plane == "world":
-        return IdealSensing(world)
-    from visform.sim.camera_sensing import CameraSensing
-
-    return CameraSensing(s, world, out, video=video, record=record, calibration=calibration,
-                         faults=faults)
-
-
 def run(s: Scenario, out: Path, video: bool = True, record: str | None = None,
-        calibration=None, progress: bool | None = None) -> RunResult:
+        calibration=None, progress: bool | None = None, *, controller: Controller | None = None,
+        sensing: Callable[[Scenario, World], Sensing] | None = None, figures: bool = True,
+        instrument: Callable[[Parts], None] | None = None) -> RunResult:
     """Run scenario `s`, writing log.csv, summary.json and the figures into `out`.
-    SIGINT or SIGTERM ends the run after the step in progress (summary
-    ``"interrupted": true``)."""
+    `controller` replaces the seed's laws; `sensing(s, world)` builds the sensing;
+    `instrument(parts)` sees the assembled parts before the first step (the
+    benchmarks time the stages through it). SIGINT or SIGTERM ends the run after
+    the step in progress (summary ``"interrupted": true``)."""
     if not s.timing.duration / s.timing.control_dt <= MAX_STEPS:
         raise InputError(f"{Path(s.source).name or s.name}: duration: {s.timing.duration:g} s is more "
                          f"than {MAX_STEPS:g} control steps of {s.timing.control_dt:g} s")
-    faults = FaultInjector.from_scenario(s)
     out.mkdir(parents=True, exist_ok=True)
-    world = World.from_scenario(s)
-    laws = RobotLaws.from_scenario(s)
-    sensing = make_sensing(s, world, out, video, record, calibration, faults)
-    dt = s.timing.control_dt
-    steps = int(round(s.timing.duration / dt))
-    kg, a = s.controller.kg, s.controller.a
-    log = RunLog(out / "log.csv", s.n)
-    zero = np.zeros((s.n, 2))
-    schedule = (StepSchedule(Table(s.extra["step_test"], f"{Path(s.source).name}: step_test"), s.n)
-                if "step_test" in s.extra else None)
+    parts = build_parts(s, out, video, record, calibration, controller, sensing)
+    if instrument is not None:
+        instrument(parts)
+    loop = ClosedLoop(s, parts)
+    log = parts.log
+    steps = int(round(s.timing.duration / s.timing.control_dt))
     interrupted = False
     wall0 = time.perf_counter()
     show = sys.stderr.isatty() if progress is None else progress
     bar = tqdm(total=steps, desc=s.name, unit="step", disable=not show, leave=False)
-    with _StopSignals() as stop:
+    with _StopSignals() as stop, np.errstate(all="ignore"):
         try:
-            for k in range(steps):
+            for _ in range(steps):
                 if stop.asked:
                     interrupted = True
                     break
-                t = k * dt
-                faults.world(world, t)
-                m = sensing.measure(t)
-                xi_d, xi_d_dot = s.formation.at(t)
-                if schedule is None and np.all(np.isfinite(m.pose)):
-                    u, e = control_step(laws, m.pose[:, :2], m.pose[:, 2], m.speed, m.turn_rate,
-                                        xi_d, xi_d_dot, kg, a, m.J_v, m.J_phi)
-                else:
-                    # Open-loop schedule, or a robot never acquired yet: the formation
-                    # law couples all robots through J^-1, so they wait in place.
-                    e = formation_error(m.pose[:, :2], xi_d)
-                    u = zero if schedule is None else schedule.voltages(t)
-                u = faults.guard(u)      # last guard: non-finite -> 0 V, |u| <= u_max, counted
-                if m.stale is not None and m.stale.any():
-                    u = np.where(m.stale[:, None], 0.0, u)   # long unseen: stopped, not driven blind
-                faults.observe(t, m.coasting, m.stale)
-                truth = world.poses
-                log.write(t, truth, m.pose, u, e)
-                sensing.applied(u)
-                world.step_to(faults.actuate(u, truth, t), (k + 1) * dt)
+                loop.step()
                 bar.update()
         except KeyboardInterrupt:        # how signals arrive outside the main thread
             interrupted = True
         finally:
             bar.close()
-            log.close()
-            extra = sensing.close()
-        arr = log.arrays()
-        extra.update(faults.report(arr["t"], arr["truth"]))
+            extra = loop.close()
         summary = summarise(s, log, time.perf_counter() - wall0, interrupted, extra)
         tmp = out / "summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
         os.replace(tmp, out / "summary.json")    # never a half-written summary
-        write_figures(s, log, out)
+        if figures:
+            write_figures(s, log, out)
     return RunResult(summary, out)
 
 

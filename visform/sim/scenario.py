@@ -10,7 +10,7 @@ camera, its effects and the estimator.  The built-in files live in
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 
@@ -21,9 +21,17 @@ from visform.camera.board import BoardSpec
 from visform.camera.spec import CameraSpec, EffectsSpec
 from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry, MotorModel, RobotSpec
-from visform.common.tables import Table, check_rgb, load_toml
+from visform.common.tables import Table, check_rgb, check_vector, load_toml
+from visform.estimation.spec import EstimationSpec
+from visform.sim.controller import StepSchedule
+from visform.sim.faults.spec import FaultsSpec
 
 Vector = NDArray[np.float64]
+
+# Beyond these a value is a typo, not a setting: rejected at load time rather
+# than met at run time as overflowing arithmetic and NaN voltages.
+GAIN_MAX = 1e6      # gains, rates and speeds (control units, 1/s)
+COORD_MAX = 1e6     # positions (m or px)
 
 
 @dataclass(frozen=True)
@@ -52,6 +60,31 @@ class FormationSpec:
 
 
 @dataclass(frozen=True)
+class StepTest:
+    """``[step_test]``: open-loop voltages for motor identification,
+    ``schedule = [[t_start, uR, uL], ...]``, each pair held by every robot until
+    the next start."""
+
+    starts: Vector      # (k,) s, increasing
+    u: Vector           # (k, 2) V
+
+    @classmethod
+    def from_table(cls, t: Table) -> "StepTest":
+        rows = t.raw("schedule")
+        if not isinstance(rows, list) or not rows:
+            raise InputError(f"{t.where}.schedule: expected a non-empty list of [t, uR, uL]")
+        sched = np.stack([check_vector(r, f"{t.where}.schedule[{i}]", 3, bound=1000.0)
+                          for i, r in enumerate(rows)])
+        t.done()
+        if np.any(np.diff(sched[:, 0]) <= 0):
+            raise InputError(f"{t.where}.schedule: start times must increase")
+        return cls(sched[:, 0], sched[:, 1:])
+
+    def controller(self, n: int) -> StepSchedule:
+        return StepSchedule(self.starts, self.u, n)
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
@@ -65,9 +98,11 @@ class Scenario:
     markers: MarkerGeometry
     camera: CameraSpec
     effects: EffectsSpec
-    source: str = ""    # where it was read from
-    extra: dict = field(default_factory=dict)   # tables owned by later stages (estimation, faults)
+    estimation: EstimationSpec = EstimationSpec()   # pose filters, track rules, online Jacobians
+    faults: FaultsSpec = FaultsSpec()               # faults injected into the run (none)
+    step_test: StepTest | None = None               # open-loop voltage steps instead of the controller
     board: BoardSpec | None = None   # a calibration chessboard lying on the floor, if any
+    source: str = ""    # where it was read from
 
     @property
     def n(self) -> int:
@@ -141,26 +176,28 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
 
     ctl = top.table("controller", required=True)
     controller = ControllerSpec(
-        kg=ctl.vector("kg", 2 * n, positive=True),
-        a=ctl.float("a", positive=True),
-        u_max=ctl.float("u_max", 12.0, positive=True),
-        v_hold=ctl.float("v_hold", 1e-3 if plane == "world" else 0.5, nonnegative=True),
+        kg=ctl.vector("kg", 2 * n, positive=True, bound=GAIN_MAX),
+        a=ctl.float("a", positive=True, high=GAIN_MAX),
+        u_max=ctl.float("u_max", 12.0, positive=True, high=1000.0),
+        v_hold=ctl.float("v_hold", 1e-3 if plane == "world" else 0.5, nonnegative=True, high=GAIN_MAX),
     )
     ctl.done()
 
     form = top.table("formation", required=True)
-    desired = form.vector("desired", 2 * n).reshape(n, 2)
-    velocity = form.vector("velocity", 2, [0.0, 0.0])
+    desired = form.vector("desired", 2 * n, bound=COORD_MAX).reshape(n, 2)
+    velocity = form.vector("velocity", 2, [0.0, 0.0], bound=GAIN_MAX)
     form.done()
 
-    arena = top.vector("arena", 4, [-1.5, 1.5, -1.5, 1.5])
+    arena = top.vector("arena", 4, [-1.5, 1.5, -1.5, 1.5], bound=COORD_MAX)
     if arena[0] >= arena[1] or arena[2] >= arena[3]:
         raise InputError(f"{filename}: arena: expected [xmin, xmax, ymin, ymax] with min < max")
 
     markers = MarkerGeometry.from_table(top.table("markers"))
     camera = CameraSpec.from_table(top.table("camera"))
     effects = EffectsSpec.from_table(top.table("effects"))
-    extra = {k: top.raw(k) for k in ("estimation", "faults", "step_test") if top.has(k)}
+    estimation = EstimationSpec.from_table(top.table("estimation"))
+    faults = FaultsSpec.from_table(top.table("faults"), plane, ids, controller.u_max)
+    step_test = StepTest.from_table(top.table("step_test")) if top.has("step_test") else None
     board = BoardSpec.from_table(top.table("board")) if top.has("board") else None
     top.done()
 
@@ -170,7 +207,7 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
         timing = Timing(duration, physics_dt, control_dt)
     return Scenario(name, description, plane, seed, timing, controller,
                     FormationSpec(desired, velocity), arena, robots, markers, camera,
-                    effects, source, extra, board)
+                    effects, estimation, faults, step_test, board, source)
 
 
 def _robot(t: Table) -> RobotSpec:
@@ -178,8 +215,8 @@ def _robot(t: Table) -> RobotSpec:
     model = MotorModel.from_table(t.table("model")) if t.has("model") else motor
     spec = RobotSpec(
         id=t.int("id", low=1),
-        pose=t.vector("pose", 3),
-        gains=t.vector("gains", 3, positive=True),
+        pose=t.vector("pose", 3, bound=COORD_MAX),
+        gains=t.vector("gains", 3, positive=True, bound=GAIN_MAX),
         motor=motor,
         model=model,
         front=check_rgb(t.raw("front", [220, 40, 40]), f"{t.where}.front"),

@@ -1,5 +1,5 @@
 """What tracking adds on top of decoding, measured on one video file in one run
-(issue 6's target: at most 30 %).
+(target: at most 30 %).
 
 Two passes over the same file take turns: decoding alone (iterating the
 source), and decoding plus the tracker and the pose filter (what `visform
@@ -15,10 +15,9 @@ from typing import Sequence
 
 import numpy as np
 
-from visform.estimation.spec import EstimationSpec
 from visform.io.sources import VideoFile
+from visform.sim.perception import Perception
 from visform.vision.colours import MarkerColours
-from visform.vision.tracker import Tracker
 
 
 def decode_seconds(video: VideoFile) -> tuple[int, float]:
@@ -31,14 +30,11 @@ def decode_seconds(video: VideoFile) -> tuple[int, float]:
 def track_seconds(video: VideoFile, robots: Sequence[MarkerColours]) -> tuple[int, float, int]:
     """(frames, seconds, detections) of one pass decoding, tracking and filtering."""
     t0 = time.perf_counter()
-    tracker = Tracker(robots, video.size)
-    filt = EstimationSpec().pose_filter(len(robots), 1.0 / video.fps)
+    perception = Perception(robots, video.size, 1.0 / video.fps)
     frames = seen = 0
     for _, _, frame in video:
-        det = tracker.update(frame)
-        filt.update(np.column_stack([det.uv, det.heading]), det.detected)
+        seen += int(perception.update(frame).detections.detected.sum())
         frames += 1
-        seen += int(det.detected.sum())
     return frames, time.perf_counter() - t0, seen
 
 

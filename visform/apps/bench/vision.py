@@ -167,7 +167,7 @@ def compare(size: tuple[int, int], n: int, frames: int = 200, seed: int = 0, rep
 
 
 def suite(quick: bool = False) -> list[dict]:
-    """The comparisons the README reports: the two speed targets of issue 4, clean,
+    """The comparisons the README reports: the tracker's two speed targets, clean,
     and the 640x480 scene with noise, blur and JPEG."""
     frames, repeats = (60, 1) if quick else (300, 3)
     return [compare((640, 480), 3, frames, 1, repeats),

@@ -34,250 +34,35 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
 
 from __future__ import annotations
 
-import os
+import copy
+import json
+import math
+import subprocess
 import sys
+import tempfile
+import time
+from dataclasses import replace
+from functools import cache
+from pathlib import Path
 
-# One core. BLAS and OpenMP read these when numpy and OpenCV load their thread
-# pools, so they are set before those imports (the CLI imports this module
-# before anything else that loads numpy).
-THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-              "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
-_LOADED_BEFORE = [m for m in ("numpy", "cv2") if m in sys.modules]
-for _name in THREAD_ENV:
-    os.environ[_name] = "1"
+import cv2
+import numpy as np
+from numpy.typing import NDArray
 
-import copy  # noqa: E402
-import importlib  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import platform  # noqa: E402
-import subprocess  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-import traceback  # noqa: E402
-from contextlib import contextmanager  # noqa: E402
-from dataclasses import dataclass, field, replace  # noqa: E402
-from datetime import datetime, timezone  # noqa: E402
-from functools import cache  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Callable, Iterator, Sequence  # noqa: E402
-
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-from numpy.typing import NDArray  # noqa: E402
-
-from visform.common.errors import InputError  # noqa: E402
-
-FORMAT = "visform-bench/1"
-
-
-# -- figures ---------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Target:
-    """A speed target as a feature issue states it: value `op` (">=" or "<=") `value`."""
-
-    op: str
-    value: float
-    source: str      # where it is stated, e.g. "issue 2"
-
-    def met(self, x: float) -> bool:
-        return x >= self.value if self.op == ">=" else x <= self.value
-
-    def gap(self, x: float) -> float:
-        """How many times too slow (>1 when missed)."""
-        return self.value / x if self.op == ">=" else x / self.value
-
-    def text(self, unit: str) -> str:
-        return f"{self.op} {self.value:g} {unit} ({self.source})"
-
-
-@dataclass(frozen=True)
-class Figure:
-    """One measured figure: `values` (one per timed repeat) in `unit`.
-
-    `lower_is_better` says which way is faster; `baseline` names the figure it
-    is compared with (the ratio is how many times faster than the baseline)."""
-
-    name: str
-    unit: str
-    values: tuple[float, ...]
-    lower_is_better: bool = True
-    target: Target | None = None
-    baseline: str | None = None
-    note: str = ""
-    wall: tuple[float, ...] = ()    # the same by the wall clock, where it was kept
-
-    @property
-    def median(self) -> float:
-        return float(np.median(self.values))
-
-    @property
-    def quartiles(self) -> tuple[float, float]:
-        q1, q3 = np.percentile(self.values, [25, 75])
-        return float(q1), float(q3)
-
-    def speedup(self, base: "Figure") -> float:
-        """Times faster than `base` (>1: this one is faster)."""
-        r = base.median / self.median
-        return r if self.lower_is_better else 1.0 / r
-
-
-@dataclass(frozen=True)
-class Timing:
-    """Seconds per call, one value per timed repeat, by the process's CPU clock
-    (the figure) and by the wall clock."""
-
-    cpu: tuple[float, ...]
-    wall: tuple[float, ...]
-
-
-def times_ms(name: str, t: Timing | Sequence[float], **kw) -> Figure:
-    """A time figure in ms from a Timing (or from plain seconds)."""
-    if isinstance(t, Timing):
-        return Figure(name, "ms", tuple(1e3 * x for x in t.cpu), wall=tuple(1e3 * x for x in t.wall), **kw)
-    return Figure(name, "ms", tuple(1e3 * x for x in t), **kw)
-
-
-def rates(name: str, t: Timing, unit: str, **kw) -> Figure:
-    """A throughput figure (calls per second, e.g. frames/s)."""
-    return Figure(name, unit, tuple(1.0 / x for x in t.cpu), lower_is_better=False,
-                  wall=tuple(1.0 / x for x in t.wall), **kw)
-
-
-# -- the harness -----------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Budget:
-    """How long to measure: `--quick` for CI (under a minute), full otherwise."""
-
-    repeats: int          # timed repeats per figure (at most)
-    warmup_s: float       # untimed calls first, at least one, for about this long
-    batch_s: float        # each timed repeat loops the call until it lasts this long
-    figure_s: float       # fewer repeats (at least 3) when a figure would take longer
-    loop_duration: float | None   # simulated s per closed-loop run (None: the scenario's)
-    loop_repeats: int
-    frames: int           # frames in a tracker sequence (one period of the motion)
-    dense_max_n: int      # largest n of the dense-solve baseline
-    tracker_max_pixels: int   # largest frame of the tracker throughput cases
-
-
-QUICK = Budget(repeats=5, warmup_s=0.02, batch_s=0.01, figure_s=0.4, loop_duration=3.0,
-               loop_repeats=3, frames=24, dense_max_n=300, tracker_max_pixels=1280 * 720)
-FULL = Budget(repeats=21, warmup_s=0.3, batch_s=0.05, figure_s=4.0, loop_duration=None,
-              loop_repeats=5, frames=64, dense_max_n=3000, tracker_max_pixels=1920 * 1080)
-
-
-class Skip(Exception):
-    """A case that cannot run here; the message says why."""
-
-
-@dataclass(frozen=True)
-class Skipped:
-    """A figure of a case that ran, left out with the reason (e.g. a baseline too slow for --quick)."""
-
-    name: str
-    reason: str
-
-
-def _batch(fn: Callable, number: int, setup: Callable[[], object] | None) -> tuple[float, float]:
-    """CPU and wall seconds of `number` calls of fn (with `setup`: of
-    fn(setup()), timing fn only)."""
-    if setup is None:
-        c0, w0 = time.process_time(), time.perf_counter()
-        for _ in range(number):
-            fn()
-        return time.process_time() - c0, time.perf_counter() - w0
-    cpu = wall = 0.0
-    for _ in range(number):
-        state = setup()
-        c0, w0 = time.process_time(), time.perf_counter()
-        fn(state)
-        cpu += time.process_time() - c0
-        wall += time.perf_counter() - w0
-    return cpu, wall
-
-
-def per_call_many(fns: list[Callable], b: Budget,
-                  setups: list[Callable[[], object] | None] | None = None) -> list[Timing]:
-    """Seconds per call of each of `fns`, one value per timed repeat.
-
-    Each function is warmed up, then its batch size is doubled until a batch
-    lasts `b.batch_s`; the timed repeats then take turns (f0, f1, f0, f1, ...)
-    so that a change of load on a shared machine hits a figure and its
-    baseline alike. With a set-up, its result is passed to the function and
-    only the function is timed, call by call (for calls that need fresh state)."""
-    setups = setups or [None] * len(fns)
-    numbers, first = [], []
-    for fn, setup in zip(fns, setups):
-        end = time.perf_counter() + b.warmup_s
-        _batch(fn, 1, setup)
-        while time.perf_counter() < end:
-            _batch(fn, 1, setup)
-        number, took = 1, _batch(fn, 1, setup)
-        while took[1] < b.batch_s:
-            number *= 2
-            took = _batch(fn, number, setup)
-        numbers.append(number)
-        first.append(took)
-    repeats = [int(max(3, min(b.repeats, b.figure_s / t[1]))) for t in first]
-    runs = [[t] for t in first]
-    for r in range(1, max(repeats)):
-        for i, (fn, setup) in enumerate(zip(fns, setups)):
-            if r < repeats[i]:
-                runs[i].append(_batch(fn, numbers[i], setup))
-    return [Timing(tuple(c / k for c, _ in rs), tuple(w / k for _, w in rs)) for rs, k in zip(runs, numbers)]
-
-
-def per_call(fn: Callable, b: Budget, setup: Callable[[], object] | None = None) -> Timing:
-    """Seconds per call of `fn`, one value per timed repeat (see `per_call_many`)."""
-    return per_call_many([fn], b, [setup])[0]
-
-
-# -- machine and threads ---------------------------------------------------------------------
-
-def machine_info() -> dict:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    info = {
-        "cpu": model,
-        "cores": os.cpu_count(),
-        "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "load_average": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "opencv": cv2.__version__,
-    }
-    try:
-        import pymunk
-        info["pymunk"] = pymunk.version
-    except ImportError:
-        info["pymunk"] = None
-    return info
-
-
-def limit_threads() -> dict:
-    """Hold every thread pool to one thread; return what was set."""
-    cv2.setNumThreads(1)
-    info = {"env": {k: os.environ.get(k) for k in THREAD_ENV},
-            "env_set_before_import": not _LOADED_BEFORE,
-            "cv2_num_threads": cv2.getNumThreads()}
-    try:
-        from threadpoolctl import threadpool_info, threadpool_limits
-        threadpool_limits(1)
-        info["threadpoolctl"] = [{"api": p.get("user_api"), "library": p.get("internal_api"),
-                                  "threads": p.get("num_threads")} for p in threadpool_info()]
-    except ImportError:
-        info["threadpoolctl"] = "not installed (limits set through the environment)"
-    return info
-
+from visform.apps.bench.harness import (
+    QUICK,
+    Budget,
+    Figure,
+    Skip,
+    Skipped,
+    Target,
+    Timing,
+    case,
+    per_call,
+    per_call_many,
+    rates,
+    times_ms,
+)
 
 # -- shared set-up ---------------------------------------------------------------------------
 
@@ -313,7 +98,7 @@ def _renderer(s, effects=None):
 
 
 def _all_effects(s):
-    """Every effect of the renderer on at once (issue 3's 'with all of them')."""
+    """Every effect of the renderer on at once (the render target's 'all effects')."""
     from visform.camera.spec import EffectsSpec, Occluder
     w, h = s.camera.size
     return EffectsSpec(noise_sigma=3.0, blur_sigma=0.8, gradient=0.3, vignette=0.3,
@@ -351,14 +136,6 @@ class Cycle:
 
 # -- cases: pipeline stages ------------------------------------------------------------------
 
-CASES: dict[str, Callable[[Budget], list["Figure | Skipped"]]] = {}
-
-
-def case(name: str):
-    def register(fn):
-        CASES[name] = fn
-        return fn
-    return register
 
 
 def _render_case(name: str, which: str, target: Target | None):
@@ -375,9 +152,9 @@ def _render_case(name: str, which: str, target: Target | None):
                          target=target, note=f"{s.camera.width}x{s.camera.height_px}, n={s.n}")]
 
 
-_render_case("stage.render.clean", "clean", Target("<=", 0.3, "issue 3"))
+_render_case("stage.render.clean", "clean", Target("<=", 0.3))
 _render_case("stage.render.scenario_effects", "scenario", None)
-_render_case("stage.render.all_effects", "all", Target("<=", 1.5, "issue 3"))
+_render_case("stage.render.all_effects", "all", Target("<=", 1.5))
 
 
 @case("stage.classify")
@@ -585,8 +362,8 @@ def _tracker_case(width: int, height: int, n: int, target: Target | None):
                 rates(bname, base, "fps", note=f"{len(colours)} colours x (inRange + CC)")]
 
 
-_tracker_case(640, 480, 3, Target(">=", 2000, "issue 4"))
-_tracker_case(1280, 720, 10, Target(">=", 800, "issue 4"))
+_tracker_case(640, 480, 3, Target(">=", 2000))
+_tracker_case(1280, 720, 10, Target(">=", 800))
 _tracker_case(1920, 1080, 30, None)
 
 
@@ -625,71 +402,49 @@ def _control_case(n: int, target: Target | None):
                 times_ms(bname, t_dense, note="numpy.linalg.solve on the dense J")]
 
 
-for _n, _t in ((3, None), (30, None), (300, None), (3000, Target("<=", 0.5, "issue 2"))):
+for _n, _t in ((3, None), (30, None), (300, None), (3000, Target("<=", 0.5))):
     _control_case(_n, _t)
 
 
 # -- cases: closed loop ----------------------------------------------------------------------
 
-@contextmanager
-def _no_figures() -> Iterator[None]:
-    """The loop's figures are drawn after its clock stops (summary's
-    wall_time_s); skipping them only saves the suite's time."""
-    from visform.sim import loop
-    saved = loop.write_figures
-    loop.write_figures = lambda *a, **k: None
-    try:
-        yield
-    finally:
-        loop.write_figures = saved
-
-
-# What the loop calls once a control step, by stage: (stage, module, function);
-# "sense" holds render, track, filter and jacobian in camera runs.
-LOOP_STAGES = (
-    ("sense", "visform.sim.loop", "IdealSensing.measure"),
-    ("sense", "visform.sim.camera_sensing", "CameraSensing.measure"),
-    ("render", "visform.camera.render", "Renderer.render"),
-    ("track", "visform.vision.tracker", "Tracker.update"),
-    ("filter", "visform.estimation.alphabeta", "PoseFilter.update"),
-    ("jacobian", "visform.estimation.jacobian", "JacobianEstimator.update"),
-    ("control", "visform.sim.loop", "control_step"),
-    ("physics", "visform.world.space", "World.step_to"),
-    ("log", "visform.io.runlog", "RunLog.write"),
-)
 TOP_STAGES = ("sense", "control", "physics", "log")
 
 
-@contextmanager
-def _stage_clock() -> Iterator[dict[str, list[float]]]:
-    """Time every call of the loop's stage functions by the thread's CPU clock
-    (a wrapper: about 1 us a call) for as long as the context lasts: seconds
-    per call, by stage."""
-    times: dict[str, list[float]] = {}
-    undo = []
-    try:
-        for stage, module, path in LOOP_STAGES:
-            try:
-                mod = importlib.import_module(module)
-            except ImportError:
-                continue
-            owner_name, _, attr = path.rpartition(".")
-            owner = getattr(mod, owner_name) if owner_name else mod
-            fn = getattr(owner, attr)
-            calls = times.setdefault(stage, [])
+def _timed(owner, attr: str, calls: list[float]) -> None:
+    """Time every call of `owner.attr` (a bound method of an object the run was
+    built from) by the thread's CPU clock, about 1 us a call."""
+    fn = getattr(owner, attr)
 
-            def timed(*a, _fn=fn, _calls=calls, **k):
-                t0 = time.thread_time()
-                try:
-                    return _fn(*a, **k)
-                finally:
-                    _calls.append(time.thread_time() - t0)
-            setattr(owner, attr, timed)
-            undo.append((owner, attr, fn))
-        yield times
-    finally:
-        for owner, attr, fn in reversed(undo):
-            setattr(owner, attr, fn)
+    def timed(*a, **k):
+        t0 = time.thread_time()
+        try:
+            return fn(*a, **k)
+        finally:
+            calls.append(time.thread_time() - t0)
+    setattr(owner, attr, timed)
+
+
+def stage_clock(times: dict[str, list[float]]):
+    """An `instrument` hook for :func:`visform.sim.loop.run`: times the loop's
+    stages, by stage name, into `times` ("sense" holds render, track, filter and
+    jacobian in camera runs)."""
+    def instrument(parts) -> None:
+        clock = {k: times.setdefault(k, []) for k in TOP_STAGES}
+        _timed(parts.sensing, "measure", clock["sense"])
+        _timed(parts.controller, "voltages", clock["control"])
+        _timed(parts.world, "step_to", clock["physics"])
+        _timed(parts.log, "write", clock["log"])
+        camera = getattr(parts.sensing, "perception", None)
+        if camera is not None:
+            _timed(camera.tracker, "update", times.setdefault("track", []))
+            _timed(camera.filter, "update", times.setdefault("filter", []))
+            _timed(parts.sensing.jacobian, "update", times.setdefault("jacobian", []))
+            source = parts.sensing.source
+            while not hasattr(source, "renderer"):       # the chain of frame sources
+                source = source.source
+            _timed(source.renderer, "render", times.setdefault("render", []))
+    return instrument
 
 
 def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Target):
@@ -705,10 +460,11 @@ def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Targe
         if b.loop_duration is not None:
             s = s.with_overrides(duration=min(b.loop_duration, s.timing.duration))
         cpu, wall = [], []
-        with tempfile.TemporaryDirectory() as d, _no_figures():
-            def cpu_of(sc, out: str) -> tuple[float, dict]:
+        with tempfile.TemporaryDirectory() as d:
+            def cpu_of(sc, out: str, instrument=None) -> tuple[float, dict]:
                 c0 = time.process_time()
-                sm = loop.run(sc, Path(d) / out, video=False, progress=False).summary
+                sm = loop.run(sc, Path(d) / out, video=False, progress=False, figures=False,
+                              instrument=instrument).summary
                 return time.process_time() - c0, sm
             cpu_of(s.with_overrides(duration=1.0), "warmup")
             # set-up, summary and one step, by CPU time: taken off each run's CPU time
@@ -718,8 +474,8 @@ def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Targe
                 c, sm = cpu_of(s, f"r{k}")
                 cpu.append(sm["duration"] / max(c - fixed, 1e-6))
                 wall.append(sm["duration"] / max(sm["wall_time_s"], 1e-3))
-            with _stage_clock() as times:      # one more run, instrumented: the split by stage
-                c, sm = cpu_of(s, "stages")
+            times: dict[str, list[float]] = {}      # one more run, instrumented: the split by stage
+            c, sm = cpu_of(s, "stages", stage_clock(times))
         note = f"{s.timing.duration:g} s simulated, n={s.n}"
         if s.plane == "image":
             note += f", effects {effects}"
@@ -736,10 +492,10 @@ def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Targe
         return figs
 
 
-_closed_loop_case("closed_loop.paper_sim1", "paper-sim1", "n/a", Target(">=", 50, "issue 2"))
-_closed_loop_case("closed_loop.paper_experiment.effects", EXPERIMENT, "on", Target(">=", 30, "issue 5"))
-_closed_loop_case("closed_loop.paper_experiment.no_effects", EXPERIMENT, "off", Target(">=", 100, "issue 5"))
-_closed_loop_case("closed_loop.formation_22", "formation-22", "n/a", Target(">=", 30, "issue 2"))
+_closed_loop_case("closed_loop.paper_sim1", "paper-sim1", "n/a", Target(">=", 50))
+_closed_loop_case("closed_loop.paper_experiment.effects", EXPERIMENT, "on", Target(">=", 30))
+_closed_loop_case("closed_loop.paper_experiment.no_effects", EXPERIMENT, "off", Target(">=", 100))
+_closed_loop_case("closed_loop.formation_22", "formation-22", "n/a", Target(">=", 30))
 
 
 # -- cases: offline tracking -----------------------------------------------------------------
@@ -790,7 +546,7 @@ def _offline_case(label: str, suffix: str, fourcc: str):
         return [times_ms(name, trk_t, baseline=base, note="decode, tracker and pose filter, per frame"),
                 times_ms(base, dec_t, note=f"{len(frames)} frames, 640x480, 3 robots, {fourcc} {suffix}"),
                 Figure(f"{name}.overhead", "%", tuple(100 * (t / d - 1) for t, d in zip(trk_t.cpu, dec_t.cpu)),
-                       target=Target("<=", 30, "issue 6"), note="tracking time on top of decoding alone",
+                       target=Target("<=", 30), note="tracking time on top of decoding alone",
                        wall=tuple(100 * (t / d - 1) for t, d in zip(trk_t.wall, dec_t.wall)))]
 
 
@@ -821,8 +577,8 @@ def memory_probe(scenario_name: str, duration: float) -> None:
     if s.plane == "image":
         import visform.sim.camera_sensing  # noqa: F401
     before = peak_rss_mb()
-    with tempfile.TemporaryDirectory() as d, _no_figures():
-        loop.run(s, Path(d), video=False, progress=False)
+    with tempfile.TemporaryDirectory() as d:
+        loop.run(s, Path(d), video=False, progress=False, figures=False)
     print(json.dumps({"before_mb": before, "peak_mb": peak_rss_mb()}))
 
 
@@ -833,7 +589,7 @@ def _memory_case(scenario_name: str):
     def run(b: Budget) -> list[Figure]:
         s = _scenario(scenario_name)
         duration = s.timing.duration if b.loop_duration is None else min(b.loop_duration, s.timing.duration)
-        code = f"from visform.apps.bench.suite import memory_probe; memory_probe({scenario_name!r}, {duration!r})"
+        code = f"from visform.apps.bench.cases import memory_probe; memory_probe({scenario_name!r}, {duration!r})"
         p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
         if p.returncode != 0:
             last = (p.stderr.strip().splitlines() or ["no output"])[-1]
@@ -851,180 +607,3 @@ _memory_case("paper-sim1")
 _memory_case(EXPERIMENT)
 
 
-# -- the suite -------------------------------------------------------------------------------
-
-@dataclass
-class Results:
-    figures: list[Figure] = field(default_factory=list)
-    skipped: dict[str, str] = field(default_factory=dict)
-    errors: dict[str, str] = field(default_factory=dict)
-    seconds: dict[str, float] = field(default_factory=dict)   # wall time of each case
-    cpu_share: dict[str, float] = field(default_factory=dict)  # CPU time / wall time of each case
-
-
-def select(only: str | None) -> list[str]:
-    names = [n for n in CASES if only is None or only in n]
-    if not names:
-        raise InputError(f"--only {only}: no benchmark matches; names: {', '.join(CASES)}")
-    return names
-
-
-def run_suite(names: list[str], b: Budget, progress: Callable[[str], None] = lambda _: None) -> Results:
-    res = Results()
-    for name in names:
-        progress(name)
-        t0, c0, measured = time.perf_counter(), _cpu_seconds(), len(res.figures)
-        try:
-            for item in CASES[name](b):
-                if isinstance(item, Skipped):
-                    res.skipped[item.name] = item.reason
-                else:
-                    res.figures.append(item)
-        except Skip as exc:
-            res.skipped[name] = str(exc)
-        except ImportError as exc:
-            res.skipped[name] = f"{type(exc).__name__}: {exc}"
-        except Exception as exc:  # a broken case is reported, and makes the exit status 1
-            res.errors[name] = f"{type(exc).__name__}: {exc}"
-            traceback.print_exc(file=sys.stderr)
-        wall = time.perf_counter() - t0
-        res.seconds[name] = round(wall, 2)
-        if len(res.figures) > measured:
-            res.cpu_share[name] = round((_cpu_seconds() - c0) / max(wall, 1e-9), 2)
-    return res
-
-
-def _cpu_seconds() -> float:
-    """CPU time of this process and its finished children (user + system), s."""
-    t = os.times()
-    return t.user + t.system + t.children_user + t.children_system
-
-
-CONTENDED = 0.8   # a case that got less CPU than this share of its wall time was slowed by others
-
-
-def _key_unit(unit: str) -> str:
-    return {"%": "pct"}.get(unit, unit.lower())
-
-
-def to_json(res: Results, mode: str, machine: dict, threads: dict, started: str, elapsed: float,
-            only: str | None) -> dict:
-    """One object: run information, then per figure NAME.median_UNIT, .q1_UNIT,
-    .q3_UNIT, .min_UNIT, .max_UNIT (process CPU time), .wall_median_UNIT (the
-    wall clock's median, or null), .unit, .runs, .target, .met, .gap (times too
-    slow; below 1 the margin), .ratio (times faster than .baseline), .note."""
-    out: dict = {"format": FORMAT, "mode": mode, "only": only,
-                 "started": started, "elapsed_s": round(elapsed, 2),
-                 "machine": machine, "threads": threads}
-    by_name = {f.name: f for f in res.figures}
-    for f in res.figures:
-        u = _key_unit(f.unit)
-        q1, q3 = f.quartiles
-        base = by_name.get(f.baseline) if f.baseline else None
-        out.update({f"{f.name}.median_{u}": f.median, f"{f.name}.q1_{u}": q1, f"{f.name}.q3_{u}": q3,
-                    f"{f.name}.min_{u}": min(f.values), f"{f.name}.max_{u}": max(f.values),
-                    f"{f.name}.wall_median_{u}": float(np.median(f.wall)) if f.wall else None,
-                    f"{f.name}.unit": f.unit, f"{f.name}.runs": len(f.values),
-                    f"{f.name}.target": f.target.text(f.unit) if f.target else None,
-                    f"{f.name}.met": f.target.met(f.median) if f.target else None,
-                    f"{f.name}.gap": f.target.gap(f.median) if f.target else None,
-                    f"{f.name}.ratio": f.speedup(base) if base else None,
-                    f"{f.name}.baseline": f.baseline if base else None,
-                    f"{f.name}.note": f.note})
-    out["skipped"] = res.skipped
-    out["errors"] = res.errors
-    out["case_seconds"] = res.seconds
-    out["cpu_share"] = res.cpu_share
-    return out
-
-
-def _num(x: float) -> str:
-    return f"{x:.3g}" if abs(x) < 1000 else f"{x:,.0f}"
-
-
-HEADER = ["figure", "median", "q1-q3", "wall", "unit", "target", "met", "vs baseline"]
-
-
-def table_rows(out: dict) -> list[list[str]]:
-    """The table's rows from a :func:`to_json` object, in the order measured."""
-    rows = []
-    for name in (k[:-len(".runs")] for k in out if k.endswith(".runs")):
-        unit = out[f"{name}.unit"]
-        med, q1, q3, wall = (out[f"{name}.{k}_{_key_unit(unit)}"]
-                             for k in ("median", "q1", "q3", "wall_median"))
-        met, ratio = out[f"{name}.met"], out[f"{name}.ratio"]
-        rows.append([name, _num(med), f"{_num(q1)}-{_num(q3)}" if out[f"{name}.runs"] > 1 else "",
-                     "" if wall is None else _num(wall), unit, out[f"{name}.target"] or "",
-                     "" if met is None else "yes" if met else f"NO ({out[f'{name}.gap']:.2f}x short)",
-                     "" if not ratio else f"{ratio:,.0f}x" if ratio >= 1000 else f"{ratio:.3g}x"])
-    return rows
-
-
-def machine_line(out: dict) -> str:
-    m, t = out["machine"], out["threads"]
-    return (f"{m['cpu']}, {m['cores']} cores (load {m['load_average']}), {m['platform']}; Python "
-            f"{m['python']}, numpy {m['numpy']}, OpenCV {m['opencv']}, pymunk {m['pymunk']}; one "
-            f"thread (OpenCV {t['cv2_num_threads']}, BLAS/OpenMP by environment); {out['mode']} run "
-            f"of {out['started']}, {out['elapsed_s']:.0f} s")
-
-
-def text_table(out: dict) -> str:
-    rows = [HEADER] + table_rows(out)
-    widths = [max(len(r[i]) for r in rows) for i in range(len(HEADER))]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
-    lines.insert(1, "  ".join("-" * w for w in widths))
-    lines += [f"skipped  {name}: {why}" for name, why in out["skipped"].items()]
-    lines += [f"ERROR    {name}: {why}" for name, why in out["errors"].items()]
-    return "\n".join(lines + ["", machine_line(out)] + _contention(out))
-
-
-def _contention(out: dict) -> list[str]:
-    slow = {k: v for k, v in out.get("cpu_share", {}).items() if v < CONTENDED}
-    if not slow:
-        return []
-    return [f"warning: other processes took the CPU: these cases got less than {CONTENDED:.0%} of a "
-            "core and read slow: " + ", ".join(f"{k} ({v:.0%})" for k, v in slow.items())]
-
-
-def markdown_table(out: dict) -> str:
-    """The table with each figure's note, as Markdown."""
-    lines = ["| " + " | ".join(HEADER + ["note"]) + " |", "|" + "---|" * (len(HEADER) + 1)]
-    lines += ["| `" + r[0] + "` | " + " | ".join(r[1:] + [out[f"{r[0]}.note"]]) + " |"
-              for r in table_rows(out)]
-    pad = " |" * (len(HEADER) - 1)
-    lines += [f"| `{name}` | skipped: {why}{pad}" for name, why in out["skipped"].items()]
-    lines += [f"| `{name}` | ERROR: {why}{pad}" for name, why in out["errors"].items()]
-    return "\n".join(lines + ["", machine_line(out)] + _contention(out))
-
-
-def _saved(path: str) -> dict:
-    from visform.common.tables import load_json
-    out = load_json(path)
-    if not isinstance(out, dict) or out.get("format") != FORMAT:
-        raise InputError(f"{path}: format: expected {FORMAT!r} (the output of visform bench --json)")
-    return out
-
-
-def bench_command(args) -> int:
-    if args.markdown:               # render a saved run, measure nothing
-        print(markdown_table(_saved(args.markdown)))
-        return 0
-    b = QUICK if args.quick else FULL
-    names = select(args.only)
-    threads = limit_threads()
-    machine = machine_info()
-    started = datetime.now(timezone.utc).isoformat(timespec="seconds")
-    t0 = time.perf_counter()
-    show = sys.stderr.isatty()
-    res = run_suite(names, b, (lambda n: sys.stderr.write(f"\rbench: {n:<48}")) if show else (lambda _: None))
-    if show:
-        sys.stderr.write("\r" + " " * 56 + "\r")
-    out = to_json(res, "quick" if args.quick else "full", machine, threads, started,
-                  time.perf_counter() - t0, args.only)
-    if args.json:
-        print(json.dumps(out, indent=1))
-    elif args.markdown == "":
-        print(markdown_table(out))
-    else:
-        print(text_table(out))
-    return 1 if res.errors else 0

@@ -1,0 +1,70 @@
+"""Perception: frames in, estimated robot poses out. The one pipeline that
+the camera loop, `visform track` and the benchmarks share:
+
+tracker (colour segmentation, blobs, marker pairs) -> alpha-beta (g-h) filters
+-> coasting over missing frames -> optional world mapping through a homography.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from visform.camera.homography import unproject, unproject_heading
+from visform.common.types import Frame, Matrix3, Poses
+from visform.estimation.alphabeta import FilteredPoses
+from visform.estimation.spec import EstimationSpec
+from visform.vision.colours import ColourClasses, MarkerColours
+from visform.vision.tracker import Detections, Tracker
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One frame's perception: the raw detections, the filtered poses and rates,
+    and (with a homography) the world poses (n, 6): raw x, y, theta then
+    filtered x_f, y_f, theta_f (m, rad; NaN where unknown)."""
+
+    detections: Detections
+    filtered: FilteredPoses
+    world: Poses | None = None
+
+
+def world_poses(H: Matrix3, pose: Poses) -> Poses:
+    """Image poses (n, 3) [u, v, heading] to world poses (n, 3) [x, y, theta]
+    through the world-to-image homography H (NaN rows stay NaN)."""
+    with np.errstate(invalid="ignore"):
+        return np.column_stack([unproject(H, pose[:, :2]), unproject_heading(H, pose[:, :2], pose[:, 2])])
+
+
+class Perception:
+    """Tracker and pose filter of the `robots` in frames of `size` (width,
+    height) arriving every `dt` s. ``update(None)`` is a frame that never came
+    (dropped): the filter coasts one period."""
+
+    def __init__(self, robots: Sequence[MarkerColours], size: tuple[int, int], dt: float,
+                 estimation: EstimationSpec = EstimationSpec(),
+                 colour_classes: ColourClasses | None = None, homography: Matrix3 | None = None):
+        n = len(robots)
+        self.tracker = Tracker(robots, size, colour_classes=colour_classes)
+        self.filter = estimation.pose_filter(n, dt)
+        self.homography = homography
+        self.max_gap = int(math.ceil(estimation.max_coast / dt)) + 1   # coasting longer changes nothing
+        self.missed = Detections(np.zeros(n, bool), np.full((n, 2), np.nan), np.full(n, np.nan))
+        self._unseen = np.full((n, 3), np.nan)
+
+    def update(self, frame: Frame | None, missing: int = 0) -> Estimate:
+        """The estimate after `frame`; `missing` frames were lost before it (the
+        filter coasts over their periods first, so its rates stay true)."""
+        det = self.missed if frame is None else self.tracker.update(frame)
+        for _ in range(min(missing, self.max_gap)):
+            self.filter.update(self._unseen, self.missed.detected)
+        f = self.filter.update(np.column_stack([det.uv, det.heading]), det.detected)
+        world = None
+        if self.homography is not None:
+            H = self.homography
+            world = np.column_stack([world_poses(H, np.column_stack([det.uv, det.heading])),
+                                     world_poses(H, f.pose)])
+        return Estimate(det, f, world)
