@@ -1,5 +1,5 @@
 """Frame sources: video files, image folders, labelled-frames datasets and live
-cameras, all iterating ``(frame_index, t seconds, frame BGR uint8)``.
+cameras and camera streams, all iterating ``(frame_index, t seconds, frame BGR uint8)``.
 
 Every source has `name`, `size` (width, height) px, a nominal `fps`, `frames`
 (the expected count, or None when unknown, e.g. a camera) and `robots` (the
@@ -54,6 +54,8 @@ Item = tuple[int, float, Frame]     # frame index, t s, frame
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DEFAULT_FPS = 30.0                  # nominal rate when a source states none
 CAMERA_PATIENCE = 5                 # failed reads in a row after which a camera has stopped
+STREAM_TIMEOUT_S = 4.0              # a stream URL that says nothing for this long is unreachable
+STREAM_SCHEMES = ("http://", "https://", "rtsp://", "rtsps://", "rtmp://", "udp://", "tcp://")
 
 
 class Source(Protocol):
@@ -363,12 +365,15 @@ def _capture(path: Path) -> cv2.VideoCapture:
 
 @dataclass
 class CameraSource:
-    """A live camera ``cam:N`` (cv2.VideoCapture(N)), iterated once. Times are
-    the driver's (CAP_PROP_POS_MSEC, from the first frame) while they increase,
-    else the monotonic clock since the first frame. The iteration ends when the
-    camera fails `patience` reads in a row, and `stop_reason` says so."""
+    """A live camera ``cam:N`` (cv2.VideoCapture(N)) or a stream URL
+    (``http://`` MJPEG, ``rtsp://``, ... through FFmpeg), iterated once. Times
+    are the driver's (CAP_PROP_POS_MSEC, from the first frame) while they
+    increase, else the monotonic clock since the first frame. The iteration
+    ends when the camera fails `patience` reads in a row, and `stop_reason`
+    says so. A stream that does not answer within STREAM_TIMEOUT_S is an
+    InputError."""
 
-    index: int
+    index: int | str                # device index, or the stream's URL
     size: tuple[int, int]
     fps: float
     name: str = ""
@@ -381,12 +386,18 @@ class CameraSource:
     _first: Frame | None = field(default=None, init=False, repr=False)
 
     @classmethod
-    def open(cls, index: int, patience: int = CAMERA_PATIENCE) -> "CameraSource":
-        name = f"cam:{index}"
+    def open(cls, index: int | str, patience: int = CAMERA_PATIENCE) -> "CameraSource":
+        url = isinstance(index, str)
+        name = index if url else f"cam:{index}"
+        ms = int(STREAM_TIMEOUT_S * 1000)
         with _quiet_opencv():
-            cap = cv2.VideoCapture(index)
+            cap = (cv2.VideoCapture(index, cv2.CAP_FFMPEG, [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms,
+                                                            cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms])
+                   if url else cv2.VideoCapture(index))
         if not cap.isOpened():
-            raise InputError(f"{name}: cannot open camera {index} (no such device, or it is busy)")
+            raise InputError(f"{name}: cannot open the stream (unreachable, refused, or not a video "
+                             f"stream; waited at most {STREAM_TIMEOUT_S:g} s)" if url else
+                             f"{name}: cannot open camera {index} (no such device, or it is busy)")
         ok, frame = cap.read()
         if not ok or frame is None:
             cap.release()
@@ -442,10 +453,13 @@ def _camera_index(spec: str) -> int:
 
 
 def open_source(spec: str) -> Source:
-    """The source a command-line argument names: ``cam:N``, a labelled-frames
+    """The source a command-line argument names: ``cam:N``, a stream URL
+    (``http://HOST:PORT/stream.mjpg``, ``rtsp://...``), a labelled-frames
     dataset folder (it has meta.json), an image folder, or a video file."""
     if spec.startswith("cam:"):
         return CameraSource.open(_camera_index(spec))
+    if spec.lower().startswith(STREAM_SCHEMES):
+        return CameraSource.open(spec)
     p = Path(spec)
     if p.is_dir():
         if (p / "meta.json").is_file():

@@ -1,0 +1,77 @@
+"""The live view page in a real browser: headless Chromium (Debian's package)
+loads it from 127.0.0.1, waits for the stream and the plot, takes a
+screenshot; the stream must not be blank and the plot must have points."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+from browser import Browser, chromium
+
+from visform.apps.view import LiveView
+
+# CI installs Chromium (.ci/run), so there a missing browser fails the test instead of skipping it
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(chromium() is None and not os.environ.get("CI"),
+                                 reason="chromium not installed (.ci/run installs it)")]
+
+READY = ("document.getElementById('stream').naturalWidth > 0 && "
+         "Number(document.body.dataset.points) >= {points}")
+ERROR_COLOUR = (0, 176, 255)      # BGR of the page's error-norm line, #ffb000
+
+
+def rect(browser: Browser, element: str) -> tuple[int, int, int, int]:
+    r = browser.evaluate(f"(() => {{ const r = document.getElementById('{element}').getBoundingClientRect();"
+                         " return [r.left, r.top, r.width, r.height]; })()")
+    return tuple(round(x) for x in r)
+
+
+def check_page(browser: Browser, url: str, shot, points: int = 20) -> np.ndarray:
+    """Load `url`, wait until the stream shows and the plot has `points`,
+    screenshot to `shot`; the screenshot (BGR)."""
+    browser.open(url)
+    assert browser.wait_for(READY.format(points=points), timeout=20), browser.evaluate(
+        "[document.getElementById('stream').naturalWidth, document.body.dataset.points]")
+    img = cv2.imdecode(np.frombuffer(browser.screenshot(shot), np.uint8), cv2.IMREAD_COLOR)
+    x, y, w, h = rect(browser, "stream")
+    stream = img[y:y + h, x:x + w]
+    assert stream.size and stream.std() > 5, "the stream is blank"
+    x, y, w, h = rect(browser, "err")
+    plot = img[y:y + h, x:x + w].astype(int)
+    line = np.all(np.abs(plot - ERROR_COLOUR) < 40, axis=2)
+    assert line.sum() > 100, "the error plot has no line"
+    assert np.ptp(np.nonzero(line)[1]) > 0.3 * w, "the error line spans too little of the plot"
+    return img
+
+
+def test_page_shows_stream_and_live_plot(tmp_path):
+    view = LiveView(0, "demo", "run", "px", [1, 2], 12.0)
+    stop = threading.Event()
+
+    def feed():                        # a moving square and a decaying error, 30 per second
+        k = 0
+        while not stop.is_set() and k < 3000:
+            frame = np.full((480, 640, 3), 50, np.uint8)
+            cv2.rectangle(frame, (100 + k % 400, 200), (160 + k % 400, 260), (40, 40, 220), -1)
+            t = k / 30
+            view.update(frame, t, np.array([100 * np.exp(-t), 1.0]), np.array([[3.0, -2.0], [1.0, 4.0]]), 1.0)
+            k += 1
+            time.sleep(1 / 30)
+
+    thread = threading.Thread(target=feed, daemon=True)
+    thread.start()
+    browser = Browser()
+    try:
+        check_page(browser, view.url, tmp_path / "view.png")
+        table = browser.evaluate("document.getElementById('u').rows.length")
+        assert table == 3                                       # header + two robots
+    finally:
+        browser.close()
+        stop.set()
+        thread.join()
+        view.close()
