@@ -1,5 +1,5 @@
 """Camera calibration: homography from a rendered chessboard and from noisy
-correspondences reprojects within 0.5 px (issue 7); degenerate input fails cleanly."""
+correspondences reprojects within 0.5 px; degenerate input fails cleanly."""
 
 from pathlib import Path
 

@@ -1,4 +1,4 @@
-"""Colour calibration (issue 7): on the `noisy` dataset the learned classes track at
+"""Colour calibration: on the `noisy` dataset the learned classes track at
 least as well as the nominal colours, and beat them under a strong lighting change;
 `visform calibrate colours` writes [colours] (keeping other tables) that `visform
 track --calibration` uses; every degenerate input exits 2 naming it."""

@@ -1,5 +1,5 @@
 """Motor-model identification (seed eq. 6) from simulated step responses: the seed's
-constants are recovered within 5 % (issue 7); degenerate logs fail cleanly."""
+constants are recovered within 5 %; degenerate logs fail cleanly."""
 
 import csv
 import json

@@ -1,4 +1,4 @@
-"""The calibration chain end to end (issue 7): the synthetic world renders a
+"""The calibration chain end to end: the synthetic world renders a
 chessboard lying on the floor; `visform calibrate camera --board` finds the
 homography, `visform calibrate colours` the colour classes from rough clicks,
 `visform track --calibration` the robots, and their world positions agree with
@@ -88,7 +88,7 @@ def test_render_calibrate_track_world_within_5mm(rig, tmp_path, capsys):
     assert main(["calibrate", "camera", "--board", str(board_png), "--board-spec", str(board_toml),
                  "--out", str(cal)]) == 0
     camera = read_calibration(cal).camera
-    assert camera.reprojection_rms_px < 0.5                 # issue 7 (measured 0.10 px)
+    assert camera.reprojection_rms_px < 0.5                 # target (measured 0.10 px)
     # 2. Board taken away, the robots wander (pymunk world) for 2 s at 15 fps.
     frames = 30
     times, poses = simulate(s, frames, 7)

@@ -1,4 +1,4 @@
-"""Fault injection (issue 9): the `[faults]` table, the injector's pieces, and
+"""Fault injection: the `[faults]` table, the injector's pieces, and
 the fault matrix -- each fault on the seed's experiment (camera in the loop),
 with its measured recovery asserted against a stated bound.
 

@@ -323,7 +323,7 @@ def closed_loop(s, T, sub=10):
 def test_closed_loop_on_exact_plant_reaches_formation(velocity):
     # Seed section IV sims 1 and 3 (moving centroid, 0.0707 m/s at 45 degrees) without pymunk:
     # the error norm (0.69 m at t = 0, by hand from the seed's values) ends below 1 mm at 30 s
-    # (issue 2's criterion; measured 0.07 mm) and decreases over every 5 s window.
+    # (the convergence criterion; measured 0.07 mm) and decreases over every 5 s window.
     from dataclasses import replace
     s = scenario.load("paper-sim1")
     s = replace(s, formation=replace(s.formation, velocity=np.array(velocity)))

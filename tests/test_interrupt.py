@@ -1,4 +1,4 @@
-"""Interrupted runs (issue 9): SIGINT or SIGTERM to a running `visform run` or
+"""Interrupted runs: SIGINT or SIGTERM to a running `visform run` or
 `visform track` subprocess leaves every output complete up to the last
 finished step -- no half row, summary.json with ``"interrupted": true`` --
 with exit status 130 and no traceback. An output directory that cannot be

@@ -1,5 +1,5 @@
 """Closed loop on the image plane: the seed's laboratory experiment with the
-camera as the only sensor (issue 5)."""
+camera as the only sensor."""
 
 import json
 from dataclasses import replace

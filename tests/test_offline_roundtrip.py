@@ -1,5 +1,5 @@
 """`visform run --record FILE.mkv`, then `visform track FILE.mkv`: the offline
-pipeline reproduces the online measurements (issue 6).
+pipeline reproduces the online measurements.
 
 What "exactly" means here, and is asserted:
 

@@ -1,4 +1,4 @@
-"""`visform track` on video files and cameras (issue 6): poses.csv as the spec
+"""`visform track` on video files and cameras: poses.csv as the spec
 fixes it with world columns after the spec's, the formation error and figures
 from --formation, dropped frames, and the fault cases end to end."""
 

@@ -1,4 +1,4 @@
-"""Property tests (issue 9): malformed and random input to every loader ends in a
+"""Property tests: malformed and random input to every loader ends in a
 clean InputError that names the file, or exit 2 with one stderr line through
 `visform.apps.cli.main`; never another exception, never a traceback.
 

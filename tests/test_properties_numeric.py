@@ -1,4 +1,4 @@
-"""Numerical guards (issue 9): whatever reaches the controller -- NaN, inf,
+"""Numerical guards: whatever reaches the controller -- NaN, inf,
 absurd magnitudes, missing robots -- no voltage is ever NaN, inf or beyond
 u_max, and the loop's last guard counts anything it had to fix.
 

@@ -1,5 +1,5 @@
 """A scenario's [board] table lays a chessboard on the synthetic floor, so the
-whole camera calibration runs from the command line (issue 7)."""
+whole camera calibration runs from the command line."""
 
 import json
 
@@ -26,7 +26,7 @@ def test_board_scenario_renders_a_board_that_calibrates_the_camera(tmp_path):
                  "--out", str(tmp_path / "cal.toml")]) == 0
     H = read_calibration(tmp_path / "cal.toml").camera.homography
     truth = s.camera.homography()
-    # Reference: the scenario's own camera. Tolerance 0.5 px over the view (issue 7).
+    # Reference: the scenario's own camera. Tolerance 0.5 px over the view.
     xy = np.random.default_rng(0).uniform([-0.5, -0.4], [0.5, 0.4], size=(50, 2))
     assert np.max(np.linalg.norm(project(H, xy) - project(truth, xy), axis=1)) < 0.5
     meta = json.loads((tmp_path / "ds" / "meta.json").read_text())

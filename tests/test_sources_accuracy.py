@@ -1,6 +1,6 @@
-"""The tracker on video files made from labelled frames (issue 6): FFV1 decodes
+"""The tracker on video files made from labelled frames: FFV1 decodes
 to the very frames (so tracking is unchanged), and on lossy mp4v the accuracy
-stays within 1.5x the tracker issue's clean bounds.
+stays within 1.5x the tracker's clean accuracy targets.
 
 Frames come from the shipped `datasets/clean` set and from frames rendered
 here with the camera's renderer (paper-experiment's camera and robots, no

@@ -59,7 +59,7 @@ def test_track_image_folder_writes_poses_csv(folder, tmp_path, capsys):
         uv, hd = truth[k]
         assert r7[3] == "1"
         assert abs(float(r7[4]) - uv[0, 0]) < 0.2 and abs(float(r7[5]) - uv[0, 1]) < 0.2  # < clean p95 0.4 px
-        assert abs(float(r7[6]) - hd[0]) < np.radians(1.0)        # clean frames: issue 4 p95 1.5 deg
+        assert abs(float(r7[6]) - hd[0]) < np.radians(1.0)        # clean frames: tracker target p95 1.5 deg
         assert all(x != "" for x in r7[7:])                 # filtered estimate and rates
         if k < 4:
             assert r9[3] == "1"

@@ -50,7 +50,7 @@ def test_eval_json_metrics(dataset, capsys):
     assert (m["frames"], m["robots"]) == (FRAMES, 3)
     assert m["recall"] == 1.0 and m["false_detections"] == 0 and m["id_switches"] == 0
     assert set(m["pos_err_px"]) == {"median", "p95", "max"}
-    assert m["pos_err_px"]["median"] <= 0.15 and m["pos_err_px"]["p95"] <= 0.4     # issue 4, clean
+    assert m["pos_err_px"]["median"] <= 0.15 and m["pos_err_px"]["p95"] <= 0.4     # tracker target, clean
     assert m["heading_err_deg"]["median"] <= 0.5 and m["heading_err_deg"]["p95"] <= 1.5
     assert m["fps"] > 0
 
@@ -76,7 +76,7 @@ def test_track_dataset_needs_no_markers(dataset, tmp_path, capsys):
         gone = i == 1 and 10 <= k < 15
         assert r["detected"] == ("0" if gone else "1")
         if not gone:
-            # clean frames: well under issue 4's p95 of 0.4 px
+            # clean frames: well under the tracker target p95 of 0.4 px
             assert np.hypot(float(r["u"]) - uv[k, i, 0], float(r["v"]) - uv[k, i, 1]) < 0.2
 
 

@@ -1,5 +1,5 @@
 """The tracker on the shipped labelled-frames datasets (`datasets/`, made by the
-camera issue's renderer): issue 4's targets, through `visform eval`'s scoring."""
+renderer): the tracker's accuracy targets, through `visform eval`'s scoring."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from visform.io.sources import open_dataset
 from visform.vision.tracker import Tracker
 
 DATASETS = Path(__file__).resolve().parent.parent / "datasets"
-# issue 4: clean frames median 0.15 px, p95 0.4 px, heading median 0.5 deg, p95 1.5 deg;
+# tracker targets: clean frames median 0.15 px, p95 0.4 px, heading median 0.5 deg, p95 1.5 deg;
 # noisy, compressed or cluttered frames median 0.3 px, p95 1.0 px, heading p95 3 deg
 CLEAN = (0.15, 0.4, 0.5, 1.5)
 NOISY = (0.3, 1.0, None, 3.0)

@@ -1,7 +1,7 @@
 """The tracker on frames of the project's renderer (`visform.camera.render`), in
 scenes no one tuned on: camera poses, resolutions, lighting, noise and JPEG,
 clutter and occluders. Truth is the renderer's labels (projected centre and
-heading, visibility); bounds are issue 4's targets."""
+heading, visibility); bounds are the tracker's accuracy targets."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from visform.vision.tracker import Tracker
 PALETTE = [(220, 40, 40), (235, 215, 40), (40, 90, 220), (40, 200, 60), (230, 120, 30),
            (200, 50, 200), (40, 200, 210)]
 
-# issue 4 targets (see tests/test_vision_tracker.py)
+# tracker accuracy targets (see tests/test_vision_tracker.py)
 CLEAN = dict(pos_median=0.15, pos_p95=0.4, head_median=0.5, head_p95=1.5)
 NOISY = dict(pos_median=0.3, pos_p95=1.0, head_median=None, head_p95=3.0)
 

@@ -1,5 +1,5 @@
 """The tracker on frames drawn by the independent generator `visform.vision.synthetic`
-(exact supersampled coverage, truth in pixels): accuracy bounds of issue 4 under
+(exact supersampled coverage, truth in pixels): the tracker's accuracy targets under
 varied colours, sizes, lighting, noise and clutter; distractors, occlusion,
 shared colours, the frame edge and re-acquisition."""
 
@@ -51,7 +51,7 @@ def check(m, pos_median, pos_p95, head_p95, head_median=None):
         assert m["heading_err_deg"]["median"] <= head_median
 
 
-# Targets of issue 4: clean median 0.15 px, p95 0.4 px, heading median 0.5 deg, p95 1.5 deg.
+# The tracker's accuracy targets (README): clean median 0.15 px, p95 0.4 px, heading median 0.5 deg, p95 1.5 deg.
 CLEAN = dict(pos_median=0.15, pos_p95=0.4, head_p95=1.5, head_median=0.5)
 # ... noisy, compressed or cluttered: median 0.3 px, p95 1.0 px, heading p95 3 deg.
 NOISY = dict(pos_median=0.3, pos_p95=1.0, head_p95=3.0)

@@ -66,8 +66,18 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+DESCRIPTION = ("Vision-in-the-loop formation control of non-holonomic mobile robots: run the "
+               "seed paper's closed loop on synthetic video, track recorded footage, calibrate "
+               "a camera rig and benchmark it.")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="visform", description=__doc__.splitlines()[0])
+    from visform import __version__
+
+    p = _Parser(prog="visform", description=DESCRIPTION,
+                epilog="`visform COMMAND --help` describes each command; `visform run` with no "
+                       "arguments runs the seed's laboratory experiment.")
+    p.add_argument("--version", action="version", version=f"visform {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     run = sub.add_parser("run", help="run a closed-loop scenario")
@@ -183,7 +193,10 @@ def main(argv: list[str] | None = None) -> int:
              and signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN)
     previous = signal.signal(signal.SIGTERM, _terminate) if catch else None
     try:
-        return int(getattr(importlib.import_module(module), func)(args) or 0)
+        import numpy as np
+
+        with np.errstate(all="ignore"):    # no numpy warning reaches a user's terminal
+            return int(getattr(importlib.import_module(module), func)(args) or 0)
     except InputError as exc:
         sys.stderr.write("visform: error: {}\n".format(str(exc).replace("\n", "\\n")))   # one line
         return 2

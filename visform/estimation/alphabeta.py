@@ -33,7 +33,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.gh import GHFilter
+from filterpy.gh import GHFilter, benedict_bornder_constants, critical_damping_parameters
 from numpy.typing import ArrayLike, NDArray
 
 from visform.common.angles import wrap_angle as wrap
@@ -49,17 +49,21 @@ HEADING = 2  # column of the angle
 
 def gains_critically_damped(theta: float) -> tuple[float, float]:
     """Critically damped g-h gains ``(1 - theta^2, (1 - theta)^2)``, 0 < theta < 1
-    (larger theta: longer memory, more smoothing, more lag)."""
+    (larger theta: longer memory, more smoothing, more lag): filterpy's
+    ``critical_damping_parameters``."""
     if not 0.0 < theta < 1.0:
         raise ValueError(f"theta must be in (0, 1), got {theta}")
-    return 1.0 - theta ** 2, (1.0 - theta) ** 2
+    g, h = critical_damping_parameters(theta, order=2)
+    return float(g), float(h)
 
 
 def gains_benedict_bordner(g: float) -> tuple[float, float]:
-    """Benedict-Bordner gains ``(g, g^2 / (2 - g))``, 0 < g < 1."""
+    """Benedict-Bordner gains ``(g, g^2 / (2 - g))``, 0 < g < 1: filterpy's
+    ``benedict_bornder_constants``."""
     if not 0.0 < g < 1.0:
         raise ValueError(f"g must be in (0, 1), got {g}")
-    return g, g * g / (2.0 - g)
+    g, h = benedict_bornder_constants(g)
+    return float(g), float(h)
 
 
 def gains_kalata(sigma_accel: float, sigma_meas: float, dt: float) -> tuple[float, float]:

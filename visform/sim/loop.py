@@ -188,7 +188,7 @@ class RunResult:
     out: Path
 
 
-def run(s: Scenario, out: Path, video: bool = True, record: str | None = None,
+def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = None,
         calibration=None, progress: bool | None = None, *, controller: Controller | None = None,
         sensing: Callable[[Scenario, World], Sensing] | None = None, figures: bool = True,
         instrument: Callable[[Parts], None] | None = None) -> RunResult:
@@ -200,6 +200,7 @@ def run(s: Scenario, out: Path, video: bool = True, record: str | None = None,
     if not s.timing.duration / s.timing.control_dt <= MAX_STEPS:
         raise InputError(f"{Path(s.source).name or s.name}: duration: {s.timing.duration:g} s is more "
                          f"than {MAX_STEPS:g} control steps of {s.timing.control_dt:g} s")
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     parts = build_parts(s, out, video, record, calibration, controller, sensing)
     if instrument is not None:
