@@ -39,8 +39,9 @@ def _runtime_imports(tree: ast.AST):
         if id(node) in skip:
             continue
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            if node.module == "visform":       # from visform import x: x is the package
-                yield from ((node.lineno, f"visform.{a.name}") for a in node.names)
+            if node.module == "visform":       # from visform import x: x is a package
+                yield from ((node.lineno, f"visform.{a.name}") for a in node.names
+                            if not a.name.startswith("__"))           # __version__: the root's own
             elif node.module.startswith("visform."):
                 yield node.lineno, node.module
         elif isinstance(node, ast.Import):
