@@ -1,2 +1,3 @@
-"""The commands: the `visform` CLI and what each subcommand runs (run, track,
-eval, dataset make, bench)."""
+"""The commands: the `visform` CLI (`cli`) and what each subcommand runs
+(`run`, `track`, `evaluate`, `dataset_make`, `rig`, `bench`). Each is a thin
+composition of the layers below."""

@@ -2,10 +2,13 @@
 synthetic BGR frames and its image effects. In: true poses (n, 3). Out: frames
 (H, W, 3) uint8 and projected labels.
 
-- `spec`: CameraSpec (pose or matrix -> homography), MarkerGeometry, EffectsSpec.
+- `spec`: CameraSpec (pose or matrix -> homography), EffectsSpec (the marker
+  geometry is shared: `visform.common.specs.MarkerGeometry`).
 - `homography`: project / unproject points and headings, Jacobian, J_v
   (`local_scale`) and J_phi (`heading_rate_scale`).
 - `render`: `Renderer(camera, markers, colours, effects, seed, arena)` with
   `render(poses, t)` and `labels(poses, t)`.
 - `raster`, `scene`, `effects`: sub-pixel AA drawing, the static floor and
-  distractors, the image effects."""
+  distractors, the image effects.
+- `board`: a chessboard lying on the floor (geometry, texture, its image), for
+  calibration."""

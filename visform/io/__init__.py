@@ -1,2 +1,3 @@
-"""Input and output: validated tables, frame sources (synthetic, video, image
-folder, dataset, camera), logs and labelled-frames datasets."""
+"""Input and output: frame sources (video, image folder, dataset, camera,
+stream), markers files, run logs, labelled-frames datasets, and the robots'
+wire link."""
