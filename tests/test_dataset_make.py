@@ -17,7 +17,8 @@ from visform.sim import scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = ROOT / "datasets" / "specs"
-SHIPPED = ["clean", "noisy", "shared-front", "occlusion", "distractors", "hd"]
+SHIPPED = ["clean", "noisy", "shared-front", "occlusion", "distractors", "hd", "vss-dots", "vss-halves",
+           "dots-apart"]
 
 
 _CHROMA = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, -2.0]]) / np.array([[np.sqrt(2)], [np.sqrt(6)]])
@@ -198,6 +199,10 @@ def test_shipped_datasets_fit_in_20_mb():
 @pytest.mark.parametrize("name,tol_px,tol_deg,robots", [
     ("clean", 0.15, 0.75, 3), ("noisy", 0.5, 3.0, 4), ("shared-front", 0.15, 0.75, 5),
     ("occlusion", 0.15, 0.75, 4), ("distractors", 0.15, 0.75, 4), ("hd", 0.15, 0.75, 9),
+    # marker models (the window splits the marks as it does bars; their own errors over every
+    # frame: vss-dots 0.12 px 0.46 deg, vss-halves 0.06 px 0.66 deg, dots-apart's 7-px dots
+    # under noise and JPEG 0.43 px 2.5 deg)
+    ("vss-dots", 0.25, 1.0, 3), ("vss-halves", 0.15, 1.2, 3), ("dots-apart", 0.7, 4.0, 4),
 ])
 def test_shipped_dataset_labels_agree_with_frames(name, tol_px, tol_deg, robots):
     ds = read_dataset(ROOT / "datasets" / name)

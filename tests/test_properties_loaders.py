@@ -28,7 +28,8 @@ from hypothesis import strategies as st
 from hypothesis.control import currently_in_test_context
 
 from visform.apps.cli import main
-from visform.apps.track import load_colour_classes, load_markers
+from visform.apps.track import load_colour_classes
+from visform.io.markers import load_markers
 from visform.calibrate.file import dumps, read_calibration
 from visform.common.errors import InputError
 from visform.sim import scenario

@@ -46,3 +46,20 @@ def test_shipped_dataset_meets_targets(name):
     assert m["recall"] >= 0.995, m
     assert m["false_detections"] == 0, m
     assert m["id_switches"] == 0, m
+
+
+# The marker-model sets (dots touching, two-half tags, small dots apart, with a
+# soccer field's clutter): the same bar as above, the issue's for new sets --
+# recall 99.5 %, no false detections or id switches, position p95 1 px,
+# heading p95 3 deg (headings: the robot's forward direction less the model's
+# offset against the labels' back-to-front direction, as `visform eval` does).
+@pytest.mark.parametrize("name", ["vss-dots", "vss-halves", "dots-apart"])
+def test_marker_model_dataset_meets_targets(name):
+    from visform.apps.evaluate import evaluate
+
+    m = evaluate(DATASETS / name)
+    assert m["recall"] >= 0.995, m
+    assert m["false_detections"] == 0, m
+    assert m["id_switches"] == 0, m
+    assert m["pos_err_px"]["p95"] <= 1.0, m
+    assert m["heading_err_deg"]["p95"] <= 3.0, m

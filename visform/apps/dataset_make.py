@@ -16,6 +16,7 @@ from tqdm import tqdm
 from visform.camera.effects import random_occluders
 from visform.camera.render import Renderer
 from visform.camera.spec import EffectsSpec
+from visform.common.specs import MarkerGeometry
 from visform.common.tables import check_number
 from visform.io.dataset import Labels, write_dataset
 from visform.sim import scenario as scenarios
@@ -92,6 +93,7 @@ def make_dataset(s: scenarios.Scenario, out: str | Path, frames: int, effects: E
         "width": s.camera.width, "height": s.camera.height_px, "fps": s.camera.fps,
         "homography": s.camera.homography(), "world_units": "m",
         "robots": [{"id": r.id, "front": list(r.front), "back": list(r.back)} for r in s.robots],
+        **({} if s.markers == MarkerGeometry() else {"marker": s.markers.to_table()}),
         "generator": {"command": "visform dataset make", "scenario": s.name, "seed": seed,
                       "frames": frames, "effects": _describe(effects)},
     }
@@ -104,9 +106,13 @@ def make_dataset(s: scenarios.Scenario, out: str | Path, frames: int, effects: E
         return write_dataset(out, meta, rendered(), labels)
 
 
+_SCENE_KEYS = ("field", "opponents")   # described only when used (older sets' meta.json stay as they were)
+
+
 def _describe(e: EffectsSpec) -> dict:
-    d = {k: getattr(e, k) for k in e.__dataclass_fields__ if k != "occluders"}
+    d = {k: getattr(e, k) for k in e.__dataclass_fields__ if k not in ("occluders",) + _SCENE_KEYS}
     d["occluders"] = len(e.occluders)
+    d.update({k: getattr(e, k) for k in _SCENE_KEYS if getattr(e, k) != getattr(EffectsSpec(), k)})
     return d
 
 

@@ -12,7 +12,10 @@ Rules (the spec's, made exact here):
 - an *id switch* is a detection that lies within 3 px of another robot's
   label and not of its own;
 - position and heading errors are taken over the correct detections of
-  visible robots; fps is the tracker's alone (frames decoded beforehand).
+  visible robots; fps is the tracker's alone (frames decoded beforehand);
+- the marker model is meta.json's ``marker`` (default bars); labels give the
+  marks' back-to-front direction, so a model's heading offset is taken off
+  the tracker's heading (the robot's forward direction) before comparing.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
+from visform.io.markers import make_tracker
 from visform.vision.tracker import Tracker, wrap
 
 MATCH_PX = 3.0
@@ -101,8 +105,10 @@ def evaluate(folder) -> dict:
 
     ds, source, robots = open_dataset(folder)
     label_uv, label_heading, visible = label_arrays(ds.labels, ds.n_frames, [r.id for r in robots])
-    tracker = Tracker(robots, source.size)
+    tracker = make_tracker(robots, source.size, ds.marker, ds.homography)
     detected, uv, heading, fps = track_all(tracker, (frame for _, _, frame in source))
+    if tracker.image_offset:        # labels give the marks' back-to-front direction
+        heading = wrap(heading - tracker.image_offset)
     out = score(detected, uv, heading, label_uv, label_heading, visible)
     out["fps"] = fps
     return out

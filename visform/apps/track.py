@@ -37,8 +37,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.common.errors import InputError
-from visform.common.tables import Table, load_toml
-from visform.io.markers import load_markers
+from visform.common.specs import MarkerGeometry
+from visform.common.tables import Table, load_csv_rows, load_toml
+from visform.io.markers import read_markers, read_roi
 from visform.io.sources import Source, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
 from visform.vision.colours import ColourClasses
 from visform.vision.tracker import Detections
@@ -111,6 +112,28 @@ class ErrorsWriter:
         self.fh.close()
 
 
+def _roi(args: argparse.Namespace, cal, size: tuple[int, int]) -> NDArray | None:
+    """The region of interest: --roi's clicked points (CSV ``u,v``), else the
+    calibration file's ``[roi] polygon``, else none."""
+    if getattr(args, "roi", None):
+        rows = [r for r in load_csv_rows(args.roi) if any(c.strip() for c in r)]
+        if not rows or [c.strip() for c in rows[0]] != ["u", "v"]:
+            raise InputError(f"{args.roi}: header must be u,v")
+        pts = []
+        for line, r in enumerate(rows[1:], start=2):
+            try:
+                pts.append([float(c) for c in r])
+            except ValueError:
+                raise InputError(f"{args.roi}: line {line}: u, v must be numbers, got {r!r}") from None
+        return read_roi(pts, str(args.roi), size)
+    if cal is not None and cal.roi is not None:
+        t = Table(cal.roi, f"{cal.path}: roi")
+        roi = read_roi(t.raw("polygon"), f"{t.where}.polygon", size)
+        t.done()
+        return roi
+    return None
+
+
 def _homography(args: argparse.Namespace, source: Source) -> NDArray | None:
     """World-to-image homography: --calibration's [camera], else the source's own."""
     if args.calibration:
@@ -143,8 +166,18 @@ def track_command(args: argparse.Namespace) -> int:
     form = read_formation(args.formation) if args.formation else None
     source = open_source(args.source)
     robots = source.robots
+    dataset = getattr(source, "dataset", None)
+    model = dataset.marker if dataset is not None else None
+    cal = None
+    if args.calibration:
+        from visform.calibrate.file import read_calibration
+
+        cal = read_calibration(args.calibration)
+        if cal.markers is not None:
+            model = MarkerGeometry.from_table(Table(cal.markers, f"{cal.path}: markers"))
     if args.markers:
-        robots = load_markers(args.markers)
+        markers = read_markers(args.markers)
+        robots, model = markers.robots, markers.model or model
     if robots is None and form is not None:
         robots = form.robots
     if robots is None:
@@ -160,7 +193,8 @@ def track_command(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     dt = 1.0 / source.fps
-    perception = Perception(robots, source.size, dt, EstimationSpec(), colour_classes=classes, homography=H)
+    perception = Perception(robots, source.size, dt, EstimationSpec(), colour_classes=classes, homography=H,
+                            marker=model, roi=_roi(args, cal, source.size))
     writer = PosesWriter(out / "poses.csv", ids, world=H is not None)
     errors = ErrorsWriter(out / "errors.csv", len(robots)) if form is not None else None
     video = open_writer(out / "annotated.mp4", source.fps, source.size) if args.video else None

@@ -12,8 +12,10 @@ chromaticity lies away from the window border's (the floor's) and that are
 not dark are bar candidates; of their connected components, the pair that best
 fits a robot -- midpoint near the position, similar areas, a darker body
 between, heading (when known) and nominal colours after white-balancing by the
-floor -- is its front and back bar. The window grows (WINDOWS) until the pair
-lies inside it. Each bar's core (the component eroded by one pixel, so blurred
+floor -- is its front and back bar. For marker models whose marks may touch
+(dots, halves), the candidates are first split by the nearer nominal colour,
+so two touching marks are two components, and no darker body is asked for.
+The window grows (WINDOWS) until the pair lies inside it. Each bar's core (the component eroded by one pixel, so blurred
 edges do not count), the body between the bars and the floor around the robot
 are sampled.
 
@@ -43,6 +45,7 @@ from numpy.typing import NDArray
 from visform.calibrate.file import write_table
 from visform.common.angles import wrap_angle as wrap
 from visform.common.errors import InputError
+from visform.common.specs import MarkerGeometry
 from visform.common.tables import Table, load_csv_rows
 from visform.vision.colours import ColourClasses, MarkerColours, chromaticity, classify
 
@@ -195,17 +198,22 @@ def _ring(win: Frame) -> Pixels:
     return win[m]
 
 
-def find_bars(frame: Frame, s: Sighting, front: RGB, back: RGB) -> BarSample:
-    """Sample the bars, body and floor of the robot sighted at `s` whose nominal
-    colours are `front` and `back`; InputError when no bar pair is found."""
+def find_bars(frame: Frame, s: Sighting, front: RGB, back: RGB, bars: bool = True) -> BarSample:
+    """Sample the marks, body and floor of the robot sighted at `s` whose
+    nominal colours are `front` and `back`; InputError when no pair is found.
+    `bars`: the bars model (a darker body between the marks); otherwise the
+    marks may touch (candidate pixels are split by the nearer nominal colour
+    before they are grouped) and no body is sampled."""
     nominal = chromaticity(np.array([front[::-1], back[::-1]], float))      # BGR order, like the frame
     for k, half in enumerate(WINDOWS):
         win, x0, y0, edge = _crop(frame, s.uv, half)
-        found = _pair(win, np.array(s.uv) - (x0, y0), s.heading, nominal, edge, last=k == len(WINDOWS) - 1)
+        found = _pair(win, np.array(s.uv) - (x0, y0), s.heading, nominal, edge, last=k == len(WINDOWS) - 1,
+                      bars=bars)
         if found is not None:
             break
     else:
-        raise InputError(f"{s.where}: no {list(front)} front and {list(back)} back bar pair found near "
+        what = "bar" if bars else "mark"
+        raise InputError(f"{s.where}: no {list(front)} front and {list(back)} back {what} pair found near "
                          f"({s.uv[0]:.1f}, {s.uv[1]:.1f})")
     labels, i, j, cand, centres = found
     kernel = np.ones((3, 3), np.uint8)
@@ -218,7 +226,7 @@ def find_bars(frame: Frame, s: Sighting, front: RGB, back: RGB) -> BarSample:
     spacing = float(np.hypot(*(centres[0] - centres[1])))
     vv, uu = np.mgrid[0:win.shape[0], 0:win.shape[1]]
     near_mid = np.hypot(uu - mid[0], vv - mid[1]) <= max(1.0, 0.15 * spacing)
-    body = win[near_mid & ~cand]
+    body = win[near_mid & ~cand] if bars else win.reshape(-1, 3)[:0]
     # the floor around the robot: a window three bar spacings out, robot and bar candidates removed
     big, bx, by, _ = _crop(frame, (mid[0] + x0, mid[1] + y0), max(half, int(np.ceil(3 * spacing))))
     fv, fu = np.mgrid[0:big.shape[0], 0:big.shape[1]]
@@ -239,14 +247,35 @@ def _candidates(win: Frame, floor: NDArray) -> NDArray[np.bool_]:
     return (d > CHROMA_MIN) & (px.max(axis=2) > VALUE_MIN * floor.max())
 
 
+def _balanced(px: NDArray, floor: NDArray) -> NDArray:
+    """Chromaticity of BGR colours after white-balancing by the floor (von Kries)."""
+    return chromaticity(px * (floor.mean() / np.maximum(floor, 1.0)))
+
+
+def _components(masks: Sequence[NDArray]) -> tuple[int, NDArray, NDArray, NDArray]:
+    """Connected components of several masks as one labelling (0: none): count,
+    labels, stats, centroids, as cv2.connectedComponentsWithStats gives them."""
+    count, labels, stats, cents = cv2.connectedComponentsWithStats(masks[0].astype(np.uint8), connectivity=8)
+    for m in masks[1:]:
+        c, lab, st, ce = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
+        labels = np.where(lab > 0, lab + count - 1, labels)
+        stats, cents, count = np.vstack([stats, st[1:]]), np.vstack([cents, ce[1:]]), count + c - 1
+    return count, labels, stats, cents
+
+
 def _pair(win: Frame, click: NDArray, heading: float, nominal: NDArray, edge: tuple[bool, ...],
-          last: bool):
+          last: bool, bars: bool = True):
     """The (labels, front component, back component, candidate mask, centroids
-    (2, 2)) of the best bar pair in a window, or None (then a larger window is
+    (2, 2)) of the best mark pair in a window, or None (then a larger window is
     tried; a pair touching the window's inner sides counts only in the last)."""
     floor = _floor_colour(win)
     cand = _candidates(win, floor)
-    count, labels, stats, cents = cv2.connectedComponentsWithStats(cand.astype(np.uint8), connectivity=8)
+    if bars:
+        count, labels, stats, cents = cv2.connectedComponentsWithStats(cand.astype(np.uint8), connectivity=8)
+    else:       # touching marks: split the candidates by the nearer nominal colour first
+        d = np.linalg.norm(_balanced(win.astype(float), floor)[..., None, :] - nominal, axis=-1)
+        nearer_front = d[..., 0] <= d[..., 1]
+        count, labels, stats, cents = _components([cand & nearer_front, cand & ~nearer_front])
     area = stats[:, cv2.CC_STAT_AREA].astype(float)
     ok = np.flatnonzero(area >= MIN_AREA)
     ok = ok[ok > 0]
@@ -256,7 +285,7 @@ def _pair(win: Frame, click: NDArray, heading: float, nominal: NDArray, edge: tu
     px = win.reshape(-1, 3).astype(float)
     sums = np.stack([np.bincount(flat, px[:, c], count) for c in range(3)], axis=1)
     mean = sums[ok] / area[ok, None]
-    balanced = chromaticity(mean * (floor.mean() / np.maximum(floor, 1.0)))   # von Kries by the floor
+    balanced = _balanced(mean, floor)
     d_front = np.linalg.norm(balanced - nominal[0], axis=1)
     d_back = np.linalg.norm(balanced - nominal[1], axis=1)
     c, a = cents[ok], area[ok]
@@ -269,8 +298,9 @@ def _pair(win: Frame, click: NDArray, heading: float, nominal: NDArray, edge: tu
                           np.clip(np.rint(p[..., 0]).astype(int), 0, win.shape[1] - 1)].max(axis=-1)
                       for p in (mid, c))      # brightest channel at the midpoint and at the bars' centres
     good = ((d_front[:, None] <= COLOUR_GATE) & (d_back[None, :] <= COLOUR_GATE) & (dist >= 3.0)
-            & (off <= dist + 2.0) & (log_area <= np.log(AREA_RATIO))
-            & (mid_px < BODY_DARK * np.minimum(bright[:, None], bright[None, :])))
+            & (off <= dist + 2.0) & (log_area <= np.log(AREA_RATIO)))
+    if bars:
+        good &= mid_px < BODY_DARK * np.minimum(bright[:, None], bright[None, :])
     if np.isfinite(heading):
         good &= np.abs(wrap(np.arctan2(fb[..., 1], fb[..., 0]) - heading)) <= TURN_GATE
     np.fill_diagonal(good, False)
@@ -348,13 +378,15 @@ def fit_colours(samples: Sequence[BarSample], robots: Sequence[MarkerColours]) -
 
 
 def calibrate_colours(frames: Mapping[int, Frame], sightings: Sequence[Sighting],
-                      robots: Sequence[MarkerColours]) -> ColourFit:
-    """Sample every sighting in its frame and fit the classes."""
+                      robots: Sequence[MarkerColours], model: MarkerGeometry | None = None) -> ColourFit:
+    """Sample every sighting in its frame and fit the classes; `model`: the
+    marker model (default bars)."""
     colours = {r.id: r for r in robots}
+    bars = model is None or model.model == "bars"
     samples = []
     for s in sightings:
         r = colours[s.robot]
-        samples.append(find_bars(frames[s.frame], s, tuple(r.front), tuple(r.back)))
+        samples.append(find_bars(frames[s.frame], s, tuple(r.front), tuple(r.back), bars))
     if not samples:
         raise InputError("no robots to sample: no visible robot in the labels or clicks")
     return fit_colours(samples, robots)
@@ -436,11 +468,15 @@ def colours_table(fit: ColourFit, source: str) -> dict:
 
 def calibrate_colours_command(args: argparse.Namespace) -> int:
     """`visform calibrate colours SOURCE [--clicks CSV] [--markers FILE] --out FILE`."""
-    from visform.io.markers import load_markers
+    from visform.io.markers import read_markers
     from visform.io.sources import open_source
 
     source = open_source(args.source)
-    robots = load_markers(args.markers) if getattr(args, "markers", None) else source.robots
+    dataset = getattr(source, "dataset", None)
+    robots, model = source.robots, dataset.marker if dataset is not None else None
+    if getattr(args, "markers", None):
+        markers = read_markers(args.markers)
+        robots, model = markers.robots, markers.model or model
     if robots is None:
         raise InputError(f"{args.source}: --markers FILE is needed (these frames carry no marker colours)")
     if args.clicks:
@@ -454,8 +490,10 @@ def calibrate_colours_command(args: argparse.Namespace) -> int:
     else:
         raise InputError(f"{args.source}: --clicks CSV is needed (frame,robot,u,v: where the robots are)")
     frames = _frames(source, {s.frame for s in sightings}, where)
-    fit = calibrate_colours(frames, sightings, robots)
+    fit = calibrate_colours(frames, sightings, robots, model)
     print(report(fit))
     write_table(args.out, "colours", colours_table(fit, str(args.source)))
-    print(f"wrote [colours] to {args.out}")
+    if model is not None:       # `visform track --calibration` then knows the model too
+        write_table(args.out, "markers", model.to_table())
+    print(f"wrote [colours]{'' if model is None else ' and [markers]'} to {args.out}")
     return 0

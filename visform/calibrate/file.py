@@ -11,6 +11,11 @@ source = "board.png"            # optional
 
 [colours]                       # visform calibrate colours (layout owned by the tracker)
 
+[markers]                       # optional: the marker model (keys as a scenario's [markers])
+
+[roi]                           # optional: region of interest, nothing is searched outside it
+polygon = [[40, 20], [1240, 20], [1240, 700], [40, 700]]   # image points, px
+
 [robots.1]                      # visform calibrate dynamics: seed eq. (6), SI
 Kv = 0.0119                     # m/(s V)
 Tv = 0.132                      # s
@@ -45,7 +50,7 @@ from visform.common.tables import Table, load_toml
 Matrix3 = NDArray[np.float64]  # (3, 3)
 
 _HEADER = "# visform calibration file: written by `visform calibrate`; comments are not kept.\n"
-_RAW_TABLES = ("colours", "markers", "dynamics")   # validated by their owners
+_RAW_TABLES = ("colours", "markers", "dynamics", "roi")   # validated by their owners
 
 
 @dataclass(frozen=True)
@@ -65,6 +70,7 @@ class Calibration:
     colours: dict | None = None         # raw: the tracker validates its own layout
     markers: dict | None = None
     dynamics: dict | None = None
+    roi: dict | None = None             # raw: ``polygon = [[u, v], ...]`` px, read by `visform track`
 
     def motor(self, robot_id: int) -> MotorModel:
         """The motor model of robot `robot_id`; InputError if the file has none."""

@@ -53,6 +53,51 @@ def robot_quads(poses: Poses, m: MarkerGeometry, shrink: NDArray | float = 0.0) 
     return poses[:, None, None, :2] + along * f + local[..., 1:] * left
 
 
+DISC_SIDES = 48                 # vertices of the polygon a disc mark is drawn as
+
+
+def robot_polygons(m: MarkerGeometry, shrink: float = 0.0) -> list[NDArray[np.float64]]:
+    """World corners (k, 2) of a robot's body, front mark and back mark at pose
+    (0, 0, 0), every side moved in by `shrink` metres (bars: `robot_quads`'s).
+    The marks lie along the back-to-front axis, turned by -heading_offset from
+    the body's forward axis; a disc is a DISC_SIDES-gon of the disc's area."""
+    if m.model == "bars":
+        return list(robot_quads(np.zeros((1, 3)), m, shrink)[0])
+    c, s = np.cos(-np.radians(m.heading_offset)), np.sin(-np.radians(m.heading_offset))
+    turn = np.array([[c, s], [-s, c]])                      # row vectors times this: rotate by -offset
+    body = _CORNERS * (np.array([m.body_length, m.body_width]) / 2 - shrink)
+    polys = [body]
+    k = np.arange(DISC_SIDES) * (2 * np.pi / DISC_SIDES)
+    ring = np.stack([np.cos(k), np.sin(k)], axis=1)
+    equal_area = np.sqrt(2 * np.pi / (DISC_SIDES * np.sin(2 * np.pi / DISC_SIDES)))
+    for mark in m.marks:
+        if mark.disc:
+            local = ring * ((mark.radius - shrink) * equal_area)
+        else:
+            local = _CORNERS * (np.array([mark.along, mark.across]) / 2 - shrink)
+        polys.append((local + [mark.offset, 0.0]) @ turn)
+    return polys
+
+
+def mark_samples(m: MarkerGeometry, k: tuple[int, int] = (8, 16)) -> NDArray[np.float64]:
+    """Quadrature points (2, q, 2) over the front and back marks, in the
+    back-to-front frame (along, across), equal area each: a k[0] x k[1] grid
+    over a rectangle, k[0] rings of 2 k[1] points over a disc."""
+    out = []
+    for mark in m.marks:
+        if mark.disc:
+            r = np.sqrt((np.arange(k[0]) + 0.5) / k[0]) * mark.radius
+            t = (np.arange(2 * k[1]) + 0.5) * (np.pi / k[1])
+            r, t = [g.ravel() for g in np.meshgrid(r, t)]
+            out.append(np.stack([mark.offset + r * np.cos(t), r * np.sin(t)], axis=1))
+        else:
+            a = ((np.arange(k[0]) + 0.5) / k[0] - 0.5) * mark.along
+            b = ((np.arange(k[1]) + 0.5) / k[1] - 0.5) * mark.across
+            a, b = [g.ravel() for g in np.meshgrid(a, b)]
+            out.append(np.stack([mark.offset + a, b], axis=1))
+    return np.stack(out)
+
+
 def inset(quads: Quads, d: float) -> Quads:
     """Convex quads (..., 4, 2) with every edge moved inward by d pixels."""
     e = np.roll(quads, -1, axis=-2) - quads                        # edge k: p_k -> p_k+1

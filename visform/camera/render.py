@@ -32,15 +32,18 @@ from visform.camera.raster import (
     bounding_rects,
     box_coverage,
     draw_patch,
-    robot_quads,
+    mark_samples,
+    robot_polygons,
     to_fixed,
 )
 from visform.camera.scene import (
-    BODY_BGR,
     bgr,
     floor_image,
     front_sign,
+    paint_ball,
     paint_distractors,
+    paint_field,
+    paint_opponents,
 )
 from visform.camera.spec import CameraSpec, EffectsSpec
 from visform.common.specs import MarkerGeometry
@@ -56,7 +59,7 @@ _LINES = [cv2.LINE_8, cv2.LINE_AA, cv2.LINE_AA]   # body, front bar, back bar
 _SPLIT = [3, 0, 3, 1, 3, 2, 0, 3, 1, 4, 2, 5]      # BGRA -> (A, A, A), (B, G, R)
 _KEEP = (1.0 - np.arange(256, dtype=np.float32) / 255).reshape(1, 256)   # alpha -> 1 - coverage
 _FLOAT = np.arange(256, dtype=np.float32).reshape(1, 256)
-_BAR_SAMPLES = (8, 16)           # quadrature grid over each bar (along, across) for `visible`
+_BAR_SAMPLES = (8, 16)           # quadrature grid over each mark (along, across) for `visible`
 
 
 def _grow(r: Rect, k: int, size: tuple[int, int]) -> Rect:
@@ -74,7 +77,7 @@ def _view(img: NDArray, r: Rect, origin: tuple[int, int] = (0, 0)) -> NDArray:
 
 
 class Renderer:
-    """Renders robots (dark body, front and back colour bars) on a floor seen by
+    """Renders robots (body, front and back colour marks of the marker model) on a floor seen by
     `camera`, with `effects`.  `colours[i]` is robot i's (front, back) RGB
     pair, in the order of the poses given to `render` (which may give fewer:
     the first robots).  `arena` [xmin, xmax, ymin, ymax] (m), when given,
@@ -106,8 +109,11 @@ class Renderer:
         # metres at the image centre's scale: elsewhere within ~0.05 px of exact)
         centre = hg.unproject(self.H, np.array([[(w - 1) / 2, (h - 1) / 2]]))
         scale = float(np.sqrt(abs(np.linalg.det(hg.jacobian(self.H, centre)[0]))))
-        local = robot_quads(np.zeros((1, 3)), markers, AA_GROWTH / scale).reshape(12, 2)
-        self._local = local[:, 0] + 1j * local[:, 1]                     # (12,) complex
+        polys = robot_polygons(markers, AA_GROWTH / scale)
+        local = np.concatenate(polys)
+        self._local = local[:, 0] + 1j * local[:, 1]                     # (k,) complex
+        self._parts = np.cumsum([len(p) for p in polys])[:-1]          # body | front | back
+        self._body = bgr(markers.body_colour)
         self._Hxy, self._Hw = self.H[:, :2].T.copy(), self.H[:, 2].copy()
 
         floor = floor_image(self.H, self.size, effects.floor, effects.floor_colour,
@@ -122,6 +128,8 @@ class Renderer:
             palette = sorted({c for pair in self._colours for c in pair})
             paint_distractors(floor, self.H, effects.distractors, markers, palette,
                               self.arena, distractor_rng)
+        if effects.field != "none" or effects.opponents:
+            self._paint_field(floor, effects, np.random.default_rng([seed, 3]))
         self._gain = None
         if effects.gradient or effects.vignette:
             gain = fx.lighting(w, h, effects.gradient, effects.vignette, light_rng.uniform(-np.pi, np.pi))
@@ -143,6 +151,21 @@ class Renderer:
                 self._bases.append((int(offset), base))
         self._out = np.empty((h, w, 3), np.uint8)      # frames under a brightness change
         self._held: dict[int, tuple[Frame, list[Rect]]] = {}   # base index -> its frame, rects drawn
+
+    def _paint_field(self, floor: NDArray[np.float32], effects: EffectsSpec, rng: np.random.Generator) -> None:
+        """The field's lines and rails, the ball and the opponents (static, in the arena)."""
+        if self.arena is None:
+            raise ValueError("Renderer: a field or opponents need an arena")
+        if effects.field == "vss":
+            paint_field(floor, self.H, self.arena)
+        clear = np.empty((0, 2))
+        if effects.field == "vss":
+            ball = rng.uniform(self.arena[[0, 2]] + 0.1, self.arena[[1, 3]] - 0.1)
+            paint_ball(floor, self.H, ball)
+            clear = ball[None]
+        if effects.opponents:
+            palette = sorted({c for pair in self._colours for c in pair})
+            paint_opponents(floor, self.H, effects.opponents, palette, self.arena, clear, rng)
 
     # -- per-frame pieces ---------------------------------------------------
 
@@ -170,14 +193,14 @@ class Renderer:
         return -1, None, self._floor_u8
 
     def _robot_shapes(self, poses: Poses) -> list[tuple[int, Rect, NDArray[np.int32]]]:
-        """(robot index, clipped pixel rectangle, fixed-point corners (12, 2) of
-        body, front and back bar in that rectangle) of each robot in view."""
+        """(robot index, clipped pixel rectangle, fixed-point corners (k, 2) of
+        body, front and back mark in that rectangle) of each robot in view."""
         n = len(poses)
         if n > len(self._colours):
             raise ValueError(f"Renderer: {n} poses for {len(self._colours)} robots' colours")
         # world corners as complex numbers: centre + local corner * exp(i phi)
         z = (poses[:, 0] + 1j * poses[:, 1])[:, None] + self._local * np.exp(1j * poses[:, 2])[:, None]
-        P = z.view(np.float64).reshape(n, 12, 2) @ self._Hxy + self._Hw     # (n, 12, 3)
+        P = z.view(np.float64).reshape(n, len(self._local), 2) @ self._Hxy + self._Hw     # (n, k, 3)
         uv = P[..., :2] / P[..., 2:]
         ahead = (P[..., 2].min(axis=1) > 0) if self._sign > 0 else (P[..., 2].max(axis=1) < 0)
         rects = np.minimum(np.maximum(bounding_rects(uv), 0), self._clip)
@@ -189,7 +212,7 @@ class Renderer:
         sprites = []
         for i, r, p in self._robot_shapes(poses):
             f, b = self._colours[i]
-            patch = draw_patch([p[:4], p[4:8], p[8:]], [BODY_BGR, f, b], (r[3] - r[1], r[2] - r[0]),
+            patch = draw_patch(np.split(p, self._parts), [self._body, f, b], (r[3] - r[1], r[2] - r[0]),
                                line_types=_LINES)
             sprites.append(self._sprite(r, patch))
         return sprites
@@ -294,21 +317,21 @@ class Renderer:
     def labels(self, poses: Poses, t: float = 0.0) -> tuple[NDArray, NDArray, NDArray]:
         """Truth for poses (n, 3) at time t: image centre uv (n, 2) (projection of
         the robot's centre), heading (n,) (of the projected forward direction)
-        and visible (n,) bool: at least three quarters of the bars' image area
+        (of the marks' back-to-front direction) and visible (n,) bool: at least
+        three quarters of the marks' image area
         inside the frame and outside the occluders, and the centre in the frame."""
         poses = np.asarray(poses, float)
         n = len(poses)
         uv, w = hg.project_w(self.H, poses[:, :2])
         heading = hg.project_heading(self.H, poses[:, :2], poses[:, 2])
-        m = self.markers
-        ka, kb = _BAR_SAMPLES
-        a = ((np.arange(ka) + 0.5) / ka - 0.5) * m.bar_width
-        b = ((np.arange(kb) + 0.5) / kb - 0.5) * m.bar_length
-        a, b = [g.ravel() for g in np.meshgrid(a, b)]
-        f = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], axis=-1)[:, None, None, :]
+        axis = poses[:, 2]
+        if self.markers.heading_offset:     # labels follow the marks: back-to-front direction
+            axis = axis - np.radians(self.markers.heading_offset)
+            heading = hg.project_heading(self.H, poses[:, :2], axis)
+        local = mark_samples(self.markers, _BAR_SAMPLES)                 # (2, q, 2)
+        f = np.stack([np.cos(axis), np.sin(axis)], axis=-1)[:, None, None, :]
         left = np.concatenate([-f[..., 1:], f[..., :1]], axis=-1)
-        side = np.array([1.0, -1.0])[None, :, None, None] * m.bar_offset
-        pts = poses[:, None, None, :2] + f * (side + a[None, None, :, None]) + left * b[None, None, :, None]
+        pts = poses[:, None, None, :2] + f * local[None, :, :, :1] + left * local[None, :, :, 1:]
         flat = pts.reshape(-1, 2)
         puv, pw = hg.project_w(self.H, flat)
         weight = np.abs(np.linalg.det(hg.jacobian(self.H, flat)))

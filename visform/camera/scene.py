@@ -192,14 +192,106 @@ def paint_distractors(floor: Floor, H: Matrix3, count: int, m: MarkerGeometry, p
             continue
         polys, colours, convex = _distractor(int(rng.integers(5)), at, rng.uniform(-np.pi, np.pi),
                                              m, palette, rng)
-        img = [hg.project(H, p) for p in polys]
-        x0, y0, x1, y1 = np.clip(bounding_rects(np.concatenate(img)[None])[0], 0, [w, h, w, h])
-        if x0 >= x1 or y0 >= y1:
+        if paint(floor, H, polys, colours, convex):
+            placed += 1
+
+
+def paint(floor: Floor, H: Matrix3, polys: list[NDArray], colours: list, convex: bool = True) -> bool:
+    """Paint world polygons (convex: quads and other convex shapes, inset for
+    OpenCV's AA growth) in BGR `colours`, in order, onto the floor in place;
+    False when none of them is in view."""
+    h, w = floor.shape[:2]
+    img = [hg.project(H, p) for p in polys]
+    x0, y0, x1, y1 = np.clip(bounding_rects(np.concatenate(img)[None])[0], 0, [w, h, w, h])
+    if x0 >= x1 or y0 >= y1:
+        return False
+    origin = np.array([x0, y0])
+    fixed = [to_fixed(inset(p, AA_GROWTH) if convex else p, origin) for p in img]
+    patch = draw_patch(fixed, colours, (y1 - y0, x1 - x0), convex).astype(np.float32)
+    view = floor[y0:y1, x0:x1]
+    view *= 1.0 - patch[..., 3:] / 255.0
+    view += patch[..., :3]
+    return True
+
+
+# -- a robot-soccer field (VSS style) ---------------------------------------------------------
+
+LINE_RGB = (235, 235, 230)        # field lines
+RAIL_RGB = (70, 225, 95)          # the bright rails around the field
+BALL_RGB = (255, 120, 20)         # an orange golf ball
+OPPONENT_TEAM_RGB = (40, 80, 230)  # the other team's colour (blue)
+LINE_M, RAIL_M, BALL_R = 0.006, 0.035, 0.0213   # line width, rail width, ball radius (m)
+OPPONENT_BODY, OPPONENT_TAG = 0.075, 0.062      # square body and tag sides (m)
+
+
+def _segment(a: NDArray, b: NDArray, width: float) -> NDArray:
+    d = b - a
+    f = d / np.hypot(*d)
+    return rectangles((a + b) / 2, f, np.hypot(*d) / 2, width / 2)
+
+
+def _disc(centre: NDArray, radius: float, sides: int = 40) -> NDArray:
+    k = np.arange(sides) * (2 * np.pi / sides)
+    return centre + radius * np.stack([np.cos(k), np.sin(k)], axis=1)
+
+
+def paint_field(floor: Floor, H: Matrix3, arena: NDArray) -> None:
+    """White lines on the field (the arena): border, centre line and circle,
+    goal areas; bright rails along its walls, outside it."""
+    x0, x1, y0, y1 = arena
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    inner = LINE_M / 2 + 0.004
+    corners = np.array([[x0 + inner, y0 + inner], [x1 - inner, y0 + inner],
+                        [x1 - inner, y1 - inner], [x0 + inner, y1 - inner]])
+    segments = [(corners[k], corners[(k + 1) % 4]) for k in range(4)]
+    segments.append((np.array([cx, y0 + inner]), np.array([cx, y1 - inner])))
+    depth, half = 0.15, min(0.35, (y1 - y0) / 3)
+    for edge, inward in ((x0 + inner, 1.0), (x1 - inner, -1.0)):
+        a, b = np.array([edge, cy - half]), np.array([edge, cy + half])
+        c, d = a + [inward * depth, 0.0], b + [inward * depth, 0.0]
+        segments += [(a, c), (c, d), (d, b)]
+    ring = _disc(np.array([cx, cy]), 0.2, 64)
+    segments += [(ring[k], ring[(k + 1) % 64]) for k in range(64)]
+    line = bgr(LINE_RGB)
+    for a, b in segments:
+        paint(floor, H, [_segment(a, b, LINE_M)], [line])
+    r = RAIL_M
+    rails = [rectangles(np.array([cx, y1 + r / 2]), np.array([1.0, 0.0]), (x1 - x0) / 2 + r, r / 2),
+             rectangles(np.array([cx, y0 - r / 2]), np.array([1.0, 0.0]), (x1 - x0) / 2 + r, r / 2),
+             rectangles(np.array([x0 - r / 2, cy]), np.array([0.0, 1.0]), (y1 - y0) / 2, r / 2),
+             rectangles(np.array([x1 + r / 2, cy]), np.array([0.0, 1.0]), (y1 - y0) / 2, r / 2)]
+    for q in rails:
+        paint(floor, H, [q], [bgr(RAIL_RGB)])
+
+
+def paint_ball(floor: Floor, H: Matrix3, at: NDArray) -> None:
+    paint(floor, H, [_disc(at, BALL_R)], [bgr(BALL_RGB)])
+
+
+def paint_opponents(floor: Floor, H: Matrix3, count: int, palette: list, arena: NDArray,
+                    keep_clear: NDArray, rng: np.random.Generator) -> NDArray:
+    """`count` opponents: square dark bodies with a square tag, one half the
+    other team's colour, the other half two squares of `palette` colours (BGR;
+    the robots' own colours, so a pair of them may look like one of ours);
+    placed in the arena at least 0.15 m from each other and from the points
+    `keep_clear` (m, 2). Returns their centres (count, 2)."""
+    placed: list[NDArray] = []
+    for _ in range(200 * max(count, 1)):
+        if len(placed) == count:
+            break
+        at = rng.uniform(arena[[0, 2]] + 0.08, arena[[1, 3]] - 0.08)
+        others = np.array(placed + list(keep_clear)).reshape(-1, 2)
+        if len(others) and np.hypot(*(others - at).T).min() < 0.15:
             continue
-        origin = np.array([x0, y0])
-        fixed = [to_fixed(inset(p, AA_GROWTH) if convex else p, origin) for p in img]
-        patch = draw_patch(fixed, colours, (y1 - y0, x1 - x0), convex).astype(np.float32)
-        view = floor[y0:y1, x0:x1]
-        view *= 1.0 - patch[..., 3:] / 255.0
-        view += patch[..., :3]
-        placed += 1
+        a = rng.uniform(-np.pi, np.pi)
+        f = np.array([np.cos(a), np.sin(a)])
+        left = np.array([-f[1], f[0]])
+        t = OPPONENT_TAG
+        c1, c2 = (palette[int(k)] for k in rng.choice(len(palette), 2, replace=False))
+        polys = [rectangles(at, f, OPPONENT_BODY / 2, OPPONENT_BODY / 2),
+                 rectangles(at - left * t / 4, f, t / 2, t / 4),                 # team half
+                 rectangles(at + left * t / 4 + f * t / 4, f, t / 4, t / 4),
+                 rectangles(at + left * t / 4 - f * t / 4, f, t / 4, t / 4)]
+        paint(floor, H, polys, [BODY_BGR, bgr(OPPONENT_TEAM_RGB), c1, c2])
+        placed.append(at)
+    return np.array(placed).reshape(-1, 2)

@@ -111,6 +111,8 @@ class EffectsSpec:
     floor: str = "plain"               # "plain", "texture" or an image path
     floor_colour: tuple[int, int, int] = (150, 150, 145)
     occluders: tuple[Occluder, ...] = ()
+    field: str = "none"                # "vss": a robot-soccer field in the arena (lines, rails, a ball)
+    opponents: int = 0                 # static robots of another team, multi-colour square tags
 
     @classmethod
     def from_table(cls, t: Table) -> "EffectsSpec":
@@ -138,6 +140,8 @@ class EffectsSpec:
             floor=t.str("floor", "plain"),
             floor_colour=check_rgb(t.raw("floor_colour", [150, 150, 145]), f"{t.where}.floor_colour"),
             occluders=tuple(occluders),
+            field=t.str("field", "none", choices=("none", "vss")),
+            opponents=t.int("opponents", 0, low=0, high=100),
         )
         t.done()
         return spec

@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.common.errors import InputError
+from visform.common.specs import MarkerGeometry
 from visform.common.tables import Table, check_rgb, load_json
 from visform.vision.colours import MarkerColours
 
@@ -84,6 +85,7 @@ class Dataset:
     n_frames: int
     frame_pattern: str | None
     video: str | None
+    marker: MarkerGeometry | None = None       # meta.json's optional marker model
     _capture: Any = field(default=None, repr=False)
     _next: int = field(default=0, repr=False)
 
@@ -150,7 +152,7 @@ def read_dataset(path: str | Path) -> Dataset:
         what = f"has {n_frames} frames" if m["video"] else "missing"
         raise InputError(f"{missing}: {what} (labels.csv names frame {int(labels.frame[-1])})")
     return Dataset(root, meta, m["width"], m["height"], m["fps"], m["robots"], m["homography"],
-                   labels, n_frames, m["frame_pattern"], m["video"])
+                   labels, n_frames, m["frame_pattern"], m["video"], m["marker"])
 
 
 def _parse_meta(meta: Any, where: str) -> dict:
@@ -185,6 +187,7 @@ def _parse_meta(meta: Any, where: str) -> dict:
     if len({(r.front, r.back) for r in robots}) != len(robots):
         raise InputError(f"{where} robots: two robots share the same (front, back) colours")
     out["robots"] = tuple(robots)
+    out["marker"] = MarkerGeometry.from_table(t.table("marker")) if t.has("marker") else None
     return out
 
 

@@ -1,19 +1,107 @@
 """The markers file of `visform track --markers` and `calibrate colours
---markers`: JSON with the robots' nominal marker colours, the same ``robots``
-list as a labelled-frames dataset's meta.json."""
+--markers`: JSON with the robots' nominal marker colours (the same ``robots``
+list as a labelled-frames dataset's meta.json, so a meta.json serves too;
+other keys are ignored) and, optionally, the marker model (the same keys as a
+scenario's ``[markers]``)::
+
+    {"marker": {"model": "dots", "units": "px", "front_radius": 8, "back_radius": 8,
+                "heading_offset": 90},
+     "robots": [{"id": 1, "front": [40, 200, 220], "back": [170, 220, 30]}, ...]}
+
+Sizes in ``"px"`` tell the tracker how large the marks are before it has seen
+any; in ``"m"`` they do so when a homography is known (a calibration file's
+``[camera]`` or a dataset's meta.json).
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
 
 from visform.common.errors import InputError
-from visform.common.tables import load_json
-from visform.vision.colours import MarkerColours, robots_from_json
+from visform.common.specs import MarkerGeometry
+from visform.common.tables import Table, check_vector, load_json
+from visform.vision.colours import ColourClasses, MarkerColours, robots_from_json
+from visform.vision.tracker import Tracker
+
+
+@dataclass(frozen=True)
+class Markers:
+    robots: tuple[MarkerColours, ...]
+    model: MarkerGeometry | None      # None: not given (the tracker's default, bars)
+
+
+def read_markers(path: str | Path) -> Markers:
+    """The ``robots`` list and the optional ``marker`` model of a markers file."""
+    data = load_json(path)
+    if not isinstance(data, dict) or "robots" not in data:
+        raise InputError(f"{path}: robots: missing (expected {{\"robots\": [{{\"id\", \"front\", \"back\"}}, ...]}})")
+    model = MarkerGeometry.from_table(Table(data["marker"], f"{path}: marker")) if "marker" in data else None
+    return Markers(robots_from_json(data["robots"], f"{path}: robots"), model)
 
 
 def load_markers(path: str | Path) -> tuple[MarkerColours, ...]:
     """The ``robots`` list of a --markers JSON file."""
-    data = load_json(path)
-    if not isinstance(data, dict) or "robots" not in data:
-        raise InputError(f"{path}: robots: missing (expected {{\"robots\": [{{\"id\", \"front\", \"back\"}}, ...]}})")
-    return robots_from_json(data["robots"], f"{path}: robots")
+    return read_markers(path).robots
+
+
+def px_per_unit(units: str, H: NDArray | None, size: tuple[int, int]) -> float | None:
+    """Image pixels per unit of a marker model's sizes: 1 in px; in m, the
+    homography's scale at the image centre (None without a homography)."""
+    if units == "px":
+        return 1.0
+    if H is None:
+        return None
+    from visform.camera.homography import jacobian, unproject
+
+    centre = unproject(H, np.array([[(size[0] - 1) / 2, (size[1] - 1) / 2]]))
+    return float(np.sqrt(abs(np.linalg.det(jacobian(H, centre)[0]))))
+
+
+def read_roi(value: Any, where: str, size: tuple[int, int]) -> NDArray[np.float64]:
+    """A region of interest: a polygon of >= 3 image points [[u, v], ...] px
+    (the ``polygon`` of a calibration file's ``[roi]``)."""
+    if not isinstance(value, list) or len(value) < 3:
+        raise InputError(f"{where}: expected a polygon of at least 3 [u, v] points")
+    pts = np.stack([check_vector(p, f"{where}[{i}]", 2) for i, p in enumerate(value)])
+    w, h = size
+    if not ((pts[:, 0] > -w) & (pts[:, 0] < 2 * w) & (pts[:, 1] > -h) & (pts[:, 1] < 2 * h)).all():
+        raise InputError(f"{where}: points lie far off the {w}x{h} frame")
+    x, y = pts[:, 0], pts[:, 1]
+    if abs(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)) < 1.0:
+        raise InputError(f"{where}: the polygon encloses no area")
+    return pts
+
+
+def tracker_options(model: MarkerGeometry | None, H: NDArray | None, size: tuple[int, int],
+                    roi: NDArray | None = None) -> dict:
+    """The Tracker's keyword arguments for a marker model (None: bars, as
+    learned from the frames), with the marks' size in px and the view's
+    handedness when a homography tells them, and a region of interest."""
+    options = {} if roi is None else {"roi": roi}
+    if model is not None:
+        options.update(marker=model, px_per_unit=px_per_unit(model.units, H, size), mirrored=mirrored(H, size))
+    return options
+
+
+def make_tracker(robots: Sequence[MarkerColours], size: tuple[int, int], model: MarkerGeometry | None = None,
+                 H: NDArray | None = None, classes: ColourClasses | None = None,
+                 roi: NDArray | None = None) -> Tracker:
+    """The tracker for these robots and this marker model (see `tracker_options`)."""
+    return Tracker(robots, size, colour_classes=classes, **tracker_options(model, H, size, roi))
+
+
+def mirrored(H: NDArray | None, size: tuple[int, int]) -> bool:
+    """Whether the homography shows the floor mirrored (the Jacobian's
+    determinant at the image centre is positive; a camera looking down gives
+    a negative one, as image v points down). False without a homography."""
+    if H is None:
+        return False
+    from visform.camera.homography import jacobian, unproject
+
+    centre = unproject(H, np.array([[(size[0] - 1) / 2, (size[1] - 1) / 2]]))
+    return bool(np.linalg.det(jacobian(H, centre)[0]) > 0)

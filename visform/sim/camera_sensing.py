@@ -190,7 +190,11 @@ def camera_sensing(s: Scenario, world, out: Path, video: bool = True, record: st
     J_v0, J_phi0 = jacobian_priors(s, calibration)
     source, dropped = simulated_camera(s, world, record)
     robots = [MarkerColours(r.id, r.front, r.back) for r in s.robots]
-    perception = Perception(robots, cam.size, dt, est, colour_classes=classes_from_calibration(calibration))
+    # other marker models than bars: their sizes in px only from a calibration's homography (not the truth)
+    model = None if s.markers.model == "bars" else s.markers
+    H = calibration.camera.homography if model is not None and calibration and calibration.camera else None
+    perception = Perception(robots, cam.size, dt, est, colour_classes=classes_from_calibration(calibration),
+                            homography=H, marker=model)
     models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in s.robots])
     jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=J_v0, J_phi0=J_phi0, settings=est.jacobian,
                                  match_gains=perception.filter.speed_turn_gains(),

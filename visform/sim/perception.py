@@ -12,11 +12,14 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 
 from visform.camera.homography import unproject, unproject_heading
+from visform.common.specs import MarkerGeometry
 from visform.common.types import Frame, Matrix3, Poses
 from visform.estimation.alphabeta import FilteredPoses
 from visform.estimation.spec import EstimationSpec
+from visform.io.markers import tracker_options
 from visform.vision.colours import ColourClasses, MarkerColours
 from visform.vision.tracker import Detections, Tracker
 
@@ -42,13 +45,17 @@ def world_poses(H: Matrix3, pose: Poses) -> Poses:
 class Perception:
     """Tracker and pose filter of the `robots` in frames of `size` (width,
     height) arriving every `dt` s. ``update(None)`` is a frame that never came
-    (dropped): the filter coasts one period."""
+    (dropped): the filter coasts one period. `marker`: the marker model (None:
+    bars, their geometry learned from the frames); `roi`: a polygon (k, 2) px
+    outside which nothing is searched or reported."""
 
     def __init__(self, robots: Sequence[MarkerColours], size: tuple[int, int], dt: float,
                  estimation: EstimationSpec = EstimationSpec(),
-                 colour_classes: ColourClasses | None = None, homography: Matrix3 | None = None):
+                 colour_classes: ColourClasses | None = None, homography: Matrix3 | None = None,
+                 marker: MarkerGeometry | None = None, roi: NDArray | None = None):
         n = len(robots)
-        self.tracker = Tracker(robots, size, colour_classes=colour_classes)
+        self.tracker = Tracker(robots, size, colour_classes=colour_classes,
+                               **tracker_options(marker, homography, size, roi))
         self.filter = estimation.pose_filter(n, dt)
         self.homography = homography
         self.max_gap = int(math.ceil(estimation.max_coast / dt)) + 1   # coasting longer changes nothing

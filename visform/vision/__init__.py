@@ -1,6 +1,7 @@
-"""Vision stage: colour classes, blobs, bar pairing, pose from bars, search
-windows. In: BGR frames and the robots' marker colours. Out: per-robot image
-measurements (u, v, heading) with a detected flag.
+"""Vision stage: colour classes, blobs, mark pairing, pose from the marks,
+search windows. In: BGR frames, the robots' marker colours and the marker
+model (bars, dots, halves). Out: per-robot image measurements (u, v,
+heading) with a detected flag.
 
 Modules:
 
@@ -10,10 +11,10 @@ Modules:
   matter), validation of ``robots`` lists;
 - `blobs`: many equal patches labelled by one connected-components call
   (a mosaic), nearest-blob selection, coverage-weighted sub-pixel centroids;
-- `tracker`: `Tracker(robots, frame_size, colour_classes=None).update(frame)
-  -> Detections(detected, uv, heading)`: bar patches around predicted
-  positions, full-frame search for lost robots, unique pairing, edge and
-  occlusion handling;
+- `tracker`: `Tracker(robots, frame_size, colour_classes=None, marker=None,
+  px_per_unit=None, roi=None).update(frame) -> Detections(detected, uv,
+  heading)`: mark patches around predicted positions, full-frame search for
+  lost robots, unique pairing, clutter rejection, edge and occlusion handling;
 - `evaluate`: the metrics of `visform eval` (`score`, `evaluate`);
 - `benchmark`: speed and accuracy against per-colour inRange + connected
   components and against OpenCV's ArUco detector;

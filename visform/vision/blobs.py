@@ -114,19 +114,22 @@ def nearest(b: Blobs, targets: Points, max_dist: float, area_lo: NDArray,
 
 
 def soft_centroids(b: Blobs, chosen: NDArray[np.intp], pixels: Patches, directions: NDArray,
-                   levels: NDArray) -> tuple[Points, NDArray[np.float32]]:
+                   levels: NDArray, exclude: NDArray | None = None) -> tuple[Points, NDArray[np.float32]]:
     """Sub-pixel centroids (b, 2) inside each patch of its chosen blob, and the
     pixel weights (b, (h + 1) w). The support is the blob grown by one pixel;
     each pixel weighs its colour's projection on the patch's class direction
     (b, 3) minus the background's projection `levels` (b,), which is
     proportional to the bar's coverage of an anti-aliased pixel, so edge pixels
-    count by the part of them the bar covers."""
+    count by the part of them the bar covers. `exclude` (b, h + 1, w) takes
+    pixels out of the support (those of another class: a touching mark)."""
     npatch, h1, w = pixels.shape[:3]
     # label k + 1 of blob k; -1 (65535 in 16-bit labels, of which there are fewer) matches none
     target = np.where(chosen >= 0, chosen + 1, -1).astype(b.labels.dtype)
     support = b.labels.reshape(npatch, h1, w) == target[:, None, None]
     support = cv2.dilate(support.view(np.uint8).reshape(npatch * h1, w), _KERNEL).reshape(npatch, h1, w)
     support[:, -1] = 0
+    if exclude is not None:
+        support[exclude] = 0
     weights = (pixels.reshape(npatch, h1 * w, 3).astype(np.float32)
                @ directions.astype(np.float32, copy=False)[:, :, None])[:, :, 0]
     weights -= levels.astype(np.float32)[:, None]

@@ -27,6 +27,8 @@ Lut = NDArray[np.uint8]        # (2**15,) class index (0: none), indexed by quan
 Image = NDArray[np.uint8]      # (..., 3) BGR
 
 BITS = 5
+CLUTTER = 255                  # lookup value of bright colours of no class (see ColourClasses.lut)
+CLUTTER_CHROMA = 0.08          # ... farther than this from grey and the background in chromaticity
 _SHIFT = 8 - BITS
 
 
@@ -153,11 +155,13 @@ class ColourClasses:
             raise InputError(f"marker colour {key} has no colour class (classes stand for {list(names)})")
         return names.index(key) + 1
 
-    def lut(self) -> Lut:
-        """The lookup table of class numbers over all quantised BGR colours."""
-        return _lut(self)
+    def lut(self, clutter: bool = False) -> Lut:
+        """The lookup table of class numbers over all quantised BGR colours;
+        with `clutter`, bright colours of no class that lie away from grey and
+        from the background (another team's tag, a ball) are CLUTTER."""
+        return _lut(self, clutter)
 
-    def _build_lut(self) -> Lut:
+    def _build_lut(self, clutter: bool = False) -> Lut:
         q = np.arange(1 << BITS, dtype=float) * (1 << _SHIFT) + ((1 << _SHIFT) - 1) / 2.0
         b, g, r = np.meshgrid(q, q, q, indexing="ij")
         cells = np.stack([r.ravel(), g.ravel(), b.ravel()], axis=1)       # RGB of each cell
@@ -168,7 +172,12 @@ class ColourClasses:
         nearest = d.argmin(axis=1)
         ok = ((nearest < len(self.rgb)) & (d[np.arange(len(d)), nearest] <= self.radius)
               & (cells.max(axis=1) >= self.min_value))
-        return np.where(ok, nearest + 1, 0).astype(np.uint8)
+        table = np.where(ok, nearest + 1, 0).astype(np.uint8)
+        if clutter:
+            bright = cells.max(axis=1) >= self.min_value
+            plain = d[:, len(self.rgb):].min(axis=1) <= CLUTTER_CHROMA      # near grey or the background
+            table[~ok & bright & ~plain] = CLUTTER
+        return table
 
     def directions(self) -> NDArray[np.float64]:
         """(K + 1, 3) unit BGR directions, one per class number (row 0 unused): the
@@ -183,8 +192,8 @@ class ColourClasses:
 
 
 @functools.lru_cache(maxsize=32)
-def _lut(classes: ColourClasses) -> Lut:
-    table = classes._build_lut()
+def _lut(classes: ColourClasses, clutter: bool) -> Lut:
+    table = classes._build_lut(clutter)
     table.flags.writeable = False
     return table
 

@@ -1,6 +1,21 @@
-"""The robot tracker: colour classes -> bar blobs -> bar pairs -> pose.
+"""The robot tracker: colour classes -> mark blobs -> mark pairs -> pose.
 
-Each robot carries a front and a back colour bar. Per frame:
+Each robot carries a front and a back colour mark of one marker model
+(`visform.common.specs.MarkerGeometry`): bars on a dark body (the default,
+described step by step below), dots (discs, touching or apart) or halves (a
+tag split in two). For dots and halves, the steps differ where the model
+does: marks of different classes never merge (blobs are labelled per class)
+and pixels of another class are left out of a mark's centroid, so touching
+marks stay apart; there is no dark-body test, its place taken by an
+isolation test (few other coloured pixels -- another class, or CLUTTER, a
+bright colour of no class -- in a robot-sized square around the pair: another
+design's multi-colour tag, a ball or a rail fails it); acquisition checks
+blob size against the expected marks (learned, or the model's sizes in px),
+roundness for discs and the model's front/back area ratio; a partly hidden
+disc is kept while it is mostly seen, not rebuilt. The reported heading is
+the robot's forward direction: the back-to-front direction turned by the
+model's heading offset. An optional region of interest bounds the search and the
+detections. Per frame:
 
 1. **Tracked robots** (found in the previous frame): one small patch per bar
    around its predicted position (constant velocity and turn rate), all
@@ -53,7 +68,7 @@ from numpy.typing import NDArray
 from visform.common.angles import wrap_angle as wrap
 from visform.common.specs import MarkerGeometry
 from visform.vision import blobs as bl
-from visform.vision.colours import ColourClasses, MarkerColours, classify
+from visform.vision.colours import CLUTTER, ColourClasses, MarkerColours, classify
 
 Frame = NDArray[np.uint8]       # (H, W, 3) BGR
 Points = NDArray[np.float64]    # (n, 2) u, v px
@@ -61,9 +76,19 @@ Bars = NDArray[np.float64]      # (n, 2, 2) [front, back] x (u, v) px
 Vector = NDArray[np.float64]    # (n,)
 Mask = NDArray[np.bool_]        # (n,)
 
-_G = MarkerGeometry()
 _FRONT_BACK = np.array([1.0, -1.0])[None, :, None]   # (1, 2, 1): +half for the front bar, -half the back
-SPACING_RATIO_PRIOR = 2 * _G.bar_offset / np.sqrt(_G.bar_length * _G.bar_width)  # spacing / sqrt(bar area)
+_RIM = np.ones((5, 5), np.uint8)                       # two pixels around a mark
+_GRID = np.stack(np.meshgrid(np.linspace(-1, 1, 12), np.linspace(-1, 1, 12)), -1).reshape(-1, 2)  # box samples
+
+
+def spacing_ratio(m: MarkerGeometry) -> float:
+    """The model's mark spacing over the square root of its marks' mean area
+    (scale-free: the same in metres and pixels)."""
+    f, b = m.marks
+    return m.mark_spacing / float(np.sqrt((f.area + b.area) / 2))
+
+
+SPACING_RATIO_PRIOR = spacing_ratio(MarkerGeometry())
 
 
 @dataclass(frozen=True)
@@ -93,13 +118,28 @@ class TrackerParams:
     hidden_fraction: float = 0.7      # both bars below this fraction of their learned area: not reported
     edge_fraction: float = 0.3        # a bar cut by the frame edge keeps this much of its partner's area
     learn_rate: float = 0.3           # EMA weight of a new measurement of spacing, area, extent
+    # models other than bars (no dark body between the marks to check):
+    size_lo: float = 0.35             # acquisition: a mark's area at least this fraction of the expected
+    size_hi: float = 1.6              # ... and at most this multiple (expected: learned, else the model in px)
+    mark_area_tol: float = 1.8        # front / back area within the model's ratio x/÷ this
+    round_axis: float = 2.5           # a disc's larger second moment at most this multiple of the smaller
+    clutter_fraction: float = 0.3     # other coloured pixels around a pair, at most this fraction of its area
 
 
 class Tracker:
     """Tracks robots by their two colour bars; see the module docstring."""
 
     def __init__(self, robots: Sequence[MarkerColours], frame_size: tuple[int, int],
-                 colour_classes: ColourClasses | None = None, params: TrackerParams = TrackerParams()):
+                 colour_classes: ColourClasses | None = None, params: TrackerParams = TrackerParams(),
+                 marker: MarkerGeometry | None = None, px_per_unit: float | None = None,
+                 roi: NDArray | None = None, mirrored: bool = False):
+        """`marker`: the marker model (default: bars); `px_per_unit`: image
+        pixels per unit of the model's sizes (1 for a model in px), when known,
+        so that acquisition knows the marks' sizes before it has seen any;
+        `roi`: a polygon (k, 2) px outside which nothing is searched or
+        reported; `mirrored`: the image is a mirror view of the floor seen from
+        above (a homography with a positive Jacobian determinant), which turns
+        the model's heading offset the other way in image angles."""
         if not robots:
             raise ValueError("need at least one robot")
         pairs = [(tuple(r.front), tuple(r.back)) for r in robots]
@@ -109,7 +149,29 @@ class Tracker:
         self.size = (int(frame_size[0]), int(frame_size[1]))
         self.classes = colour_classes or ColourClasses.from_robots(self.robots)
         self.params = params
-        self.lut = self.classes.lut()
+        self.marker = marker = marker or MarkerGeometry()
+        self.bars = marker.model == "bars"
+        self.lut = self.classes.lut(clutter=not self.bars)
+        self._ratio = spacing_ratio(marker)
+        f, b = marker.marks
+        self._log_area = float(np.log(f.area / b.area))
+        self._round = f.disc
+        self._rebuild = not f.disc and f.across > f.along      # a partly hidden mark rebuilt from its partner
+        self._footprint = max(marker.footprint) / marker.mark_spacing   # the marks' longer extent / spacing
+        # image angles grow clockwise on the screen (v points down): forward is
+        # back-to-front minus the model's counterclockwise offset, unless mirrored
+        self.image_offset = float(np.radians(marker.heading_offset)) * (1.0 if mirrored else -1.0)
+        self.expected = None                                   # px: spacing, front, back area, extent
+        if px_per_unit is not None:
+            k = float(px_per_unit)
+            self.expected = np.array([marker.mark_spacing * k, f.area * k * k, b.area * k * k,
+                                      max(f.extent, b.extent) * k])
+        self.roi = None
+        self._roi_small: dict[int, NDArray[np.bool_]] = {}
+        if roi is not None:
+            mask = np.zeros((self.size[1], self.size[0]), np.uint8)
+            cv2.fillPoly(mask, [np.round(np.asarray(roi, float)).astype(np.int32).reshape(-1, 1, 2)], 1)
+            self.roi = mask
         self.dirs = self.classes.directions().astype(np.float32)
         self.cls = np.array([[self.classes.index(r.front), self.classes.index(r.back)] for r in self.robots])
         n = self.n = len(self.robots)
@@ -154,6 +216,9 @@ class Tracker:
                                                 + g[:, 0] / 2 * turn))
             ok, b, mm = self._measure(frame, idx, targets, margin, g, self._log_tol,
                                       pred[:, 2], self._turn_gate + 2 * turn)
+            if self.roi is not None:
+                ok &= self._in_roi((b[:, 0] + b[:, 1]) / 2)
+                b[~ok] = np.nan
             found[idx], bars[idx], meas[idx] = ok, b, mm
             if len(self._same[0]):
                 clash = self._clashes(bars, found)
@@ -173,7 +238,18 @@ class Tracker:
             found = self.tracked.copy()
             uv = np.where(found[:, None], self.pose[:, :2], np.nan)
             heading = np.where(found, self.pose[:, 2], np.nan)
+        if self.image_offset:       # the robot's forward direction from the marks' back-to-front one
+            heading = wrap(heading + self.image_offset)
         return Detections(found, uv, heading)
+
+    def _in_roi(self, uv: Points) -> Mask:
+        """Which points (m, 2) lie in the region of interest (NaN: none)."""
+        h, w = self.roi.shape
+        q = np.rint(np.nan_to_num(uv, nan=-1.0)).astype(np.intp)
+        inside = (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
+        out = np.zeros(len(uv), bool)
+        out[inside] = self.roi[q[inside, 1], q[inside, 0]] > 0
+        return out
 
     # -- stages -----------------------------------------------------------------------------
     def _measure(self, frame: Frame, robots: NDArray[np.intp], targets: Bars, margin: float,
@@ -189,24 +265,30 @@ class Tracker:
         origins = bl.patch_origins(flat, side, self.size)
         pixels = bl.gather(frame, origins, side)
         cls = self.cls[robots].ravel()
-        found = bl.blobs(classify(pixels, self.lut) == cls[:, None, None])
+        classes = classify(pixels, self.lut)
+        mask = classes == cls[:, None, None]
+        found = bl.blobs(mask)
         a = geom[:, 1:3].ravel()
         chosen = bl.nearest(found, flat - origins, margin + 1.0, p.area_lo * a - 2.0, p.area_hi * a + 4.0)
         have = chosen >= 0
         if not have.any():
             return np.zeros(m, bool), np.full((m, 2, 2), np.nan), np.full((m, 4), np.nan)
         c = np.where(have, chosen, 0)
-        hard = found.centroid[c] + origins
-        # the body between the bars: darker than both, and the background level of the weights
-        px = _sample(frame, np.concatenate([hard, (hard[0::2] + hard[1::2]) / 2]))
-        body = px[2 * m:]
         dirs = self.dirs[cls]
-        levels = np.einsum("bc,bc->b", np.repeat(body, 2, axis=0), dirs)
-        soft, weights = bl.soft_centroids(found, chosen, pixels, dirs, levels)
+        ok = have.reshape(m, 2).all(axis=1)
+        if self.bars:
+            hard = found.centroid[c] + origins
+            # the body between the bars: darker than both, and the background level of the weights
+            px = _sample(frame, np.concatenate([hard, (hard[0::2] + hard[1::2]) / 2]))
+            body = px[2 * m:]
+            levels = np.einsum("bc,bc->b", np.repeat(body, 2, axis=0), dirs)
+            soft, weights = bl.soft_centroids(found, chosen, pixels, dirs, levels)
+            ok &= body.max(axis=1) < p.body_dark * px[:2 * m].max(axis=1).reshape(m, 2).min(axis=1)
+        else:       # no body to check; grey and dark surroundings weigh ~0; a touching mark's pixels none
+            soft, weights = bl.soft_centroids(found, chosen, pixels, dirs, np.zeros(2 * m),
+                                              (classes != 0) & ~mask)
         soft += origins
         area = np.where(have, found.area[c], np.nan).reshape(m, 2)
-        ok = (have.reshape(m, 2).all(axis=1)
-              & (body.max(axis=1) < p.body_dark * px[:2 * m].max(axis=1).reshape(m, 2).min(axis=1)))
         edge = bool((origins == 0).any() or (origins == np.subtract(self.size, side)).any())
         if edge:        # a patch at the frame's edge: bars cut by it
             box = found.box[c] + np.repeat(origins, 2, axis=1)
@@ -231,7 +313,9 @@ class Tracker:
         partial = damaged.any(axis=1)
         one = np.flatnonzero(partial & ~damaged.all(axis=1) & ok & np.isfinite(learned[:, 0])) \
             if partial.any() else ()
-        if len(one):
+        if len(one) and not self._rebuild:      # a disc has no axis to rebuild it from: kept if mostly seen
+            ok[one] &= frac[one].min(axis=1) >= p.hidden_fraction
+        elif len(one):
             b = damaged[one].argmax(axis=1)
             pc, pp = 2 * one + b, 2 * one + 1 - b
             across = _axis(weights[pp], side) + np.pi / 2
@@ -269,26 +353,35 @@ class Tracker:
         anything is learned, by 2 and, if that finds nothing, not at all."""
         p = self.params
         known = np.isfinite(self.geom).all(axis=1)
-        if known.any():
-            g = self.geom[known]
+        if known.any() or self.expected is not None:
+            g = self.geom[known] if known.any() else self.expected[None]
             ratio = float(np.median(g[:, 0] / np.sqrt(g[:, 1:3].mean(axis=1))))
+            spacing = None if known.any() else float(g[0, 0])   # the model's: blur shrinks areas, not spacings
             amin = max(p.min_area_px, p.area_lo * float(g[:, 1:3].min()))
+            amax = np.inf
+            if not self.bars:
+                amin = max(amin, p.size_lo * float(g[:, 1:3].min()))
+                amax = p.size_hi * float(g[:, 1:3].max())
             s = int(np.clip(np.min(g[:, 1:3].mean(axis=1) / g[:, 3]) // 3, 1, 4))   # bar width / 3
-            self._search(frame, lost, found, bars, meas, s, ratio, p.ratio_tol, amin)
+            self._search(frame, lost, found, bars, meas, s, ratio, p.ratio_tol, amin, amax, spacing)
             return
         for s in (2, 1):
-            self._search(frame, lost, found, bars, meas, s, SPACING_RATIO_PRIOR, p.ratio_tol_prior,
-                         p.min_area_px)
+            self._search(frame, lost, found, bars, meas, s, self._ratio, p.ratio_tol_prior,
+                         p.min_area_px, np.inf)
             if found[lost].any():
                 return
 
     def _search(self, frame: Frame, lost: NDArray[np.intp], found: Mask, bars: Bars, meas: NDArray,
-                s: int, ratio: float, ratio_tol: float, amin: float) -> None:
-        """One full-frame search at decimation `s` (see :meth:`_acquire`)."""
+                s: int, ratio: float, ratio_tol: float, amin: float, amax: float,
+                spacing: float | None = None) -> None:
+        """One full-frame search at decimation `s` (see :meth:`_acquire`): pairs
+        spaced `ratio` x sqrt(mark area) apart, or `spacing` px when given."""
         p = self.params
         h, w = frame.shape[0] // s, frame.shape[1] // s       # frame[::s, ::s], without a strided read
         small = classify(frame if s == 1 else cv2.resize(frame[:h * s, :w * s], (w, h),
                                                          interpolation=cv2.INTER_NEAREST), self.lut)
+        if self.roi is not None:
+            small *= self._roi_at(s)
         classes = np.unique(self.cls[lost])
         masks = np.zeros((len(classes), small.shape[0] + 1, small.shape[1]), bool)
         masks[:, :-1] = small[None] == classes[:, None, None]
@@ -303,6 +396,10 @@ class Tracker:
         hs, ws = small.shape
         edge = (b.box[:, 0] <= 0) | (b.box[:, 1] >= ws - 1) | (b.box[:, 2] <= 0) | (b.box[:, 3] >= hs - 1)
         keep = (barea >= amin) & ((b.area < 15) | edge | ((fill > 0.6) & (fill < 1.4)))
+        if not self.bars:
+            keep &= barea <= amax
+            if self._round:
+                keep &= (b.area < 15) | edge | (ev[:, 0] <= p.round_axis * ev[:, 1])
         own = np.flatnonzero(found)              # blobs that robots found in this frame own
         if len(own):
             pts = bars[own].reshape(-1, 2)
@@ -314,7 +411,9 @@ class Tracker:
         if len(k) < 2:
             return
         centre, barea, bcls, ev = centre[k], barea[k], bcls[k], ev[k]
-        cost = _pair_cost(centre, barea, ev, edge[k], ratio, ratio_tol, p.bar_area_ratio)
+        cost = _pair_cost(centre, barea, ev, edge[k], ratio, ratio_tol,
+                          p.bar_area_ratio if self.bars else p.mark_area_tol,
+                          None if self.bars else self._log_area, spacing)
         # robot r may take blob a as its front and blob b as its back
         allowed = ((bcls[None, :, None] == self.cls[lost, 0][:, None, None])
                    & (bcls[None, None, :] == self.cls[lost, 1][:, None, None]))
@@ -322,9 +421,14 @@ class Tracker:
         r, i, j = np.nonzero(np.isfinite(cost))
         if len(r) == 0:
             return
-        px = _sample(frame, np.concatenate([(centre[i] + centre[j]) / 2, centre[i], centre[j]])).max(axis=1)
-        q = len(r)
-        cost[r, i, j] = np.where(px[:q] < p.body_dark * np.minimum(px[q:2 * q], px[2 * q:]), cost[r, i, j], np.inf)
+        if self.bars:   # a dark body between the bars
+            px = _sample(frame, np.concatenate([(centre[i] + centre[j]) / 2, centre[i], centre[j]])).max(axis=1)
+            q = len(r)
+            cost[r, i, j] = np.where(px[:q] < p.body_dark * np.minimum(px[q:2 * q], px[2 * q:]),
+                                     cost[r, i, j], np.inf)
+        else:           # nothing else coloured around the pair (another design's tag, a ball, a rail)
+            cost[r, i, j] = np.where(self._isolated(frame, centre[i], centre[j], bcls[i], bcls[j]),
+                                     cost[r, i, j], np.inf)
         picks = []
         while np.isfinite(cost).any():          # cheapest pair first, each blob used once
             r0, i0, j0 = np.unravel_index(np.argmin(cost), cost.shape)
@@ -343,6 +447,41 @@ class Tracker:
         ok, b2, mm = self._measure(frame, robots, targets, s + 2.0, coarse, np.log(1.4),
                                    np.arctan2(fb[:, 1], fb[:, 0]), np.radians(20.0 + 10.0 * s))
         found[robots], bars[robots], meas[robots] = ok, b2, mm
+
+    def _roi_at(self, s: int) -> NDArray[np.uint8]:
+        """The region of interest decimated as the frame is at stride `s`."""
+        if s not in self._roi_small:
+            h, w = self.roi.shape[0] // s, self.roi.shape[1] // s
+            self._roi_small[s] = self.roi if s == 1 else cv2.resize(
+                self.roi[:h * s, :w * s], (w, h), interpolation=cv2.INTER_NEAREST)
+        return self._roi_small[s]
+
+    def _isolated(self, frame: Frame, ci: Points, cj: Points, ki: NDArray, kj: NDArray) -> Mask:
+        """Candidate pairs of marks at ci, cj (q, 2) px, of classes ki, kj (q,),
+        with little else coloured around them, at full resolution: in a square
+        along the pair 20 % wider than the marks' longer extent (about a
+        robot's top: another design's third patch lies in it), sampled on a
+        grid, the pixels of other classes or CLUTTER, except within two pixels
+        of a class pixel (a mark's blurred rim, mixed with the body, is
+        CLUTTER too), cover at most clutter_fraction of the pair's own."""
+        d = ci - cj
+        spacing = np.hypot(d[:, 0], d[:, 1])
+        half = spacing * (self._footprint * 0.6) + 1.0
+        side = int(min(np.ceil(np.max(half) * 2 * np.sqrt(2)) // 2 * 2 + 3, min(self.size) - 1))
+        mid = (ci + cj) / 2
+        origins = bl.patch_origins(mid, side, self.size)
+        cls = classify(bl.gather(frame, origins, side), self.lut)       # (q, side + 1, side)
+        marks = ((cls != 0) & (cls != CLUTTER)).view(np.uint8)
+        rim = cv2.dilate(marks.reshape(-1, side), _RIM).reshape(cls.shape)
+        along = (d / spacing[:, None])[:, None, :]
+        across = np.concatenate([-along[..., 1:], along[..., :1]], axis=-1)
+        pts = (mid - origins)[:, None, :] + (along * _GRID[:, :1] + across * _GRID[:, 1:]) * half[:, None, None]
+        q = np.minimum(np.maximum(np.rint(pts).astype(np.intp), 0), side - 1)
+        row = np.arange(len(ci))[:, None]
+        c = cls[row, q[..., 1], q[..., 0]]
+        own = (c == ki[:, None]) | (c == kj[:, None])
+        other = (c != 0) & ~own & ((c != CLUTTER) | (rim[row, q[..., 1], q[..., 0]] == 0))
+        return other.sum(axis=1) <= self.params.clutter_fraction * own.sum(axis=1)
 
     def _learn(self, found: Mask, uv: Points, heading: Vector, meas: NDArray) -> None:
         """Motion and the learned marker geometry from this frame."""
@@ -427,20 +566,23 @@ def _eigen(cov: NDArray) -> NDArray:
 
 
 def _pair_cost(centre: Points, area: Vector, ev: NDArray, edge: Mask, ratio: float, ratio_tol: float,
-               area_ratio: float) -> NDArray:
+               area_ratio: float, log_area_model: float | None = None, spacing: float | None = None) -> NDArray:
     """(m, m) cost of blob a as a front bar and blob b as the back bar of one
-    robot (inf where implausible): spacing against `ratio` x sqrt(bar area),
-    similar areas, and, for elongated bars, parallel bars across the joining
-    line. A blob touching the frame's `edge` may be a cut bar: its pairs are
-    judged by the other bar's area and skip the shape tests."""
+    robot (inf where implausible): spacing against `ratio` x sqrt(bar area)
+    (or against `spacing` px),
+    similar areas (with `log_area_model`: log(front / back) near it), and, for
+    elongated bars, parallel bars across the joining line. A blob touching the
+    frame's `edge` may be a cut bar: its pairs are judged by the other bar's
+    area and skip the shape tests."""
     d = centre[None, :, :] - centre[:, None, :]
     dist = np.hypot(d[..., 0], d[..., 1])
     join = np.arctan2(d[..., 1], d[..., 0])
     cut = edge[:, None] | edge[None, :]
     ref_area = np.where(cut, np.maximum(area[:, None], area[None, :]), (area[:, None] + area[None, :]) / 2)
     with np.errstate(divide="ignore", invalid="ignore"):
-        log_ratio = np.abs(np.log(dist / np.sqrt(ref_area) / ratio))
-        log_area = np.where(cut, 0.0, np.abs(np.log(area[:, None] / area[None, :])))
+        log_ratio = np.abs(np.log(dist / np.sqrt(ref_area) / ratio) if spacing is None else np.log(dist / spacing))
+        log_area = np.log(area[:, None] / area[None, :])
+        log_area = np.where(cut, 0.0, np.abs(log_area if log_area_model is None else log_area - log_area_model))
     elong = (ev[:, 0] > 3.0 * ev[:, 1]) & ~edge        # axis ratio above sqrt(3)
     axis = ev[:, 2]
     both = elong[:, None] & elong[None, :]

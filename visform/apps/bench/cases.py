@@ -367,6 +367,90 @@ _tracker_case(1280, 720, 10, Target(">=", 800))
 _tracker_case(1920, 1080, 30, None)
 
 
+# -- cases: marker models and a cluttered field ----------------------------------------------
+
+MODEL_CAMERA = dict(width=1280, height_px=720, focal_px=800.0, height=1.6)   # 500 px/m, as vss-dots
+
+
+def _marker_models() -> dict:
+    from visform.common.specs import MarkerGeometry
+    body = dict(body_length=0.075, body_width=0.075)
+    return {"bars": MarkerGeometry(),
+            "dots": MarkerGeometry(model="dots", front_radius=0.016, back_radius=0.016, heading_offset=90.0,
+                                   **body),
+            "halves": MarkerGeometry(model="halves", tag_length=0.065, tag_width=0.065, **body)}
+
+
+@cache
+def _model_sequence(model: str, n: int, frames: int, field: bool) -> tuple:
+    """Rendered 1280x720 frames of `n` robots with marker model `model`, each
+    driving round a circle (one lap over `frames`), mild noise and blur; with
+    `field`, on the VSS field (lines, rails, ball, three opponents with
+    multi-colour tags, vignette, JPEG). Returns (frames, robots, model, H)."""
+    from visform.camera.render import Renderer
+    from visform.camera.spec import CameraSpec, EffectsSpec
+    from visform.vision.colours import MarkerColours
+    m = _marker_models()[model]
+    cam = CameraSpec(**MODEL_CAMERA)
+    pairs = [(PALETTE[i], PALETTE[j]) for i in range(6) for j in range(i + 1, 6)][:n]
+    fx = EffectsSpec(noise_sigma=1.0, blur_sigma=0.7)
+    if field:
+        fx = EffectsSpec(noise_sigma=1.0, blur_sigma=0.7, vignette=0.25, jpeg_quality=85, field="vss",
+                         opponents=3, floor_colour=(28, 30, 30))
+    r = Renderer(cam, m, pairs, fx, 5, arena=[-0.75, 0.75, -0.65, 0.65])
+    cols = math.ceil(math.sqrt(n * 16 / 9))
+    grid = np.array([((i % cols + 0.5) / cols - 0.5) * 1.1 for i in range(n)]), \
+        np.array([((i // cols + 0.5) / math.ceil(n / cols) - 0.5) * 0.9 for i in range(n)])
+    a = 2 * np.pi * np.arange(frames)[:, None] / frames + np.arange(n)[None]
+    poses = np.stack([grid[0] + 0.05 * np.cos(a), grid[1] + 0.05 * np.sin(a), a + np.pi / 2], axis=-1)
+    seq = [r.render(p, k / 30).copy() for k, p in enumerate(poses)]
+    return seq, [MarkerColours(i + 1, f, b) for i, (f, b) in enumerate(pairs)], m, cam.homography()
+
+
+def _model_tracker_case(model: str):
+    name = f"tracker.model.{model}.1280x720_n10"
+
+    @case(name)
+    def run(b: Budget) -> list[Figure]:
+        from visform.io.markers import make_tracker
+        frames, robots, m, H = _model_sequence(model, 10, b.frames, False)
+        t = make_tracker(robots, (1280, 720), None if model == "bars" else m, H)
+        for f in frames:
+            t.update(f)
+        found = np.mean([t.update(f).detected.mean() for f in frames])
+        return [rates(name, per_call(Cycle(frames, t.update), b), "fps", target=Target(">=", 800, "issue 13"),
+                      note=f"tracked path, {100 * found:.1f} % of robots found")]
+
+
+for _m in ("bars", "dots", "halves"):
+    _model_tracker_case(_m)
+
+
+@case("tracker.acquire.vss_720p")
+def _acquire_field(b: Budget) -> list[Figure]:
+    """All robots lost on a cluttered VSS field at 1280x720: the marker-model
+    search (dots, sizes from the model) beside today's full-frame search (the
+    bars tracker, nothing learned: decimated by 2, then full resolution)."""
+    from visform.io.markers import make_tracker
+    frames, robots, m, H = _model_sequence("dots", 3, 8, True)
+    ours, today = make_tracker(robots, (1280, 720), m, H), make_tracker(robots, (1280, 720))
+    if not ours.update(frames[0]).detected.all():
+        raise RuntimeError("the dots tracker missed a robot on the field frame")
+    fresh = lambda t: Cycle(frames, lambda f: (copy.deepcopy(t), f))       # noqa: E731
+
+    def acquire(state):
+        t, f = state
+        t.tracked[:] = False
+        t.geom[:] = np.nan                  # as on a first frame: nothing learned
+        t.update(f)
+    name = "tracker.acquire.vss_720p"
+    base = per_call(acquire, b, setup=fresh(today))
+    return [times_ms(name, per_call(acquire, b, setup=fresh(ours)), target=Target("<=", 10.0, "issue 13"),
+                     baseline=f"{name}.baseline_bars_search",
+                     note="3 robots (dots) lost on a field with lines, rails, ball, 3 opponents"),
+            times_ms(f"{name}.baseline_bars_search", base, note="today's full-frame search, same frames")]
+
+
 # -- cases: control step ---------------------------------------------------------------------
 
 def _control_case(n: int, target: Target | None):
