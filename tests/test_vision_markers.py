@@ -183,3 +183,28 @@ def test_heading_offset_in_a_mirrored_view():
     d = tracker.update(r.render(poses, 0.0))
     forward = project_heading(cam.homography(), poses[:, :2], poses[:, 2])
     assert d.detected.all() and np.degrees(np.abs(wrap(d.heading - forward))).max() < HEAD_DEG
+
+
+@pytest.mark.slow
+def test_closed_loop_with_touching_dots(tmp_path):
+    # paper-experiment with the robots wearing side-by-side touching dots: the
+    # loop's measured headings are the robots' forward directions (to the
+    # marks' 90-degree offset) and every robot is seen throughout
+    from visform.apps.cli import main
+    from visform.sim import scenario
+
+    text = scenario.builtin_path("paper-experiment").read_text()
+    path = tmp_path / "dots-loop.toml"
+    path.write_text(text + '\n[markers]\nmodel = "dots"\nfront_radius = 0.012\nback_radius = 0.012\n'
+                    'heading_offset = 90.0\n')
+    assert main(["run", str(path), "--duration", "0.6", "--no-video", "--out", str(tmp_path / "run")]) == 0
+    log = np.genfromtxt(tmp_path / "run" / "log.csv", delimiter=",", names=True)
+    H = scenario.load(str(path)).camera.homography()
+    for i in (1, 2, 3):
+        xy = np.column_stack([log[f"x{i}"], log[f"y{i}"]])
+        truth = project_heading(H, xy, log[f"phi{i}"])
+        assert np.isfinite(log[f"mphi{i}"]).all()
+        err = np.degrees(np.abs(wrap(log[f"mphi{i}"] - truth)))
+        # the log holds the filtered measurement: it lags the truth by up to ~4.3 deg while the
+        # robots turn at 12 V (measured); a wrong offset would be 180 deg off
+        assert err.max() < 8.0 and np.median(err) < 4.0

@@ -23,7 +23,6 @@ from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry, MotorModel, RobotSpec
 from visform.common.tables import Table, check_rgb, check_vector, load_toml
 from visform.estimation.spec import EstimationSpec
-from visform.io.markers import px_per_unit
 from visform.sim.controller import StepSchedule
 from visform.sim.faults.spec import FaultsSpec
 
@@ -196,6 +195,8 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
     markers = MarkerGeometry.from_table(top.table("markers"))
     camera = CameraSpec.from_table(top.table("camera"))
     if markers.units == "px":      # the world and the renderer work in metres
+        from visform.io.markers import px_per_unit
+
         markers = markers.scaled(1.0 / px_per_unit("m", camera.homography(), camera.size), "m")
     effects = EffectsSpec.from_table(top.table("effects"))
     estimation = EstimationSpec.from_table(top.table("estimation"))
