@@ -5,6 +5,7 @@ offsets, clutter (another design's tags, a ball) and the region of interest."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -208,3 +209,18 @@ def test_closed_loop_with_touching_dots(tmp_path):
         # the log holds the filtered measurement: it lags the truth by up to ~4.3 deg while the
         # robots turn at 12 V (measured); a wrong offset would be 180 deg off
         assert err.max() < 8.0 and np.median(err) < 4.0
+
+
+@pytest.mark.parametrize("marker, field", [
+    ({"model": "circles"}, "marker.model"),
+    ({"model": "dots", "front_radius": -5, "units": "px"}, "marker.front_radius"),
+])
+def test_track_with_a_bad_markers_file_exits_2(tmp_path, capsys, marker, field):
+    from visform.apps.cli import main
+
+    path = tmp_path / "m.json"
+    path.write_text(json.dumps({"marker": marker, "robots": [{"id": 1, "front": list(CYAN), "back": list(TEAM)}]}))
+    clean = Path(__file__).resolve().parent.parent / "datasets" / "clean"
+    assert main(["track", str(clean), "--markers", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and field in err[0] and str(path) in err[0]
