@@ -418,7 +418,7 @@ def _model_tracker_case(model: str):
         for f in frames:
             t.update(f)
         found = np.mean([t.update(f).detected.mean() for f in frames])
-        return [rates(name, per_call(Cycle(frames, t.update), b), "fps", target=Target(">=", 800, "issue 13"),
+        return [rates(name, per_call(Cycle(frames, t.update), b), "fps", target=Target(">=", 800),
                       note=f"tracked path, {100 * found:.1f} % of robots found")]
 
 
@@ -445,7 +445,7 @@ def _acquire_field(b: Budget) -> list[Figure]:
         t.update(f)
     name = "tracker.acquire.vss_720p"
     base = per_call(acquire, b, setup=fresh(today))
-    return [times_ms(name, per_call(acquire, b, setup=fresh(ours)), target=Target("<=", 10.0, "issue 13"),
+    return [times_ms(name, per_call(acquire, b, setup=fresh(ours)), target=Target("<=", 10.0),
                      baseline=f"{name}.baseline_bars_search",
                      note="3 robots (dots) lost on a field with lines, rails, ball, 3 opponents"),
             times_ms(f"{name}.baseline_bars_search", base, note="today's full-frame search, same frames")]
