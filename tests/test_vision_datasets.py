@@ -49,7 +49,7 @@ def test_shipped_dataset_meets_targets(name):
 
 
 # The marker-model sets (dots touching, two-half tags, small dots apart, with a
-# soccer field's clutter): the same bar as above, the issue's for new sets --
+# soccer field's clutter): the bar for new marker sets --
 # recall 99.5 %, no false detections or id switches, position p95 1 px,
 # heading p95 3 deg (headings: the robot's forward direction less the model's
 # offset against the labels' back-to-front direction, as `visform eval` does).

@@ -28,7 +28,7 @@ HALVES = MarkerGeometry(model="halves", body_length=0.075, body_width=0.075, tag
                         tag_width=0.065, heading_offset=-90.0)
 APART = MarkerGeometry(model="dots", front_radius=0.009, back_radius=0.012, spacing=0.045,
                        body_colour=(228, 228, 222))
-# accuracy bound on these clean synthetic frames (the issue's bar for new sets: 1 px, 3 deg)
+# accuracy bound on these clean synthetic frames (the datasets' bar is 1 px, 3 deg)
 POS_PX, HEAD_DEG = 0.3, 1.5
 
 
