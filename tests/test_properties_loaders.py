@@ -29,7 +29,7 @@ from hypothesis.control import currently_in_test_context
 
 from visform.apps.cli import main
 from visform.apps.track import load_colour_classes
-from visform.io.markers import load_markers
+from visform.io.markers import load_markers, make_tracker, read_markers
 from visform.calibrate.file import dumps, read_calibration
 from visform.common.errors import InputError
 from visform.sim import scenario
@@ -261,6 +261,26 @@ def test_markers_random_json(data):
             _clean(exc, "markers.json")
             return
         assert len(robots) >= 1
+
+
+MARKERS_DOTS = {"marker": {"model": "dots", "units": "px", "front_radius": 8, "back_radius": 6, "spacing": 20,
+                           "heading_offset": 90, "body_colour": [20, 20, 24]}, **MARKERS}
+
+
+@profile(100)
+@given(mutated(MARKERS_DOTS, json_values))
+def test_markers_with_a_model_random_json(data):
+    # a marker model that loads also makes a tracker that runs on a frame
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "markers.json"
+        path.write_text(json.dumps(data))
+        try:
+            m = read_markers(path)
+        except InputError as exc:
+            _clean(exc, "markers.json")
+            return
+        tracker = make_tracker(m.robots, (160, 120), m.model)
+        assert not tracker.update(np.zeros((120, 160, 3), np.uint8)).detected.any()
 
 
 @profile(40)
