@@ -88,9 +88,6 @@ def spacing_ratio(m: MarkerGeometry) -> float:
     return m.mark_spacing / float(np.sqrt((f.area + b.area) / 2))
 
 
-SPACING_RATIO_PRIOR = spacing_ratio(MarkerGeometry())
-
-
 @dataclass(frozen=True)
 class Detections:
     """One frame's measurements, in robot order; NaN where not detected."""
@@ -167,7 +164,7 @@ class Tracker:
             self.expected = np.array([marker.mark_spacing * k, f.area * k * k, b.area * k * k,
                                       max(f.extent, b.extent) * k])
         self.roi = None
-        self._roi_small: dict[int, NDArray[np.bool_]] = {}
+        self._roi_small: dict[int, NDArray[np.uint8]] = {}
         if roi is not None:
             mask = np.zeros((self.size[1], self.size[0]), np.uint8)
             cv2.fillPoly(mask, [np.round(np.asarray(roi, float)).astype(np.int32).reshape(-1, 1, 2)], 1)
@@ -569,8 +566,8 @@ def _pair_cost(centre: Points, area: Vector, ev: NDArray, edge: Mask, ratio: flo
                area_ratio: float, log_area_model: float | None = None, spacing: float | None = None) -> NDArray:
     """(m, m) cost of blob a as a front bar and blob b as the back bar of one
     robot (inf where implausible): spacing against `ratio` x sqrt(bar area)
-    (or against `spacing` px),
-    similar areas (with `log_area_model`: log(front / back) near it), and, for
+    (or against `spacing` px), similar areas (with `log_area_model`: log(front
+    / back) near it), and, for
     elongated bars, parallel bars across the joining line. A blob touching the
     frame's `edge` may be a cut bar: its pairs are judged by the other bar's
     area and skip the shape tests."""

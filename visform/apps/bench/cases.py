@@ -407,23 +407,25 @@ def _model_sequence(model: str, n: int, frames: int, field: bool) -> tuple:
     return seq, [MarkerColours(i + 1, f, b) for i, (f, b) in enumerate(pairs)], m, cam.homography()
 
 
-def _model_tracker_case(model: str):
-    name = f"tracker.model.{model}.1280x720_n10"
-
-    @case(name)
-    def run(b: Budget) -> list[Figure]:
-        from visform.io.markers import make_tracker
+@case("tracker.model.1280x720_n10")
+def _model_trackers(b: Budget) -> list[Figure]:
+    """The tracked path of each marker model, the three timed in turns (so the
+    machine's load hits them alike), bars the baseline of the others."""
+    from visform.io.markers import make_tracker
+    runs, notes = [], []
+    for model in ("bars", "dots", "halves"):
         frames, robots, m, H = _model_sequence(model, 10, b.frames, False)
         t = make_tracker(robots, (1280, 720), None if model == "bars" else m, H)
         for f in frames:
             t.update(f)
         found = np.mean([t.update(f).detected.mean() for f in frames])
-        return [rates(name, per_call(Cycle(frames, t.update), b), "fps", target=Target(">=", 800),
-                      note=f"tracked path, {100 * found:.1f} % of robots found")]
-
-
-for _m in ("bars", "dots", "halves"):
-    _model_tracker_case(_m)
+        runs.append(Cycle(frames, t.update))
+        notes.append(f"tracked path, {100 * found:.1f} % of robots found")
+    timings = per_call_many(runs, b)
+    base = "tracker.model.bars.1280x720_n10"
+    return [rates(f"tracker.model.{model}.1280x720_n10", timing, "fps", target=Target(">=", 800),
+                  baseline=None if model == "bars" else base, note=note)
+            for model, timing, note in zip(("bars", "dots", "halves"), timings, notes)]
 
 
 @case("tracker.acquire.vss_720p")
