@@ -147,7 +147,7 @@ def test_udp_link_sends_one_datagram_per_frame_or_per_robot():
     u = np.array([[1.0, 2.0], [3.0, 4.0]])
     with rx:
         frame = rl.RobotLink(f"udp://127.0.0.1:{port}", [1, 2])
-        frame.apply(u, 0.0)
+        frame.apply(u, 0.0, 1 / 30)
         p = rl.decode(rx.recv(4096))
         assert p.seq == 1 and p.ids.tolist() == [1, 2]
         frame.close()                                          # + three stop packets

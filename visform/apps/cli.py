@@ -89,6 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--calibration", metavar="FILE", help="calibration TOML file")
     run.add_argument("--duration", type=_positive_float, metavar="S", help="simulated seconds")
     run.add_argument("--seed", type=_nonnegative_int, metavar="N", help="random seed")
+    run.add_argument("--view", type=_port, metavar="PORT",
+                     help="serve the live view on 127.0.0.1:PORT (0: any) and run in real time")
     run.set_defaults(handler="visform.apps.run:run_command")
 
     scen = sub.add_parser("scenarios", help="list the built-in scenarios")
@@ -150,6 +152,21 @@ def build_parser() -> argparse.ArgumentParser:
                     help="N random rectangles crossing the view (replace the scenario's)")
     fx.add_argument("--floor", metavar="KIND", help="plain, texture, or an image file")
     mk.set_defaults(handler="visform.apps.dataset_make:make_command")
+
+    live = sub.add_parser("live", help="the closed loop on a real rig, in real time")
+    live.add_argument("source", help="cam:N, a stream URL (http://.../stream.mjpg, rtsp://...), or a video file")
+    live.add_argument("--scenario", default="paper-experiment",
+                      help="the robots, gains, models and formation (default paper-experiment)")
+    live.add_argument("--formation", metavar="FILE", help="desired formation in px (overrides the scenario's)")
+    live.add_argument("--calibration", metavar="FILE", help="calibration TOML file (homography, colours, models)")
+    dest = live.add_mutually_exclusive_group()
+    dest.add_argument("--link", metavar="URL", help="the robots: udp://HOST:PORT[?per=robot] or serial://DEVICE?baud=N")
+    dest.add_argument("--dry-run", action="store_true", help="print the commands instead of sending them")
+    live.add_argument("--duration", type=_positive_float, metavar="S", help="seconds (default: the scenario's)")
+    live.add_argument("--out", help="output directory (default runs/live-<scenario>-<timestamp>)")
+    live.add_argument("--no-video", action="store_true", help="do not write video.mp4")
+    live.add_argument("--view", type=_port, metavar="PORT", help="serve the live view on 127.0.0.1:PORT (0: any)")
+    live.set_defaults(handler="visform.apps.live:live_command")
 
     rig = sub.add_parser("rig", help="the simulator as a rig: real-time world, MJPEG camera, robot link")
     rig.add_argument("scenario", help="built-in name or TOML path (an image-plane scenario)")

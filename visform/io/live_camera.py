@@ -35,9 +35,10 @@ class LiveCamera:
     file in real time. Counts frames received and skipped (replaced by a newer
     one before the loop took them)."""
 
-    def __init__(self, source: Source, replay: bool = False):
+    def __init__(self, source: Source, replay: bool = False, fps: float | None = None):
+        """`fps`: the frame rate the loop expects (default: the source's own)."""
         self.source, self.name, self.size = source, source.name, source.size
-        self.fps = source.fps
+        self.fps = fps or source.fps
         self.dt = 1.0 / source.fps
         self.replay = replay
         self.received = self.skipped = 0      # frames read; frames replaced before delivery

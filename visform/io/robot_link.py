@@ -281,7 +281,7 @@ def open_serial(device: str, baud: int, timeout: float | None = 0.0):
 
 class RobotLink:
     """Sends each control step's voltages to the robots: the actuation of a
-    live loop (`apply(u, t_next)`, `stop()`, `close() -> dict`). Every packet
+    live loop (`start(t)`, `apply(u, t, t_next)`, `stop()`, `close() -> dict`). Every packet
     gets the next sequence number and the monotonic clock at sending."""
 
     def __init__(self, spec: str, ids: Sequence[int], out=None):
@@ -338,7 +338,11 @@ class RobotLink:
             if self.errors == 1:
                 sys.stderr.write(f"visform: warning: {self.spec}: send failed: {exc}\n")
 
-    def apply(self, u: NDArray, t_next: float) -> None:
+    def start(self, t: float) -> None:
+        """Real robots keep their own time: nothing to set."""
+
+    def apply(self, u: NDArray, t: float, t_next: float) -> None:
+        """Send u now; the robots hold it until the next command (or their watchdog)."""
         self.send(u)
 
     def stop(self, times: int = 3) -> None:

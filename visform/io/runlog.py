@@ -4,6 +4,9 @@ Columns, as the interface spec fixes them: `t`; for each robot i the world's
 true pose `x{i},y{i},phi{i}`, the pose the controller used `mu{i},mv{i},mphi{i}`
 (empty when not measured), the voltages `uR{i},uL{i}`; then `e1..e{2n}`.
 Rows are flushed as written, so an interrupted run keeps every finished step.
+Live runs (no truth: those columns empty) add TIMING_COLUMNS at the end: the
+frame's capture time and the send time of its commands on the monotonic clock
+(s), and the processing latency between them (ms).
 """
 
 from __future__ import annotations
@@ -11,8 +14,11 @@ from __future__ import annotations
 import csv
 from math import isfinite
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
+
+TIMING_COLUMNS = ("t_capture", "latency_ms", "t_send")   # live runs: monotonic s, ms, monotonic s
 
 
 def log_header(n: int) -> list[str]:
@@ -30,11 +36,13 @@ class RunLog:
     """Writes log.csv row by row and keeps the arrays needed for the summary
     and the figures."""
 
-    def __init__(self, path: Path, n: int):
+    def __init__(self, path: Path, n: int, extra: Sequence[str] = ()):
+        """`extra`: columns after the spec's (live runs: TIMING_COLUMNS)."""
         self.n = n
+        self.extra = tuple(extra)
         self._fh = open(path, "w", newline="", encoding="utf-8")
         self._csv = csv.writer(self._fh)
-        self._csv.writerow(log_header(n))
+        self._csv.writerow(log_header(n) + list(self.extra))
         self._fh.flush()
         self.t: list[float] = []
         self.truth: list[np.ndarray] = []
@@ -43,11 +51,12 @@ class RunLog:
         self.errors: list[np.ndarray] = []
 
     def write(self, t: float, truth: np.ndarray, measured: np.ndarray, voltages: np.ndarray,
-              error: np.ndarray) -> None:
-        """truth, measured (n, 3); voltages (n, 2) [uR, uL]; error (2n,). NaN in
-        `measured` is written as an empty field."""
+              error: np.ndarray, extra: Sequence[float] = ()) -> None:
+        """truth, measured (n, 3); voltages (n, 2) [uR, uL]; error (2n,); `extra`
+        the values of the extra columns. NaN is written as an empty field."""
         per_robot = np.concatenate([truth, measured, voltages], axis=1)  # (n, 8)
-        row = [_fmt(v) for v in [float(t), *per_robot.ravel().tolist(), *np.ravel(error).tolist()]]
+        row = [_fmt(v) for v in [float(t), *per_robot.ravel().tolist(), *np.ravel(error).tolist(),
+                                 *(float(x) for x in extra)]]
         self._csv.writerow(row)
         self._fh.flush()
         self.t.append(t)

@@ -181,24 +181,33 @@ def simulated_camera(s: Scenario, world, record: str | None = None) -> tuple[Fra
     return source, dropped
 
 
+def estimators(s: Scenario, calibration, size: tuple[int, int]) -> tuple[Perception, JacobianEstimator]:
+    """The perception (frames of `size` px) and the online Jacobian estimator of
+    scenario `s`, with a calibration's colour classes and J priors: what any
+    camera in the loop, simulated or live, is read through."""
+    est, dt = s.estimation, s.timing.control_dt
+    J_v0, J_phi0 = jacobian_priors(s, calibration)
+    robots = [MarkerColours(r.id, r.front, r.back) for r in s.robots]
+    # other marker models than bars: their sizes in px only from a calibration's homography (not the truth)
+    model = None if s.markers.model == "bars" else s.markers
+    H = calibration.camera.homography if model is not None and calibration and calibration.camera else None
+    perception = Perception(robots, size, dt, est, colour_classes=classes_from_calibration(calibration),
+                            homography=H, marker=model)
+    models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in s.robots])
+    jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=J_v0, J_phi0=J_phi0, settings=est.jacobian,
+                                 match_gains=perception.filter.speed_turn_gains(),
+                                 delay=s.camera.latency_frames)
+    return perception, jacobian
+
+
 def camera_sensing(s: Scenario, world, out: Path, video: bool = True, record: str | None = None,
                    calibration=None) -> tuple[CameraSensing, dict]:
     """Camera-in-the-loop sensing of scenario `s` (the simulated camera, the
     scenario's estimator, a calibration's colour classes and J priors), and the
     frame-drop counts of its faults."""
-    cam, est, dt = s.camera, s.estimation, s.timing.control_dt
-    J_v0, J_phi0 = jacobian_priors(s, calibration)
+    cam, est = s.camera, s.estimation
     source, dropped = simulated_camera(s, world, record)
-    robots = [MarkerColours(r.id, r.front, r.back) for r in s.robots]
-    # other marker models than bars: their sizes in px only from a calibration's homography (not the truth)
-    model = None if s.markers.model == "bars" else s.markers
-    H = calibration.camera.homography if model is not None and calibration and calibration.camera else None
-    perception = Perception(robots, cam.size, dt, est, colour_classes=classes_from_calibration(calibration),
-                            homography=H, marker=model)
-    models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in s.robots])
-    jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=J_v0, J_phi0=J_phi0, settings=est.jacobian,
-                                 match_gains=perception.filter.speed_turn_gains(),
-                                 delay=cam.latency_frames)
+    perception, jacobian = estimators(s, calibration, cam.size)
     writer = open_writer(out / "video.mp4", cam.fps, cam.size) if video else None
     sensing = CameraSensing(source, perception, jacobian, [r.id for r in s.robots], est.max_coast,
                             homography=cam.homography(), video=writer,

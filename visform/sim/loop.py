@@ -48,9 +48,10 @@ MAX_STEPS = 1e9   # control steps a run may have (a year at 30 frames/s): beyond
 
 @dataclass
 class Parts:
-    """What a run is assembled from; `run` builds the defaults for a scenario."""
+    """What a run is assembled from; `run` builds the defaults for a scenario.
+    A live run has no world (None): the log's truth columns stay empty."""
 
-    world: World
+    world: World | None
     sensing: Sensing
     controller: Controller
     actuation: Actuation
@@ -102,12 +103,16 @@ class ClosedLoop:
     step (or applies the given voltages in place of the controller's), writes
     its log row and returns its record."""
 
-    def __init__(self, s: Scenario, parts: Parts):
+    def __init__(self, s: Scenario, parts: Parts, log_extra: Callable[[], tuple] | None = None):
+        """`log_extra()`, called after each step's voltages went out, gives the
+        values of the log's extra columns (live runs: their timing)."""
         self.s, self.parts, self.log = s, parts, parts.log
         self.dt = s.timing.control_dt
         self.k = 0
         self.flags: list[tuple[np.ndarray, np.ndarray]] = []    # per step: coasting, stale
         self._none = np.zeros(s.n, bool)
+        self._no_truth = np.full((s.n, 3), np.nan)
+        self.log_extra = log_extra
         parts.actuation.start(0.0)
 
     def step(self, voltages: Voltages | None = None) -> StepRecord:
@@ -119,10 +124,11 @@ class ClosedLoop:
         u = p.guard(u, m.stale)   # last: non-finite -> 0 V, |u| <= u_max, long unseen -> 0 V
         self.flags.append((self._none if m.coasting is None else m.coasting,
                            self._none if m.stale is None else m.stale))
-        self.log.write(t, p.world.poses, m.pose, u, e)
+        truth = self._no_truth if p.world is None else p.world.poses    # before the world moves on
         p.sensing.applied(u)
         self.k += 1
         p.actuation.apply(u, t, self.k * self.dt)
+        self.log.write(t, truth, m.pose, u, e, () if self.log_extra is None else self.log_extra())
         return StepRecord(t, m, u, e)
 
     def close(self) -> dict:
