@@ -67,8 +67,8 @@ def test_rig_serves_its_camera_drops_bad_packets_and_stops_robots_by_watchdog(tm
                 time.sleep(0.002)                        # paced: the kernel drops none
         u = np.array([[3.0, 3.0], [2.0, 2.5], [-1.0, 1.0]])
         for seq in range(1, 31):                         # 1 s of valid commands at 30 Hz
-            sock.sendto(rl.encode(seq, int(time.monotonic() * 1e6), [1, 2, 3], u), addr)
             time.sleep(1 / 30)
+            sock.sendto(rl.encode(seq, int(time.monotonic() * 1e6), [1, 2, 3], u), addr)
         last = time.monotonic()
         rig.wait_for(lambda st: len(st["watchdog_trips"]) == 3 and st["counts"]["packets"] == len(packets) + 30)
         time.sleep(0.1)
@@ -83,7 +83,7 @@ def test_rig_serves_its_camera_drops_bad_packets_and_stops_robots_by_watchdog(tm
     # watchdog: every robot stopped 0.25 s after the last command, within 0.3 s
     trips = {t["robot"]: t["wall"] - last for t in report["watchdog_trips"]}
     assert sorted(trips) == [1, 2, 3]
-    assert all(0.2 <= d <= 0.3 for d in trips.values()), trips
+    assert all(0.24 <= d <= 0.3 for d in trips.values()), trips
     truth = rig.truth()
     driven = (truth["wall"] > last - 0.5) & (truth["wall"] < last)
     np.testing.assert_allclose(truth["uR2"][driven], 2.0)

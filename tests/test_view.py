@@ -75,3 +75,28 @@ def test_page_shows_stream_and_live_plot(tmp_path):
         stop.set()
         thread.join()
         view.close()
+
+
+def test_run_view_in_chromium(tmp_path):
+    """`visform run --view 0`: the simulated run in real time, shown live."""
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "visform", "run", "--duration", "20", "--no-video",
+                             "--view", "0", "--out", str(tmp_path / "run")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    browser = None
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("live view: http://127.0.0.1:"), (line, proc.stderr.read() if proc.poll() else "")
+        browser = Browser()
+        check_page(browser, line.split()[2], tmp_path / "run-view.png", points=30)
+        assert browser.evaluate("document.getElementById('title').textContent") == "visform run: paper-experiment"
+    finally:
+        if browser is not None:
+            browser.close()
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    assert proc.returncode == 130                      # stopped early; outputs kept
+    assert (tmp_path / "run" / "summary.json").exists()

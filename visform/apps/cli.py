@@ -103,6 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument("--formation", metavar="FILE", help="desired formation (scenario or TOML)")
     track.add_argument("--out", default="track-out", help="output directory (default track-out)")
     track.add_argument("--video", action="store_true", help="write annotated.mp4")
+    track.add_argument("--publish", metavar="udp://HOST:PORT", help="send each frame's poses as one JSON line")
     track.add_argument("--roi", metavar="CSV", help="region of interest: clicked polygon points (u,v per line)")
     track.set_defaults(handler="visform.apps.track:track_command")
 

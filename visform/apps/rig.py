@@ -31,7 +31,6 @@ from pathlib import Path
 
 import numpy as np
 
-from visform.camera.render import Renderer
 from visform.common.errors import InputError
 from visform.io.robot_link import (
     CommandState,
@@ -41,6 +40,7 @@ from visform.io.robot_link import (
 )
 from visform.io.stream_server import StreamServer
 from visform.sim import scenario as scenario_mod
+from visform.sim.camera_sensing import simulated_camera
 from visform.sim.scenario import Scenario
 from visform.world import World
 
@@ -163,8 +163,7 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
     interrupted); returns what rig.json holds."""
     world = World.from_scenario(s)
     cam = s.camera
-    renderer = Renderer(cam, s.markers, [(r.front, r.back) for r in s.robots], s.effects, s.seed,
-                        arena=s.arena, board=s.board)
+    camera, _ = simulated_camera(s, world)      # the renderer (and scene faults) as `visform run` has them
     state = CommandState([r.id for r in s.robots], u_max=s.controller.u_max)
     server = StreamServer(port, jpeg_quality=jpeg_quality)
     try:
@@ -189,7 +188,9 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
             u = receiver.volts(now)
             if t >= next_frame - 1e-9:
                 poses = world.poses
-                server.publish_frame(renderer.render(poses, t))
+                frame = camera.capture(t)                # None: a scenario's frame-drop fault
+                if frame is not None:
+                    server.publish_frame(frame)
                 if truth is not None:
                     truth.write(now, t, poses, u)
                 frames += 1

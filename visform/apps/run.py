@@ -43,8 +43,19 @@ def run_command(args) -> int:
         raise InputError(f"--record: scenario {s.name} is a world-plane run and has no camera")
     out = Path(args.out) if args.out else Path("runs") / f"{s.name}-{datetime.now():%Y%m%d-%H%M%S}"
     _check_writable(out)
+    view = None
+    if getattr(args, "view", None) is not None:
+        from visform.apps.view import LiveView, viewed
+
+        view = LiveView(args.view, s.name, "run", s.units, [r.id for r in s.robots], s.controller.u_max)
+        print(f"live view: {view.url} (the run goes in real time)", flush=True)
     # SIGTERM before the loop starts is Ctrl-C (cli.main); inside it, run() ends the step first.
-    result = run(s, out, video=not args.no_video, record=args.record, calibration=calibration)
+    try:
+        result = run(s, out, video=not args.no_video, record=args.record, calibration=calibration,
+                     instrument=None if view is None else viewed(view, s.timing.control_dt))
+    finally:
+        if view is not None:
+            view.close()
     sm = result.summary
     settle = "never" if sm["settle_time"] is None else f"{sm['settle_time']:.2f} s"
     norms = [("-" if sm[k] is None else f"{sm[k]:.4g}") for k in ("error_norm_initial", "error_norm_final")]

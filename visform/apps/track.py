@@ -198,6 +198,11 @@ def track_command(args: argparse.Namespace) -> int:
     writer = PosesWriter(out / "poses.csv", ids, world=H is not None)
     errors = ErrorsWriter(out / "errors.csv", len(robots)) if form is not None else None
     video = open_writer(out / "annotated.mp4", source.fps, source.size) if args.video else None
+    publish = None
+    if getattr(args, "publish", None):
+        from visform.io.pose_publisher import PosePublisher
+
+        publish = PosePublisher(args.publish, ids)
     times, plane, errs = [], [], []
     frames = seen = 0
     fault: InputError | None = None
@@ -212,6 +217,9 @@ def track_command(args: argparse.Namespace) -> int:
             est = perception.update(frame, missing)
             det, f = est.detections, est.filtered
             writer.write(k, t, det, f.pose, f.rates, est.world)
+            if publish is not None:
+                publish.send(k, t, det.detected, np.column_stack([det.uv, det.heading]),
+                             np.column_stack([f.pose, f.rates]), est.world)
             desired = None
             if form is not None:
                 pose = f.pose if form.units == "px" else est.world[:, 3:]
@@ -236,6 +244,8 @@ def track_command(args: argparse.Namespace) -> int:
             errors.close()
         if video is not None:
             video.release()
+        if publish is not None:
+            publish.close()
     if form is not None and frames >= 2:
         _write_figures(out, form, np.array(times), np.array(plane), np.array(errs), Path(args.source).name)
     if fault is not None:

@@ -167,3 +167,37 @@ class BackgroundFrames:
         self._thread.join()
         for release in self._release:
             release()
+
+
+class ViewedLog:
+    """A run log that also shows each row on the live view and paces the run
+    to the wall clock (a simulated run shown live runs in real time)."""
+
+    def __init__(self, log, view: LiveView, dt: float):
+        self._log, self._view, self._dt = log, view, dt
+        self._wall0: float | None = None
+
+    def write(self, t, truth, measured, voltages, error, extra=()) -> None:
+        self._log.write(t, truth, measured, voltages, error, extra)
+        self._view.update(None, t, error, voltages)
+        self._wall0 = time.monotonic() - t if self._wall0 is None else self._wall0
+        time.sleep(max(0.0, self._wall0 + t + self._dt - time.monotonic()))
+
+    def __getattr__(self, name):
+        return getattr(self._log, name)
+
+
+def viewed(view: LiveView, dt: float):
+    """`visform.sim.loop.run`'s instrument hook for ``visform run --view``: the
+    log shown and paced, and a camera run's annotated frames on the page too
+    (encoded off the loop's thread)."""
+    def instrument(parts) -> None:
+        parts.log = ViewedLog(parts.log, view, dt)
+        if hasattr(parts.sensing, "video"):           # a camera run
+            video = parts.sensing.video
+            sinks, releases = [view.server.publish_frame], []
+            if video is not None:
+                sinks.insert(0, video.write)
+                releases.append(video.release)
+            parts.sensing.video = BackgroundFrames(sinks, releases)
+    return instrument
