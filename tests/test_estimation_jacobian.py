@@ -170,8 +170,9 @@ def test_small_speeds_and_invalid_steps_leave_the_prior():
 
 
 def test_estimate_is_bounded():
-    # Image rates 100x the prior's prediction: J is clipped at bound_ratio times the prior.
-    s = JacobianSettings(bound_ratio=2.0)
+    # Image rates 100x the prior's prediction, the outlier gate off: J is clipped at
+    # bound_ratio times the prior.
+    s = JacobianSettings(bound_ratio=2.0, gate=1e9)
     est = JacobianEstimator(KV, TV, KPHI, TPHI, DT, [300.0] * 3, [-1.0] * 3, s)
     for _ in range(200):
         v_model, w_model = est.model_rates[:, 0], est.model_rates[:, 1]
@@ -208,3 +209,54 @@ def test_least_squares_beats_smoothing_the_ratio_under_noise():
         t, _, jphi, _, tphi = _run(H_TILTED, P0, _turning, 14.0, settings=JacobianSettings(method=method))
         errs[method] = np.median(np.abs(jphi[t > 8.0] / tphi[t > 8.0] - 1))
     assert errs["rls"] < 0.8 * errs["alphabeta"], errs
+
+
+def _stream(est, ratio, steps, u=(8.0, 2.0), noise=0.0, rng=None):
+    """Feed `steps` samples whose image rates are `ratio` (n, 2) times the truth
+    J = (400, -1) applied to the model's rates; returns the estimates (steps, n, 2)."""
+    out = []
+    uc = np.array([[u[0] + u[1], u[0] - u[1]]] * 3)
+    for _ in range(steps):
+        x = zoh_step(est.rate, est.K, est.T, uc, DT)[0]       # the model's rates after this step
+        y = np.array(ratio) * np.array([400.0, -1.0]) * x
+        if noise:
+            y = y + noise * rng.normal(size=y.shape) * np.abs(y)
+        jv, jphi = est.update(np.array([u] * 3), y[:, 0], y[:, 1])
+        out.append(np.column_stack([jv, jphi]))
+    return np.array(out)
+
+
+def test_without_outliers_the_gated_rls_is_the_plain_rls():
+    # Noisy samples (2 %) all inside the gate: bit-identical to the same RLS with the
+    # gate off (what the pinned reference logs of paper-experiment rely on).
+    rng = np.random.default_rng(7)
+    gated = JacobianEstimator(KV, TV, KPHI, TPHI, DT, [360.0] * 3, [-1.0] * 3)
+    plain = JacobianEstimator(KV, TV, KPHI, TPHI, DT, [360.0] * 3, [-1.0] * 3, JacobianSettings(gate=1e9))
+    for k in range(300):
+        u = np.array([[8.0 + np.sin(k / 9), 2.0 + 3 * np.cos(k / 7)]] * 3)
+        zoh = zoh_step(gated.rate, gated.K, gated.T,
+                       np.column_stack([u[:, 0] + u[:, 1], u[:, 0] - u[:, 1]]), DT)[0]
+        y = zoh * [400.0, -1.0] * (1 + 0.02 * rng.normal(size=(3, 2)))
+        a, b = gated.update(u, y[:, 0], y[:, 1]), plain.update(u, y[:, 0], y[:, 1])
+        assert np.array_equal(a, b)
+    assert gated.rejected == 0
+    assert np.allclose(a[0], 400.0, rtol=0.01) and np.allclose(a[1], -1.0, rtol=0.02)
+
+
+def test_a_push_or_stall_teaches_j_nothing_and_a_real_change_rearms():
+    est = JacobianEstimator(KV, TV, KPHI, TPHI, DT, [400.0] * 3, [-1.0] * 3)
+    _stream(est, [[1, 1]] * 3, 60)
+    assert est.rejected == 0
+    # a push: the robot moves 4x faster than its voltages say, for 0.3 s
+    J = _stream(est, [[4, 4]] * 3, 9)
+    assert np.allclose(J[-1], [400.0, -1.0], rtol=1e-6)
+    # a stall against another robot for 7 s: nothing moves (never re-arms to ~0)
+    J = _stream(est, [[0.01, -0.02]] * 3, 210)
+    assert np.allclose(J, [400.0, -1.0], rtol=1e-6) and est.rearmed == 0
+    # back to normal: learning resumes after hold_s without an outlier
+    _stream(est, [[1, 1]] * 3, 60)
+    # a real change (the camera moved: 2.5x the scale, the mirror image): after
+    # rearm_s of consistent outliers the estimate is the new one
+    J = _stream(est, [[2.5, -1]] * 3, int(3.5 * FPS))
+    assert est.rearmed == 6
+    np.testing.assert_allclose(J[-1], np.tile([1000.0, 1.0], (3, 1)), rtol=0.01)

@@ -245,9 +245,11 @@ MATRIX = {
     "noise_burst": ({"noise": [{"sigma": 40.0, "t_on": 2.0, "t_off": 3.0}]}, 9.0, 3.5),
     "lights_off": ({"lighting": [{"gain": 0.3, "t_on": 2.0, "t_off": 3.0}]}, 10.0, 4.5),
     "lighting_step": ({"lighting": [{"gain": 1.6, "t_on": 2.0}]}, 7.0, 1.0),
-    "push": ({"push": [{"robot": 1, "t": 2.0, "impulse": [0.08, 0.0], "frame": "robot"}]}, 13.0, 9.0),
+    # push and collision: the robust (gated) Jacobians; measured 4.4 s and 12.1 s (the
+    # plain RLS: 7.1 s and 24 s); with J fixed at the truth: 4.4 s and 12.4 s
+    "push": ({"push": [{"robot": 1, "t": 2.0, "impulse": [0.08, 0.0], "frame": "robot"}]}, 13.0, 5.0),
     "weak_motors": ({"motor": [{"robot": 3, "t_on": 2.0, "kv_scale": 0.6, "kphi_scale": 0.6}]}, 10.0, 6.0),
-    "collision": ({"collision": [{"robot": 1, "into": 2, "t_on": 2.0}]}, 34.0, 28.0),
+    "collision": ({"collision": [{"robot": 1, "into": 2, "t_on": 2.0}]}, 34.0, 17.0),
 }
 SLOW = {"collision"}
 
@@ -395,8 +397,9 @@ def test_builtin_fault_demo_parses():
 
 @pytest.mark.slow
 def test_builtin_fault_demo_recovers_from_every_fault(tmp_path):
-    # Seven faults in one 36 s run; measured recoveries 2.5 s (occlusion), 2.1 s
-    # (push), 5.1 s (weak motors), 0 for the rest; bound 7 s each.
+    # Seven faults in one 36 s run; measured recoveries 2.5 s (occlusion), 3.8 s
+    # (push; 3.9 s with J fixed at the truth), 5.3 s (weak motors), 0 for the rest;
+    # bound 7 s each.
     res = run(scenario.load("experiment-faults"), tmp_path, video=False, progress=False)
     sm = res.summary
     assert len(sm["faults"]) == 7

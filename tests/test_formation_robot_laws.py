@@ -325,8 +325,10 @@ def test_closed_loop_on_exact_plant_reaches_formation(velocity):
     # the error norm (0.69 m at t = 0, by hand from the seed's values) ends below 1 mm at 30 s
     # (the convergence criterion; measured 0.07 mm) and decreases over every 5 s window.
     from dataclasses import replace
+
+    from visform.formation.paths import CentroidPath
     s = scenario.load("paper-sim1")
-    s = replace(s, formation=replace(s.formation, velocity=np.array(velocity)))
+    s = replace(s, formation=replace(s.formation, path=CentroidPath("velocity", velocity=np.array(velocity))))
     norms = closed_loop(s, 30.0)
     np.testing.assert_allclose(norms[0], np.linalg.norm([0.3, 0.1, -0.5, 0, 0.7 / 3, 0.8 / 3]))
     assert norms[-1] < 1e-3

@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="built-in name or TOML path (default: paper-experiment)")
     run.add_argument("--out", help="output directory (default runs/<scenario>-<timestamp>)")
     run.add_argument("--no-video", action="store_true", help="do not write video.mp4")
+    run.add_argument("--no-safety", action="store_true", help="turn the scenario's [safety] filter off")
+    run.add_argument("--assignment", choices=("fixed", "optimal"),
+                     help="robot-to-slot assignment instead of the scenario's")
     run.add_argument("--record", metavar="FILE.mkv", help="record the camera stream losslessly (FFV1)")
     run.add_argument("--calibration", metavar="FILE", help="calibration TOML file")
     run.add_argument("--duration", type=_positive_float, metavar="S", help="simulated seconds")

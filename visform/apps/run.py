@@ -33,6 +33,10 @@ def _check_writable(out: Path) -> None:
 
 def run_command(args) -> int:
     s = scenario_mod.load(args.scenario).with_overrides(args.duration, args.seed)
+    if args.no_safety:
+        s = replace(s, safety=replace(s.safety, enabled=False))
+    if args.assignment:
+        s = replace(s, formation=replace(s.formation, assignment=args.assignment))
     calibration = None
     if args.calibration:
         from visform.calibrate.file import read_calibration

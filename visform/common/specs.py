@@ -180,3 +180,36 @@ class MarkerGeometry:
         changes = {s: getattr(self, s) * k for s in sizes}
         changes["spacing"] = None if self.spacing is None else self.spacing * k
         return replace(self, units=units, **changes)
+
+
+@dataclass(frozen=True)
+class ObstacleSpec:
+    """A static obstacle on the floor, world metres: a ``circle`` (centre,
+    radius) or a ``rect`` (centre, size = [width, height], angle in rad)."""
+
+    shape: str
+    centre: Vector                  # (2,)
+    radius: float = 0.0
+    size: Vector | None = None      # (2,) rect: width (along its x) and height
+    angle: float = 0.0
+
+    SHAPES = ("circle", "rect")
+
+    @classmethod
+    def from_table(cls, t: Table) -> "ObstacleSpec":
+        shape = t.str("shape", choices=cls.SHAPES)
+        centre = t.vector("centre", 2)
+        if shape == "circle":
+            o = cls(shape, centre, radius=t.float("radius", positive=True))
+        else:
+            o = cls(shape, centre, size=t.vector("size", 2, positive=True),
+                    angle=float(np.radians(t.float("angle", 0.0))))
+        t.done()
+        return o
+
+    def corners(self):
+        """A rect's corners (4, 2), counter-clockwise."""
+        hw, hh = self.size / 2.0
+        local = np.array([[hw, hh], [-hw, hh], [-hw, -hh], [hw, -hh]])
+        c, s = np.cos(self.angle), np.sin(self.angle)
+        return self.centre + local @ np.array([[c, s], [-s, c]])

@@ -94,6 +94,9 @@ class JacobianSettings:
     v_min: float = 0.01          # m/s
     omega_min: float = 0.1       # rad/s
     bound_ratio: float = 3.0
+    gate: float = 2.0            # rls: a sample is an outlier when y / (J x) is outside [1/gate, gate]
+    hold_s: float = 1.0          # rls: no learning until this long without an outlier
+    rearm_s: float = 3.0         # rls: an episode this long whose own fit is consistent re-arms
 
     METHODS = ("rls", "alphabeta")
 
@@ -109,6 +112,9 @@ class JacobianSettings:
             v_min=t.float("v_min", d.v_min, positive=True),
             omega_min=t.float("omega_min", d.omega_min, positive=True),
             bound_ratio=t.float("bound_ratio", d.bound_ratio, low=1.0),
+            gate=t.float("gate", d.gate, low=1.0),
+            hold_s=t.float("hold_s", d.hold_s, nonnegative=True),
+            rearm_s=t.float("rearm_s", d.rearm_s, positive=True),
         )
         t.done()
         if s.method == "alphabeta" and 2 * s.g + s.h >= 4:
@@ -166,6 +172,16 @@ class JacobianEstimator:
         self.sxy = self.sxx * J0
         self.J = J0.copy()
         self.dJ = np.zeros((n, 2))
+        # rls gate: valid samples since the last outlier, the current episode's
+        # own sums, length and how well its samples fit their own estimate
+        self.quiet = np.full((n, 2), 10 ** 9)
+        self.cxx, self.cxy = np.zeros((n, 2)), np.zeros((n, 2))
+        self.episode_len = np.zeros((n, 2), dtype=int)
+        self.episode_fit = np.zeros((n, 2))
+        self.hold_samples = max(1, int(round(settings.hold_s / self.dt)))
+        self.rearm_samples = max(1, int(round(settings.rearm_s / self.dt)))
+        self.rejected = 0                                          # outlier samples, for the record
+        self.rearmed = 0
 
     @property
     def model_rates(self) -> NDArray[np.float64]:
@@ -190,10 +206,7 @@ class JacobianEstimator:
         y = np.where(ok, y, 0.0)
 
         if self.s.method == "rls":
-            lam = np.where(ok, self.s.forgetting, 1.0)
-            self.sxx = lam * self.sxx + np.where(ok, x * x, 0.0)
-            self.sxy = lam * self.sxy + x * y
-            J = self.sxy / self.sxx
+            J = self._robust_rls(x, y, ok)
         else:
             J_pred = self.J + self.dJ * self.dt
             r = np.where(ok, y / np.where(ok, x, 1.0) - J_pred, 0.0)
@@ -202,3 +215,55 @@ class JacobianEstimator:
         sign = np.column_stack([np.ones(self.n), np.where(J[:, 1] < 0, -1.0, 1.0)])
         self.J = sign * np.clip(np.abs(J), self.lo, self.hi)
         return self.J[:, 0].copy(), self.J[:, 1].copy()
+
+    def _robust_rls(self, x: NDArray, y: NDArray, ok: NDArray) -> NDArray:
+        """One gated RLS step on samples (n, 2); the new unclipped J.
+
+        An outlier is a sample whose ratio to the prediction, y / (J x), lies
+        outside [1/gate, gate]: a push (the robot moves faster than its voltages
+        say), a stall, a collision or a runaway (slower, or the other way). It
+        opens an episode: until ``hold_s`` of valid samples pass without an
+        outlier, J learns nothing (the samples between outliers are disturbed
+        too, and learning from them would walk J, and its gate, away: a
+        ratchet). The episode's samples have their own fit; if the episode lasts
+        ``rearm_s`` and that fit is consistent (most of its samples within the
+        gate of it) and within J's bounds, it is a real change (e.g. a camera
+        moved) and replaces the estimate (re-armed); a stall's fit (near 0) or a
+        collision's jumble never does. Without outliers this is the plain RLS."""
+        lam = self.s.forgetting
+        inside = self._inside_gate(self.J, x, y)
+        out = ok & ~inside
+        self.quiet = np.where(out, 0, self.quiet + ok)
+        episode = self.quiet < self.hold_samples
+        use = ok & ~episode
+        lam_in = np.where(use, lam, 1.0)
+        self.sxx = lam_in * self.sxx + np.where(use, x * x, 0.0)
+        self.sxy = lam_in * self.sxy + np.where(use, x * y, 0.0)
+        in_ep = ok & episode
+        self.cxx = np.where(episode, np.where(in_ep, lam * self.cxx + x * x, self.cxx), 0.0)
+        self.cxy = np.where(episode, np.where(in_ep, lam * self.cxy + x * y, self.cxy), 0.0)
+        self.episode_len = np.where(episode, self.episode_len + in_ep, 0)
+        self.rejected += int(out.sum())
+        if np.any(self.episode_len >= self.rearm_samples):
+            cand = self.cxy / np.where(self.cxx > 0, self.cxx, 1.0)
+            fits = np.where(in_ep, self._inside_gate(cand, x, y), False)
+            self.episode_fit = np.where(episode, lam * self.episode_fit + in_ep * (fits - self.episode_fit), 0.0)
+            rearm = ((self.episode_len >= self.rearm_samples) & (self.episode_fit >= 0.8)
+                     & (np.abs(cand) >= self.lo) & (np.abs(cand) <= self.hi))
+            rearm[:, 0] &= cand[:, 0] > 0                  # J_v stays positive
+            self.sxx = np.where(rearm, self.cxx, self.sxx)
+            self.sxy = np.where(rearm, self.cxy, self.sxy)
+            self.quiet = np.where(rearm, self.hold_samples, self.quiet)
+            self.episode_len = np.where(rearm, 0, self.episode_len)
+            self.rearmed += int(rearm.sum())
+        else:
+            self.episode_fit = np.where(episode, lam * self.episode_fit + in_ep * (
+                self._inside_gate(self.cxy / np.where(self.cxx > 0, self.cxx, 1.0), x, y) - self.episode_fit), 0.0)
+        return self.sxy / self.sxx
+
+    def _inside_gate(self, J: NDArray, x: NDArray, y: NDArray) -> NDArray:
+        """y / (J x) within [1/gate, gate], without dividing (J x != 0 where ok)."""
+        pred = J * x
+        ratio = y * np.sign(pred)
+        mag = np.abs(pred)
+        return (ratio >= mag / self.s.gate) & (ratio <= mag * self.s.gate)

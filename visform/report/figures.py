@@ -19,15 +19,21 @@ ROBOT_COLOURS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
 def trajectories_figure(path: Path, t: np.ndarray, poses: np.ndarray,
                         desired_at: Callable[[float], np.ndarray], units: str,
-                        title: str, image_plane: bool = False, moving: bool = False) -> None:
-    """poses (T, n, 3) in the control plane (x, y, heading); desired_at(t) -> (n, 2)."""
+                        title: str, image_plane: bool = False, moving: bool = False,
+                        links: list[tuple[float, np.ndarray]] | None = None,
+                        obstacles: list[np.ndarray] | None = None) -> None:
+    """poses (T, n, 3) in the control plane (x, y, heading); desired_at(t) -> (n, 2)
+    per robot. `links`: (t_k, slots (n, 2)) of each robot-to-slot assignment,
+    drawn as dashed lines from where each robot was at t_k to its slot there.
+    `obstacles`: outlines (k, 2) in the same units, drawn filled grey."""
     fig, ax = plt.subplots(figsize=(6.4, 5.6), dpi=110)
     n = poses.shape[1]
     span = np.nanmax(np.nanmax(poses[:, :, :2], axis=(0, 1)) - np.nanmin(poses[:, :, :2], axis=(0, 1)))
     arrow = 0.06 * (span if np.isfinite(span) and span > 0 else 1.0)
     for i in range(n):
         c = ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
-        ax.plot(poses[:, i, 0], poses[:, i, 1], "-", color=c, lw=1.2, label=f"robot {i + 1}")
+        ax.plot(poses[:, i, 0], poses[:, i, 1], "-", color=c, lw=1.2 if n <= 10 else 0.6,
+                label=f"robot {i + 1}")
         first = np.nonzero(np.isfinite(poses[:, i, 0]))[0]
         if len(first):
             x0, y0, h0 = poses[first[0], i]
@@ -35,13 +41,25 @@ def trajectories_figure(path: Path, t: np.ndarray, poses: np.ndarray,
             ax.annotate("", xy=(x0 + arrow * np.cos(h0), y0 + arrow * np.sin(h0)), xytext=(x0, y0),
                         arrowprops=dict(arrowstyle="->", color=c, lw=1.2))
     instants = np.linspace(t[0], t[-1], 5) if moving and len(t) else [t[-1] if len(t) else 0.0]
+    if links:        # assigned slots: each phase where it was assigned (the links), and the end
+        instants = [t[-1]]
     for k, ti in enumerate(instants):
         d = desired_at(float(ti))
-        closed = np.vstack([d, d[:1]])
-        ax.plot(closed[:, 0], closed[:, 1], ":", color="0.35", lw=1.0,
-                label="desired formation" if k == 0 else None)
+        if not links:    # in robot order the outline of an assigned formation means nothing
+            closed = np.vstack([d, d[:1]])
+            ax.plot(closed[:, 0], closed[:, 1], ":", color="0.35", lw=1.0,
+                    label="desired formation" if k == 0 else None)
         ax.plot(d[:, 0], d[:, 1], "*", color="k", ms=8, ls="none",
                 label="desired positions" if k == 0 else None)
+    for k, outline in enumerate(obstacles or []):
+        ax.fill(outline[:, 0], outline[:, 1], color="0.6", alpha=0.8, label="obstacle" if k == 0 else None)
+    for k, (tk, slots) in enumerate(links or []):
+        at = poses[min(np.searchsorted(t, tk), len(t) - 1), :, :2]
+        for i in range(n):
+            c = ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
+            ax.plot([at[i, 0], slots[i, 0]], [at[i, 1], slots[i, 1]], "--", color=c, lw=0.7, alpha=0.7,
+                    label="assignment" if k == 0 and i == 0 else None)
+            ax.plot(slots[i, 0], slots[i, 1], "s", mfc="none", mec=c, ms=6)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel(f"{'u' if image_plane else 'x'} [{units}]")
     ax.set_ylabel(f"{'v' if image_plane else 'y'} [{units}]")
@@ -49,7 +67,8 @@ def trajectories_figure(path: Path, t: np.ndarray, poses: np.ndarray,
         ax.invert_yaxis()
     ax.grid(True, alpha=0.3)
     ax.set_title(title)
-    ax.legend(fontsize=8, loc="best")
+    if n <= 10:
+        ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -32,13 +32,14 @@ from tqdm import tqdm
 from visform.common.errors import InputError
 from visform.common.types import Voltages
 from visform.formation.error_model import formation_error
+from visform.formation.plan import SlotAssignment
 from visform.io.runlog import RunLog, settle_time
 from visform.report.figures import errors_figure, trajectories_figure
 from visform.sim.actuation import Actuation, WorldActuation
 from visform.sim.controller import Controller, SeedController
 from visform.sim.faults.recovery import fault_records, true_deviations
 from visform.sim.faults.world import FaultyActuation
-from visform.sim.safety import VoltageGuard
+from visform.sim.safety import SafetyFilter, VoltageGuard, body_radius, obstacle_outlines, truth_report
 from visform.sim.scenario import Scenario
 from visform.sim.sensing import IdealSensing, Measurement, Sensing
 from visform.world import World
@@ -58,6 +59,7 @@ class Parts:
     guard: VoltageGuard
     log: RunLog
     dropped: dict            # frame drops per fault index (camera delivery faults)
+    safety: SafetyFilter | None = None   # the barrier filter inside the seed controller, if on
 
 
 def build_parts(s: Scenario, out: Path, video: bool = True, record: str | None = None,
@@ -79,13 +81,17 @@ def build_parts(s: Scenario, out: Path, video: bool = True, record: str | None =
         )
 
         sense, dropped = camera_sensing(s, world, out, video=video, record=record, calibration=calibration)
-    if controller is None:
-        controller = s.step_test.controller(s.n) if s.step_test else SeedController.from_scenario(s)
+    safety = None
+    if controller is None and s.step_test:
+        controller = s.step_test.controller(s.n)
+    elif controller is None:
+        safety = SafetyFilter(s, calibration) if s.safety.enabled else None
+        controller = SeedController.from_scenario(s, reference_filter=safety)
     actuation: Actuation = WorldActuation(world)
     if s.faults.of("push", "motor", "collision"):
         actuation = FaultyActuation(actuation, s.faults, s.robots)
     return Parts(world, sense, controller, actuation, VoltageGuard(s.controller.u_max),
-                 RunLog(out / "log.csv", s.n), dropped)
+                 RunLog(out / "log.csv", s.n), dropped, safety)
 
 
 @dataclass
@@ -113,12 +119,13 @@ class ClosedLoop:
         self._none = np.zeros(s.n, bool)
         self._no_truth = np.full((s.n, 3), np.nan)
         self.log_extra = log_extra
+        self.slots = SlotAssignment(s.formation)     # robots to formation slots, per phase
         parts.actuation.start(0.0)
 
     def step(self, voltages: Voltages | None = None) -> StepRecord:
         p, t = self.parts, self.k * self.dt
         m = p.sensing.measure(t)
-        desired = self.s.formation.at(t)
+        desired = self.slots.desired(t, m.pose[:, :2])
         e = formation_error(m.pose[:, :2], desired[0])
         u = p.controller.voltages(t, m, desired) if voltages is None else voltages
         u = p.guard(u, m.stale)   # last: non-finite -> 0 V, |u| <= u_max, long unseen -> 0 V
@@ -140,6 +147,18 @@ class ClosedLoop:
         arr = self.log.arrays()
         extra.update(self._fault_report(arr["t"], arr["truth"]))
         extra.update(p.guard.report())
+        extra.update(self.slots.report())
+        extra["path_length_m"] = path_length(arr["truth"])
+        if p.world is not None:
+            extra["contacts"] = dict(p.world.contacts)
+        if len(arr["t"]):
+            err = float(np.max(np.linalg.norm(
+                arr["measured"][-1, :, :2] - self.slots.at(float(arr["t"][-1]))[0], axis=1)))
+            extra["slot_error_final_max"] = err if np.isfinite(err) else None
+        if p.safety is not None:
+            H = self.s.camera.homography() if self.s.plane == "image" else None   # the true camera: the record only
+            extra["safety"] = {**p.safety.report(), **truth_report(
+                arr["truth"], self.s.safety.obstacles, body_radius(self.s.markers), H)}
         return extra
 
     def _fault_report(self, t: np.ndarray, truth: np.ndarray) -> dict:
@@ -149,7 +168,7 @@ class ClosedLoop:
         out: dict = {}
         if s.faults.faults:
             H = s.camera.homography() if s.plane == "image" else None
-            dev = true_deviations(t, truth, s.formation, H)
+            dev = true_deviations(t, truth, self.slots, H)
             t_run = float(t[-1]) + s.timing.control_dt if len(t) else 0.0
             runaways = self.parts.actuation if isinstance(self.parts.actuation, FaultyActuation) else None
             out["faults"] = fault_records(s.faults, tuple(r.id for r in s.robots), s.units, t, dev,
@@ -236,7 +255,7 @@ def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = N
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
         os.replace(tmp, out / "summary.json")    # never a half-written summary
         if figures:
-            write_figures(s, log, out)
+            write_figures(s, log, out, loop.slots)
     return RunResult(summary, out)
 
 
@@ -262,14 +281,27 @@ def summarise(s: Scenario, log: RunLog, wall: float, interrupted: bool, extra: d
     return summary
 
 
-def write_figures(s: Scenario, log: RunLog, out: Path) -> None:
+def path_length(truth: np.ndarray) -> float:
+    """Total distance (m) the robots' centres travelled, from the true poses (T, n, 3)."""
+    if len(truth) < 2:
+        return 0.0
+    return float(np.sum(np.linalg.norm(np.diff(truth[:, :, :2], axis=0), axis=2)))
+
+
+def write_figures(s: Scenario, log: RunLog, out: Path, slots: SlotAssignment | None = None) -> None:
+    """trajectories.png (with each assignment drawn when it is optimal, and the
+    obstacles) and errors.png."""
     arr = log.arrays()
     if len(arr["t"]) < 2:
         return
     image = s.plane == "image"
     poses = arr["measured"] if image else arr["truth"]
-    moving = bool(np.any(s.formation.velocity != 0))
-    trajectories_figure(out / "trajectories.png", arr["t"], poses, lambda t: s.formation.at(t)[0],
-                        s.units, f"{s.name}: formation evolution", image_plane=image, moving=moving)
+    slots = SlotAssignment(s.formation) if slots is None else slots
+    links = ([(r["t"], slots.at(r["t"])[0]) for r in slots.records]
+             if s.formation.assignment == "optimal" else None)
+    trajectories_figure(out / "trajectories.png", arr["t"], poses, lambda t: slots.at(t)[0],
+                        s.units, f"{s.name}: formation evolution", image_plane=image,
+                        moving=s.formation.moving, links=links,
+                        obstacles=None if image else obstacle_outlines(s.safety.obstacles))
     errors_figure(out / "errors.png", arr["t"], arr["errors"], s.units,
                   f"{s.name}: formation error")

@@ -20,9 +20,10 @@ from numpy.typing import NDArray
 from visform.camera.board import BoardSpec
 from visform.camera.spec import CameraSpec, EffectsSpec
 from visform.common.errors import InputError
-from visform.common.specs import MarkerGeometry, MotorModel, RobotSpec
+from visform.common.specs import MarkerGeometry, MotorModel, ObstacleSpec, RobotSpec
 from visform.common.tables import Table, check_rgb, check_vector, load_toml
 from visform.estimation.spec import EstimationSpec
+from visform.formation.plan import FormationPlan
 from visform.sim.controller import StepSchedule
 from visform.sim.faults.spec import FaultsSpec
 
@@ -50,13 +51,33 @@ class ControllerSpec:
 
 
 @dataclass(frozen=True)
-class FormationSpec:
-    desired: Vector     # (n, 2) xi_d(0) in control-plane units
-    velocity: Vector    # (2,) desired centroid velocity, units/s
+class SafetySpec:
+    """The ``[safety]`` table: the barrier filter between the formation law and
+    the robot laws (``visform.sim.safety``). distance, margin in control-plane
+    units (m; px in the image plane), gamma 1/s; obstacles in world metres."""
 
-    def at(self, t: float) -> tuple[Vector, Vector]:
-        """Desired positions (n, 2) and their velocities (n, 2) at time t."""
-        return self.desired + self.velocity * t, np.broadcast_to(self.velocity, self.desired.shape)
+    enabled: bool = False
+    distance: float = 0.12
+    margin: float | None = None          # None: derived from the robots' lag (visform.sim.safety)
+    gamma: float = 2.0
+    speed_fraction: float = 0.6          # of the motors' top speed Kv u_max (J_v Kv u_max in px)
+    sidestep: float = 0.5                # the deadlock breaker's gain (0: off)
+    obstacles: tuple[ObstacleSpec, ...] = ()
+
+    @classmethod
+    def from_table(cls, t: Table) -> "SafetySpec":
+        d = cls()
+        obstacles = tuple(ObstacleSpec.from_table(o) for o in t.tables("obstacles")) \
+            if t.has("obstacles") else ()
+        spec = cls(enabled=t.bool("enabled", d.enabled),
+                   distance=t.float("distance", d.distance, positive=True),
+                   margin=t.float("margin", None, nonnegative=True),
+                   gamma=t.float("gamma", d.gamma, positive=True),
+                   speed_fraction=t.float("speed_fraction", d.speed_fraction, positive=True, high=1.0),
+                   sidestep=t.float("sidestep", d.sidestep, nonnegative=True),
+                   obstacles=obstacles)
+        t.done()
+        return spec
 
 
 @dataclass(frozen=True)
@@ -92,7 +113,7 @@ class Scenario:
     seed: int
     timing: Timing
     controller: ControllerSpec
-    formation: FormationSpec
+    formation: FormationPlan
     arena: Vector       # (4,) xmin, xmax, ymin, ymax in m; walls on these lines
     robots: tuple[RobotSpec, ...]
     markers: MarkerGeometry
@@ -103,6 +124,7 @@ class Scenario:
     step_test: StepTest | None = None               # open-loop voltage steps instead of the controller
     board: BoardSpec | None = None   # a calibration chessboard lying on the floor, if any
     source: str = ""    # where it was read from
+    safety: SafetySpec = SafetySpec()                # the barrier filter (off)
 
     @property
     def n(self) -> int:
@@ -183,10 +205,8 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
     )
     ctl.done()
 
-    form = top.table("formation", required=True)
-    desired = form.vector("desired", 2 * n, bound=COORD_MAX).reshape(n, 2)
-    velocity = form.vector("velocity", 2, [0.0, 0.0], bound=GAIN_MAX)
-    form.done()
+    formation = FormationPlan.from_table(top.table("formation", required=True), n,
+                                         Path(source).parent if source else None)
 
     arena = top.vector("arena", 4, [-1.5, 1.5, -1.5, 1.5], bound=COORD_MAX)
     if arena[0] >= arena[1] or arena[2] >= arena[3]:
@@ -203,6 +223,7 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
     faults = FaultsSpec.from_table(top.table("faults"), plane, ids, controller.u_max)
     step_test = StepTest.from_table(top.table("step_test")) if top.has("step_test") else None
     board = BoardSpec.from_table(top.table("board")) if top.has("board") else None
+    safety = SafetySpec.from_table(top.table("safety"))
     top.done()
 
     if plane == "image":
@@ -210,8 +231,8 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
     else:
         timing = Timing(duration, physics_dt, control_dt)
     return Scenario(name, description, plane, seed, timing, controller,
-                    FormationSpec(desired, velocity), arena, robots, markers, camera,
-                    effects, estimation, faults, step_test, board, source)
+                    formation, arena, robots, markers, camera,
+                    effects, estimation, faults, step_test, board, source, safety)
 
 
 def _robot(t: Table) -> RobotSpec:

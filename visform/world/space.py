@@ -15,7 +15,7 @@ from pymunk import batch
 
 from visform.common.angles import wrap_angle
 from visform.common.errors import InputError
-from visform.common.specs import MarkerGeometry, MotorModel, RobotSpec
+from visform.common.specs import MarkerGeometry, MotorModel, ObstacleSpec, RobotSpec
 
 if TYPE_CHECKING:   # the world is built from a scenario but never imports that layer
     from visform.sim.scenario import Scenario
@@ -34,6 +34,7 @@ OVERLAP_FIX = 0.1       # fraction of overlap pushed out per physics step (pymun
 _GET = batch.BodyFields.ANGLE | batch.BodyFields.VELOCITY | batch.BodyFields.ANGULAR_VELOCITY
 _SET = batch.BodyFields.VELOCITY | batch.BodyFields.ANGULAR_VELOCITY
 _POSE = batch.BodyFields.POSITION | batch.BodyFields.ANGLE
+ROBOT, WALL, OBSTACLE = 1, 2, 3   # pymunk collision types: contacts of each kind are counted
 
 
 def robot_moment(geometry: MarkerGeometry, mass: float = ROBOT_MASS) -> float:
@@ -72,7 +73,7 @@ class World:
 
     def __init__(self, robots: Sequence[RobotSpec], arena: NDArray[np.float64],
                  physics_dt: float, geometry: MarkerGeometry, seed: int = 0, *,
-                 where: str = "world"):
+                 where: str = "world", obstacles: Sequence[ObstacleSpec] = ()):
         arena = np.asarray(arena, dtype=float)
         if not (len(robots) >= 1 and arena.shape == (4,) and np.all(np.isfinite(arena))
                 and arena[0] < arena[1] and arena[2] < arena[3]):
@@ -93,6 +94,11 @@ class World:
         self._steps = 0
 
         self._space, self._bodies = space, bodies = _build_space(start, arena, geometry, self.physics_dt)
+        self.obstacles = tuple(obstacles)
+        space.add(*_obstacle_shapes(space.static_body, self.obstacles))
+        self.contacts = {"robot_robot": 0, "robot_obstacle": 0, "robot_wall": 0}
+        for kind, other in (("robot_robot", ROBOT), ("robot_obstacle", OBSTACLE), ("robot_wall", WALL)):
+            space.on_collision(ROBOT, other, begin=self._count, data=kind)
 
         # pymunk's batch records follow its body order: dynamic bodies as added, then static.
         ids = batch.Buffer()
@@ -128,7 +134,12 @@ class World:
     @classmethod
     def from_scenario(cls, s: Scenario) -> "World":
         where = Path(s.source).name if s.source else s.name
-        return cls(s.robots, s.arena, s.timing.physics_dt, s.markers, s.seed, where=where)
+        return cls(s.robots, s.arena, s.timing.physics_dt, s.markers, s.seed, where=where,
+                   obstacles=s.safety.obstacles)
+
+    def _count(self, arbiter, space, kind: str) -> None:
+        """pymunk's begin callback: one more pair of shapes started touching."""
+        self.contacts[kind] += 1
 
     @property
     def time(self) -> float:
@@ -253,6 +264,7 @@ def _build_space(start: Poses, arena: NDArray[np.float64], geometry: MarkerGeome
         body.angle = pose[2]
         box = pymunk.Poly.create_box(body, (geometry.body_length, geometry.body_width))
         box.friction = FRICTION
+        box.collision_type = ROBOT
         space.add(body, box)
         bodies.append(body)
     space.add(*_walls(space.static_body, arena))
@@ -268,7 +280,21 @@ def _walls(static: pymunk.Body, arena: NDArray[np.float64]) -> list[pymunk.Segme
     walls = [pymunk.Segment(static, a, b, r) for a, b in ends]
     for w in walls:
         w.friction = FRICTION
+        w.collision_type = WALL
     return walls
+
+
+def _obstacle_shapes(static: pymunk.Body, obstacles: Sequence[ObstacleSpec]) -> list[pymunk.Shape]:
+    shapes: list[pymunk.Shape] = []
+    for o in obstacles:
+        if o.shape == "circle":
+            shape = pymunk.Circle(static, o.radius, (float(o.centre[0]), float(o.centre[1])))
+        else:
+            shape = pymunk.Poly(static, [tuple(map(float, c)) for c in o.corners()])
+        shape.friction = FRICTION
+        shape.collision_type = OBSTACLE
+        shapes.append(shape)
+    return shapes
 
 
 def _check_inside(poses: Poses, ids: Sequence[int], arena: NDArray[np.float64],
