@@ -198,12 +198,12 @@ class ObstacleSpec:
     @classmethod
     def from_table(cls, t: Table) -> "ObstacleSpec":
         shape = t.str("shape", choices=cls.SHAPES)
-        centre = t.vector("centre", 2)
+        centre = t.vector("centre", 2, bound=1e6)
         if shape == "circle":
-            o = cls(shape, centre, radius=t.float("radius", positive=True))
+            o = cls(shape, centre, radius=t.float("radius", positive=True, high=1e6))
         else:
-            o = cls(shape, centre, size=t.vector("size", 2, positive=True),
-                    angle=float(np.radians(t.float("angle", 0.0))))
+            o = cls(shape, centre, size=t.vector("size", 2, positive=True, bound=1e6),
+                    angle=float(np.radians(t.float("angle", 0.0, low=-1e6, high=1e6))))
         t.done()
         return o
 

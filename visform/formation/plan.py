@@ -32,6 +32,8 @@ from visform.formation.paths import PATHS, CentroidPath
 from visform.formation.shapes import SHAPES, rotate, shape_offsets
 
 ASSIGNMENTS = ("fixed", "optimal")
+BOUND = 1e6         # positions, sizes, speeds and rates beyond this are typos (as the scenario's other tables)
+MAX_SIDES = 1000
 
 
 @dataclass(frozen=True)
@@ -96,22 +98,22 @@ class FormationPlan:
         """The ``[formation]`` table for n robots; `base` is the folder that
         relative CSV paths start from."""
         assignment = t.str("assignment", "fixed", choices=ASSIGNMENTS)
-        rate = np.deg2rad(t.float("rotation_rate", 0.0))
+        rate = np.deg2rad(t.float("rotation_rate", 0.0, low=-BOUND, high=BOUND))
         if t.has("desired") and t.has("shape"):
             raise InputError(f"{t.where}.shape: give either desired or shape, not both")
         if t.has("desired"):
-            desired = t.vector("desired", 2 * n).reshape(n, 2)
+            desired = t.vector("desired", 2 * n, bound=BOUND).reshape(n, 2)
             centre = desired.mean(axis=0)
             first = Phase(0.0, "desired", desired - centre, desired)
         else:
-            centre = t.vector("centre", 2, [0.0, 0.0])
+            centre = t.vector("centre", 2, [0.0, 0.0], bound=BOUND)
             offsets = _shape(t, n, base)
             first = Phase(0.0, str(t.data["shape"]), offsets, centre + offsets)
         path = _path(t, centre)
         phases = [first]
         if t.has("switch"):
             for s in t.tables("switch"):
-                start = s.float("at", positive=True)
+                start = s.float("at", positive=True, high=BOUND)
                 if start <= phases[-1].start:
                     raise InputError(f"{s.where}.at: switch times must increase, got {start:g}")
                 offsets = _shape(s, n, base)
@@ -123,11 +125,11 @@ class FormationPlan:
 
 def _shape(t: Table, n: int, base: Path | None) -> Positions:
     name = t.str("shape", choices=SHAPES)
-    size = t.float("size", 1.0 if name == "points" else None, positive=True)
+    size = t.float("size", 1.0 if name == "points" else None, positive=True, high=BOUND)
     if size is None:
         raise InputError(f"{t.where}.size: missing")
-    rotation = np.deg2rad(t.float("rotation", 0.0))
-    sides = t.int("sides", 0, low=3) if name == "polygon" else 0
+    rotation = np.deg2rad(t.float("rotation", 0.0, low=-BOUND, high=BOUND))
+    sides = t.int("sides", 0, low=3, high=MAX_SIDES) if name == "polygon" else 0
     points = None
     if name == "points":
         if t.has("file") == t.has("points"):
@@ -138,7 +140,8 @@ def _shape(t: Table, n: int, base: Path | None) -> Positions:
             raw = t.raw("points")
             if not isinstance(raw, list) or len(raw) != n:
                 raise InputError(f"{t.where}.points: expected {n} [x, y] pairs")
-            points = np.stack([check_vector(p, f"{t.where}.points[{i}]", 2) for i, p in enumerate(raw)])
+            points = np.stack([check_vector(p, f"{t.where}.points[{i}]", 2, bound=BOUND)
+                               for i, p in enumerate(raw)])
     elif t.has("file") or t.has("points"):
         raise InputError(f"{t.where}.{'file' if t.has('file') else 'points'}: only for shape = \"points\"")
     if name == "polygon" and not t.has("sides"):
@@ -160,7 +163,7 @@ def read_points_csv(path: Path, n: int) -> Positions:
         for j, c in enumerate(r):
             if not _is_number(c):
                 raise InputError(f"{path}: row {i + 1}: {c!r} is not a number")
-            pts[i, j] = check_number(float(c), f"{path}: row {i + 1}")
+            pts[i, j] = check_number(float(c), f"{path}: row {i + 1}", low=-BOUND, high=BOUND)
     return pts
 
 
@@ -173,7 +176,7 @@ def _is_number(text: str) -> bool:
 
 
 def _path(t: Table, centre: Vector) -> CentroidPath:
-    velocity = t.vector("velocity", 2, [0.0, 0.0])
+    velocity = t.vector("velocity", 2, [0.0, 0.0], bound=BOUND)
     if not t.has("path"):
         return CentroidPath("velocity", velocity=velocity)
     if np.any(velocity):
@@ -182,23 +185,24 @@ def _path(t: Table, centre: Vector) -> CentroidPath:
     kind = p.str("kind", choices=PATHS)
     kw: dict = {}
     if kind == "velocity":
-        kw["velocity"] = p.vector("velocity", 2)
+        kw["velocity"] = p.vector("velocity", 2, bound=BOUND)
     elif kind == "waypoints":
         raw = p.raw("points")
         if not isinstance(raw, list) or not raw:
             raise InputError(f"{p.where}.points: expected a non-empty list of [x, y]")
-        kw["points"] = np.stack([check_vector(q, f"{p.where}.points[{i}]", 2) for i, q in enumerate(raw)])
-        kw["speed"] = p.float("speed", positive=True)
+        kw["points"] = np.stack([check_vector(q, f"{p.where}.points[{i}]", 2, bound=BOUND)
+                                 for i, q in enumerate(raw)])
+        kw["speed"] = p.float("speed", positive=True, high=BOUND)
         kw["start"] = centre
     elif kind == "circle":
-        kw["radius"] = p.float("radius", positive=True)
-        kw["period"] = p.float("period")
-        if kw["period"] == 0:
-            raise InputError(f"{p.where}.period: must not be 0")
+        kw["radius"] = p.float("radius", positive=True, high=BOUND)
+        kw["period"] = p.float("period", low=-BOUND, high=BOUND)
+        if abs(kw["period"]) < 0.01:
+            raise InputError(f"{p.where}.period: must be at least 0.01 s either way, got {kw['period']:g}")
         kw["phase"] = np.deg2rad(p.float("phase", 0.0))
     elif kind == "lissajous":
-        kw["amplitude"] = p.vector("amplitude", 2, nonnegative=True)
-        kw["frequency"] = p.vector("frequency", 2, nonnegative=True)
+        kw["amplitude"] = p.vector("amplitude", 2, nonnegative=True, bound=BOUND)
+        kw["frequency"] = p.vector("frequency", 2, nonnegative=True, bound=100.0)
         kw["phase"] = np.deg2rad(p.float("phase", 90.0))
     p.done()
     return CentroidPath(kind, **kw)

@@ -70,11 +70,11 @@ class SafetySpec:
         obstacles = tuple(ObstacleSpec.from_table(o) for o in t.tables("obstacles")) \
             if t.has("obstacles") else ()
         spec = cls(enabled=t.bool("enabled", d.enabled),
-                   distance=t.float("distance", d.distance, positive=True),
-                   margin=t.float("margin", None, nonnegative=True),
-                   gamma=t.float("gamma", d.gamma, positive=True),
+                   distance=t.float("distance", d.distance, positive=True, high=COORD_MAX),
+                   margin=t.float("margin", None, nonnegative=True, high=COORD_MAX),
+                   gamma=t.float("gamma", d.gamma, positive=True, high=GAIN_MAX),
                    speed_fraction=t.float("speed_fraction", d.speed_fraction, positive=True, high=1.0),
-                   sidestep=t.float("sidestep", d.sidestep, nonnegative=True),
+                   sidestep=t.float("sidestep", d.sidestep, nonnegative=True, high=GAIN_MAX),
                    obstacles=obstacles)
         t.done()
         return spec

@@ -533,11 +533,19 @@ def stage_clock(times: dict[str, list[float]]):
     return instrument
 
 
-def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Target):
+def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Target | None,
+                      safety: bool | None = None, baseline: str | None = None,
+                      max_duration: float | None = None):
+    """`safety`: the scenario's [safety] filter on or off (None: as it is);
+    `max_duration`: simulated seconds at most per run (the largest scenarios)."""
     @case(name)
     def run(b: Budget) -> list[Figure]:
         from visform.sim import loop
         s = _scenario(scenario_name)
+        if safety is not None:
+            s = replace(s, safety=replace(s.safety, enabled=safety))
+        if max_duration is not None:
+            s = s.with_overrides(duration=min(max_duration, s.timing.duration))
         if s.plane == "image":
             import visform.sim.camera_sensing  # noqa: F401  (skip cleanly while it cannot load)
         if effects == "off":
@@ -565,8 +573,10 @@ def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Targe
         note = f"{s.timing.duration:g} s simulated, n={s.n}"
         if s.plane == "image":
             note += f", effects {effects}"
+        if safety is not None:
+            note += f", barrier filter {'on' if safety else 'off'}"
         figs = [Figure(name, "x", tuple(cpu), lower_is_better=False, target=target, note=note,
-                       wall=tuple(wall))]
+                       wall=tuple(wall), baseline=baseline)]
         steps = sm["steps"]
         for stage, calls in times.items():
             if calls:
@@ -582,6 +592,66 @@ _closed_loop_case("closed_loop.paper_sim1", "paper-sim1", "n/a", Target(">=", 50
 _closed_loop_case("closed_loop.paper_experiment.effects", EXPERIMENT, "on", Target(">=", 30))
 _closed_loop_case("closed_loop.paper_experiment.no_effects", EXPERIMENT, "off", Target(">=", 100))
 _closed_loop_case("closed_loop.formation_22", "formation-22", "n/a", Target(">=", 30))
+_closed_loop_case("closed_loop.formation_22.safety", "formation-22", "n/a", Target(">=", 30),
+                  safety=True, baseline="closed_loop.formation_22")
+_closed_loop_case("closed_loop.grid_to_ring_100.no_safety", "grid-to-ring-100", "n/a", None,
+                  safety=False, max_duration=20.0)
+_closed_loop_case("closed_loop.grid_to_ring_100.safety", "grid-to-ring-100", "n/a", Target(">=", 5),
+                  safety=True, baseline="closed_loop.grid_to_ring_100.no_safety", max_duration=20.0)
+
+
+@case("safety_filter.n100")
+def _safety_filter(b: Budget) -> list[Figure]:
+    """The barrier filter alone at n = 100: the QP's inputs of a grid-to-ring-100
+    run (its first 20 s, where the robots crowd), replayed in order on a fresh
+    filter (warm starts as in the run), beside the control step without it."""
+    from visform.formation.controller import control_step
+    from visform.sim import loop
+    from visform.sim.safety import SafetyFilter
+    s = _scenario("grid-to-ring-100")
+    s = s.with_overrides(duration=min(20.0, b.loop_duration or 20.0))
+    calls: list[tuple] = []
+
+    def record(parts) -> None:
+        f = parts.safety
+        inner = f.qp.filter
+
+        def keep(p, xr, v):
+            calls.append((p.copy(), np.array(xr, copy=True), np.array(v, copy=True)))
+            return inner(p, xr, v)
+        f.qp.filter = keep
+    with tempfile.TemporaryDirectory() as d:
+        loop.run(s, Path(d), video=False, progress=False, figures=False, instrument=record)
+    replay = SafetyFilter(s).qp
+    it = iter(())
+
+    def one():
+        nonlocal it
+        try:
+            args = next(it)
+        except StopIteration:
+            replay.__init__(s.n, replay.distance, replay.gamma, replay.arena, replay.obstacles,
+                            sidestep_gain=replay.sidestep_gain)
+            it = iter(calls)
+            args = next(it)
+        return replay.filter(*args)
+    laws = _laws(s.n)
+    slots = s.formation.at(0.0)
+    kg, a = s.controller.kg, s.controller.a
+    states = [(p, np.zeros(s.n), np.zeros(s.n), np.zeros(s.n)) for p, _, _ in calls]
+    k = [0]
+
+    def control():
+        p, phi, v, w = states[k[0] % len(states)]
+        k[0] += 1
+        return control_step(laws, p, phi, v, w, slots[0], slots[1], kg, a)[0]
+    t_filter, t_control = per_call_many([one, control], b)
+    active = replay.stats.active_steps / max(replay.stats.steps, 1)
+    note = f"{len(calls)} steps of grid-to-ring-100 replayed, {100 * active:.0f} % needing the QP"
+    return [times_ms("safety_filter.n100", t_filter, target=Target("<=", 1.0), note=note,
+                     baseline="control_step.n100.no_filter"),
+            times_ms("control_step.n100.no_filter", t_control,
+                     note="formation law + robot laws, n = 100, the same states")]
 
 
 # -- cases: offline tracking -----------------------------------------------------------------
