@@ -281,11 +281,13 @@ def summarise(s: Scenario, log: RunLog, wall: float, interrupted: bool, extra: d
     return summary
 
 
-def path_length(truth: np.ndarray) -> float:
-    """Total distance (m) the robots' centres travelled, from the true poses (T, n, 3)."""
+def path_length(truth: np.ndarray) -> float | None:
+    """Total distance (m) the robots' centres travelled, from the true poses (T, n, 3)
+    (None where the truth is not known: a live run)."""
     if len(truth) < 2:
         return 0.0
-    return float(np.sum(np.linalg.norm(np.diff(truth[:, :, :2], axis=0), axis=2)))
+    total = float(np.sum(np.linalg.norm(np.diff(truth[:, :, :2], axis=0), axis=2)))
+    return total if np.isfinite(total) else None
 
 
 def write_figures(s: Scenario, log: RunLog, out: Path, slots: SlotAssignment | None = None) -> None:
