@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -224,3 +225,26 @@ def test_track_with_a_bad_markers_file_exits_2(tmp_path, capsys, marker, field):
     assert main(["track", str(clean), "--markers", str(path), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and field in err[0] and str(path) in err[0]
+
+
+def test_a_ball_against_a_robot_is_not_the_robot_with_the_ball_colour():
+    # an orange ball (its colour falls in the orange-red ID class) touching robot 1's
+    # body all round; robot 2 (orange-red ID, the same team colour) is not on the floor
+    from visform.camera.homography import project
+    from visform.camera.scene import BALL_R, BALL_RGB
+
+    colours = [(CYAN, TEAM), (RED, TEAM)]
+    pose = np.array([[0.0, 0.0, 0.6]])
+    _, frame, (uv, _, _) = _scene(DOTS, pose, colours)
+    scale = 500.0                                                # px/m of CAMERA
+    for a in np.linspace(0, 2 * np.pi, 12, endpoint=False):
+        at = pose[0, :2] + (0.0375 * np.sqrt(2) * 0.8 + BALL_R) * np.array([np.cos(a), np.sin(a)])
+        img = frame.copy()
+        c = project(CAMERA.homography(), at[None])[0]
+        cv2.circle(img, (int(round(c[0] * 16)), int(round(c[1] * 16))), int(round(BALL_R * scale * 16)),
+                   BALL_RGB[::-1], -1, cv2.LINE_AA, 4)
+        for H in (CAMERA.homography(), None):
+            tracker = make_tracker(_robots(colours), CAMERA.size, DOTS, H)
+            d = tracker.update(img)
+            assert d.detected.tolist() == [True, False], (a, H is None)
+            assert np.hypot(*(d.uv[0] - uv[0])) < POS_PX

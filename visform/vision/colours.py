@@ -29,6 +29,7 @@ Image = NDArray[np.uint8]      # (..., 3) BGR
 BITS = 5
 CLUTTER = 255                  # lookup value of bright colours of no class (see ColourClasses.lut)
 CLUTTER_CHROMA = 0.08          # ... farther than this from grey and the background in chromaticity
+CLUTTER_VALUE = 60             # ... brightest channel at least this and twice min_value
 _SHIFT = 8 - BITS
 
 
@@ -174,7 +175,7 @@ class ColourClasses:
               & (cells.max(axis=1) >= self.min_value))
         table = np.where(ok, nearest + 1, 0).astype(np.uint8)
         if clutter:
-            bright = cells.max(axis=1) >= self.min_value
+            bright = cells.max(axis=1) >= max(2 * self.min_value, CLUTTER_VALUE)   # not dark noise
             plain = d[:, len(self.rgb):].min(axis=1) <= CLUTTER_CHROMA      # near grey or the background
             table[~ok & bright & ~plain] = CLUTTER
         return table

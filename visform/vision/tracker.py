@@ -117,7 +117,7 @@ class TrackerParams:
     learn_rate: float = 0.3           # EMA weight of a new measurement of spacing, area, extent
     # models other than bars (no dark body between the marks to check):
     size_lo: float = 0.35             # acquisition: a mark's area at least this fraction of the expected
-    size_hi: float = 1.6              # ... and at most this multiple (expected: learned, else the model in px)
+    size_hi: float = 2.0              # ... and at most this multiple (expected: learned, else the model in px)
     mark_area_tol: float = 1.8        # front / back area within the model's ratio x/÷ this
     round_axis: float = 2.5           # a disc's larger second moment at most this multiple of the smaller
     clutter_fraction: float = 0.3     # other coloured pixels around a pair, at most this fraction of its area
