@@ -248,3 +248,28 @@ def test_a_ball_against_a_robot_is_not_the_robot_with_the_ball_colour():
             d = tracker.update(img)
             assert d.detected.tolist() == [True, False], (a, H is None)
             assert np.hypot(*(d.uv[0] - uv[0])) < POS_PX
+
+
+def test_track_takes_model_and_region_from_the_calibration_file(tmp_path):
+    # frames of two dots robots; the markers file has colours only; the calibration
+    # file's [markers] gives the model and its [roi] the left half
+    from visform.apps.cli import main
+    from visform.calibrate.file import write_table
+
+    colours = [(CYAN, TEAM), (RED, TEAM)]
+    _, frame, (uv, _, _) = _scene(DOTS, [[-0.3, 0.0, 0.0], [0.3, 0.0, 1.0]], colours)
+    (tmp_path / "frames").mkdir()
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / "frames" / f"{k:04d}.png"), frame)
+    markers = tmp_path / "m.json"
+    markers.write_text(json.dumps({"robots": [{"id": i + 1, "front": list(f), "back": list(b)}
+                                              for i, (f, b) in enumerate(colours)]}))
+    cal = tmp_path / "rig.toml"
+    write_table(cal, "markers", DOTS.to_table())
+    write_table(cal, "roi", {"polygon": [[0, 0], [320, 0], [320, 480], [0, 480]]})
+    out = tmp_path / "out"
+    assert main(["track", str(tmp_path / "frames"), "--markers", str(markers), "--calibration", str(cal),
+                 "--out", str(out)]) == 0
+    rows = [line.split(",") for line in (out / "poses.csv").read_text().splitlines()[1:]]
+    assert [(r[2], r[3]) for r in rows] == [("1", "1"), ("2", "0")] * 3
+    assert abs(float(rows[0][4]) - uv[0, 0]) < POS_PX

@@ -37,9 +37,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.common.errors import InputError
-from visform.common.specs import MarkerGeometry
 from visform.common.tables import Table, load_csv_rows, load_toml
-from visform.io.markers import read_markers, read_roi
+from visform.io.markers import calibration_marker, calibration_roi, read_markers, read_roi
 from visform.io.sources import Source, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
 from visform.vision.colours import ColourClasses
 from visform.vision.tracker import Detections
@@ -126,12 +125,7 @@ def _roi(args: argparse.Namespace, cal, size: tuple[int, int]) -> NDArray | None
             except ValueError:
                 raise InputError(f"{args.roi}: line {line}: u, v must be numbers, got {r!r}") from None
         return read_roi(pts, str(args.roi), size)
-    if cal is not None and cal.roi is not None:
-        t = Table(cal.roi, f"{cal.path}: roi")
-        roi = read_roi(t.raw("polygon"), f"{t.where}.polygon", size)
-        t.done()
-        return roi
-    return None
+    return calibration_roi(cal, size)
 
 
 def _homography(args: argparse.Namespace, source: Source) -> NDArray | None:
@@ -173,8 +167,7 @@ def track_command(args: argparse.Namespace) -> int:
         from visform.calibrate.file import read_calibration
 
         cal = read_calibration(args.calibration)
-        if cal.markers is not None:
-            model = MarkerGeometry.from_table(Table(cal.markers, f"{cal.path}: markers"))
+        model = calibration_marker(cal) or model
     if args.markers:
         markers = read_markers(args.markers)
         robots, model = markers.robots, markers.model or model

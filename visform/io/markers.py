@@ -77,6 +77,23 @@ def read_roi(value: Any, where: str, size: tuple[int, int]) -> NDArray[np.float6
     return pts
 
 
+def calibration_marker(cal) -> MarkerGeometry | None:
+    """The marker model of a calibration file's ``[markers]`` (None without one)."""
+    if cal is None or cal.markers is None:
+        return None
+    return MarkerGeometry.from_table(Table(cal.markers, f"{cal.path}: markers"))
+
+
+def calibration_roi(cal, size: tuple[int, int]) -> NDArray[np.float64] | None:
+    """The region of interest of a calibration file's ``[roi] polygon`` (None without one)."""
+    if cal is None or cal.roi is None:
+        return None
+    t = Table(cal.roi, f"{cal.path}: roi")
+    roi = read_roi(t.raw("polygon"), f"{t.where}.polygon", size)
+    t.done()
+    return roi
+
+
 def tracker_options(model: MarkerGeometry | None, H: NDArray | None, size: tuple[int, int],
                     roi: NDArray | None = None) -> dict:
     """The Tracker's keyword arguments for a marker model (None: bars, as

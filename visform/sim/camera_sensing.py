@@ -26,6 +26,7 @@ from visform.estimation.jacobian import (
     homography_jacobians,
     image_rates,
 )
+from visform.io.markers import calibration_marker, calibration_roi
 from visform.report.overlay import draw_overlay, open_writer
 from visform.sim.faults.camera import DeliveryFaults, SceneFaults
 from visform.sim.perception import Perception
@@ -188,11 +189,12 @@ def estimators(s: Scenario, calibration, size: tuple[int, int]) -> tuple[Percept
     est, dt = s.estimation, s.timing.control_dt
     J_v0, J_phi0 = jacobian_priors(s, calibration)
     robots = [MarkerColours(r.id, r.front, r.back) for r in s.robots]
-    # other marker models than bars: their sizes in px only from a calibration's homography (not the truth)
-    model = None if s.markers.model == "bars" else s.markers
+    # the calibration's [markers], else the scenario's other than bars; mark sizes in px only from a
+    # calibration's homography (never the truth); the calibration's [roi], if any
+    model = calibration_marker(calibration) or (None if s.markers.model == "bars" else s.markers)
     H = calibration.camera.homography if model is not None and calibration and calibration.camera else None
     perception = Perception(robots, size, dt, est, colour_classes=classes_from_calibration(calibration),
-                            homography=H, marker=model)
+                            homography=H, marker=model, roi=calibration_roi(calibration, size))
     models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in s.robots])
     jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=J_v0, J_phi0=J_phi0, settings=est.jacobian,
                                  match_gains=perception.filter.speed_turn_gains(),
