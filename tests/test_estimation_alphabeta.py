@@ -176,3 +176,30 @@ def test_world_plane_units():
 def test_unstable_gains_rejected():
     with pytest.raises(ValueError):
         PoseFilter(2, DT, 1.5, 1.5)
+
+
+def test_gh_step_is_filterpys_bit_for_bit():
+    """GH is filterpy.gh.GHFilter's update written out (filterpy, a test
+    dependency, is the reference): 50 steps of (4, 3) states, equal bit for bit."""
+    from filterpy.gh import GHFilter
+
+    from visform.estimation.alphabeta import GH
+    rng = np.random.default_rng(11)
+    x0, dx0 = rng.standard_normal((4, 3)), rng.standard_normal((4, 3))
+    g, h = np.array([0.5, 0.5, 0.3]), np.array([0.15, 0.15, 0.05])
+    ours = GH(x0.copy(), dx0.copy(), 1 / 30, g, h)
+    ref = GHFilter(x=x0.copy(), dx=dx0.copy(), dt=1 / 30, g=g, h=h)
+    for _ in range(50):
+        z = rng.standard_normal((4, 3)) * 100
+        a, b = ours.update(z), ref.update(z)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+
+
+@pytest.mark.parametrize("x", [0.05, 0.3, 0.5, 0.77, 0.95])
+def test_gain_rules_are_filterpys_bit_for_bit(x):
+    from filterpy.gh import benedict_bornder_constants, critical_damping_parameters
+
+    from visform.estimation.alphabeta import gains_benedict_bordner, gains_critically_damped
+    assert gains_critically_damped(x) == tuple(critical_damping_parameters(x, order=2))
+    assert gains_benedict_bordner(x) == tuple(benedict_bornder_constants(x))

@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=_nonnegative_int, metavar="N", help="random seed")
     run.add_argument("--view", type=_port, metavar="PORT",
                      help="serve the live view on 127.0.0.1:PORT (0: any) and run in real time")
+    run.add_argument("--log-format", choices=("csv", "npz"), default="csv",
+                     help="log.csv (default) or log.npz (one float64 array per column, same names)")
+    run.add_argument("--log-every", type=_positive_int, default=1, metavar="K",
+                     help="log every K-th control step (default 1: every step)")
     run.set_defaults(handler="visform.apps.run:run_command")
 
     scen = sub.add_parser("scenarios", help="list the built-in scenarios")

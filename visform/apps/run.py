@@ -56,7 +56,8 @@ def run_command(args) -> int:
     # SIGTERM before the loop starts is Ctrl-C (cli.main); inside it, run() ends the step first.
     try:
         result = run(s, out, video=not args.no_video, record=args.record, calibration=calibration,
-                     instrument=None if view is None else viewed(view, s.timing.control_dt))
+                     instrument=None if view is None else viewed(view, s.timing.control_dt),
+                     log_format=args.log_format, log_every=args.log_every)
     finally:
         if view is not None:
             view.close()

@@ -4,8 +4,9 @@ Sources (visform.io.sources) are iterables of ``(frame_index, t seconds, BGR
 frame)`` with a `size` (width, height) and a nominal `fps`: video files, image
 folders, labelled-frames dataset folders and live cameras (``cam:N``).
 
-Outputs, all flushed as written so that a fault or an interrupt keeps every
-frame tracked before it:
+Outputs, written in whole frames and flushed at least every FLUSH_S seconds
+and at the end, so that a fault or an interrupt keeps every frame tracked
+before it:
 
 - ``OUT/poses.csv`` as the spec fixes it, one row per frame and robot; with a
   homography (``--calibration``'s ``[camera]``, else a dataset's meta.json) the
@@ -17,6 +18,8 @@ frame tracked before it:
   filtered image positions for px, their world positions for m),
   ``OUT/errors.png`` and ``OUT/trajectories.png``, as the seed's Figs. 10-11.
 
+Frames are decoded in a reader thread running ahead of the tracker
+(visform.io.read_ahead), in order, so decoding overlaps tracking.
 The filter steps at the nominal frame period; when a frame's time says frames
 were dropped, it coasts over the missing periods first, so its rates stay true.
 Exit status: a truncated or corrupt file is an InputError (2) raised after the
@@ -30,6 +33,7 @@ import argparse
 import csv
 import math
 import sys
+import time
 from pathlib import Path
 from typing import Sequence
 
@@ -39,6 +43,7 @@ from numpy.typing import NDArray
 from visform.common.errors import InputError
 from visform.common.tables import Table, load_csv_rows, load_toml
 from visform.io.markers import calibration_marker, calibration_roi, read_markers, read_roi
+from visform.io.read_ahead import read_ahead
 from visform.io.sources import Source, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
 from visform.vision.colours import ColourClasses
 from visform.vision.tracker import Detections
@@ -49,6 +54,7 @@ Poses = NDArray[np.float64]  # (n, 3)
 POSES_HEADER = ("frame", "t", "robot", "detected", "u", "v", "heading",
                 "u_f", "v_f", "heading_f", "du", "dv", "dheading")
 WORLD_COLUMNS = ("x", "y", "theta", "x_f", "y_f", "theta_f")
+FLUSH_S = 0.5   # wall seconds between flushes of the CSV outputs (a flush can cost more than a frame)
 
 
 def load_colour_classes(path: str | Path) -> ColourClasses | None:
@@ -67,14 +73,32 @@ def _num_world(x: float) -> str:
     return "" if not math.isfinite(x) else f"{x:.6f}"
 
 
-class PosesWriter:
-    """Writes poses.csv rows, flushing after every frame; `world` adds the
+class _Flushing:
+    """A CSV file flushed at most every FLUSH_S seconds, and when closed."""
+
+    def __init__(self, path: Path):
+        self.fh = path.open("w", newline="", encoding="utf-8")
+        self.csv = csv.writer(self.fh)
+        self._flushed = time.monotonic()
+
+    def _written(self) -> None:
+        now = time.monotonic()
+        if now - self._flushed > FLUSH_S:
+            self.fh.flush()
+            self._flushed = now
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+class PosesWriter(_Flushing):
+    """Writes poses.csv rows, a whole frame at a time; `world` adds the
     WORLD_COLUMNS after the spec's."""
 
     def __init__(self, path: Path, ids: Sequence[int], world: bool = False):
-        self.fh = path.open("w", newline="", encoding="utf-8")
-        self.csv = csv.writer(self.fh)
+        super().__init__(path)
         self.csv.writerow(POSES_HEADER + (WORLD_COLUMNS if world else ()))
+        self.fh.flush()
         self.ids = list(ids)
 
     def write(self, frame: int, t: float, det: Detections, pose_f: NDArray, rates: NDArray,
@@ -88,27 +112,20 @@ class PosesWriter:
             rows.append([frame, f"{t:.6f}", rid, int(d), *raw,
                          *(_num(x) for x in pose_f[i]), *(_num(x) for x in rates[i]), *extra])
         self.csv.writerows(rows)   # one call: an interrupt never leaves half a frame
-        self.fh.flush()
-
-    def close(self) -> None:
-        self.fh.close()
+        self._written()
 
 
-class ErrorsWriter:
-    """errors.csv: ``frame,t,e1..e{2n}``, flushed per frame; keeps the arrays for the figures."""
+class ErrorsWriter(_Flushing):
+    """errors.csv: ``frame,t,e1..e{2n}``, a row per frame."""
 
     def __init__(self, path: Path, n: int):
-        self.fh = path.open("w", newline="", encoding="utf-8")
-        self.csv = csv.writer(self.fh)
+        super().__init__(path)
         self.csv.writerow(["frame", "t", *(f"e{k}" for k in range(1, 2 * n + 1))])
         self.fh.flush()
 
     def write(self, frame: int, t: float, e: NDArray) -> None:
         self.csv.writerow([frame, f"{t:.6f}", *("" if not math.isfinite(x) else f"{x:.9g}" for x in e)])
-        self.fh.flush()
-
-    def close(self) -> None:
-        self.fh.close()
+        self._written()
 
 
 def _roi(args: argparse.Namespace, cal, size: tuple[int, int]) -> NDArray | None:
@@ -200,7 +217,8 @@ def track_command(args: argparse.Namespace) -> int:
     frames = seen = 0
     fault: InputError | None = None
     interrupted = False
-    bar = tqdm(source, total=source.frames, disable=not sys.stderr.isatty(), unit="frame", desc="track",
+    decoded = read_ahead(source)       # the next frames decode while this one is tracked
+    bar = tqdm(decoded, total=source.frames, disable=not sys.stderr.isatty(), unit="frame", desc="track",
                leave=False)
     try:
         t_prev = None
@@ -232,6 +250,7 @@ def track_command(args: argparse.Namespace) -> int:
         interrupted = True
     finally:
         bar.close()
+        decoded.close()
         writer.close()
         if errors is not None:
             errors.close()

@@ -1,9 +1,16 @@
 """Alpha-beta (g-h) filtering of robot poses, vectorised over robots.
 
-One :class:`filterpy.gh.GHFilter` carries all the (n, 3) states ``[u, v, heading]``
+One :class:`GH` state carries all the (n, 3) states ``[u, v, heading]``
 (pixels and image radians, or metres and radians on the world plane): a
 constant-velocity predictor corrected by ``g`` times the residual in position
 and ``h / dt`` times it in rate.
+
+filterpy is the reference, not an import: the g-h step and the critically
+damped and Benedict-Bordner gain rules below are filterpy's ``gh.GHFilter.update``,
+``critical_damping_parameters`` and ``benedict_bornder_constants`` operation
+for operation (bit-identical, tested against filterpy), written out because
+importing filterpy loads all of scipy.stats -- 70 MB, more than a camera run's
+own working memory -- for these few lines.
 
 Heading residuals are angle-aware: the filter is fed the measurement unwrapped
 to the prediction, ``z' = x_pred + wrap(z - x_pred)``, so a jump across +-pi is
@@ -33,7 +40,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.gh import GHFilter, benedict_bornder_constants, critical_damping_parameters
 from numpy.typing import ArrayLike, NDArray
 
 from visform.common.angles import wrap_angle as wrap
@@ -50,20 +56,18 @@ HEADING = 2  # column of the angle
 def gains_critically_damped(theta: float) -> tuple[float, float]:
     """Critically damped g-h gains ``(1 - theta^2, (1 - theta)^2)``, 0 < theta < 1
     (larger theta: longer memory, more smoothing, more lag): filterpy's
-    ``critical_damping_parameters``."""
+    ``critical_damping_parameters(theta, order=2)``."""
     if not 0.0 < theta < 1.0:
         raise ValueError(f"theta must be in (0, 1), got {theta}")
-    g, h = critical_damping_parameters(theta, order=2)
-    return float(g), float(h)
+    return float(1. - theta**2), float((1. - theta)**2)
 
 
 def gains_benedict_bordner(g: float) -> tuple[float, float]:
     """Benedict-Bordner gains ``(g, g^2 / (2 - g))``, 0 < g < 1: filterpy's
-    ``benedict_bornder_constants``."""
+    ``benedict_bornder_constants(g)``."""
     if not 0.0 < g < 1.0:
         raise ValueError(f"g must be in (0, 1), got {g}")
-    g, h = benedict_bornder_constants(g)
-    return float(g), float(h)
+    return float(g), float(g**2 / (2. - g))
 
 
 def gains_kalata(sigma_accel: float, sigma_meas: float, dt: float) -> tuple[float, float]:
@@ -130,6 +134,21 @@ class FilteredPoses:
                        # rates need a few 1/h steps to settle after that
 
 
+class GH:
+    """The g-h filter's state and step (filterpy's ``GHFilter.update``): x, dx
+    arrays of any one shape, per-column gains g, h, step dt."""
+
+    def __init__(self, x: NDArray, dx: NDArray, dt: float, g: NDArray, h: NDArray):
+        self.x, self.dx, self.dt, self.g, self.h = x, dx, dt, g, h
+
+    def update(self, z: NDArray) -> tuple[NDArray, NDArray]:
+        x_prediction = self.x + (self.dx * self.dt)
+        y = z - x_prediction
+        self.dx = self.dx + self.h * y / self.dt
+        self.x = x_prediction + self.g * y
+        return self.x, self.dx
+
+
 class PoseFilter:
     """g-h filter of n robots' poses at a fixed step `dt` (s).
 
@@ -144,7 +163,7 @@ class PoseFilter:
         if np.any(g <= 0) or np.any(h <= 0) or np.any(2 * g + h >= 4):
             raise ValueError(f"unstable g-h gains g={g}, h={h} (need g, h > 0, 2g + h < 4)")
         self.n, self.dt, self.max_coast = n, float(dt), float(max_coast)
-        self.gh = GHFilter(x=np.zeros((n, 3)), dx=np.zeros((n, 3)), dt=self.dt, g=g.copy(), h=h.copy())
+        self.gh = GH(np.zeros((n, 3)), np.zeros((n, 3)), self.dt, g.copy(), h.copy())
         self.started = np.zeros(n, dtype=bool)
         self.age = np.full(n, np.inf)
         self.track_age = np.full(n, np.inf)

@@ -27,14 +27,12 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from tqdm import tqdm
 
 from visform.common.errors import InputError
 from visform.common.types import Voltages
 from visform.formation.error_model import formation_error
 from visform.formation.plan import SlotAssignment
-from visform.io.runlog import RunLog, settle_time
-from visform.report.figures import errors_figure, trajectories_figure
+from visform.io.runlog import LOG_FORMATS, RunLog
 from visform.sim.actuation import Actuation, WorldActuation
 from visform.sim.controller import Controller, SeedController
 from visform.sim.faults.recovery import fault_records, true_deviations
@@ -64,11 +62,16 @@ class Parts:
 
 def build_parts(s: Scenario, out: Path, video: bool = True, record: str | None = None,
                 calibration=None, controller: Controller | None = None,
-                sensing: Callable[[Scenario, World], Sensing] | None = None) -> Parts:
+                sensing: Callable[[Scenario, World], Sensing] | None = None,
+                log_format: str = "csv", log_every: int = 1) -> Parts:
     """The default parts for scenario `s`: its world, ideal or camera sensing,
     the seed's controller (or `controller`), the voltage guard and the world's
     motors wrapped in the scenario's world faults, and the log `out`/log.csv.
     `sensing`, if given, builds the sensing from the scenario and the world instead."""
+    if log_format not in LOG_FORMATS:
+        raise InputError(f"--log-format {log_format}: expected one of {', '.join(LOG_FORMATS)}")
+    if not (isinstance(log_every, int) and log_every >= 1):
+        raise InputError(f"--log-every {log_every}: expected a whole number of control steps >= 1")
     world = World.from_scenario(s)
     dropped: dict = {}
     if sensing is not None:
@@ -90,8 +93,10 @@ def build_parts(s: Scenario, out: Path, video: bool = True, record: str | None =
     actuation: Actuation = WorldActuation(world)
     if s.faults.of("push", "motor", "collision"):
         actuation = FaultyActuation(actuation, s.faults, s.robots)
-    return Parts(world, sense, controller, actuation, VoltageGuard(s.controller.u_max),
-                 RunLog(out / "log.csv", s.n), dropped, safety)
+    # fault recovery and the safety report read every step: those runs keep their whole history
+    log = RunLog(out / f"log.{log_format}", s.n, every=log_every,
+                 keep_all=bool(s.faults.faults) or safety is not None)
+    return Parts(world, sense, controller, actuation, VoltageGuard(s.controller.u_max), log, dropped, safety)
 
 
 @dataclass
@@ -115,8 +120,6 @@ class ClosedLoop:
         self.s, self.parts, self.log = s, parts, parts.log
         self.dt = s.timing.control_dt
         self.k = 0
-        self.flags: list[tuple[np.ndarray, np.ndarray]] = []    # per step: coasting, stale
-        self._none = np.zeros(s.n, bool)
         self._no_truth = np.full((s.n, 3), np.nan)
         self.log_extra = log_extra
         self.slots = SlotAssignment(s.formation)     # robots to formation slots, per phase
@@ -129,13 +132,12 @@ class ClosedLoop:
         e = formation_error(m.pose[:, :2], desired[0])
         u = p.controller.voltages(t, m, desired) if voltages is None else voltages
         u = p.guard(u, m.stale)   # last: non-finite -> 0 V, |u| <= u_max, long unseen -> 0 V
-        self.flags.append((self._none if m.coasting is None else m.coasting,
-                           self._none if m.stale is None else m.stale))
         truth = self._no_truth if p.world is None else p.world.poses    # before the world moves on
         p.sensing.applied(u)
         self.k += 1
         p.actuation.apply(u, t, self.k * self.dt)
-        self.log.write(t, truth, m.pose, u, e, () if self.log_extra is None else self.log_extra())
+        self.log.write(t, truth, m.pose, u, e, () if self.log_extra is None else self.log_extra(),
+                       m.coasting, m.stale)
         return StepRecord(t, m, u, e)
 
     def close(self) -> dict:
@@ -144,29 +146,29 @@ class ClosedLoop:
         self.log.close()
         extra = p.sensing.close()
         extra.update(p.actuation.close())
-        arr = self.log.arrays()
-        extra.update(self._fault_report(arr["t"], arr["truth"]))
+        extra.update(self._fault_report())
         extra.update(p.guard.report())
         extra.update(self.slots.report())
-        extra["path_length_m"] = path_length(arr["truth"])
+        log = self.log
+        extra["path_length_m"] = log.path_length if np.isfinite(log.path_length) else None
         if p.world is not None:
             extra["contacts"] = dict(p.world.contacts)
-        if len(arr["t"]):
+        if log.t_last is not None:
             err = float(np.max(np.linalg.norm(
-                arr["measured"][-1, :, :2] - self.slots.at(float(arr["t"][-1]))[0], axis=1)))
+                log.measured_last[:, :2] - self.slots.at(log.t_last)[0], axis=1)))
             extra["slot_error_final_max"] = err if np.isfinite(err) else None
-        if p.safety is not None:
+        if p.safety is not None:         # the log kept every step of a safety run
             H = self.s.camera.homography() if self.s.plane == "image" else None   # the true camera: the record only
             extra["safety"] = {**p.safety.report(), **truth_report(
-                arr["truth"], self.s.safety.obstacles, body_radius(self.s.markers), H)}
+                log.arrays()["truth"], self.s.safety.obstacles, body_radius(self.s.markers), H)}
         return extra
 
-    def _fault_report(self, t: np.ndarray, truth: np.ndarray) -> dict:
-        s, n = self.s, self.s.n
-        coast = np.array([c for c, _ in self.flags], bool).reshape(-1, n)
-        stale = np.array([st for _, st in self.flags], bool).reshape(-1, n)
+    def _fault_report(self) -> dict:
+        s, log = self.s, self.log
         out: dict = {}
-        if s.faults.faults:
+        if s.faults.faults:       # the log kept every step of a fault run
+            arr = log.arrays()
+            t, truth, coast, stale = arr["t"], arr["truth"], arr["coasting"], arr["stale"]
             H = s.camera.homography() if s.plane == "image" else None
             dev = true_deviations(t, truth, self.slots, H)
             t_run = float(t[-1]) + s.timing.control_dt if len(t) else 0.0
@@ -175,8 +177,8 @@ class ClosedLoop:
                                           t_run, coast, stale, self.parts.dropped, runaways)
         else:
             out["faults"] = []
-        out["coasting_frames"] = [int(c) for c in coast.sum(axis=0)]
-        out["stopped_frames"] = [int(c) for c in stale.sum(axis=0)]
+        out["coasting_frames"] = [int(c) for c in log.coasting]
+        out["stopped_frames"] = [int(c) for c in log.stopped]
         return out
 
 
@@ -216,8 +218,10 @@ class RunResult:
 def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = None,
         calibration=None, progress: bool | None = None, *, controller: Controller | None = None,
         sensing: Callable[[Scenario, World], Sensing] | None = None, figures: bool = True,
-        instrument: Callable[[Parts], None] | None = None) -> RunResult:
-    """Run scenario `s`, writing log.csv, summary.json and the figures into `out`.
+        instrument: Callable[[Parts], None] | None = None, log_format: str = "csv",
+        log_every: int = 1) -> RunResult:
+    """Run scenario `s`, writing log.csv (or log.npz, every `log_every`-th
+    step), summary.json and the figures into `out`.
     `controller` replaces the seed's laws; `sensing(s, world)` builds the sensing;
     `instrument(parts)` sees the assembled parts before the first step (the
     benchmarks time the stages through it). SIGINT or SIGTERM ends the run after
@@ -227,7 +231,7 @@ def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = N
                          f"than {MAX_STEPS:g} control steps of {s.timing.control_dt:g} s")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    parts = build_parts(s, out, video, record, calibration, controller, sensing)
+    parts = build_parts(s, out, video, record, calibration, controller, sensing, log_format, log_every)
     if instrument is not None:
         instrument(parts)
     loop = ClosedLoop(s, parts)
@@ -236,7 +240,7 @@ def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = N
     interrupted = False
     wall0 = time.perf_counter()
     show = sys.stderr.isatty() if progress is None else progress
-    bar = tqdm(total=steps, desc=s.name, unit="step", disable=not show, leave=False)
+    bar = _progress_bar(steps, s.name) if show else None
     with _StopSignals() as stop, np.errstate(all="ignore"):
         try:
             for _ in range(steps):
@@ -244,11 +248,13 @@ def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = N
                     interrupted = True
                     break
                 loop.step()
-                bar.update()
+                if bar is not None:
+                    bar.update()
         except KeyboardInterrupt:        # how signals arrive outside the main thread
             interrupted = True
         finally:
-            bar.close()
+            if bar is not None:
+                bar.close()
             extra = loop.close()
         summary = summarise(s, log, time.perf_counter() - wall0, interrupted, extra)
         tmp = out / "summary.json.tmp"
@@ -259,20 +265,26 @@ def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = N
     return RunResult(summary, out)
 
 
+def _progress_bar(steps: int, name: str):
+    from tqdm import tqdm   # loaded only when a bar is shown
+    return tqdm(total=steps, desc=name, unit="step", leave=False)
+
+
 def summarise(s: Scenario, log: RunLog, wall: float, interrupted: bool, extra: dict) -> dict:
-    arr = log.arrays()
-    norms = np.linalg.norm(arr["errors"], axis=1) if len(arr["t"]) else np.zeros(0)
+    """summary.json from the log's running values (every step, whatever was written)."""
+    def finite(x: float) -> float | None:
+        return float(x) if np.isfinite(x) else None
     summary = {
         "scenario": s.name,
         "plane": s.plane,
         "units": s.units,
         "n": s.n,
-        "duration": float(len(arr["t"]) * s.timing.control_dt),
-        "steps": int(len(arr["t"])),
-        "error_norm_initial": float(norms[0]) if len(norms) and np.isfinite(norms[0]) else None,
-        "error_norm_final": float(norms[-1]) if len(norms) and np.isfinite(norms[-1]) else None,
-        "settle_time": settle_time(arr["t"], norms),
-        "max_abs_voltage": float(np.max(np.abs(arr["voltages"]))) if len(arr["t"]) else 0.0,
+        "duration": float(log.steps * s.timing.control_dt),
+        "steps": int(log.steps),
+        "error_norm_initial": finite(log.norm_initial),
+        "error_norm_final": finite(log.norm_final),
+        "settle_time": log.settle_time,
+        "max_abs_voltage": float(log.max_abs_voltage),
         "wall_time_s": round(wall, 3),
         "interrupted": interrupted,
         "seed": s.seed,
@@ -281,21 +293,13 @@ def summarise(s: Scenario, log: RunLog, wall: float, interrupted: bool, extra: d
     return summary
 
 
-def path_length(truth: np.ndarray) -> float | None:
-    """Total distance (m) the robots' centres travelled, from the true poses (T, n, 3)
-    (None where the truth is not known: a live run)."""
-    if len(truth) < 2:
-        return 0.0
-    total = float(np.sum(np.linalg.norm(np.diff(truth[:, :, :2], axis=0), axis=2)))
-    return total if np.isfinite(total) else None
-
-
 def write_figures(s: Scenario, log: RunLog, out: Path, slots: SlotAssignment | None = None) -> None:
     """trajectories.png (with each assignment drawn when it is optimal, and the
-    obstacles) and errors.png."""
+    obstacles) and errors.png, from the log's bounded history."""
     arr = log.arrays()
     if len(arr["t"]) < 2:
         return
+    from visform.report.figures import errors_figure, trajectories_figure  # matplotlib: only now
     image = s.plane == "image"
     poses = arr["measured"] if image else arr["truth"]
     slots = SlotAssignment(s.formation) if slots is None else slots

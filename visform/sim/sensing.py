@@ -44,7 +44,7 @@ class IdealSensing:
 
     def measure(self, t: float) -> Measurement:
         v = self.world.velocities
-        return Measurement(self.world.poses, v[:, 0], v[:, 1])
+        return Measurement(self.world.poses.copy(), v[:, 0], v[:, 1])   # the world's stays read-only
 
     def applied(self, voltages: Voltages) -> None:
         """Ideal sensing needs no model of the applied voltages."""

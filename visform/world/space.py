@@ -130,6 +130,8 @@ class World:
         self._c = np.empty(self.n)        # scratch: cos, sin of heading, products
         self._s = np.empty(self.n)
         self._tmp = np.empty(self.n)
+        self._poses_step = -1             # the physics step `_poses` was read at
+        self._poses: Poses = np.empty((self.n, 3))
 
     @classmethod
     def from_scenario(cls, s: Scenario) -> "World":
@@ -148,6 +150,16 @@ class World:
 
     @property
     def poses(self) -> Poses:
+        """The bodies' poses (n, 3), read-only. Positions move only when the
+        world steps, so the array read after a step serves every caller until
+        the next one (the camera, the log and ideal sensing read it each step)."""
+        if self._poses_step != self._steps:
+            self._poses = self._read_poses()
+            self._poses.flags.writeable = False
+            self._poses_step = self._steps
+        return self._poses
+
+    def _read_poses(self) -> Poses:
         buf = self._pose_buf
         buf.clear()
         batch.get_space_bodies(self._space, _POSE, buf)

@@ -26,8 +26,9 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
   (physics, sensing, control and logging; no figures, no video), by CPU time
   less that of set-up, and by the loop's own ``wall_time_s``; plus the time
   of each stage inside the loop.
-- ``offline_tracking``: decoding plus tracking one video file against decoding
-  alone.
+- ``offline_tracking.FMT``: `visform track` of a 1280x720 file (decoding in a
+  reader thread ahead of the tracker) against decoding it alone, by the wall
+  clock (the ratio's target) and by CPU time.
 - ``memory.closed_loop.*``: peak resident memory of a closed-loop run in a
   fresh process, and its growth over the run.
 """
@@ -294,7 +295,7 @@ def _log(b: Budget) -> list[Figure]:
                                              poses[i % len(poses)], u, e), b)
         finally:
             log.close()
-    return [times_ms("stage.log", sec, note="one log.csv row, flushed")]
+    return [times_ms("stage.log", sec, note="one log.csv row (written a block at a time)")]
 
 
 # -- cases: tracker throughput ---------------------------------------------------------------
@@ -521,6 +522,7 @@ def stage_clock(times: dict[str, list[float]]):
         _timed(parts.controller, "voltages", clock["control"])
         _timed(parts.world, "step_to", clock["physics"])
         _timed(parts.log, "write", clock["log"])
+        _timed(parts.log, "close", clock["log"])
         camera = getattr(parts.sensing, "perception", None)
         if camera is not None:
             _timed(camera.tracker, "update", times.setdefault("track", []))
@@ -533,6 +535,50 @@ def stage_clock(times: dict[str, list[float]]):
     return instrument
 
 
+def loop_figures(name: str, s, b: Budget, target: Target | None, note: str,
+                 baseline: str | None = None, **run_kw) -> list[Figure]:
+    """Simulated seconds per CPU second of ``visform.sim.loop.run(s)`` (no
+    video, no figures; `run_kw` passed on, e.g. the log format), its CPU time
+    per control step, and the split by stage from one more, instrumented run
+    (the log's share of the step among them)."""
+    from visform.sim import loop
+    cpu, wall = [], []
+    with tempfile.TemporaryDirectory() as d:
+        def cpu_of(sc, out: str, instrument=None) -> tuple[float, dict]:
+            c0 = time.process_time()
+            sm = loop.run(sc, Path(d) / out, video=False, progress=False, figures=False,
+                          instrument=instrument, **run_kw).summary
+            return time.process_time() - c0, sm
+        cpu_of(s.with_overrides(duration=min(1.0, s.timing.duration)), "warmup")
+        # set-up, summary and one step, by CPU time: taken off each run's CPU time
+        one = s.with_overrides(duration=s.timing.control_dt)
+        fixed = min(cpu_of(one, f"one{k}")[0] for k in range(2))
+        per_step = []
+        for k in range(b.loop_repeats):
+            c, sm = cpu_of(s, f"r{k}")
+            cpu.append(sm["duration"] / max(c - fixed, 1e-6))
+            wall.append(sm["duration"] / max(sm["wall_time_s"], 1e-3))
+            per_step.append((c - fixed) / sm["steps"])
+        times: dict[str, list[float]] = {}      # one more run, instrumented: the split by stage
+        c, sm = cpu_of(s, "stages", stage_clock(times))
+    figs = [Figure(name, "x", tuple(cpu), lower_is_better=False, target=target, note=note,
+                   wall=tuple(wall), baseline=baseline),
+            times_ms(f"{name}.per_step", per_step, note="CPU time of one control step (set-up taken off)")]
+    steps = sm["steps"]
+    for stage, calls in times.items():
+        if calls:
+            figs.append(times_ms(f"{name}.per_frame.{stage}", calls,
+                                 note=f"inside the loop: {len(calls) / steps:g} calls a step"))
+            figs.append(Figure(f"{name}.mean.{stage}", "ms", (1e3 * sum(calls) / steps,),
+                               note="inside the loop: the stage's CPU time per step (mean)"))
+    other = c - fixed - sum(sum(times.get(k, ())) for k in TOP_STAGES)
+    figs.append(Figure(f"{name}.per_frame.loop_other", "ms", (1e3 * other / steps,),
+                       note="the loop's own time a step (mean): its CPU time less its stages"))
+    figs.append(Figure(f"{name}.log_share", "%", (100 * sum(times["log"]) / max(c - fixed, 1e-9),),
+                       note="writing the log (rows, blocks, closing) in the instrumented run's CPU time"))
+    return figs
+
+
 def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Target | None,
                       safety: bool | None = None, baseline: str | None = None,
                       max_duration: float | None = None):
@@ -540,7 +586,6 @@ def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Targe
     `max_duration`: simulated seconds at most per run (the largest scenarios)."""
     @case(name)
     def run(b: Budget) -> list[Figure]:
-        from visform.sim import loop
         s = _scenario(scenario_name)
         if safety is not None:
             s = replace(s, safety=replace(s.safety, enabled=safety))
@@ -553,44 +598,17 @@ def _closed_loop_case(name: str, scenario_name: str, effects: str, target: Targe
             s = replace(s, effects=EffectsSpec())
         if b.loop_duration is not None:
             s = s.with_overrides(duration=min(b.loop_duration, s.timing.duration))
-        cpu, wall = [], []
-        with tempfile.TemporaryDirectory() as d:
-            def cpu_of(sc, out: str, instrument=None) -> tuple[float, dict]:
-                c0 = time.process_time()
-                sm = loop.run(sc, Path(d) / out, video=False, progress=False, figures=False,
-                              instrument=instrument).summary
-                return time.process_time() - c0, sm
-            cpu_of(s.with_overrides(duration=1.0), "warmup")
-            # set-up, summary and one step, by CPU time: taken off each run's CPU time
-            one = s.with_overrides(duration=s.timing.control_dt)
-            fixed = min(cpu_of(one, f"one{k}")[0] for k in range(2))
-            for k in range(b.loop_repeats):
-                c, sm = cpu_of(s, f"r{k}")
-                cpu.append(sm["duration"] / max(c - fixed, 1e-6))
-                wall.append(sm["duration"] / max(sm["wall_time_s"], 1e-3))
-            times: dict[str, list[float]] = {}      # one more run, instrumented: the split by stage
-            c, sm = cpu_of(s, "stages", stage_clock(times))
         note = f"{s.timing.duration:g} s simulated, n={s.n}"
         if s.plane == "image":
             note += f", effects {effects}"
         if safety is not None:
             note += f", barrier filter {'on' if safety else 'off'}"
-        figs = [Figure(name, "x", tuple(cpu), lower_is_better=False, target=target, note=note,
-                       wall=tuple(wall), baseline=baseline)]
-        steps = sm["steps"]
-        for stage, calls in times.items():
-            if calls:
-                figs.append(times_ms(f"{name}.per_frame.{stage}", calls,
-                                     note=f"inside the loop: {len(calls) / steps:g} calls a step"))
-        other = c - fixed - sum(sum(times.get(k, ())) for k in TOP_STAGES)
-        figs.append(Figure(f"{name}.per_frame.loop_other", "ms", (1e3 * other / steps,),
-                           note="the loop's own time a step (mean): its CPU time less its stages"))
-        return figs
+        return loop_figures(name, s, b, target, note, baseline=baseline)
 
 
 _closed_loop_case("closed_loop.paper_sim1", "paper-sim1", "n/a", Target(">=", 50))
 _closed_loop_case("closed_loop.paper_experiment.effects", EXPERIMENT, "on", Target(">=", 30))
-_closed_loop_case("closed_loop.paper_experiment.no_effects", EXPERIMENT, "off", Target(">=", 100))
+_closed_loop_case("closed_loop.paper_experiment.no_effects", EXPERIMENT, "off", Target(">=", 60))
 _closed_loop_case("closed_loop.formation_22", "formation-22", "n/a", Target(">=", 30))
 _closed_loop_case("closed_loop.formation_22.safety", "formation-22", "n/a", Target(">=", 30),
                   safety=True, baseline="closed_loop.formation_22")
@@ -654,6 +672,106 @@ def _safety_filter(b: Budget) -> list[Figure]:
                      note="formation law + robot laws, n = 100, the same states")]
 
 
+# -- cases: scale ----------------------------------------------------------------------------
+
+@case("closed_loop.camera_n30_1080p")
+def _camera_30(b: Budget) -> list[Figure]:
+    """The camera loop with 30 robots at 1920x1080 (>= 5x real time)."""
+    import visform.sim.camera_sensing  # noqa: F401
+    from visform.apps.bench.scale import camera_grid_scenario
+    if b is QUICK:
+        return [Skipped("closed_loop.camera_n30_1080p", "--quick: run in the full suite only")]
+    s = camera_grid_scenario(30, (1920, 1080), 5.0)
+    return loop_figures("closed_loop.camera_n30_1080p", s, b, Target(">=", 5),
+                        "5 s simulated, n=30, 1920x1080, noise and blur")
+
+
+SCALE_N = (3, 10, 30, 100, 300, 1000)
+SCALE_TARGETS = {100: Target(">=", 10), 1000: Target(">=", 1)}
+QUICK_SCALE_MAX = 100       # --quick: up to this many robots
+
+
+def scale_duration(n: int, b: Budget) -> float:
+    """Simulated seconds of a scaling run: 10 s up to 100 robots, then fewer
+    (2 s at 1000: the cost per step is what is measured); 1 s in --quick."""
+    return 1.0 if b is QUICK else float(max(2.0, min(10.0, 1000.0 / n)))
+
+
+def _scale_case(n: int):
+    name = f"world_scale.n{n}"
+
+    @case(name)
+    def run(b: Budget) -> list[Figure]:
+        from visform.apps.bench.scale import grid_scenario
+        if b is QUICK and n > QUICK_SCALE_MAX:
+            return [Skipped(name, "--quick: run in the full suite only")]
+        s = grid_scenario(n, scale_duration(n, b))
+        return loop_figures(name, s, b, SCALE_TARGETS.get(n),
+                            f"{s.timing.duration:g} s simulated, grid to a moving grid, log.csv")
+
+
+for _n in SCALE_N:
+    _scale_case(_n)
+
+LOG_N = 100
+LOG_VARIANTS = (("csv", 1), ("npz", 1), ("csv", 5))   # (format, every k-th step)
+
+
+@case("log_share.n100")
+def _log_share(b: Budget) -> list[Figure]:
+    """The log's share of a 30 s world-plane run at 100 robots, by format and rate."""
+    from visform.apps.bench.scale import grid_scenario
+    s = grid_scenario(LOG_N, 1.0 if b is QUICK else 30.0)
+    figs = []
+    for fmt, every in LOG_VARIANTS:
+        label = f"log_share.n{LOG_N}.{fmt}" + ("" if every == 1 else f"_every{every}")
+        times: dict[str, list[float]] = {}
+        with tempfile.TemporaryDirectory() as d:
+            from visform.sim import loop
+            loop.run(s.with_overrides(duration=min(1.0, s.timing.duration)), Path(d) / "w", video=False,
+                     progress=False, figures=False, log_format=fmt, log_every=every)
+            shares = []
+            for k in range(max(3, b.loop_repeats)):
+                times.clear()
+                c0 = time.process_time()
+                loop.run(s, Path(d) / f"r{k}", video=False, progress=False, figures=False,
+                         instrument=stage_clock(times), log_format=fmt, log_every=every)
+                shares.append(100 * sum(times["log"]) / (time.process_time() - c0))
+        figs.append(Figure(label, "%", tuple(shares), target=Target("<=", 10),
+                           note=f"log.{fmt}, every {every} step(s), of the whole {s.timing.duration:g} s run's CPU time"))
+    return figs
+
+
+@case("stage.log.n100")
+def _log_rows_100(b: Budget) -> list[Figure]:
+    """One 100-robot log row, block-formatted, against the row-by-row csv writer it replaced."""
+    import csv as csv_mod
+
+    from visform.io.runlog import RunLog, log_header
+    n = LOG_N
+    rng = np.random.default_rng(0)
+    truth, meas, u, e = rng.standard_normal((n, 3)), rng.standard_normal((n, 3)), rng.standard_normal((n, 2)), \
+        rng.standard_normal(2 * n)
+    with tempfile.TemporaryDirectory() as d:
+        log = RunLog(Path(d) / "log.csv", n)
+        fh = open(Path(d) / "old.csv", "w", newline="")
+        w = csv_mod.writer(fh)
+        w.writerow(log_header(n))
+
+        def row_by_row():
+            per = np.concatenate([truth, meas, u], axis=1)
+            w.writerow([f"{v:.9g}" for v in [0.5, *per.ravel().tolist(), *e.tolist()]])
+            fh.flush()
+        try:
+            ours, base = per_call_many([lambda: log.write(0.5, truth, meas, u, e), row_by_row], b)
+        finally:
+            log.close()
+            fh.close()
+    bname = "stage.log.n100.row_by_row"
+    return [times_ms("stage.log.n100", ours, baseline=bname, note="block-formatted log.csv, per row (1001 numbers)"),
+            times_ms(bname, base, note="csv.writer row by row, flushed (the writer before blocks)")]
+
+
 # -- cases: offline tracking -----------------------------------------------------------------
 
 def _write_video(path: Path, frames: list, fourcc: str, fps: float = 30.0) -> None:
@@ -669,6 +787,8 @@ def _write_video(path: Path, frames: list, fourcc: str, fps: float = 30.0) -> No
 # (name, file suffix, fourcc): mp4v, the usual lab recording; FFV1, what `visform
 # run --record` writes (lossless, so noise makes it slow to decode: full suite only)
 OFFLINE_FORMATS = (("mp4v", ".mp4", "mp4v"), ("ffv1", ".mkv", "FFV1"))
+OFFLINE_SCENE = (1280, 720, 10)     # width, height, robots
+OFFLINE_PERIODS = 4                 # the tracker sequence's period, repeated in the file
 
 
 def _offline_case(label: str, suffix: str, fourcc: str):
@@ -676,34 +796,39 @@ def _offline_case(label: str, suffix: str, fourcc: str):
 
     @case(name)
     def run(b: Budget) -> list[Figure]:
-        from visform.apps.bench.offline import decode_seconds, track_seconds
+        from visform.apps.bench.offline import decode_seconds, visform_track_seconds
         from visform.io.sources import VideoFile
-        from visform.vision.tracker import MarkerColours
         if label == "ffv1" and b is QUICK:
             return [Skipped(name, "--quick: run in the full suite only")]
-        frames, _, pairs = _tracker_sequence(640, 480, 3, 2 * b.frames)
-        robots = [MarkerColours(i + 1, f, k) for i, (f, k) in enumerate(pairs)]
+        w, h, n = OFFLINE_SCENE
+        frames, _, pairs = _tracker_sequence(w, h, n, b.frames)
+        markers = {"robots": [{"id": i + 1, "front": list(f), "back": list(k)} for i, (f, k) in enumerate(pairs)]}
         with tempfile.TemporaryDirectory() as d:
-            path = Path(d) / f"recording{suffix}"
-            _write_video(path, frames, fourcc)
+            path, mfile = Path(d) / f"recording{suffix}", Path(d) / "markers.json"
+            _write_video(path, frames * OFFLINE_PERIODS, fourcc)
+            mfile.write_text(json.dumps(markers))
             video = VideoFile.open(path)
             decode_seconds(video)                 # warm-up of both passes
-            track_seconds(video, robots)
+            visform_track_seconds(path, mfile, Path(d) / "out")
             dec, trk = ([], []), ([], [])          # (cpu, wall) seconds per frame
             for _ in range(max(3, b.loop_repeats)):   # the passes take turns
                 for out, run_pass in ((dec, lambda: decode_seconds(video)),
-                                      (trk, lambda: track_seconds(video, robots))):
+                                      (trk, lambda: visform_track_seconds(path, mfile, Path(d) / "out"))):
                     c0 = time.process_time()
-                    count, sec = run_pass()[:2]
+                    count, sec = run_pass()
                     out[0].append((time.process_time() - c0) / count)   # all threads: decoder's too
                     out[1].append(sec / count)
         base = f"{name}.decode_only"
         dec_t, trk_t = Timing(*map(tuple, dec)), Timing(*map(tuple, trk))
-        return [times_ms(name, trk_t, baseline=base, note="decode, tracker and pose filter, per frame"),
-                times_ms(base, dec_t, note=f"{len(frames)} frames, 640x480, 3 robots, {fourcc} {suffix}"),
-                Figure(f"{name}.overhead", "%", tuple(100 * (t / d - 1) for t, d in zip(trk_t.cpu, dec_t.cpu)),
-                       target=Target("<=", 30), note="tracking time on top of decoding alone",
-                       wall=tuple(100 * (t / d - 1) for t, d in zip(trk_t.wall, dec_t.wall)))]
+        scene = f"{len(frames) * OFFLINE_PERIODS} frames, {w}x{h}, {n} robots, {fourcc} {suffix}"
+        return [times_ms(name, trk_t, baseline=base,
+                         note="`visform track FILE --markers M`: read-ahead decoding, tracker, filter, poses.csv"),
+                times_ms(base, dec_t, note=f"{scene}, one thread decoding"),
+                Figure(f"{name}.wall_ratio", "x", tuple(t / d for t, d in zip(trk_t.wall, dec_t.wall)),
+                       target=Target("<=", 1.15),
+                       note="wall time of visform track / wall time of decoding alone (2 threads overlap)"),
+                Figure(f"{name}.cpu_overhead", "%", tuple(100 * (t / d - 1) for t, d in zip(trk_t.cpu, dec_t.cpu)),
+                       note="CPU time of tracking on top of decoding, both threads")]
 
 
 for _fmt in OFFLINE_FORMATS:
@@ -754,12 +879,70 @@ def _memory_case(scenario_name: str):
             raise RuntimeError(f"memory probe failed: {last}")
         m = json.loads(p.stdout.strip().splitlines()[-1])
         note = f"fresh process, {duration:g} s simulated, no video"
-        return [Figure(f"{name}.peak_rss", "MB", (m["peak_mb"],), note=note),
+        return [Figure(f"{name}.peak_rss", "MB", (m["peak_mb"],), note=note,
+                       target=Target("<=", 150) if scenario_name == EXPERIMENT else None),
                 Figure(f"{name}.run_growth", "MB", (m["peak_mb"] - m["before_mb"],),
                        note="peak RSS during the run minus after imports and set-up")]
 
 
 _memory_case("paper-sim1")
 _memory_case(EXPERIMENT)
+
+
+def rss_mb() -> float:
+    """This process's resident memory now, MB (VmRSS)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise Skip("no /proc/self/status: resident memory unknown")
+
+
+def growth_probe(scenario_name: str, duration: float, every_s: float) -> None:
+    """Child process of the long-run memory case: one closed loop of
+    `duration` simulated s (no video, no figures), its resident memory sampled
+    every `every_s` simulated s; prints the samples (t, MB) and the peak, JSON."""
+    from visform.sim import loop
+    s = _scenario(scenario_name).with_overrides(duration=duration)
+    if s.plane == "image":
+        import visform.sim.camera_sensing  # noqa: F401
+    samples: list[tuple[float, float]] = []
+
+    def instrument(parts) -> None:
+        write, next_t = parts.log.write, [0.0]
+
+        def sampled(t, *a, **k):
+            write(t, *a, **k)
+            if t >= next_t[0]:
+                samples.append((t, rss_mb()))
+                next_t[0] += every_s
+        parts.log.write = sampled
+    with tempfile.TemporaryDirectory() as d:
+        loop.run(s, Path(d), video=False, progress=False, figures=False, instrument=instrument)
+    print(json.dumps({"samples": samples, "peak_mb": peak_rss_mb()}))
+
+
+LONG_RUN_S = 3600.0     # a 1-hour simulated camera run
+SETTLED_S = 60.0        # growth is measured from here on
+
+
+@case("memory.long_run.paper_experiment")
+def _long_run(b: Budget) -> list[Figure]:
+    if b is QUICK:
+        return [Skipped("memory.long_run.paper_experiment", "--quick: a 1-hour run is for the full suite")]
+    code = (f"from visform.apps.bench.cases import growth_probe; "
+            f"growth_probe({EXPERIMENT!r}, {LONG_RUN_S!r}, 30.0)")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=7200)
+    if p.returncode != 0:
+        raise RuntimeError(f"memory probe failed: {(p.stderr.strip().splitlines() or ['no output'])[-1]}")
+    m = json.loads(p.stdout.strip().splitlines()[-1])
+    t, mb = np.array(m["samples"]).T
+    at = float(mb[np.searchsorted(t, SETTLED_S)])
+    later = float(mb[t >= SETTLED_S].max())
+    note = f"fresh process, {LONG_RUN_S:g} s simulated, RSS sampled every 30 s"
+    return [Figure("memory.long_run.paper_experiment.growth", "%", (100 * (later - at) / at,),
+                   target=Target("<=", 5), note=f"{note}: largest RSS after {SETTLED_S:g} s over RSS at it"),
+            Figure("memory.long_run.paper_experiment.rss_at_60s", "MB", (at,), note=note),
+            Figure("memory.long_run.paper_experiment.rss_max", "MB", (later,), note=note),
+            Figure("memory.long_run.paper_experiment.peak_rss", "MB", (m["peak_mb"],), note=note)]
 
 

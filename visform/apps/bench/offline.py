@@ -1,5 +1,4 @@
-"""What tracking adds on top of decoding, measured on one video file in one run
-(target: at most 30 %).
+"""What tracking adds on top of decoding, measured on one video file in one run.
 
 Two passes over the same file take turns: decoding alone (iterating the
 source), and decoding plus the tracker and the pose filter (what `visform
@@ -25,6 +24,26 @@ def decode_seconds(video: VideoFile) -> tuple[int, float]:
     t0 = time.perf_counter()
     frames = sum(1 for _ in video)
     return frames, time.perf_counter() - t0
+
+
+def visform_track_seconds(path: Path, markers: Path, out: Path) -> tuple[int, float]:
+    """(frames, wall seconds) of one `visform track FILE --markers M --out OUT`
+    (the command itself: reader thread, tracker, filter, poses.csv)."""
+    import argparse
+    import contextlib
+    import io
+
+    from visform.apps.track import track_command
+    args = argparse.Namespace(source=str(path), markers=str(markers), calibration=None, formation=None,
+                              out=str(out), video=False)
+    printed = io.StringIO()
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(printed):
+        code = track_command(args)
+    sec = time.perf_counter() - t0
+    if code != 0:
+        raise RuntimeError(f"visform track exited {code}")
+    return int(printed.getvalue().split()[1]), sec     # "tracked N frames, ..."
 
 
 def track_seconds(video: VideoFile, robots: Sequence[MarkerColours]) -> tuple[int, float, int]:

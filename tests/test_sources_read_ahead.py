@@ -1,0 +1,69 @@
+"""read_ahead: a source's items decoded in a reader thread come out in order and
+identical to the sequential iteration; a source's error comes after every item
+before it; a consumer that stops early stops the reader and releases the source."""
+
+from __future__ import annotations
+
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+from visform.io.read_ahead import read_ahead
+from visform.io.sources import VideoFile
+from visform.vision import synthetic as sy
+
+SIZE = (160, 120)
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ra") / "v.mkv"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 30.0, SIZE)
+    rng = np.random.default_rng(3)
+    for k in range(40):
+        f = sy.floor(SIZE, texture=4.0, rng=rng)
+        sy.draw_robots(f, np.array([[20.0 + 2 * k, 60.0]]), np.array([0.3]), [((220, 40, 40), (40, 90, 220))])
+        w.write(f)
+    w.release()
+    return VideoFile.open(path)
+
+
+def test_video_frames_in_order_and_bit_identical(video):
+    seq = list(video)
+    ahead = list(read_ahead(video, depth=3))
+    assert [(k, t) for k, t, _ in ahead] == [(k, t) for k, t, _ in seq]
+    assert all(np.array_equal(a[2], b[2]) for a, b in zip(ahead, seq))
+    assert len(seq) == 40
+
+
+def test_error_after_every_item_before_it():
+    def source():
+        yield from range(5)
+        raise ValueError("broken at 5")
+    got = []
+    with pytest.raises(ValueError, match="broken at 5"):
+        for x in read_ahead(source(), depth=2):
+            got.append(x)
+    assert got == [0, 1, 2, 3, 4]
+
+
+def test_early_stop_ends_the_reader_and_closes_the_source():
+    closed = threading.Event()
+
+    def source():
+        try:
+            yield from range(10**9)
+        finally:
+            closed.set()
+    it = read_ahead(source(), depth=4)
+    assert [next(it) for _ in range(3)] == [0, 1, 2]
+    it.close()
+    assert closed.wait(5.0)
+    assert not any(t.name == "read-ahead" for t in threading.enumerate())
+
+
+def test_depth_must_be_positive():
+    with pytest.raises(ValueError):
+        next(read_ahead(range(3), depth=0))

@@ -1,0 +1,73 @@
+"""Decoding ahead of the consumer: a source's frames read in a thread of their
+own, so that decoding (OpenCV releases the GIL while it decodes) overlaps the
+tracker's work on the frames before.
+
+The items come out in the order the source yields them, the same objects
+(``cv2.VideoCapture.read`` returns a fresh array every frame); an error the
+source raises (a truncated file) is raised to the consumer after every item
+decoded before it; a consumer that stops early (an interrupt, an error of its
+own) stops the reader, which releases the source as its own iteration ends.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from typing import Iterable, Iterator, TypeVar
+
+T = TypeVar("T")
+
+DEPTH = 8       # items decoded ahead at most (8 frames of 1920x1080 BGR: 50 MB)
+_POLL_S = 0.05  # how often a reader blocked on a full queue looks whether to stop
+
+
+class _End:
+    """The reader's last item: the source ended, or raised `error`."""
+
+    def __init__(self, error: BaseException | None = None):
+        self.error = error
+
+
+def read_ahead(source: Iterable[T], depth: int = DEPTH) -> Iterator[T]:
+    """Iterate `source` in a reader thread at most `depth` items ahead of the caller."""
+    if depth < 1:
+        raise ValueError(f"read_ahead: depth must be >= 1, got {depth!r}")
+    items: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                items.put(item, timeout=_POLL_S)
+                return True
+            except queue.Full:
+                pass
+        return False
+
+    def reader() -> None:
+        it = iter(source)
+        try:
+            for item in it:
+                if not put(item):
+                    return
+            put(_End())
+        except BaseException as exc:  # handed to the consumer, which raises it
+            put(_End(exc))
+        finally:
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
+
+    thread = threading.Thread(target=reader, name="read-ahead", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = items.get()
+            if isinstance(item, _End):
+                if item.error is not None:
+                    raise item.error
+                return
+            yield item
+    finally:
+        stop.set()
+        thread.join()
