@@ -177,8 +177,8 @@ class ViewedLog:
         self._log, self._view, self._dt = log, view, dt
         self._wall0: float | None = None
 
-    def write(self, t, truth, measured, voltages, error, extra=()) -> None:
-        self._log.write(t, truth, measured, voltages, error, extra)
+    def write(self, t, truth, measured, voltages, error, extra=(), *flags) -> None:
+        self._log.write(t, truth, measured, voltages, error, extra, *flags)   # flags: coasting, stale
         self._view.update(None, t, error, voltages)
         self._wall0 = time.monotonic() - t if self._wall0 is None else self._wall0
         time.sleep(max(0.0, self._wall0 + t + self._dt - time.monotonic()))
