@@ -80,8 +80,8 @@ def test_far_apart_the_reference_passes_unchanged():
     np.testing.assert_allclose(got[0], [OCTAGON * V, 0.0])
 
 
-@pytest.mark.parametrize("n, seed", [(8, 0), (30, 1)])
-def test_single_integrators_through_the_filter_stay_apart_and_arrive(n, seed):
+@pytest.mark.parametrize("n, seed, steps", [(8, 0, 1500), (30, 1, 2000)])
+def test_single_integrators_through_the_filter_stay_apart_and_arrive(n, seed, steps):
     """Robots p' = u from random safe starts to a random permutation of the starts;
     the pair and obstacle distances never fall below D, D/2 (less OSQP's 1e-5 tolerance)."""
     rng = np.random.default_rng(seed)
@@ -98,7 +98,7 @@ def test_single_integrators_through_the_filter_stay_apart_and_arrive(n, seed):
     f = BarrierFilter(n, D, GAMMA, arena, obstacles)
     p, dt = start.copy(), 0.02
     dmin, omin = np.inf, np.inf
-    for _ in range(3000):
+    for _ in range(steps):
         u, stopped = f.filter(p, 2.0 * (goal - p), V)
         assert not stopped.any()
         p = p + u * dt

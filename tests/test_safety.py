@@ -22,7 +22,8 @@ from visform.sim import scenario
 from visform.sim.loop import run
 from visform.sim.safety import SafetyFilter
 
-SAFE = ["swap-4", "crossing-10", "obstacle-pass",
+SAFE = ["swap-4", pytest.param("crossing-10", marks=pytest.mark.slow),
+        pytest.param("obstacle-pass", marks=pytest.mark.slow),
         pytest.param("camera-swap", marks=pytest.mark.slow),
         pytest.param("reform-12", marks=pytest.mark.slow),
         pytest.param("grid-to-ring-100", marks=pytest.mark.slow)]
@@ -32,15 +33,15 @@ SAFE = ["swap-4", "crossing-10", "obstacle-pass",
 def runs(tmp_path_factory):
     cache = {}
 
-    def get(name, enabled=True, assignment=None):
-        key = (name, enabled, assignment)
+    def get(name, enabled=True, assignment=None, duration=None, out=False):
+        key = (name, enabled, assignment, duration)
         if key not in cache:
-            s = scenario.load(name)
+            s = scenario.load(name).with_overrides(duration)
             s = replace(s, safety=replace(s.safety, enabled=enabled),
                         formation=replace(s.formation, assignment=assignment or s.formation.assignment))
-            out = tmp_path_factory.mktemp(f"{name}-{enabled}")
-            cache[key] = run(s, out, video=False, progress=False).summary
-        return cache[key]
+            d = tmp_path_factory.mktemp(f"{name}-{enabled}")
+            cache[key] = run(s, d, video=False, progress=False, figures=False).summary, d
+        return cache[key] if out else cache[key][0]
     return get
 
 
@@ -67,9 +68,17 @@ def test_swap_4_without_the_filter_collides_and_deadlocks(runs):
 
 @pytest.mark.slow
 def test_reform_12_optimal_assignment_travels_less_than_fixed(runs):
-    # measured: 7.05 m optimal, 17.9 m fixed (which has not reached its wedge by 65 s)
-    optimal, fixed = runs("reform-12"), runs("reform-12", assignment="fixed")
-    assert optimal["path_length_m"] <= fixed["path_length_m"]
+    # Over the whole run (65 s) measured 7.05 m optimal against 17.9 m fixed (which
+    # has not reached its wedge by then); compared here up to the wedge's switch at
+    # 35 s, where both left the same grid for the same ring: 2.70 m against 7.42 m.
+    optimal, d = runs("reform-12", out=True)
+    fixed = runs("reform-12", assignment="fixed", duration=35.0)
+    rows = np.loadtxt(d / "log.csv", delimiter=",", skiprows=1)
+    t, xy = rows[:, 0], rows[:, 1:1 + 8 * 12].reshape(len(rows), 12, 8)[:, :, :2]
+    upto = xy[t < 35.0 - 1e-9]
+    optimal_35 = float(np.sum(np.linalg.norm(np.diff(upto, axis=0), axis=2)))
+    assert optimal_35 <= fixed["path_length_m"]
+    assert optimal["path_length_m"] <= 8.0
     assert [r["phase"] for r in optimal["assignments"]] == [0, 1, 2]
     assert all(o["total_squared_distance"] <= f["total_squared_distance"] + 1e-12
                for o, f in zip(optimal["assignments"][:2], fixed["assignments"][:2]))   # same start

@@ -254,6 +254,7 @@ class BarrierFilter:
         self._prob = None
         self._csc = None
         self._pairs = None
+        self._p_pattern, self._reach = None, 0.0
         self._x = None
         self._P = sp.identity(2 * n, format="csc")
         d = np.arange(n)
@@ -297,10 +298,11 @@ class BarrierFilter:
             indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=2 * n))])
             self._csc = (order, rows[order], indptr, m)
         order, indices, indptr, _ = self._csc
-        A = sp.csc_matrix((vals[order], indices, indptr), shape=(m, 2 * n))
+        data = vals[order]
         w0 = w_ref.ravel()
-        w, bad_rows = self._solve(A, -w0, l, u)
+        w, bad_rows = self._solve(data, -w0, l, u)
         if bad_rows is not None:
+            A = self._matrix(data)
             stopped = self._robots_in(A, bad_rows)
             lo2, hi2 = l.copy(), u.copy()
             csr = A.tocsr()
@@ -308,7 +310,7 @@ class BarrierFilter:
             lo2[free == 0], hi2[free == 0] = -np.inf, np.inf      # rows among stopped robots only
             pin = np.repeat(stopped, 2)
             lo2[:2 * n][pin], hi2[:2 * n][pin] = 0.0, 0.0
-            w, bad_rows = self._solve(A, -w0, lo2, hi2)
+            w, bad_rows = self._solve(data, -w0, lo2, hi2)
             if bad_rows is not None:
                 stopped[:] = True
                 w = np.zeros(2 * n)
@@ -319,39 +321,48 @@ class BarrierFilter:
             return w * vs[:, None], stopped
         return w.reshape(n, 2) * vs[:, None], stopped
 
+    @property
+    def last_pairs(self) -> NDArray[np.int64]:
+        """The robot pairs (m, 2) that had rows in the last step."""
+        return np.zeros((0, 2), dtype=np.int64) if self._pairs is None else self._pairs
+
     def _rows_pattern(self, p: Positions, reach: float) -> tuple[NDArray, NDArray]:
         """The pairs and robot-obstacle pairs that get rows: all that can bind
         (closer than D + reach, resp. D/2 + reach/2), from a superset found with
-        ``hysteresis`` more, kept while it still covers them (fewer OSQP set-ups)."""
+        ``hysteresis`` more, kept while no robot has moved more than half the
+        hysteresis since (then it still covers them: fewer KD-tree queries and
+        OSQP set-ups)."""
         D, n = self.distance, self.n
-        need = near_pairs(p, D + reach)
-        dist = obstacle_distances(p, self.obstacles)[0] if self.obstacles.count else np.zeros((n, 0))
-        need_obs = dist < D / 2 + reach / 2
-        if self._pairs is not None:
-            covered = np.isin(need[:, 0] * n + need[:, 1], self._pair_keys).all() \
-                and not np.any(need_obs & ~self._obs_mask)
-            if covered:
+        if self._pairs is not None and reach <= self._reach:
+            moved = p - self._p_pattern          # a pair's distance changes by at most both moves
+            if float(np.max(moved[:, 0] ** 2 + moved[:, 1] ** 2)) <= (self.hysteresis / 2) ** 2:
                 return self._pairs, self._obs_pairs
+        self._p_pattern, self._reach = p.copy(), reach
         self._pairs = near_pairs(p, D + reach + self.hysteresis)
-        self._pair_keys = self._pairs[:, 0] * n + self._pairs[:, 1]
-        self._obs_mask = dist < D / 2 + reach / 2 + self.hysteresis
-        self._obs_pairs = np.argwhere(self._obs_mask).astype(np.int64).reshape(-1, 2)
+        dist = obstacle_distances(p, self.obstacles)[0] if self.obstacles.count else np.zeros((n, 0))
+        self._obs_pairs = np.argwhere(dist < D / 2 + reach / 2 + self.hysteresis).astype(np.int64).reshape(-1, 2)
         self._csc = None
         self._prob = None
         return self._pairs, self._obs_pairs
 
-    def _solve(self, A, q, l, u):
-        """OSQP on (A, q, l, u); (w, None) or (None, rows of the infeasibility certificate)."""
+    def _matrix(self, data) -> sp.csc_matrix:
+        order, indices, indptr, m = self._csc
+        return sp.csc_matrix((data, indices, indptr), shape=(m, 2 * self.n))
+
+    def _solve(self, data, q, l, u):
+        """OSQP on (A, q, l, u), A's values `data` in CSC order; (w, None) or
+        (None, rows of the infeasibility certificate)."""
         t0 = time.perf_counter()
         if self._prob is None:
             self._prob = self._osqp.OSQP(algebra="builtin")
-            self._prob.setup(self._P, q, A, l, u, verbose=False, warm_starting=True, polishing=False,
+            self._prob.setup(self._P, q, self._matrix(data), l, u, verbose=False, warm_starting=True,
+                             polishing=False,
                              eps_abs=self.eps, eps_rel=self.eps, max_iter=20000)
             if self._x is not None:
                 self._prob.warm_start(x=self._x)
             self.stats.setups += 1
         else:
-            self._prob.update(q=q, l=l, u=u, Ax=A.data)
+            self._prob.update(q=q, l=l, u=u, Ax=data)
         res = self._prob.solve(raise_error=False)
         self.stats.solves += 1
         self.stats.solve_ms.append(1e3 * (time.perf_counter() - t0))
@@ -365,7 +376,7 @@ class BarrierFilter:
         if status == S.OSQP_PRIMAL_INFEASIBLE and res.prim_inf_cert is not None:
             cert = np.abs(res.prim_inf_cert)
             return None, np.nonzero(cert > 1e-3 * max(cert.max(), 1e-300))[0]
-        return None, np.arange(A.shape[0])
+        return None, np.arange(len(l))
 
     def _robots_in(self, A, bad_rows) -> NDArray[np.bool_]:
         """Robots (n,) with a coefficient in the given rows."""

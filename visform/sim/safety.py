@@ -136,7 +136,7 @@ class SafetyFilter:
         if self._last is None:
             return
         p0, u0 = self._last
-        pairs = cKDTree(p0).query_pairs(self.keep + self.margin, output_type="ndarray")
+        pairs = self.qp.last_pairs               # the QP's rows' pairs (a superset of the near ones)
         err = 0.0
         if len(pairs):
             i, j = pairs[:, 0], pairs[:, 1]
