@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from visform.common.errors import InputError
+from visform.formation.plan import FormationPlan
 from visform.io.live_camera import LiveCamera
 from visform.io.robot_link import RobotLink
 from visform.io.runlog import TIMING_COLUMNS, RunLog
@@ -50,7 +51,7 @@ from visform.sim.loop import (
     write_figures,
 )
 from visform.sim.safety import VoltageGuard
-from visform.sim.scenario import FormationSpec, Scenario
+from visform.sim.scenario import Scenario
 
 NO_FRAME_S = 0.5          # no frame for this long: every robot stopped, the run ends
 STARTUP_S = 5.0           # every robot must be seen within this long after the camera opens
@@ -202,7 +203,7 @@ def with_formation(s: Scenario, path: str) -> Scenario:
     if f.units != "px":
         raise InputError(f"{f.source}: units = {f.units!r}: the live loop controls in the image, "
                          "give the formation in px")
-    return replace(s, formation=FormationSpec(f.desired - f.velocity * f.t0, f.velocity))
+    return replace(s, formation=FormationPlan.from_desired(f.desired - f.velocity * f.t0, f.velocity))
 
 
 def live_command(args) -> int:

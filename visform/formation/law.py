@@ -3,7 +3,7 @@
 ``xi_r' = J^-1 (yd' + K(e))`` with ``yd' = J xi_d'`` and the saturating gain
 ``K(e) = diag(kg_i / (a + |e_i|)) e``.  The desired formation is any function of
 time returning positions and velocities (a ``DesiredFormation``), for example
-``visform.sim.scenario.FormationSpec.at`` (a formation whose centroid moves).
+``visform.formation.plan.FormationPlan.at`` (shapes, paths, switches).
 """
 
 from __future__ import annotations

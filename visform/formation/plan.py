@@ -94,6 +94,15 @@ class FormationPlan:
         return [p.start for p in self.phases]
 
     @classmethod
+    def from_desired(cls, desired: ArrayLike, velocity: ArrayLike = (0.0, 0.0)) -> "FormationPlan":
+        """The seed's formation: xi_d(0) (n, 2) moving at the centroid velocity (2,),
+        fixed assignment (``desired + velocity t``, exactly)."""
+        desired = np.asarray(desired, dtype=float)
+        centre = desired.mean(axis=0)
+        return cls((Phase(0.0, "desired", desired - centre, desired),),
+                   CentroidPath("velocity", velocity=np.asarray(velocity, dtype=float)), centre)
+
+    @classmethod
     def from_table(cls, t: Table, n: int, base: Path | None = None) -> "FormationPlan":
         """The ``[formation]`` table for n robots; `base` is the folder that
         relative CSV paths start from."""
