@@ -187,6 +187,17 @@ def build_parser() -> argparse.ArgumentParser:
     rig.add_argument("--jpeg-quality", type=_percent, default=90, metavar="Q", help="camera JPEG quality (default 90)")
     rig.set_defaults(handler="visform.apps.rig:rig_command")
 
+    sw = sub.add_parser("sweep", help="many runs over a grid or sample of scenario keys, on Dask")
+    sw.add_argument("sweep", nargs="?", help="sweep TOML file or built-in name (see --list)")
+    sw.add_argument("--list", action="store_true", help="list the built-in sweeps")
+    where = sw.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_positive_int, metavar="N",
+                       help="local worker processes (default: one per core)")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="use this running Dask cluster")
+    sw.add_argument("--out", metavar="DIR", help="output directory (default sweeps/<name>)")
+    sw.add_argument("--keep-runs", action="store_true", help="keep each run's outputs in DIR/runs/<key>/")
+    sw.set_defaults(handler="visform.apps.sweep.command:sweep_command")
+
     bench = sub.add_parser("bench", help="the performance suite")
     bench.add_argument("--quick", action="store_true", help="short runs (under a minute)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")

@@ -216,7 +216,7 @@ class RunLog:
         self._flushed = time.monotonic()
         self.history = History(n, None if keep_all else history_capacity(n))
         self.steps = 0                            # steps summarised (written to the block and flushed)
-        self.norm_initial = self.norm_final = math.nan
+        self.norm_initial = self.norm_final = self.norm_peak = math.nan
         self.max_abs_voltage = 0.0
         self.coasting = np.zeros(n, np.int64)     # frames each robot's estimate coasted
         self.stopped = np.zeros(n, np.int64)      # frames each robot was stopped unseen
@@ -292,6 +292,7 @@ class RunLog:
             elif self._above:
                 self._above, self._settle = False, float(t[0])
         self.norm_final = float(norms[-1])
+        self.norm_peak = float(np.fmax(self.norm_peak, np.max(norms, initial=-np.inf, where=np.isfinite(norms))))
         self.max_abs_voltage = max(self.max_abs_voltage, float(np.max(np.abs(voltages))))
         self.coasting += coasting.sum(axis=0)
         self.stopped += stale.sum(axis=0)

@@ -283,6 +283,7 @@ def summarise(s: Scenario, log: RunLog, wall: float, interrupted: bool, extra: d
         "steps": int(log.steps),
         "error_norm_initial": finite(log.norm_initial),
         "error_norm_final": finite(log.norm_final),
+        "error_norm_peak": finite(log.norm_peak),
         "settle_time": log.settle_time,
         "max_abs_voltage": float(log.max_abs_voltage),
         "wall_time_s": round(wall, 3),

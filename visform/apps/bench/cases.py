@@ -29,6 +29,9 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
 - ``offline_tracking.FMT``: `visform track` of a 1280x720 file (decoding in a
   reader thread ahead of the tracker) against decoding it alone, by the wall
   clock (the ratio's target) and by CPU time.
+- ``sweep.*``: runs per second of a sweep on a Dask LocalCluster of one and of
+  two worker processes (wall clock), the scheduler's overhead per task and
+  the projected speed-up of larger clusters (``visform.apps.bench.sweep``).
 - ``memory.closed_loop.*``: peak resident memory of a closed-loop run in a
   fresh process, and its growth over the run.
 """
@@ -770,6 +773,13 @@ def _log_rows_100(b: Budget) -> list[Figure]:
     bname = "stage.log.n100.row_by_row"
     return [times_ms("stage.log.n100", ours, baseline=bname, note="block-formatted log.csv, per row (1001 numbers)"),
             times_ms(bname, base, note="csv.writer row by row, flushed (the writer before blocks)")]
+
+# -- cases: sweeps on Dask -------------------------------------------------------------------
+
+@case("sweep")
+def _sweep(b: Budget) -> list[Figure]:
+    from visform.apps.bench.sweep import throughput
+    return throughput(b)
 
 
 # -- cases: offline tracking -----------------------------------------------------------------

@@ -1,0 +1,134 @@
+"""Running a sweep's runs on Dask distributed: one task per run, results
+streamed into ``results.csv`` as they finish.
+
+By default a ``LocalCluster`` on 127.0.0.1 with one single-threaded worker
+process per core (``--workers N`` for another count); ``--scheduler
+tcp://HOST:PORT`` uses an existing cluster instead (``dask scheduler`` /
+``dask worker``, dask-jobqueue, dask-kubernetes), whose workers must have the
+same visform installed. Runs already in the table (by key) are not run again;
+a worker that dies has its task run again by the scheduler (up to
+``distributed.scheduler.allowed-failures`` times, then the row says ``lost``).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+from tqdm import tqdm
+
+from visform.apps.sweep.spec import Sweep
+from visform.apps.sweep.table import ResultsTable
+from visform.apps.sweep.worker import RunTask, run_task
+from visform.common.errors import InputError
+
+INSTALL = "pip install 'visform[sweep]'"
+RETRIES = 1               # retries of a task that raised on the worker (run_task itself never does)
+CONNECT_TIMEOUT_S = 10.0
+
+
+def distributed():
+    """The `distributed` package, or a one-line error saying how to install it."""
+    try:
+        import distributed as dd
+    except ImportError:
+        raise InputError(f"visform sweep needs Dask distributed, which is not installed: {INSTALL}") from None
+    return dd
+
+
+def default_workers() -> int:
+    """One worker per core this process may use (cgroup and affinity limits included)."""
+    from dask.system import CPU_COUNT
+
+    return max(1, int(CPU_COUNT))
+
+
+@contextmanager
+def connect(workers: int | None, scheduler: str | None) -> Iterator[tuple[object, str]]:
+    """A Dask client and a description of its cluster; a LocalCluster of its
+    own is closed on the way out."""
+    dd = distributed()
+    if scheduler is not None:
+        try:
+            client = dd.Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise InputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
+        try:
+            n = len(client.scheduler_info(n_workers=-1)["workers"])
+            yield client, f"{n} worker(s) at {scheduler}"
+        finally:
+            client.close()
+        return
+    n = workers or default_workers()
+    # no dashboard; the scheduler's own HTTP server on a free loopback port
+    cluster = dd.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                              dashboard_address=None, silence_logs=logging.ERROR,
+                              scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+    client = dd.Client(cluster)
+    try:
+        yield client, f"{n} local worker(s)"
+    finally:
+        client.close()
+        cluster.close()
+
+
+@dataclass
+class Outcome:
+    runs: int               # rows of the sweep
+    reused: int             # taken from an earlier results.csv
+    ran: int                # finished in this call
+    statuses: dict[str, int]
+    interrupted: bool
+    wall_s: float
+    cluster: str
+
+
+def execute(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler: str | None = None,
+            keep_runs: bool = False, progress: bool | None = None) -> Outcome:
+    """Run every run of `sweep` not yet in ``out/results.csv``. Ctrl-C (or
+    SIGTERM) cancels what is still running; the table keeps what finished."""
+    out.mkdir(parents=True, exist_ok=True)
+    table = ResultsTable(out / "results.csv", sweep)
+    reused = sum(table.done(r.key) for r in sweep.runs)
+    todo: dict[str, RunTask] = {}
+    for r in sweep.runs:
+        if not table.done(r.key) and r.key not in todo:
+            keep = str((out / "runs" / r.key).resolve()) if keep_runs else None
+            todo[r.key] = RunTask(r.key, r.data, sweep.base_file, sweep.base, keep)
+    t0 = time.perf_counter()
+    table.write()
+    interrupted, ran, cluster = False, 0, "no runs left"
+    if todo:
+        dd = distributed()
+        with connect(workers, scheduler) as (client, cluster):
+            show = sys.stderr.isatty() if progress is None else progress
+            bar = tqdm(total=len(todo), desc=sweep.name, unit="run", disable=not show)
+            futures = {client.submit(run_task, task, key=f"visform-run-{key}", pure=False,
+                                     retries=RETRIES): key
+                       for key, task in todo.items()}
+            try:
+                for fut in dd.as_completed(futures):
+                    try:
+                        result = fut.result()
+                    except Exception as exc:   # the task never came back (e.g. KilledWorker)
+                        result = {"status": "lost", "error": f"{type(exc).__name__}: {exc}"}
+                    table.record(futures[fut], result)
+                    table.write()
+                    ran += 1
+                    bar.update()
+            except KeyboardInterrupt:
+                interrupted = True
+                client.cancel(list(futures))
+            finally:
+                bar.close()
+    rows = table.rows()
+    statuses: dict[str, int] = {}
+    for row in rows:
+        statuses[row["status"]] = statuses.get(row["status"], 0) + 1
+    return Outcome(len(sweep.runs), reused, ran, statuses, interrupted,
+                   time.perf_counter() - t0, cluster)
