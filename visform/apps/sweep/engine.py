@@ -13,7 +13,9 @@ a worker that dies has its task run again by the scheduler (up to
 from __future__ import annotations
 
 import logging
+import signal
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -49,6 +51,23 @@ def default_workers() -> int:
 
 
 @contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """SIGINT blocked while the local cluster starts: its event-loop thread and
+    the worker processes it spawns inherit the mask, so a terminal's Ctrl-C
+    (sent to the whole process group) reaches only this process, which then
+    stops the cluster itself. A SIGINT that arrives meanwhile is delivered
+    after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+@contextmanager
 def connect(workers: int | None, scheduler: str | None) -> Iterator[tuple[object, str]]:
     """A Dask client and a description of its cluster; a LocalCluster of its
     own is closed on the way out."""
@@ -66,9 +85,10 @@ def connect(workers: int | None, scheduler: str | None) -> Iterator[tuple[object
         return
     n = workers or default_workers()
     # no dashboard; the scheduler's own HTTP server on a free loopback port
-    cluster = dd.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                              dashboard_address=None, silence_logs=logging.ERROR,
-                              scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+    with _sigint_blocked():
+        cluster = dd.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None, silence_logs=logging.CRITICAL,
+                                  scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
     client = dd.Client(cluster)
     try:
         yield client, f"{n} local worker(s)"
