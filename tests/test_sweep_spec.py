@@ -173,3 +173,36 @@ def test_list_and_missing_dask(capsys, monkeypatch):
     with pytest.raises(InputError, match=r"needs Dask distributed, which is not installed: "
                                          r"pip install 'visform\[sweep\]'"):
         engine.distributed()
+
+
+def test_results_table_round_trip_and_foreign_rows(tmp_path):
+    from visform.apps.sweep.table import ResultsTable
+
+    sw = spec.load(str(_write(tmp_path, """
+        base = "paper-sim1"
+        seeds = 2
+        [grid]
+        "controller.a" = [40.0, 60.0]
+    """)))
+    path = tmp_path / "results.csv"
+    table = ResultsTable(path, sw)
+    table.record(sw.runs[2].key, {"status": "ok", "error": "", "settle_time": 0.1 + 0.2, "steps": 5,
+                                  "faults01.push.recovery_s": None, "wall_time_s": 1.5})
+    table.record(sw.runs[0].key, {"status": "error", "error": "ValueError: x"})
+    table.record(sw.runs[1].key, {"status": "lost", "error": "KilledWorker: y"})
+    table.write()
+    text = path.read_text()
+    assert text.splitlines()[0] == ("controller.a,seed,key,status,error,settle_time,steps,"
+                                    "faults01.push.recovery_s,wall_time_s")
+    assert f"60.0,0,{sw.runs[2].key},ok,,0.30000000000000004,5,,1.5" in text   # shortest round trip
+    again = ResultsTable(path, sw)
+    assert again.done(sw.runs[0].key) and again.done(sw.runs[2].key)
+    assert not again.done(sw.runs[1].key)            # lost: run again on resume
+    again.record(sw.runs[1].key, {"status": "lost", "error": "KilledWorker: y"})
+    again.write()
+    assert path.read_text() == text
+
+    other = spec.load(str(_write(tmp_path, 'base = "paper-sim1"\n[grid]\n"controller.a" = [45.0]\n',
+                                 "other.toml")))
+    with pytest.raises(InputError, match="3 of its rows are runs this sweep does not have"):
+        ResultsTable(path, other)

@@ -30,7 +30,6 @@ from visform.apps.sweep.worker import RunTask, run_task
 from visform.common.errors import InputError
 
 INSTALL = "pip install 'visform[sweep]'"
-RETRIES = 1               # retries of a task that raised on the worker (run_task itself never does)
 CONNECT_TIMEOUT_S = 10.0
 
 
@@ -128,8 +127,9 @@ def execute(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler: s
         with connect(workers, scheduler) as (client, cluster):
             show = sys.stderr.isatty() if progress is None else progress
             bar = tqdm(total=len(todo), desc=sweep.name, unit="run", disable=not show)
-            futures = {client.submit(run_task, task, key=f"visform-run-{key}", pure=False,
-                                     retries=RETRIES): key
+            # run_task never raises (a failing run is an error row); a task whose worker
+            # dies is rescheduled by the scheduler itself (allowed-failures)
+            futures = {client.submit(run_task, task, key=f"visform-run-{key}", pure=False): key
                        for key, task in todo.items()}
             try:
                 for fut in dd.as_completed(futures):

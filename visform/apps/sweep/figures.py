@@ -78,6 +78,7 @@ class Runs:
         self.rows = [by_key.get(r.key, {"status": "missing"}) for r in sweep.runs]
         self.status = np.array([row["status"] for row in self.rows])
         self.ok = self.status == "ok"
+        self.finished = self.status != "missing"
         self.axes = [_axis(p, [r.values[j] for r in sweep.runs]) for j, p in enumerate(sweep.parameters)]
         self.point = np.array([r.point for r in sweep.runs])
         duration = self.number("duration")
@@ -124,6 +125,9 @@ def _levels_plot(ax, runs: Runs, x: Axis, series: Axis | None, values: np.ndarra
         ax.set_yscale("log")
     if not x.numeric:
         ax.set_xticks(x.positions, x.labels, rotation=30, ha="right", fontsize=7)
+    elif len(x.labels) <= MAX_LEVELS and np.isfinite(x.positions).all():
+        long = max(len(t) for t in x.labels) > 6
+        ax.set_xticks(x.positions, x.labels, fontsize=7 if long else 8, rotation=30 if long else 0)
     ax.grid(alpha=0.3)
 
 
@@ -131,7 +135,7 @@ def vs_parameter_figure(path: Path, sweep: Sweep, runs: Runs, j: int) -> None:
     x = runs.axes[j]
     others = [a for k, a in enumerate(runs.axes) if k != j]
     series = others[0] if len(others) == 1 and len(others[0].labels) <= MAX_LINES else None
-    units = runs.rows[0].get("units", "") if runs.rows else ""
+    units = f"({sweep.units})" if sweep.units else ""
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     _levels_plot(axes[0], runs, x, series, runs.settle, "settle time, s (never: run length)", False)
     err = runs.number("error_norm_final")
@@ -152,7 +156,7 @@ def heatmap_figure(path: Path, sweep: Sweep, runs: Runs) -> None:
     settle = np.full(shape, np.nan)
     for i in range(shape[0]):
         for k in range(shape[1]):
-            cell = (b.index == i) & (a.index == k)
+            cell = (b.index == i) & (a.index == k) & runs.finished
             if cell.any():
                 rate[i, k] = runs.success[cell].mean()
                 settle[i, k] = _quartiles(runs.settle[cell & runs.ok])[1]
@@ -165,13 +169,17 @@ def heatmap_figure(path: Path, sweep: Sweep, runs: Runs) -> None:
             for k in range(shape[1]):
                 if np.isfinite(grid[i, k]):
                     ax.text(k, i, fmt.format(grid[i, k]), ha="center", va="center", fontsize=7)
-        ax.set_xticks(range(shape[1]), a.labels, fontsize=7)
+        long = max(len(t) for t in a.labels) > 6
+        ax.set_xticks(range(shape[1]), a.labels, fontsize=7, rotation=30 if long else 0,
+                      ha="right" if long else "center")
         ax.set_yticks(range(shape[0]), b.labels, fontsize=7)
         ax.set_xlabel(a.name)
         ax.set_ylabel(b.name)
         ax.set_title(title, fontsize=9)
         fig.colorbar(im, ax=ax, shrink=0.85)
-    fig.suptitle(f"{sweep.name}: {len(sweep.seeds)} seed(s) per cell", fontsize=10)
+    per = (f"{len(sweep.seeds)} seed(s) per cell" if sweep.mode == "grid"
+           else f"{sweep.points} random points x {len(sweep.seeds)} seed(s), binned")
+    fig.suptitle(f"{sweep.name}: {per}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -189,7 +197,7 @@ def summary_markdown(sweep: Sweep, runs: Runs, figures: list[Path]) -> str:
     lines += [f"- base scenario: `{sweep.base}`; {sweep.mode} over "
               + ", ".join(f"`{p}`" for p in sweep.parameters),
               f"- {sweep.points} points x {len(sweep.seeds)} seeds = {len(sweep.runs)} runs: "
-              + ", ".join(f"{n} {s}" for s, n in counts.items()),
+              + ", ".join(f"{n} {'not run yet' if s == 'missing' else s}" for s, n in counts.items()),
               f"- success: {sweep.success.text()}; a run that never settles counts with its "
               "length as settle time", ""]
     lines += [f"![{p.stem}]({p.name})" for p in figures] + [""]
@@ -201,8 +209,10 @@ def summary_markdown(sweep: Sweep, runs: Runs, figures: list[Path]) -> str:
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     points = list(dict.fromkeys(runs.point.tolist()))
     for p in points[:MAX_TABLE_ROWS]:
-        m = runs.point == p
-        first = int(np.argmax(m))
+        first = int(np.argmax(runs.point == p))
+        m = (runs.point == p) & runs.finished
+        if not m.any():
+            continue
         values = [runs.axes[j].labels[runs.axes[j].index[first]] if sweep.mode == "random"
                   and len(runs.axes[j].labels) == BINS else _value_text(sweep.runs[first].values[j])
                   for j in range(len(sweep.parameters))]

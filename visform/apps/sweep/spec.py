@@ -46,6 +46,7 @@ import hashlib
 import itertools
 import json
 import math
+import re
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -108,6 +109,7 @@ class Sweep:
     seeds: tuple[int, ...]
     success: Success
     runs: tuple[Run, ...]
+    units: str = ""              # the base scenario's control-plane units (m or px)
 
     @property
     def points(self) -> int:
@@ -154,6 +156,9 @@ def parse(data: dict, path: Path) -> Sweep:
     where = path.name
     top = Table(data, f"{where}:")
     name = top.str("name", path.stem)
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
+        raise InputError(f"{where}: name: {name!r}: use letters, digits, '_', '.', '-' (it names the "
+                         "output folder)")
     description = top.str("description", "")
     base = top.str("base")
     base_path = _base_path(base, path)
@@ -203,7 +208,7 @@ def parse(data: dict, path: Path) -> Sweep:
                 raise InputError(f"{where}: {section} point {what}, seed {seed}: {exc}") from None
             runs.append(Run(i, tuple(values), seed, run_key(run), run))
     return Sweep(name, description, str(path), base, base_file, section, names, seeds, success,
-                 tuple(runs))
+                 tuple(runs), base_s.units)
 
 
 def _base_path(base: str, sweep_path: Path) -> Path:

@@ -8,7 +8,8 @@ hash of the resolved scenario), ``status`` (``ok``; ``error``: the run raised,
 dying), ``error``, then the metrics (``visform.apps.sweep.metrics``). Numbers
 are written in Python's shortest round-trip form, so equal metrics are equal
 text. Rerunning a sweep into the same folder reuses every ``ok`` and ``error``
-row by key and runs the rest.
+row by key and runs the rest; a table with rows of runs the sweep does not
+have (another sweep's) is refused rather than overwritten.
 """
 
 from __future__ import annotations
@@ -60,13 +61,18 @@ class ResultsTable:
                              "choose another --out")
         header = rows[0]
         wanted = {r.key for r in self.sweep.runs}
+        foreign = 0
         for i, row in enumerate(rows[1:], start=2):
             if len(row) != len(header):
                 raise InputError(f"{self.path}: line {i}: {len(row)} fields, the header has {len(header)}")
             rec = dict(zip(header, row))
+            foreign += rec["key"] not in wanted
             if rec["key"] in wanted and rec["status"] in DONE:
                 self.results[rec["key"]] = {k: v for k, v in rec.items()
                                             if k not in self.sweep.parameters and k != "seed"}
+        if foreign:      # another sweep's, or runs whose scenario has changed since: never dropped
+            raise InputError(f"{self.path}: {foreign} of its rows are runs this sweep does not have "
+                             "(another sweep's table?); choose another --out or move the file")
 
     def done(self, key: str) -> bool:
         return key in self.results
