@@ -118,7 +118,7 @@ def execute(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler: s
     for r in sweep.runs:
         if not table.done(r.key) and r.key not in todo:
             keep = str((out / "runs" / r.key).resolve()) if keep_runs else None
-            todo[r.key] = RunTask(r.key, r.data, sweep.base_file, sweep.base, keep)
+            todo[r.key] = RunTask(r.key, r.data, sweep.base_file, sweep.base_source, keep)
     t0 = time.perf_counter()
     table.write()
     interrupted, ran, cluster = False, 0, "no runs left"

@@ -104,6 +104,7 @@ class Sweep:
     source: str                  # the sweep file
     base: str                    # the base scenario as written
     base_file: str               # its file name (errors name it)
+    base_source: str             # its path
     mode: str                    # "grid" or "random"
     parameters: tuple[str, ...]  # key paths, in the file's order
     seeds: tuple[int, ...]
@@ -207,8 +208,8 @@ def parse(data: dict, path: Path) -> Sweep:
             except InputError as exc:
                 raise InputError(f"{where}: {section} point {what}, seed {seed}: {exc}") from None
             runs.append(Run(i, tuple(values), seed, run_key(run), run))
-    return Sweep(name, description, str(path), base, base_file, section, names, seeds, success,
-                 tuple(runs), base_s.units)
+    return Sweep(name, description, str(path), base, base_file, base_source, section, names, seeds,
+                 success, tuple(runs), base_s.units)
 
 
 def _base_path(base: str, sweep_path: Path) -> Path:
