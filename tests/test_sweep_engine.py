@@ -25,7 +25,8 @@ pytest.importorskip("distributed")
 
 from visform.apps.sweep import engine, figures, spec  # noqa: E402
 
-WAIT_S = 90.0       # bound of every wait here (the children import OpenCV, pymunk, Dask first)
+WAIT_S = 240.0      # bound of every wait here: generous, the children import OpenCV, pymunk, Dask
+                    # first, on a shared machine
 
 # 16 runs: camera runs of 0.5 s with latency and noise, half of them on a floor
 # picture that does not exist -- those raise on the worker (files are read
