@@ -34,7 +34,8 @@ def test_paths_reach_the_real_tables():
     assert s.robots[2].motor.Kv == 0.02 and s.robots[0].motor.Kv == 0.0119   # 0-based: the third robot
     assert list(s.controller.kg) == [27, 27, 27, 27, 33, 20]
     assert s.camera.latency_frames == 3
-    assert s.extra["faults"] == {"frame_drops": {"probability": 0.25}}
+    (drops,) = s.faults.faults                 # a [faults.frame_drops] table the base had not
+    assert drops.kind == "frame_drops" and drops.params["probability"] == 0.25
     assert data["robots"][2]["motor"]["Kv"] == 0.0128          # the base is untouched
 
     faults = load_toml(scenario.builtin_path("experiment-faults"))

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 
-from visform.apps.bench.suite import Budget, Figure, Skip, Target
+from visform.apps.bench.harness import Budget, Figure, Skip, Target
 from visform.apps.sweep.spec import run_key
 from visform.apps.sweep.worker import RunTask, run_task
 from visform.common.tables import load_toml
@@ -89,7 +89,7 @@ def throughput(b: Budget) -> list[Figure]:
         Figure("sweep.throughput.workers2", "runs/s", tuple(count / w for w in walls[2]),
                lower_is_better=False, note=note, baseline="sweep.throughput.workers1"),
         Figure("sweep.speedup.workers2", "x", (one / two,), lower_is_better=False,
-               target=Target(">=", 1.8, "issue 17"),
+               target=Target(">=", 1.8),
                note="2 workers vs 1 on a 2-core machine; other load on the machine lowers it"),
         Figure("sweep.run_cost", "s", (cost,), note="wall time per run on one worker"),
         Figure("sweep.scheduler_overhead", "ms", (1e3 * overhead,),

@@ -139,18 +139,9 @@ def run_key(data: dict) -> str:
 
 
 def check_scenario(data: dict, filename: str, source: str) -> Scenario:
-    """Validate resolved scenario data as `visform run` would, before any run:
-    ``scenario.parse`` and the tables the loop reads when it starts."""
-    s = scenario_mod.parse(data, filename, source)
-    if "faults" in s.extra:
-        from visform.sim.faults import parse_faults
-
-        parse_faults(s.extra["faults"], s)
-    if "estimation" in s.extra:
-        from visform.estimation.spec import EstimationSpec
-
-        EstimationSpec.from_table(Table(s.extra["estimation"], f"{filename}: estimation"))
-    return s
+    """Validate resolved scenario data as `visform run` does before it starts
+    (``scenario.parse`` reads every table, faults and estimation included)."""
+    return scenario_mod.parse(data, filename, source)
 
 
 def parse(data: dict, path: Path) -> Sweep:
