@@ -4,8 +4,8 @@
   against the key's values, medians with the quartiles across seeds shaded
   (one line per value of the other key when two are swept, else over
   everything else);
-- ``heatmap.png`` over the first two keys: the success rate and the median
-  settle time of each point;
+- ``heatmap.png`` over the first two keys: the success rate, the median
+  settle time and the median final error norm of each point;
 - ``summary.md``: the sweep, the run counts, the figures and a table of the
   points.
 
@@ -154,21 +154,31 @@ def heatmap_figure(path: Path, sweep: Sweep, runs: Runs) -> None:
     shape = (len(b.labels), len(a.labels))
     rate = np.full(shape, np.nan)
     settle = np.full(shape, np.nan)
+    final = np.full(shape, np.nan)
+    err = runs.number("error_norm_final")
     for i in range(shape[0]):
         for k in range(shape[1]):
             cell = (b.index == i) & (a.index == k) & runs.finished
             if cell.any():
                 rate[i, k] = runs.success[cell].mean()
                 settle[i, k] = _quartiles(runs.settle[cell & runs.ok])[1]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    panels = ((rate, f"success rate ({sweep.success.text()})", "RdYlGn", "{:.0%}", (0, 1)),
-              (settle, "median settle time, s (never: run length)", "viridis_r", "{:.1f}", (None, None)))
-    for ax, (grid, title, cmap, fmt, (lo, hi)) in zip(axes, panels):
-        im = ax.imshow(grid, origin="lower", aspect="auto", cmap=cmap, vmin=lo, vmax=hi)
+                final[i, k] = _quartiles(err[cell & runs.ok])[1]
+    units = f" ({sweep.units})" if sweep.units else ""
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.2))
+    log = np.isfinite(final).any() and 0 < np.nanmin(final) < np.nanmax(final)
+    panels = ((rate, f"success rate ({sweep.success.text()})", "RdYlGn", "{:.0%}", (0, 1), None),
+              (settle, "median settle time, s (never: run length)", "viridis_r", "{:.1f}", (None, None), None),
+              (final, f"median final error norm{units}", "magma_r", "{:.2g}", (None, None),
+               matplotlib.colors.LogNorm() if log else None))
+    for ax, (grid, title, cmap, fmt, (lo, hi), norm) in zip(axes, panels):
+        im = ax.imshow(grid, origin="lower", aspect="auto", cmap=cmap,
+                       **({"norm": norm} if norm is not None else {"vmin": lo, "vmax": hi}))
         for i in range(shape[0]):
             for k in range(shape[1]):
                 if np.isfinite(grid[i, k]):
-                    ax.text(k, i, fmt.format(grid[i, k]), ha="center", va="center", fontsize=7)
+                    r, g, bl = np.ravel(im.to_rgba(grid[i, k]))[:3]
+                    ink = "white" if 0.299 * r + 0.587 * g + 0.114 * bl < 0.5 else "black"
+                    ax.text(k, i, fmt.format(grid[i, k]), ha="center", va="center", fontsize=7, color=ink)
         long = max(len(t) for t in a.labels) > 6
         ax.set_xticks(range(shape[1]), a.labels, fontsize=7, rotation=30 if long else 0,
                       ha="right" if long else "center")
