@@ -65,7 +65,7 @@ def throughput(b: Budget) -> list[Figure]:
     except ImportError:
         raise Skip("Dask distributed is not installed (pip install 'visform[sweep]')") from None
     quick = b.loop_duration is not None
-    duration, count = (2.0, 6) if quick else (10.0, 24)
+    duration, count = (2.0, 6) if quick else (6.0, 16)
     warm = _tasks(1.0, 2)
     tasks = _tasks(duration, count)
     noop = NOOP_TASKS // (10 if quick else 1)
