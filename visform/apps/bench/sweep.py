@@ -8,6 +8,9 @@ cluster after a warm-up run per worker (imports, first-call caches), so the
 figure is the steady state of a long sweep. The overhead is the wall time per
 task of many no-op tasks on the two-worker cluster: what the scheduler, the
 client and the comms cost each task, the serial part that bounds a cluster.
+The occupancy (how many workers were busy on average while the runs went
+through) shows whether the engine keeps its workers fed even where other load
+on the machine makes the speed-up itself meaningless.
 Projection (Amdahl, with the overhead as the serial part of each run):
 speed-up(N) = 1 / (1/N + overhead / run cost), whose ceiling is run cost /
 overhead workers' worth.
@@ -31,6 +34,14 @@ def _noop(i: int) -> int:
     return i
 
 
+def _timed_run(task: RunTask) -> tuple[float, float, dict]:
+    """run_task with its start and end on the machine's clock (one machine:
+    the workers share it)."""
+    t0 = time.time()
+    result = run_task(task)
+    return t0, time.time(), result
+
+
 def _tasks(duration: float, count: int) -> list[RunTask]:
     data = load_toml(scenario.builtin_path("paper-experiment"))
     tasks = []
@@ -40,23 +51,28 @@ def _tasks(duration: float, count: int) -> list[RunTask]:
     return tasks
 
 
-def _measure(workers: int, warm: list[RunTask], tasks: list[RunTask], noop: int) -> tuple[float, float]:
-    """(wall seconds for `tasks`, wall seconds per no-op task) on a fresh LocalCluster."""
+def _measure(workers: int, warm: list[RunTask], tasks: list[RunTask],
+             noop: int) -> tuple[float, float, float]:
+    """(wall seconds for `tasks`, workers busy on average meanwhile, wall
+    seconds per no-op task) on a fresh LocalCluster."""
     from visform.apps.sweep import engine
 
     with engine.connect(workers, None) as (client, _):
         client.gather([client.submit(run_task, t, pure=False) for t in warm[:workers]])
         t0 = time.perf_counter()
-        results = client.gather([client.submit(run_task, t, pure=False) for t in tasks])
+        timed = client.gather([client.submit(_timed_run, t, pure=False) for t in tasks])
         wall = time.perf_counter() - t0
+        results = [r for _, _, r in timed]
         if any(r["status"] != "ok" for r in results):
             raise RuntimeError(f"a benchmark run failed: {[r['error'] for r in results if r['error']]}")
+        busy = sum(t1 - t0 for t0, t1, _ in timed)
+        busy /= max(t1 for _, t1, _ in timed) - min(t0 for t0, _, _ in timed)
         per_task = 0.0
         if noop:
             t0 = time.perf_counter()
             client.gather([client.submit(_noop, i, pure=False) for i in range(noop)])
             per_task = (time.perf_counter() - t0) / noop
-    return wall, per_task
+    return wall, busy, per_task
 
 
 def throughput(b: Budget) -> list[Figure]:
@@ -72,12 +88,13 @@ def throughput(b: Budget) -> list[Figure]:
     # one worker, two, (full: two, one): load that drifts over the measurement hits both alike
     order = (1, 2) if quick else (1, 2, 2, 1)
     walls: dict[int, list[float]] = {1: [], 2: []}
-    overheads = []
+    overheads, busy = [], []
     for workers in order:
-        wall, per_task = _measure(workers, warm, tasks, noop if workers == 2 else 0)
+        wall, occupied, per_task = _measure(workers, warm, tasks, noop if workers == 2 else 0)
         walls[workers].append(wall)
         if workers == 2:
             overheads.append(per_task)
+            busy.append(occupied)
     one, two = min(walls[1]), min(walls[2])
     overhead = min(overheads)
     cost = one / count                      # wall seconds per run on one worker
@@ -91,6 +108,9 @@ def throughput(b: Budget) -> list[Figure]:
         Figure("sweep.speedup.workers2", "x", (one / two,), lower_is_better=False,
                target=Target(">=", 1.8),
                note="2 workers vs 1 on a 2-core machine; other load on the machine lowers it"),
+        Figure("sweep.occupancy.workers2", "workers", tuple(busy), lower_is_better=False,
+               note="workers busy on average while the two-worker cluster runs them (at most 2; "
+                    "other load slows each run but does not lower this)"),
         Figure("sweep.run_cost", "s", (cost,), note="wall time per run on one worker"),
         Figure("sweep.scheduler_overhead", "ms", (1e3 * overhead,),
                note=f"wall time per no-op task, {noop} tasks on 2 workers (best of {len(overheads)})"),
