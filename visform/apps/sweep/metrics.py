@@ -8,11 +8,15 @@ simulated), ``wall_time_s``. When the summary has them: ``coasting_frames``
 and ``stopped_frames`` (summed over robots), ``voltage_guard.nonfinite`` and
 ``voltage_guard.clipped``; per fault ``faultNN.<kind>.recovery_s`` and
 ``.peak_deviation`` (``NN`` its place in the summary's fault list, from 01;
-``.contact`` for a collision fault); and every number under ``safety`` and
-``collisions`` as ``safety.<key>``, ``collisions.<key>``.
+``.contact`` for a collision fault); ``path_length_m`` and
+``slot_error_final_max``; and every number under ``safety`` (the barrier
+filter's record: stops, deficits) and ``contacts`` (robot-robot, -obstacle,
+-wall contact counts) as ``safety.<key>``, ``contacts.<key>`` (a list of numbers
+summed).
 
-Every metric but ``wall_time_s`` is a function of the resolved scenario: the
-same run key gives the same numbers on any worker.
+Every metric but the measured times (``wall_time_s``, the safety filter's
+``safety.qp_ms_*``) is a function of the resolved scenario: the same run key
+gives the same numbers on any worker.
 """
 
 from __future__ import annotations
@@ -22,12 +26,16 @@ from typing import Any
 CORE = ("settle_time", "error_norm_initial", "error_norm_final", "error_norm_peak",
         "max_abs_voltage", "steps", "duration")
 TIMING = ("wall_time_s",)                     # measured, differs between repeats of a run
-NESTED = ("safety", "collisions")             # tables whose numbers are tabulated as they are
+SCALARS = ("path_length_m", "slot_error_final_max")   # tabulated when the summary has them
+NESTED = ("safety", "contacts")               # tables whose numbers are tabulated as they are
 
 
 def from_summary(summary: dict[str, Any]) -> dict[str, Any]:
     """The metrics of one run (see the module docstring)."""
     out: dict[str, Any] = {k: summary.get(k) for k in CORE + TIMING}
+    for k in SCALARS:
+        if k in summary:
+            out[k] = summary[k]
     for k in ("coasting_frames", "stopped_frames"):
         if k in summary:
             v = summary[k]
@@ -59,16 +67,23 @@ def _numbers(value: Any, prefix: str, out: dict[str, Any]) -> None:
         out[prefix] = sum(value)
 
 
+def is_timing(name: str) -> bool:
+    """A measured time (``wall_time_s``, ``safety.qp_ms_median``...): it differs
+    between repeats of the same run."""
+    return name in TIMING or "_ms_" in name or name.endswith("_ms")
+
+
 def ordered(names: set[str] | list[str]) -> list[str]:
     """Metric columns in a fixed order: the core ones, then the others sorted,
-    wall time last (whatever order the runs finished in)."""
+    the measured times last (whatever order the runs finished in)."""
     names = set(names)
     first = [k for k in CORE if k in names]
-    rest = sorted(names - set(CORE) - set(TIMING))
-    return first + rest + [k for k in TIMING if k in names]
+    rest = sorted(k for k in names - set(CORE) if not is_timing(k))
+    return first + rest + [k for k in TIMING if k in names] + sorted(
+        k for k in names if is_timing(k) and k not in TIMING)
 
 
 def is_metric_name(name: str) -> bool:
     """Whether `name` can be a metric column (for the sweep file's ``[success]``)."""
-    return (name in CORE + ("coasting_frames", "stopped_frames") or name.startswith("fault")
+    return (name in CORE + SCALARS + ("coasting_frames", "stopped_frames") or name.startswith("fault")
             or name.startswith("voltage_guard.") or name.split(".")[0] in NESTED)
