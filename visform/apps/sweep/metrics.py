@@ -8,8 +8,7 @@ simulated), ``wall_time_s``. When the summary has them: ``coasting_frames``
 and ``stopped_frames`` (summed over robots), ``voltage_guard.nonfinite`` and
 ``voltage_guard.clipped``; per fault ``faultNN.<kind>.recovery_s`` and
 ``.peak_deviation`` (``NN`` its place in the summary's fault list, from 01;
-``.contact`` for a collision fault); ``path_length_m`` and
-``slot_error_final_max``; and every number under ``safety`` (the barrier
+``.contact`` for a collision fault); ``slot_error_final_max``; and every number under ``safety`` (the barrier
 filter's record: stops, deficits) and ``contacts`` (robot-robot, -obstacle,
 -wall contact counts) as ``safety.<key>``, ``contacts.<key>`` (a list of numbers
 summed).
@@ -26,7 +25,9 @@ from typing import Any
 CORE = ("settle_time", "error_norm_initial", "error_norm_final", "error_norm_peak",
         "max_abs_voltage", "steps", "duration")
 TIMING = ("wall_time_s",)                     # measured, differs between repeats of a run
-SCALARS = ("path_length_m", "slot_error_final_max")   # tabulated when the summary has them
+# tabulated when the summary has them (not path_length_m: the loop sums it per log
+# flush, whose blocks follow the wall clock, so its last bits vary between repeats)
+SCALARS = ("slot_error_final_max",)
 NESTED = ("safety", "contacts")               # tables whose numbers are tabulated as they are
 
 
