@@ -12,6 +12,14 @@ frame costs the moving objects alone; into a caller's buffer, or under a
 brightness change, it writes the whole static frame first.  Those
 rectangles are computed from the complete scene, so the fast frame equals the
 full-frame pipeline (`render_reference`) up to float rounding.
+
+A camera with lens distortion (`CameraSpec.distortion`) adds one last
+geometric stage: the scene is drawn on an ideal (pinhole) canvas that covers
+everything the lens sees, lit and blurred there, then remapped into the raw
+frame through precomputed fixed-point maps (cv2.remap, bilinear) before
+rounding, noise and JPEG; the per-frame work stays confined to the moving
+objects' rectangles, mapped through the lens. Without distortion the canvas
+is the frame and nothing is remapped. Occluder boxes are in ideal pixels.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from numpy.typing import NDArray
 
 from visform.camera import effects as fx
 from visform.camera import homography as hg
+from visform.camera import lens as ln
 from visform.camera.raster import (
     AA_GROWTH,
     Rect,
@@ -76,6 +85,25 @@ def _view(img: NDArray, r: Rect, origin: tuple[int, int] = (0, 0)) -> NDArray:
     return img[r[1] - origin[1]:r[3] - origin[1], r[0] - origin[0]:r[2] - origin[0]]
 
 
+CANVAS_MARGIN = 4                # px of ideal canvas beyond what the raw frame samples
+CANVAS_LIMIT = 2                 # the canvas reaches at most this many frame sizes beyond each side
+
+
+def _canvas(lens: ln.Lens, size: tuple[int, int], radius: int) -> tuple[tuple[int, int], tuple[int, int]]:
+    """Top-left ideal pixel (origin) and size of the ideal canvas that holds
+    every point the raw frame's pixels sample, plus the blur radius and a margin."""
+    w, h = size
+    edge = np.concatenate([np.column_stack([np.arange(w), np.zeros(w)]),
+                           np.column_stack([np.arange(w), np.full(w, h - 1)]),
+                           np.column_stack([np.zeros(h), np.arange(h)]),
+                           np.column_stack([np.full(h, w - 1), np.arange(h)])]).astype(float)
+    q = lens.undistort(edge)
+    k = CANVAS_MARGIN + radius
+    lo = np.maximum(np.floor(q.min(axis=0)) - k, [-CANVAS_LIMIT * w, -CANVAS_LIMIT * h]).astype(int)
+    hi = np.minimum(np.ceil(q.max(axis=0)) + k + 1, [(CANVAS_LIMIT + 1) * w, (CANVAS_LIMIT + 1) * h]).astype(int)
+    return (int(lo[0]), int(lo[1])), (int(hi[0] - lo[0]), int(hi[1] - lo[1]))
+
+
 class Renderer:
     """Renders robots (body, front and back colour marks of the marker model) on a floor seen by
     `camera`, with `effects`.  `colours[i]` is robot i's (front, back) RGB
@@ -95,16 +123,31 @@ class Renderer:
                  colours: Sequence[tuple[RGB, RGB]], effects: EffectsSpec, seed: int,
                  arena: Sequence[float] | None = None, board=None):
         self.camera, self.markers, self.effects = camera, markers, effects
-        self.H = camera.homography()
+        self.H = camera.homography()             # world -> ideal pixels
         self.size = camera.size
+        self.lens = camera.lens()
+        self._radius = int(ceil(3 * effects.blur_sigma)) if effects.blur_sigma > 0 else 0
+        if self.lens is None:                    # the canvas is the frame
+            self._origin, self._csize, self._Hc = (0, 0), self.size, self.H
+        else:                                    # an ideal canvas, remapped into the raw frame
+            self._origin, self._csize = _canvas(self.lens, self.size, self._radius)
+            shift = np.array([[1.0, 0.0, -self._origin[0]], [0.0, 1.0, -self._origin[1]], [0.0, 0.0, 1.0]])
+            self._Hc = shift @ self.H
+            raw_to_canvas = ln.raw_to_ideal_map(*self._lens_args(), self.size, self._origin)
+            self._map1, self._map2 = cv2.convertMaps(raw_to_canvas, None, cv2.CV_16SC2)
+            self._canvas_to_raw = ln.ideal_to_raw_map(*self._lens_args(), self._csize, self._origin)
+            # the scene is composited here, so that the maps index it without an offset
+            self._scratch = np.zeros((self._csize[1], self._csize[0], 3), np.float32)
+            self._scratch_u8 = np.zeros((self._csize[1], self._csize[0], 3), np.uint8)
         self.arena = None if arena is None else np.asarray(arena, dtype=float)
         w, h = self.size
         streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6)]
         floor_rng, distractor_rng, light_rng, noise_rng, self._rng, phase_rng = streams
         self.occluders = effects.occluders
         self._colours = [(bgr(f), bgr(b)) for f, b in colours]
-        self._sign = front_sign(self.H, self.size)
-        self._clip = np.array([w, h, w, h])
+        self._sign = front_sign(self._Hc, self._csize)
+        cw, ch = self._csize
+        self._clip = np.array([cw, ch, cw, ch])
         # robot corners at the origin, heading 0, inset by OpenCV's AA growth (in
         # metres at the image centre's scale: elsewhere within ~0.05 px of exact)
         centre = hg.unproject(self.H, np.array([[(w - 1) / 2, (h - 1) / 2]]))
@@ -114,30 +157,29 @@ class Renderer:
         self._local = local[:, 0] + 1j * local[:, 1]                     # (k,) complex
         self._parts = np.cumsum([len(p) for p in polys])[:-1]          # body | front | back
         self._body = bgr(markers.body_colour)
-        self._Hxy, self._Hw = self.H[:, :2].T.copy(), self.H[:, 2].copy()
+        self._Hxy, self._Hw = self._Hc[:, :2].T.copy(), self._Hc[:, 2].copy()
 
-        floor = floor_image(self.H, self.size, effects.floor, effects.floor_colour,
+        floor = floor_image(self._Hc, self._csize, effects.floor, effects.floor_colour,
                             self.arena, floor_rng)
         if board is not None:
             from visform.camera.board import board_layer
 
-            grey, alpha = board_layer(board, self.H, self.size)
+            grey, alpha = board_layer(board, self._Hc, self._csize)
             floor *= 1.0 - alpha
             floor += grey[..., None] * alpha
         if effects.distractors:
             palette = sorted({c for pair in self._colours for c in pair})
-            paint_distractors(floor, self.H, effects.distractors, markers, palette,
+            paint_distractors(floor, self._Hc, effects.distractors, markers, palette,
                               self.arena, distractor_rng)
         if effects.field != "none" or effects.opponents:
             self._paint_field(floor, effects, np.random.default_rng([seed, 3]))
         self._gain = None
         if effects.gradient or effects.vignette:
-            gain = fx.lighting(w, h, effects.gradient, effects.vignette, light_rng.uniform(-np.pi, np.pi))
+            gain = fx.lighting(cw, ch, effects.gradient, effects.vignette, light_rng.uniform(-np.pi, np.pi))
             self._gain = np.repeat(gain, 3, axis=2)           # (H, W, 3): no broadcasting per frame
             floor *= self._gain
-        self._floor = floor                                   # lit, sharp, float32
-        self._radius = int(ceil(3 * effects.blur_sigma)) if effects.blur_sigma > 0 else 0
-        self._floor_u8 = cv2.convertScaleAbs(self._blur(floor))
+        self._floor = floor                                   # lit, sharp, float32 (canvas)
+        self._floor_u8 = self._develop(self._scene([], (0, 0, cw, ch)), (0, 0, cw, ch), (0, 0, w, h))
         self._phase = float(phase_rng.uniform(0, 2 * np.pi))        # of the brightness wave
         self._noise = fx.NoiseBank((h, w, 3), effects.noise_sigma, noise_rng) \
             if effects.noise_sigma > 0 else None
@@ -157,17 +199,69 @@ class Renderer:
         if self.arena is None:
             raise ValueError("Renderer: a field or opponents need an arena")
         if effects.field == "vss":
-            paint_field(floor, self.H, self.arena)
+            paint_field(floor, self._Hc, self.arena)
         clear = np.empty((0, 2))
         if effects.field == "vss":
             ball = rng.uniform(self.arena[[0, 2]] + 0.1, self.arena[[1, 3]] - 0.1)
-            paint_ball(floor, self.H, ball)
+            paint_ball(floor, self._Hc, ball)
             clear = ball[None]
         if effects.opponents:
             palette = sorted({c for pair in self._colours for c in pair})
-            paint_opponents(floor, self.H, effects.opponents, palette, self.arena, clear, rng)
+            paint_opponents(floor, self._Hc, effects.opponents, palette, self.arena, clear, rng)
 
     # -- per-frame pieces ---------------------------------------------------
+
+    def _lens_args(self) -> tuple:
+        return self.lens.K, self.lens.D, self.lens.model
+
+    def _scene(self, sprites: list[Sprite], rs: Rect) -> NDArray[np.float32]:
+        """The lit scene over canvas rectangle `rs` (with a lens: a view of the
+        scratch canvas, overwritten by the next call)."""
+        if self.lens is None:
+            scene = _view(self._floor, rs).copy()
+        else:
+            scene = _view(self._scratch, rs)
+            np.copyto(scene, _view(self._floor, rs))
+        for s in sprites:
+            c = s.clipped(rs)
+            if c is not None:
+                c.composite(scene, rs[:2])
+        return scene
+
+    def _develop(self, scene: NDArray[np.float32], rs: Rect, re: Rect) -> Frame:
+        """The 8-bit pixels of frame rectangle `re` from the `_scene` over `rs`:
+        blurred, rounded, and cropped or, with a lens, remapped through it."""
+        if self.lens is None:
+            return cv2.convertScaleAbs(_view(self._blur(scene), re, rs[:2]))
+        if self._radius:
+            k = 2 * self._radius + 1
+            cv2.GaussianBlur(scene, (k, k), self.effects.blur_sigma, dst=scene)
+        cv2.convertScaleAbs(scene, dst=_view(self._scratch_u8, rs))
+        return cv2.remap(self._scratch_u8, _view(self._map1, re), _view(self._map2, re), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+
+    def _sources(self, encs: list[Rect]) -> list[Rect]:
+        """The canvas rectangles whose scene (blur margin included) makes the
+        pixels of frame rectangles `encs`: through the lens, the bilinear
+        taps (m, m + 1) of the raw-to-canvas map over each rectangle's edges
+        (a one-to-one map takes the inside inside), plus 1 px for the edges'
+        bow between samples."""
+        if self.lens is None:
+            return [_grow(re, self._radius, self.size) for re in encs]
+        lo, hi = _edge_bounds(self._map1, encs)
+        k = self._radius + 1
+        return [_grow((a[0], a[1], b[0] + 2, b[1] + 2), k, self._csize)
+                for a, b in zip(lo.tolist(), hi.tolist())]
+
+    def _pastes(self, rects: list[Rect]) -> list[Rect]:
+        """The frame rectangles that the content of canvas rectangles `rects`
+        reaches through the blur and (with a lens) the bilinear remap."""
+        if self.lens is None:
+            return [_grow(r, self._radius, self.size) for r in rects]
+        grown = [_grow(r, self._radius + 1, self._csize) for r in rects]
+        lo, hi = _edge_bounds(self._canvas_to_raw, grown)
+        return [_grow((a[0], a[1], b[0] + 2, b[1] + 2), 1, self.size)
+                for a, b in zip(np.floor(lo).astype(int).tolist(), np.floor(hi).astype(int).tolist())]
 
     def _blur(self, img: NDArray[np.float32]) -> NDArray[np.float32]:
         if not self._radius:
@@ -222,13 +316,15 @@ class Renderer:
 
     def _occluder_sprites(self, t: float) -> list[Sprite]:
         sprites = []
-        W, H = self.size
         for o in self.occluders:
             box = fx.occluder_box(o, t)
             if box is None:
                 continue
+            if self.lens is not None:       # ideal pixels -> canvas pixels
+                ox, oy = self._origin
+                box = (box[0] - ox, box[1] - oy, box[2] - ox, box[3] - oy)
             r = _grow((int(np.floor(box[0] + 0.5)), int(np.floor(box[1] + 0.5)),
-                       int(np.floor(box[2] + 0.5)) + 1, int(np.floor(box[3] + 0.5)) + 1), 0, self.size)
+                       int(np.floor(box[2] + 0.5)) + 1, int(np.floor(box[3] + 0.5)) + 1), 0, self._csize)
             if r[0] >= r[2] or r[1] >= r[3]:
                 continue
             cov = np.repeat(box_coverage(*box, r)[..., None], 3, axis=2)
@@ -246,14 +342,10 @@ class Renderer:
         return colour if self._gain is None else colour * _view(self._gain, r)
 
     def _finish(self, sprites: list[Sprite], rs: Rect, re: Rect, offset: int | None) -> Frame:
-        """The final pixels of `re` (before brightness): the scene over `rs`
-        (re plus the blur margin), lit, blurred, rounded, noisy, compressed."""
-        scene = _view(self._floor, rs).copy()
-        for s in sprites:
-            c = s.clipped(rs)
-            if c is not None:
-                c.composite(scene, rs[:2])
-        patch = cv2.convertScaleAbs(_view(self._blur(scene), re, rs[:2]))
+        """The final pixels of frame rectangle `re` (before brightness): the
+        scene over canvas rectangle `rs` (`_source(re)`), lit, blurred,
+        (remapped through the lens), rounded, noisy, compressed."""
+        patch = self._develop(self._scene(sprites, rs), rs, re)
         self._add_noise(patch, offset, re)
         if self.effects.jpeg_quality:
             patch = fx.jpeg(patch, self.effects.jpeg_quality)
@@ -289,15 +381,18 @@ class Renderer:
             dirty.clear()
         sprites = self._robot_sprites(np.asarray(poses, float)) + self._occluder_sprites(t)
         jpeg = bool(self.effects.jpeg_quality)
-        for s in sprites:
-            paste = _grow(s.rect, self._radius, self.size)
+        rects = []
+        for paste in self._pastes([s.rect for s in sprites]):
+            if paste[0] >= paste[2] or paste[1] >= paste[3]:    # beyond the frame (lens margin)
+                continue
             if jpeg:   # whole blocks, plus the 2-px reach of chroma upsampling
                 paste = _grow(_align(paste, self.size), 2, self.size)
                 enc = _align(_grow(paste, 2, self.size), self.size)
             else:
                 enc = paste
-            patch = _view(self._finish(sprites, _grow(enc, self._radius, self.size), enc, offset),
-                          paste, enc[:2])
+            rects.append((paste, enc))
+        for (paste, enc), rs in zip(rects, self._sources([enc for _, enc in rects])):
+            patch = _view(self._finish(sprites, rs, enc, offset), paste, enc[:2])
             if gain != 1.0:
                 cv2.convertScaleAbs(patch, dst=_view(out, paste), alpha=gain)
             else:
@@ -312,14 +407,17 @@ class Renderer:
         _, offset, _ = self._pick()
         sprites = self._robot_sprites(np.asarray(poses, float)) + self._occluder_sprites(t)
         whole = (0, 0, *self.size)
-        return cv2.convertScaleAbs(self._finish(sprites, whole, whole, offset), alpha=self._gain_at(t))
+        return cv2.convertScaleAbs(self._finish(sprites, (0, 0, *self._csize), whole, offset),
+                                   alpha=self._gain_at(t))
 
     def labels(self, poses: Poses, t: float = 0.0) -> tuple[NDArray, NDArray, NDArray]:
         """Truth for poses (n, 3) at time t: image centre uv (n, 2) (projection of
         the robot's centre), heading (n,) (of the projected forward direction)
         (of the marks' back-to-front direction) and visible (n,) bool: at least
         three quarters of the marks' image area
-        inside the frame and outside the occluders, and the centre in the frame."""
+        inside the frame and outside the occluders, and the centre in the frame.
+        With a lens, uv and heading are the raw (distorted) image's: the lens
+        maps the centre, and the heading through its local Jacobian."""
         poses = np.asarray(poses, float)
         n = len(poses)
         uv, w = hg.project_w(self.H, poses[:, :2])
@@ -335,13 +433,50 @@ class Renderer:
         flat = pts.reshape(-1, 2)
         puv, pw = hg.project_w(self.H, flat)
         weight = np.abs(np.linalg.det(hg.jacobian(self.H, flat)))
-        W, H = self.size
-        seen = (pw * self._sign > 0) & (puv[:, 0] >= -0.5) & (puv[:, 0] < W - 0.5) \
-            & (puv[:, 1] >= -0.5) & (puv[:, 1] < H - 0.5)
+        ahead, centre_ahead = pw * self._sign > 0, w * self._sign > 0
+        in_ideal = self._in_canvas(puv)
         for x0, y0, x1, y1 in self._occluder_boxes(t):
-            seen &= ~((puv[:, 0] > x0) & (puv[:, 0] < x1) & (puv[:, 1] > y0) & (puv[:, 1] < y1))
+            ahead &= ~((puv[:, 0] > x0) & (puv[:, 0] < x1) & (puv[:, 1] > y0) & (puv[:, 1] < y1))
+        if self.lens is not None:
+            with np.errstate(all="ignore"):
+                raw = self.lens.distort_poses(np.column_stack([uv, heading]))
+                uv, heading = raw[:, :2], raw[:, 2]
+                centre_ahead &= self._in_canvas(hg.project(self.H, poses[:, :2]))
+                weight = weight * np.abs(ln.jacobian_det(*self._lens_args(), puv))
+                puv = self.lens.distort(puv)
+        seen = ahead & in_ideal & _in_frame(puv, self.size)
         weight = weight.reshape(n, -1)
         fraction = np.sum(weight * seen.reshape(n, -1), axis=1) / np.sum(weight, axis=1)
-        centre_in = (w * self._sign > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) \
-            & (uv[:, 1] >= -0.5) & (uv[:, 1] < H - 0.5)
+        centre_in = centre_ahead & _in_frame(uv, self.size)
         return uv, heading, centre_in & (fraction >= VISIBLE_FRACTION)
+
+    def _in_canvas(self, ideal: NDArray) -> NDArray[np.bool_]:
+        """Ideal points whose raw image can be in the frame (all, without a lens)."""
+        if self.lens is None:
+            return np.ones(len(ideal), bool)
+        c = ideal - np.array(self._origin, float)
+        return (c[:, 0] >= 0) & (c[:, 0] <= self._csize[0] - 1) & (c[:, 1] >= 0) & (c[:, 1] <= self._csize[1] - 1)
+
+
+_EDGE = np.linspace(0.0, 1.0, 9)     # samples along each rectangle edge for `_edge_bounds`
+
+
+def _edge_bounds(m: NDArray, rects: list[Rect]) -> tuple[NDArray, NDArray]:
+    """Lowest and highest values (k, 2) of the map m (h, w, 2) over samples of
+    the edges of each of k rectangles (x0, y0, x1, y1 exclusive)."""
+    if not rects:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    r = np.array(rects)
+    x0, y0, x1, y1 = r[:, :1], r[:, 1:2], r[:, 2:3] - 1, r[:, 3:] - 1
+    xs = np.rint(x0 + _EDGE * (x1 - x0)).astype(np.intp)
+    ys = np.rint(y0 + _EDGE * (y1 - y0)).astype(np.intp)
+    ones = np.ones_like(xs)
+    X = np.concatenate([xs, xs, x0 * ones, x1 * ones], axis=1)
+    Y = np.concatenate([y0 * ones, y1 * ones, ys, ys], axis=1)
+    v = m[Y, X]
+    return v.min(axis=1), v.max(axis=1)
+
+
+def _in_frame(uv: NDArray, size: tuple[int, int]) -> NDArray[np.bool_]:
+    W, H = size
+    return (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < H - 0.5)

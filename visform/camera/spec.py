@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from visform.camera.lens import Lens, intrinsics, lens_from_values
 from visform.common.errors import InputError
 from visform.common.tables import Table, check_rgb
 
@@ -20,7 +21,11 @@ class CameraSpec:
     `focal_px` and principal point `principal`, at `height` metres over the
     floor point `position`, turned by `yaw_deg` about the vertical (0: image u
     along world +x, image v along world -y) and tilted by `tilt_deg` from
-    looking straight down."""
+    looking straight down. The homography maps to ideal (undistorted) pixels;
+    `distortion` (OpenCV's k1, k2, p1, p2, k3, or k1..k4 with
+    ``lens_model = "fisheye"``) makes the frames distorted, with intrinsics K
+    from `focal_px` and `principal` (see visform.camera.lens). Without
+    `distortion`: a pinhole camera, raw pixels = ideal pixels."""
 
     width: int = 640
     height_px: int = 480
@@ -33,6 +38,8 @@ class CameraSpec:
     yaw_deg: float = 0.0
     position: tuple[float, float] = (0.0, 0.0)
     matrix: Matrix3 | None = None                    # given homography, if any
+    distortion: tuple[float, ...] = ()               # empty: no lens distortion
+    lens_model: str = "standard"                     # or "fisheye"
 
     @classmethod
     def from_table(cls, t: Table) -> "CameraSpec":
@@ -51,10 +58,15 @@ class CameraSpec:
             yaw_deg=t.float("yaw_deg", 0.0, low=-360.0, high=360.0),
             position=tuple(t.vector("position", 2, [0.0, 0.0])),
             matrix=t.matrix("homography", (3, 3), None),
+            distortion=tuple(float(v) for v in t.vector("distortion", None, [])),
+            lens_model=t.str("lens_model", "standard", choices=("standard", "fisheye")),
         )
         t.done()
         if spec.matrix is not None and abs(np.linalg.det(spec.matrix)) < 1e-12:
             raise InputError(f"{t.where}.homography: singular matrix")
+        if spec.distortion:
+            lens_from_values(spec.intrinsics(), spec.distortion, spec.lens_model, spec.size,
+                             t.where.rstrip(":"))
         return spec
 
     @property
@@ -62,13 +74,23 @@ class CameraSpec:
         """(width, height) in pixels, OpenCV's order."""
         return self.width, self.height_px
 
-    def homography(self) -> Matrix3:
-        """World metres (x, y, 1) to image pixels (u, v, 1)."""
-        if self.matrix is not None:
-            return np.array(self.matrix, dtype=float)
+    def intrinsics(self) -> Matrix3:
+        """K (3, 3): `focal_px`, `principal` (default the image centre)."""
         cx, cy = self.principal if self.principal is not None else (
             (self.width - 1) / 2.0, (self.height_px - 1) / 2.0)
-        K = np.array([[self.focal_px, 0.0, cx], [0.0, self.focal_px, cy], [0.0, 0.0, 1.0]])
+        return intrinsics(self.focal_px, (cx, cy))
+
+    def lens(self) -> Lens | None:
+        """The lens distortion model, or None for a pinhole camera."""
+        if not self.distortion:
+            return None
+        return Lens(self.intrinsics(), self.distortion, self.lens_model)
+
+    def homography(self) -> Matrix3:
+        """World metres (x, y, 1) to ideal image pixels (u, v, 1)."""
+        if self.matrix is not None:
+            return np.array(self.matrix, dtype=float)
+        K = self.intrinsics()
         yaw, tilt = np.radians(self.yaw_deg), np.radians(self.tilt_deg)
         # Camera axes (rows) in world coordinates, looking down: x_c = +x, y_c = -y, z_c = -z.
         down = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])

@@ -1,0 +1,207 @@
+"""Lens distortion: OpenCV's camera models as pure functions over point arrays,
+the maps that warp whole images, and a thin `Lens` object on top.
+
+Models: ``standard`` (OpenCV's pinhole model with k1, k2, p1, p2, k3) and
+``fisheye`` (cv2.fisheye, k1..k4, for lenses beyond about 120 degrees).
+
+**Ideal (undistorted) pixel coordinates.** A raw (distorted) pixel p is
+K-normalised, undistorted, and re-projected through the same K:
+``p_ideal = K undistort(K^-1 p)``. They are the pixels a pinhole camera with
+the same intrinsics would see: the image plane in which the floor homography
+(world metres -> ideal pixels), the seed's image-plane model (J_v, J_phi) and
+the image-plane controller live. Without distortion ideal = raw pixels.
+
+Points are (N, 2) arrays; poses are (n, 3) ``[u, v, heading]`` (image heading
+in (-pi, pi], spec conventions). Headings map through the local Jacobian of
+the distortion, so a direction stays tangent to the image of the same line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from visform.common.angles import wrap_angle
+from visform.common.errors import InputError
+
+Points = NDArray[np.float64]    # (N, 2) pixels
+Poses = NDArray[np.float64]     # (n, 3) u, v, heading
+Matrix3 = NDArray[np.float64]   # (3, 3)
+
+MODELS = {"standard": 5, "fisheye": 4}      # model -> number of coefficients
+# Iterate the undistortion to convergence (OpenCV's default is 5 fixed steps,
+# 0.13 px off at the corners of a k1 = -0.3 lens); eps is in pixels (standard)
+# or radians of the incidence angle (fisheye).
+_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
+_STEP = 0.5          # px: half the baseline of the finite differences for headings
+_ZERO3 = np.zeros(3)
+
+
+def intrinsics(focal_px: float, principal: tuple[float, float]) -> Matrix3:
+    """K for square pixels and no skew."""
+    return np.array([[focal_px, 0.0, principal[0]], [0.0, focal_px, principal[1]], [0.0, 0.0, 1.0]])
+
+
+def _normalised(K: Matrix3, px: Points) -> Points:
+    return (np.asarray(px, float) - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
+
+
+def distort_points(K: Matrix3, D: NDArray, model: str, ideal: Points) -> Points:
+    """Ideal pixels (N, 2) to raw (distorted) pixels (N, 2)."""
+    x = _normalised(K, ideal)
+    if len(x) == 0:
+        return np.zeros((0, 2))
+    if model == "fisheye":
+        return cv2.fisheye.distortPoints(x.reshape(-1, 1, 2), K, D).reshape(-1, 2)
+    xyz = np.concatenate([x, np.ones((len(x), 1))], axis=1).reshape(-1, 1, 3)
+    return cv2.projectPoints(xyz, _ZERO3, _ZERO3, K, D)[0].reshape(-1, 2)
+
+
+def undistort_points(K: Matrix3, D: NDArray, model: str, raw: Points) -> Points:
+    """Raw pixels (N, 2) to ideal pixels (N, 2), iterated to convergence
+    (round trip within 1e-9 px). NaN rows stay NaN."""
+    raw = np.asarray(raw, float)
+    out = np.full(raw.shape, np.nan)
+    ok = np.all(np.isfinite(raw), axis=-1)
+    if ok.any():
+        src = raw[ok].reshape(-1, 1, 2)
+        if model == "fisheye":
+            dst = cv2.fisheye.undistortPoints(src, K, D, P=K, criteria=_CRITERIA)
+        else:
+            dst = cv2.undistortPoints(src, K, D, P=K, criteria=_CRITERIA)
+        out[ok] = dst.reshape(-1, 2)
+    return out
+
+
+def _directions(heading: NDArray) -> Points:
+    return np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+
+
+def _map_poses(fn, poses: Poses) -> Poses:
+    """Apply a point map to poses: the centre, and the heading from the images
+    of centre -+ _STEP px along it (central differences: the heading's error
+    is of the order of _STEP^2 times the map's third derivative)."""
+    poses = np.asarray(poses, float)
+    c, d = poses[:, :2], _STEP * _directions(poses[:, 2])
+    q = fn(np.concatenate([c, c - d, c + d]))
+    n = len(poses)
+    ahead = q[2 * n:] - q[n:2 * n]
+    return np.column_stack([q[:n], wrap_angle(np.arctan2(ahead[:, 1], ahead[:, 0]))])
+
+
+def distort_poses(K: Matrix3, D: NDArray, model: str, ideal: Poses) -> Poses:
+    """Ideal image poses (n, 3) to raw image poses (n, 3)."""
+    return _map_poses(lambda p: distort_points(K, D, model, p), ideal)
+
+
+def undistort_poses(K: Matrix3, D: NDArray, model: str, raw: Poses) -> Poses:
+    """Raw image poses (n, 3) (measured) to ideal image poses (n, 3)."""
+    return _map_poses(lambda p: undistort_points(K, D, model, p), raw)
+
+
+def jacobian_det(K: Matrix3, D: NDArray, model: str, ideal: Points) -> NDArray[np.float64]:
+    """det d(raw)/d(ideal) (N,): the local area scale of the distortion."""
+    ideal = np.asarray(ideal, float)
+    e = np.array([[_STEP, 0.0], [0.0, _STEP]])
+    q = distort_points(K, D, model, np.concatenate([ideal - e[0], ideal + e[0], ideal - e[1], ideal + e[1]]))
+    n = len(ideal)
+    du, dv = (q[n:2 * n] - q[:n]) / (2 * _STEP), (q[3 * n:] - q[2 * n:3 * n]) / (2 * _STEP)
+    return du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0]
+
+
+def raw_to_ideal_map(K: Matrix3, D: NDArray, model: str, size: tuple[int, int],
+                     origin: tuple[int, int] = (0, 0)) -> NDArray[np.float32]:
+    """For every raw pixel of a `size` (width, height) frame, its ideal
+    position minus `origin`: a (height, width, 2) float32 map for cv2.remap
+    that draws a distorted frame from an ideal-image canvas whose top-left
+    pixel is `origin` (the renderer's last stage)."""
+    w, h = size
+    u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    q = undistort_points(K, D, model, np.column_stack([u.ravel(), v.ravel()]))
+    return (q - np.asarray(origin, float)).reshape(h, w, 2).astype(np.float32)
+
+
+def ideal_to_raw_map(K: Matrix3, D: NDArray, model: str, size: tuple[int, int],
+                     origin: tuple[int, int] = (0, 0)) -> NDArray[np.float32]:
+    """For every pixel of an ideal-image canvas of `size` (width, height)
+    whose top-left pixel is `origin`, its raw position: (height, width, 2)
+    float32, cv2.initUndistortRectifyMap's map (remapping a raw frame with it
+    undistorts the frame)."""
+    P = K.copy()
+    P[:2, 2] -= origin
+    init = cv2.fisheye.initUndistortRectifyMap if model == "fisheye" else cv2.initUndistortRectifyMap
+    mx, my = init(K, D, np.eye(3), P, size, cv2.CV_32FC1)
+    return np.dstack([mx, my])
+
+
+def check_lens(K: Matrix3, D: NDArray, model: str, size: tuple[int, int], where: str) -> None:
+    """InputError unless the model is a one-to-one map over the frame `size`:
+    every frame point undistorts and distorts back within 0.01 px and the
+    distortion keeps orientation (positive Jacobian) there. Catches NaN and
+    absurd coefficients (a lens model that folds inside the frame)."""
+    D = np.asarray(D, float)
+    if not np.all(np.isfinite(D)) or not np.all(np.isfinite(K)):
+        raise InputError(f"{where}: distortion coefficients must be finite")
+    if np.any(np.abs(D) > 100.0):
+        raise InputError(f"{where}: distortion coefficients {D.tolist()}: absurd (|k| > 100)")
+    w, h = size
+    u, v = np.meshgrid(np.linspace(0, w - 1, 33), np.linspace(0, h - 1, 33))
+    raw = np.column_stack([u.ravel(), v.ravel()])
+    with np.errstate(all="ignore"):
+        ideal = undistort_points(K, D, model, raw)
+        back = distort_points(K, D, model, ideal) if np.all(np.isfinite(ideal)) else None
+        ok = back is not None and np.all(np.abs(back - raw) < 0.01) \
+            and np.all(jacobian_det(K, D, model, ideal) > 0)
+    if not ok:
+        raise InputError(f"{where}: distortion coefficients {D.tolist()} ({model}) do not map the "
+                         f"{w}x{h} frame one-to-one (the lens model folds inside the frame)")
+
+
+@dataclass(frozen=True)
+class Lens:
+    """Intrinsics K (3, 3), distortion coefficients and model (see MODELS)."""
+
+    K: Matrix3
+    coefficients: tuple[float, ...]
+    model: str = "standard"
+
+    @property
+    def D(self) -> NDArray[np.float64]:
+        return np.asarray(self.coefficients, float)
+
+    def distort(self, ideal: Points) -> Points:
+        return distort_points(self.K, self.D, self.model, ideal)
+
+    def undistort(self, raw: Points) -> Points:
+        return undistort_points(self.K, self.D, self.model, raw)
+
+    def distort_poses(self, ideal: Poses) -> Poses:
+        return distort_poses(self.K, self.D, self.model, ideal)
+
+    def undistort_poses(self, raw: Poses) -> Poses:
+        return undistort_poses(self.K, self.D, self.model, raw)
+
+    def check(self, size: tuple[int, int], where: str) -> None:
+        check_lens(self.K, self.D, self.model, size, where)
+
+
+def lens_from_values(K: Matrix3, coefficients, model: str, size: tuple[int, int], where: str) -> Lens:
+    """A validated Lens (InputError naming `where` otherwise)."""
+    if model not in MODELS:
+        raise InputError(f"{where}.lens_model: {model!r}: expected one of {', '.join(MODELS)}")
+    coefficients = tuple(float(c) for c in coefficients)
+    if len(coefficients) != MODELS[model]:
+        raise InputError(f"{where}.distortion: the {model} model takes {MODELS[model]} coefficients "
+                         f"({'k1, k2, p1, p2, k3' if model == 'standard' else 'k1, k2, k3, k4'}), "
+                         f"got {len(coefficients)}")
+    K = np.asarray(K, float)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 \
+            or np.any(K[2] != [0.0, 0.0, 1.0]):
+        raise InputError(f"{where}.camera_matrix: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
+                         "with positive focal lengths")
+    lens = Lens(K, coefficients, model)
+    lens.check(size, f"{where}.distortion")
+    return lens
