@@ -121,11 +121,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     cal = sub.add_parser("calibrate", help="camera, colour and motor-model calibration")
     calsub = cal.add_subparsers(dest="what", required=True, parser_class=_Parser)
-    cam = calsub.add_parser("camera", help="world-to-image homography")
-    src = cam.add_mutually_exclusive_group(required=True)
+    cam = calsub.add_parser("camera", help="world-to-image homography, intrinsics and lens distortion")
+    src = cam.add_mutually_exclusive_group()
     src.add_argument("--points", metavar="CSV", help="correspondences with header x,y,u,v (m, px)")
-    src.add_argument("--board", metavar="IMAGE", help="image of a chessboard on the floor")
-    cam.add_argument("--board-spec", metavar="TOML", help="board size, square size and pose")
+    src.add_argument("--board", metavar="SOURCE",
+                     help="chessboard views: an image, a folder of images or a video; the floor view "
+                          "(--floor, else the first) gives the homography")
+    cam.add_argument("--board-spec", metavar="TOML", help="board size, square size and pose on the floor")
+    cam.add_argument("--floor", metavar="IMAGE", help="with --board: the view of the board on the floor")
+    cam.add_argument("--lens-model", choices=("standard", "fisheye"), default="standard",
+                     help="with --board: the distortion model to fit (default standard)")
+    cam.add_argument("--lines", metavar="CSV",
+                     help="plumb-line distortion from points along floor-straight lines (line,u,v); "
+                          "with --points also the homography")
+    cam.add_argument("--focal-px", type=float, metavar="F",
+                     help="with --lines: the focal length the coefficients refer to (default: the "
+                          "image's half diagonal)")
+    cam.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"),
+                     help="with --lines: the size of the frames the points were clicked on")
+    cam.add_argument("--distortion", metavar="FILE",
+                     help="with --points: a calibration file whose [camera] lens model undistorts the points")
     cam.add_argument("--out", required=True, metavar="FILE", help="calibration TOML to write")
     cam.set_defaults(handler="visform.calibrate.camera:calibrate_camera_command")
     col = calsub.add_parser("colours", help="colour classes for the lighting seen")
@@ -159,6 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
     fx.add_argument("--occluders", type=_nonnegative_int, metavar="N",
                     help="N random rectangles crossing the view (replace the scenario's)")
     fx.add_argument("--floor", metavar="KIND", help="plain, texture, or an image file")
+    mk.add_argument("--board-views", type=_nonnegative_int, default=0, metavar="N",
+                    help="also write DIR/board-views/: N views of the scenario's [board] held at random "
+                         "tilts, and the board on the floor (board-floor.png), for calibrate camera --board")
     mk.set_defaults(handler="visform.apps.dataset_make:make_command")
 
     live = sub.add_parser("live", help="the closed loop on a real rig, in real time")

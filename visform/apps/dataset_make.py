@@ -9,6 +9,7 @@ import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
@@ -17,6 +18,7 @@ from visform.camera.effects import random_occluders
 from visform.camera.render import Renderer
 from visform.camera.spec import EffectsSpec
 from visform.common.specs import MarkerGeometry
+from visform.common.errors import InputError
 from visform.common.tables import check_number
 from visform.io.dataset import Labels, write_dataset
 from visform.sim import scenario as scenarios
@@ -81,6 +83,14 @@ def frame_labels(renderer: Renderer, times: NDArray, poses: Poses, ids: list[int
                   flat[:, 0], flat[:, 1], flat[:, 2])
 
 
+def _lens_keys(camera) -> dict:
+    """meta.json's optional lens keys (homography then maps to ideal pixels; labels stay raw)."""
+    lens = camera.lens()
+    if lens is None:
+        return {}
+    return {"camera_matrix": lens.K.tolist(), "distortion": list(lens.coefficients), "lens_model": lens.model}
+
+
 def make_dataset(s: scenarios.Scenario, out: str | Path, frames: int, effects: EffectsSpec,
                  seed: int) -> int:
     """Render `frames` frames of scenario `s` with `effects` into dataset `out`."""
@@ -94,6 +104,7 @@ def make_dataset(s: scenarios.Scenario, out: str | Path, frames: int, effects: E
         "homography": s.camera.homography(), "world_units": "m",
         "robots": [{"id": r.id, "front": list(r.front), "back": list(r.back)} for r in s.robots],
         **({} if s.markers == MarkerGeometry() else {"marker": s.markers.to_table()}),
+        **_lens_keys(s.camera),
         "generator": {"command": "visform dataset make", "scenario": s.name, "seed": seed,
                       "frames": frames, "effects": _describe(effects)},
     }
@@ -152,11 +163,46 @@ def effects_from_args(s: scenarios.Scenario, args: argparse.Namespace, seed: int
     return replace(e, **changes)
 
 
+def board_view_poses(n: int, board, rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(rvec, tvec) of `n` boards held facing the camera 0.6-0.9 m away, tilted
+    up to 0.5 rad about two axes and turned up to 0.3 rad, their centres
+    spread over the view: the views a hand-held board calibration takes."""
+    centre = np.array([(board.cols - 1) / 2, (board.rows - 1) / 2, 0.0]) * board.square
+    poses = []
+    for _ in range(n):
+        ax, ay = rng.uniform(-0.5, 0.5, 2)
+        R = cv2.Rodrigues(np.array([0.0, 0.0, rng.uniform(-0.3, 0.3)]))[0] @ \
+            cv2.Rodrigues(np.array([np.pi + ax, ay, 0.0]))[0]      # facing the camera: x about pi
+        d = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3), 1.0])
+        poses.append((cv2.Rodrigues(R)[0].ravel(), d * rng.uniform(0.6, 0.9) - R @ centre))
+    return poses
+
+
+def write_board_views(s: scenarios.Scenario, out: Path, n: int, seed: int) -> None:
+    """OUT/board-views/view-KK.png (the board held in front of the camera, its
+    lens included) and OUT/board-floor.png (on the floor at its [board] pose)."""
+    from visform.camera.board import render_board_view
+
+    if s.board is None:
+        raise InputError(f"{s.name}: --board-views needs a [board] table in the scenario")
+    folder = out / "board-views"
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng([seed, 0xB0A2D])
+    for k, (rvec, tvec) in enumerate(board_view_poses(n, s.board, rng)):
+        cv2.imwrite(str(folder / f"view-{k:02d}.png"),
+                    render_board_view(s.board, s.camera.intrinsics(), rvec, tvec, s.camera.size, s.camera.lens()))
+    floor = Renderer(s.camera, s.markers, [], EffectsSpec(), seed, arena=s.arena, board=s.board)
+    cv2.imwrite(str(out / "board-floor.png"), floor.render(np.zeros((0, 3)), 0.0))
+    print(f"{folder}: {n} board views; {out / 'board-floor.png'}: the board on the floor")
+
+
 def make_command(args: argparse.Namespace) -> int:
     s = scenarios.load(args.scenario)
     seed = s.seed if args.seed is None else args.seed
     effects = effects_from_args(s, args, seed)
     count = make_dataset(s, args.out, args.frames, effects, seed)
+    if args.board_views:
+        write_board_views(s, Path(args.out), args.board_views, seed)
     size = sum(p.stat().st_size for p in Path(args.out).rglob("*") if p.is_file())
     print(f"{args.out}: {count} frames, {s.n} robots, {s.camera.width}x{s.camera.height_px}, "
           f"{size / 1e6:.1f} MB")

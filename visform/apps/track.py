@@ -11,7 +11,10 @@ before it:
 - ``OUT/poses.csv`` as the spec fixes it, one row per frame and robot; with a
   homography (``--calibration``'s ``[camera]``, else a dataset's meta.json) the
   world pose follows the spec's columns: ``x,y,theta`` from the raw
-  measurement and ``x_f,y_f,theta_f`` from the filtered one (m, rad);
+  measurement and ``x_f,y_f,theta_f`` from the filtered one (m, rad); with
+  a lens model (``--calibration``'s ``[camera]``, else the dataset's) every
+  pixel column is in ideal (undistorted) pixels and the world poses are
+  corrected for the distortion;
 - with ``--video``, ``OUT/annotated.mp4``;
 - with ``--formation FILE`` (visform.apps.formation_file), ``OUT/errors.csv``
   (``frame,t,e1..e{2n}``, seed eq. (2) order, in the formation's units: the
@@ -102,12 +105,15 @@ class PosesWriter(_Flushing):
         self.ids = list(ids)
 
     def write(self, frame: int, t: float, det: Detections, pose_f: NDArray, rates: NDArray,
-              world: NDArray | None = None) -> None:
-        """One frame's rows; `world` (n, 6) raw and filtered world poses."""
+              world: NDArray | None = None, measured: NDArray | None = None) -> None:
+        """One frame's rows; `measured` (n, 3) the measurement the filter
+        took (default: the detections), `world` (n, 6) measured and filtered
+        world poses."""
         rows = []
+        z = np.column_stack([det.uv, det.heading]) if measured is None else measured
         for i, rid in enumerate(self.ids):
             d = bool(det.detected[i])
-            raw = [_num(det.uv[i, 0]), _num(det.uv[i, 1]), _num(det.heading[i])] if d else ["", "", ""]
+            raw = [_num(z[i, 0]), _num(z[i, 1]), _num(z[i, 2])] if d else ["", "", ""]
             extra = [] if world is None else [_num_world(x) for x in world[i]]
             rows.append([frame, f"{t:.6f}", rid, int(d), *raw,
                          *(_num(x) for x in pose_f[i]), *(_num(x) for x in rates[i]), *extra])
@@ -156,6 +162,18 @@ def _homography(args: argparse.Namespace, source: Source) -> NDArray | None:
     return getattr(source, "homography", None)
 
 
+def _lens(args: argparse.Namespace, source: Source):
+    """The lens model: --calibration's [camera], else the source's own (a dataset's meta.json)."""
+    if args.calibration:
+        from visform.calibrate.file import read_calibration
+        from visform.sim.camera_sensing import calibrated_lens
+
+        lens = calibrated_lens(read_calibration(args.calibration), source.size, str(args.source))
+        if lens is not None:
+            return lens
+    return getattr(source, "lens", None)
+
+
 def _write_figures(out: Path, form, t: NDArray, poses: NDArray, errors: NDArray, name: str) -> None:
     from visform.report.figures import errors_figure, trajectories_figure
 
@@ -195,6 +213,7 @@ def track_command(args: argparse.Namespace) -> int:
     ids = [r.id for r in robots]
     classes = load_colour_classes(args.calibration) if args.calibration else None
     H = _homography(args, source)
+    lens = _lens(args, source)
     if form is not None:
         form = form.for_robots(ids)
         if form.units == "m" and H is None:
@@ -204,7 +223,7 @@ def track_command(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     dt = 1.0 / source.fps
     perception = Perception(robots, source.size, dt, EstimationSpec(), colour_classes=classes, homography=H,
-                            marker=model, roi=_roi(args, cal, source.size))
+                            marker=model, roi=_roi(args, cal, source.size), lens=lens)
     writer = PosesWriter(out / "poses.csv", ids, world=H is not None)
     errors = ErrorsWriter(out / "errors.csv", len(robots)) if form is not None else None
     video = open_writer(out / "annotated.mp4", source.fps, source.size) if args.video else None
@@ -227,10 +246,9 @@ def track_command(args: argparse.Namespace) -> int:
             t_prev = t
             est = perception.update(frame, missing)
             det, f = est.detections, est.filtered
-            writer.write(k, t, det, f.pose, f.rates, est.world)
+            writer.write(k, t, det, f.pose, f.rates, est.world, est.measured)
             if publish is not None:
-                publish.send(k, t, det.detected, np.column_stack([det.uv, det.heading]),
-                             np.column_stack([f.pose, f.rates]), est.world)
+                publish.send(k, t, det.detected, est.measured, np.column_stack([f.pose, f.rates]), est.world)
             desired = None
             if form is not None:
                 pose = f.pose if form.units == "px" else est.world[:, 3:]
@@ -241,7 +259,8 @@ def track_command(args: argparse.Namespace) -> int:
                 errs.append(e)
                 desired = form.at(t) if form.units == "px" else None
             if video is not None:
-                video.write(draw_overlay(frame, ids, det.detected, det.uv, det.heading, desired))
+                video.write(draw_overlay(frame, ids, det.detected, det.uv, det.heading, desired,
+                                         distort=None if lens is None else lens.distort))
             frames += 1
             seen += int(det.detected.sum())
     except InputError as exc:                           # the source failed mid-way

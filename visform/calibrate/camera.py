@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from visform.calibrate.file import write_table
 from visform.camera.board import BoardSpec, corners_world, square_centres_world
+from visform.camera.lens import Lens, lens_from_values
 from visform.common.errors import InputError
 from visform.common.tables import Table, load_csv_rows, load_toml
 
@@ -105,11 +106,34 @@ def fit_homography(world: Points, image: Points, ransac_px: float = 3.0,
     return HomographyFit(H, inliers, r_px, r_mm, rms(r_px), rms(r_mm))
 
 
+def floor_homography(world: Points, ideal: Points, K: Matrix3, where: str = "board") -> HomographyFit:
+    """The floor homography K [r1 r2 t] from the camera's pose on the board's
+    corners (cv2.solvePnP on ideal pixels, iterative): with K known, six
+    numbers instead of eight, so a board in the middle of the view still
+    gives the edges of a wide view right (a free homography extrapolates
+    its perspective terms' noise there)."""
+    world, ideal = np.asarray(world, float), np.asarray(ideal, float)
+    check_correspondences(world, ideal, where)
+    obj = np.column_stack([world, np.zeros(len(world))])
+    ok, rvec, tvec = cv2.solvePnP(obj, ideal, K, None, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        raise InputError(f"{where}: no camera pose fits the board's corners")
+    R = cv2.Rodrigues(rvec)[0]
+    H = K @ np.column_stack([R[:, 0], R[:, 1], tvec.ravel()])
+    H = H / H[2, 2]
+    inliers = np.ones(len(world), bool)
+    r_px = ideal - _apply(H, world)
+    r_mm = (_apply(np.linalg.inv(H), ideal) - world) * 1000.0
+    rms = lambda r: float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))  # noqa: E731
+    return HomographyFit(H, inliers, r_px, r_mm, rms(r_px), rms(r_mm))
+
+
 def find_board(image: NDArray[np.uint8], spec: BoardSpec, where: str = "board") -> Points:
     """The board's inner corners in the image (cols * rows, 2), ordered as
     :func:`corners_world`. OpenCV may return the grid from any corner; of the
-    four orderings, the camera looks down on the floor (so the map mirrors:
-    world y up, image v down) and the board's black squares must come out dark."""
+    four orderings, the camera sees the board's face (so the map mirrors:
+    board y up, image v down: on the floor or held anywhere) and the board's
+    black squares must come out dark."""
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
     found, corners = cv2.findChessboardCornersSB(grey, (spec.cols, spec.rows), flags=flags)
@@ -151,24 +175,181 @@ def _table(world: Points, image: Points, fit: HomographyFit) -> str:
     return "\n".join(lines)
 
 
+@dataclass(frozen=True)
+class LensFit:
+    lens: Lens
+    view_rms_px: tuple[float, ...]     # reprojection RMS per view (px)
+    rms_px: float                      # over all views
+    fixed: tuple[str, ...]             # what the fit held fixed
+    note: str                          # why, in one line ("" when nothing was fixed)
+
+
+MIN_VIEWS_FULL = 3     # views that determine the principal point and tangential terms
+
+
+def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], model: str = "standard",
+                   where: str = "board") -> LensFit:
+    """Intrinsics and distortion from the board's inner corners (raw px, one
+    array per view, ordered as :func:`corners_world` of the board's own frame)
+    with cv2.calibrateCamera (or cv2.fisheye.calibrate). One view of a plane
+    cannot determine the principal point, the aspect ratio, the tangential
+    terms or k3 alongside the focal length: they are fixed (image centre,
+    square pixels, zero) and the fit says so. k3 stays 0 (over a board its
+    effect trades off against k1 and k2)."""
+    local = BoardSpec(spec.cols, spec.rows, spec.square)
+    obj = np.column_stack([corners_world(local), np.zeros(spec.cols * spec.rows)]).astype(np.float32)
+    img = [v.reshape(-1, 1, 2).astype(np.float32) for v in views]
+    w, h = size
+    K0 = np.array([[max(w, h), 0.0, (w - 1) / 2], [0.0, max(w, h), (h - 1) / 2], [0.0, 0.0, 1.0]])
+    n = len(views)
+    if model == "fisheye":
+        if n < MIN_VIEWS_FULL:
+            raise InputError(f"{where}: {n} view(s): the fisheye model needs at least "
+                             f"{MIN_VIEWS_FULL} views of the board")
+        flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+        try:
+            _, K, D, rvecs, tvecs = cv2.fisheye.calibrate([o.reshape(-1, 1, 3) for o in [obj] * n], img,
+                                                          size, K0.copy(), np.zeros(4), flags=flags,
+                                                          criteria=crit)
+        except cv2.error as exc:
+            raise InputError(f"{where}: the fisheye fit failed ({str(exc).strip().splitlines()[-1]})") from None
+        coefficients, fixed, note = D.ravel(), (), ""
+        project = lambda k: cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rvecs[k], tvecs[k], K, D)[0]  # noqa: E731
+    else:
+        flags = cv2.CALIB_FIX_K3
+        fixed: tuple[str, ...] = ("k3 = 0",)
+        note = "k3 held at 0 (over a board it trades off against k1, k2)"
+        if n < MIN_VIEWS_FULL:
+            flags |= (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_PRINCIPAL_POINT
+                      | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST)
+            fixed += ("principal point = image centre", "fx = fy", "p1 = p2 = 0")
+            note = (f"{n} view(s) of a plane cannot determine the principal point, the aspect ratio or "
+                    f"the tangential terms: held at the image centre, square pixels and 0 (give "
+                    f"{MIN_VIEWS_FULL} or more tilted views to fit them); k3 held at 0")
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+        _, K, D, rvecs, tvecs = cv2.calibrateCamera([obj] * n, img, size, K0.copy(), np.zeros(5),
+                                                    flags=flags, criteria=crit)
+        coefficients = D.ravel()[:5]
+        project = lambda k: cv2.projectPoints(obj, rvecs[k], tvecs[k], K, D)[0]  # noqa: E731
+    per_view = []
+    for k in range(n):
+        r = project(k).reshape(-1, 2) - views[k]
+        per_view.append(float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))))
+    lens = lens_from_values(K, coefficients, model, size, f"{where}: fitted lens")
+    total = float(np.sqrt(np.mean(np.square(per_view))))
+    return LensFit(lens, tuple(per_view), total, fixed, note)
+
+
+def board_views(source: str, limit: int = 40) -> list[tuple[str, NDArray[np.uint8]]]:
+    """(name, BGR frame) of an image file, an image folder or a video (at most
+    `limit` frames, evenly spaced)."""
+    from visform.io.sources import IMAGE_SUFFIXES, open_source
+
+    p = Path(source)
+    if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES:
+        frame = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if frame is None:
+            raise InputError(f"{p}: cannot read an image from this file")
+        return [(p.name, frame)]
+    frames = [(f"{p.name}[{k}]" if not p.is_dir() else f"{k}", f) for k, _, f in open_source(source)]
+    if len(frames) > limit:
+        frames = [frames[int(i)] for i in np.linspace(0, len(frames) - 1, limit)]
+    return frames
+
+
+def _read_lens_file(path: str):
+    from visform.calibrate.file import read_calibration
+
+    cal = read_calibration(path)
+    if cal.camera is None or cal.camera.lens is None:
+        raise InputError(f"{path}: camera.distortion: missing (no lens model in this file)")
+    return cal.camera.lens, cal.camera.image_size
+
+
+def _lens_keys(lens: Lens, size: tuple[int, int]) -> dict:
+    return {"camera_matrix": [[float(v) for v in row] for row in lens.K],
+            "distortion": [float(v) for v in lens.coefficients], "lens_model": lens.model,
+            "image_size": [int(size[0]), int(size[1])]}
+
+
 def calibrate_camera_command(args) -> int:
-    """`visform calibrate camera (--points CSV | --board IMAGE --board-spec TOML) --out FILE`."""
+    """`visform calibrate camera (--points CSV [--distortion FILE] | --board SOURCE
+    --board-spec TOML [--floor IMAGE] | --lines CSV [--points CSV]) --out FILE`."""
+    if not (args.points or args.board or args.lines):
+        raise InputError("calibrate camera: give --points CSV, --board SOURCE or --lines CSV")
+    lens, size, table = None, None, {}
+    if args.lines:
+        from visform.calibrate.plumbline import plumbline_command_part
+
+        lens, size, table = plumbline_command_part(args)
+        if args.distortion:
+            raise InputError("--lines: estimates the distortion itself; drop --distortion")
     if args.points:
+        if args.distortion:
+            lens, size = _read_lens_file(args.distortion)
         world, image = read_points_csv(args.points)
         where, source = str(args.points), str(args.points)
-    else:
+        if lens is not None:
+            off = (image < -0.5) | (image > np.array(size) - 0.5)
+            if off.any():
+                i = int(np.flatnonzero(off.any(axis=1))[0])
+                raise InputError(f"{args.points}: line {i + 2}: ({image[i, 0]:g}, {image[i, 1]:g}) lies outside "
+                                 f"the {size[0]}x{size[1]} frames the lens model was calibrated on")
+            image = lens.undistort(image)
+    elif args.board:
         if not args.board_spec:
             raise InputError("--board: needs --board-spec TOML (inner corners, square size, pose)")
         spec = BoardSpec.from_table(Table(load_toml(args.board_spec), f"{args.board_spec}:"))
-        frame = cv2.imread(str(args.board), cv2.IMREAD_COLOR)
-        if frame is None:
-            raise InputError(f"{args.board}: cannot read an image from this file")
-        image = find_board(frame, spec, str(args.board))
+        views = board_views(args.board)
+        corners, names = [], []
+        for name, frame in views:
+            try:
+                corners.append(find_board(frame, spec, name))
+                names.append(name)
+            except InputError as exc:
+                print(f"skipped {exc}")
+        if not corners:
+            raise InputError(f"{args.board}: no {spec.cols} x {spec.rows} chessboard found in any of "
+                             f"the {len(views)} view(s)")
+        floor_corners = None
+        if args.floor:                  # only for the homography: its small squares locate less well
+            floor = cv2.imread(str(args.floor), cv2.IMREAD_COLOR)
+            if floor is None:
+                raise InputError(f"{args.floor}: cannot read an image from this file")
+            floor_corners = find_board(floor, spec, str(args.floor))
+        size = (views[0][1].shape[1], views[0][1].shape[0])
+        fit = calibrate_lens(corners, spec, size, args.lens_model, str(args.board))
+        lens = fit.lens
+        for name, rms in zip(names, fit.view_rms_px):
+            print(f"view {name}: reprojection RMS {rms:.3f} px")
+        D = ", ".join(f"{c:.5g}" for c in lens.coefficients)
+        print(f"{len(names)} view(s): fx {lens.K[0, 0]:.1f}, fy {lens.K[1, 1]:.1f}, centre "
+              f"({lens.K[0, 2]:.1f}, {lens.K[1, 2]:.1f}) px, {lens.model} distortion [{D}], "
+              f"RMS {fit.rms_px:.3f} px")
+        if fit.note:
+            print(f"note: {fit.note}")
+        table = {"view_rms_px": [round(v, 4) for v in fit.view_rms_px], "fixed": list(fit.fixed),
+                 **({"note": fit.note} if fit.note else {})}
+        if floor_corners is not None:
+            floor_name = args.floor
+        else:
+            floor_name, floor_corners = names[0], corners[0]
+            if len(names) > 1:
+                print(f"floor homography from the first view ({floor_name}); --floor IMAGE picks another")
+        image = lens.undistort(floor_corners)
         world = corners_world(spec)
-        where, source = str(args.board), str(args.board)
-    fit = fit_homography(world, image, where=where)
+        where, source = str(floor_name), str(args.board)
+        fit = floor_homography(world, image, lens.K, where)
+    else:
+        write_table(args.out, "camera", {**_lens_keys(lens, size), **table, "source": str(args.lines)})
+        print(f"wrote [camera] (lens model, no homography: add --points CSV for one) to {args.out}")
+        return 0
+    if not args.board:
+        fit = fit_homography(world, image, where=where)
     print(_table(world, image, fit))
-    print(f"{int(fit.inliers.sum())} of {len(world)} points inliers; reprojection RMS "
+    plane = "ideal (undistorted) " if lens is not None else ""
+    print(f"{int(fit.inliers.sum())} of {len(world)} points inliers; {plane}reprojection RMS "
           f"{fit.rms_px:.3f} px, {fit.rms_mm:.2f} mm on the floor")
     write_table(args.out, "camera", {
         "homography": [[float(v) for v in row] for row in fit.H],
@@ -176,6 +357,7 @@ def calibrate_camera_command(args) -> int:
         "reprojection_rms_mm": round(fit.rms_mm, 3),
         "points": int(fit.inliers.sum()),
         "source": source,
+        **({} if lens is None else {**_lens_keys(lens, size), **table}),
     })
     print(f"wrote [camera] to {args.out}")
     return 0

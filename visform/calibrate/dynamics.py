@@ -236,8 +236,8 @@ def _homography(log: Path, calibration: str | None) -> Matrix3 | None:
     """The world-to-image homography for an image-plane log, None for a world-plane one."""
     if calibration:
         cal = read_calibration(calibration)
-        if cal.camera is None:
-            raise InputError(f"{calibration}: camera: missing (run `visform calibrate camera` first)")
+        if cal.camera is None or cal.camera.homography is None:
+            raise InputError(f"{calibration}: camera.homography: missing (run `visform calibrate camera` first)")
         return cal.camera.homography
     summary = log.parent / "summary.json"
     if not summary.exists():

@@ -3,11 +3,21 @@ subcommand adds or replaces its own table and keeps the others.
 
 ```toml
 [camera]                        # visform calibrate camera
-homography = [[...], [...], [...]]   # world metres -> image pixels
+homography = [[...], [...], [...]]   # world metres -> (ideal) image pixels
 reprojection_rms_px = 0.21
 reprojection_rms_mm = 0.4       # optional: the same residuals on the floor
 points = 54                     # optional: correspondences used (inliers)
 source = "board.png"            # optional
+# a lens model, optional (visform.camera.lens); the homography then maps to
+# ideal pixels (the raw ones undistorted); homography optional with a lens
+camera_matrix = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
+distortion = [k1, k2, p1, p2, k3]    # or k1..k4 with lens_model = "fisheye"
+lens_model = "standard"
+image_size = [1280, 720]        # the frames the lens was calibrated on (w, h)
+view_rms_px = [0.1, 0.12]       # optional: reprojection RMS per board view
+line_rms_px = [0.3, 0.4]        # optional: straightness per line after a --lines fit
+fixed = ["principal point"]     # optional: what the fit held fixed, and why in `note`
+note = "..."                    # optional
 
 [colours]                       # visform calibrate colours (layout owned by the tracker)
 
@@ -43,6 +53,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from visform.camera.lens import Lens, lens_from_values
 from visform.common.errors import InputError
 from visform.common.specs import MotorModel
 from visform.common.tables import Table, load_toml
@@ -55,11 +66,16 @@ _RAW_TABLES = ("colours", "markers", "dynamics", "roi")   # validated by their o
 
 @dataclass(frozen=True)
 class CameraCalibration:
-    homography: Matrix3                 # world metres -> image pixels
+    homography: Matrix3 | None          # world metres -> ideal image pixels (None: lens only)
     reprojection_rms_px: float | None = None
     reprojection_rms_mm: float | None = None
     points: int | None = None
     source: str | None = None
+    lens: Lens | None = None            # the lens model, if calibrated
+    image_size: tuple[int, int] | None = None
+    view_rms_px: tuple[float, ...] | None = None
+    fixed: tuple[str, ...] | None = None
+    note: str | None = None
 
 
 @dataclass(frozen=True)
@@ -86,16 +102,7 @@ def read_calibration(path: str | Path) -> Calibration:
     camera = None
     if top.has("camera"):
         t = top.table("camera")
-        H = t.matrix("homography", (3, 3))
-        if abs(np.linalg.det(H)) < 1e-12 or not np.all(np.isfinite(H)):
-            raise InputError(f"{t.where}.homography: singular matrix")
-        camera = CameraCalibration(
-            homography=H,
-            reprojection_rms_px=t.float("reprojection_rms_px", None, nonnegative=True),
-            reprojection_rms_mm=t.float("reprojection_rms_mm", None, nonnegative=True),
-            points=t.int("points", 0, low=0) if t.has("points") else None,
-            source=t.str("source", None),
-        )
+        camera = read_camera_table(t)
         t.done()
     robots: dict[int, MotorModel] = {}
     if top.has("robots"):
@@ -110,6 +117,36 @@ def read_calibration(path: str | Path) -> Calibration:
         raw[name] = Table(top.raw(name), f"{path}: {name}").data if top.has(name) else None
     top.done()
     return Calibration(str(path), camera, robots, **raw)
+
+
+def read_camera_table(t: Table) -> CameraCalibration:
+    """A calibration file's ``[camera]`` (the caller calls ``t.done()``)."""
+    lens = size = None
+    if t.has("distortion") or t.has("camera_matrix"):
+        K = t.matrix("camera_matrix", (3, 3))
+        size = tuple(int(v) for v in t.vector("image_size", 2, positive=True))
+        lens = lens_from_values(K, t.vector("distortion"), t.str("lens_model", "standard"), size,
+                                t.where.rstrip(":"))
+    H = t.matrix("homography", (3, 3), None) if lens is not None else t.matrix("homography", (3, 3))
+    if H is not None and (not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12):
+        raise InputError(f"{t.where}.homography: singular matrix")
+    views = t.vector("view_rms_px", None, None, nonnegative=True) if t.has("view_rms_px") else None
+    if t.has("line_rms_px"):              # plumb-line fit: straightness per line, px (reported only)
+        t.vector("line_rms_px", None, None, nonnegative=True)
+    fixed = t.raw("fixed", None)
+    if fixed is not None and not (isinstance(fixed, list) and all(isinstance(f, str) for f in fixed)):
+        raise InputError(f"{t.where}.fixed: expected a list of strings")
+    return CameraCalibration(
+        homography=H,
+        reprojection_rms_px=t.float("reprojection_rms_px", None, nonnegative=True),
+        reprojection_rms_mm=t.float("reprojection_rms_mm", None, nonnegative=True),
+        points=t.int("points", 0, low=0) if t.has("points") else None,
+        source=t.str("source", None),
+        lens=lens, image_size=size,
+        view_rms_px=None if views is None else tuple(float(v) for v in views),
+        fixed=None if fixed is None else tuple(fixed),
+        note=t.str("note", None),
+    )
 
 
 def write_table(path: str | Path, name: str, table: dict) -> None:

@@ -146,6 +146,26 @@ def render_board(spec: BoardSpec, H: Matrix3, size: tuple[int, int],
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
+def render_board_view(spec: BoardSpec, K: Matrix3, rvec, tvec, size: tuple[int, int], lens=None,
+                      background: tuple[int, int, int] = (145, 150, 150)) -> NDArray[np.uint8]:
+    """A BGR frame of the board held anywhere in front of a camera with
+    intrinsics K: the board frame (``spec``'s local metres, its world pose
+    ignored) to the camera by the rotation vector `rvec` and translation
+    `tvec` (m). With `lens` (visform.camera.lens.Lens), the board is drawn on
+    the ideal canvas and warped into the raw (distorted) frame."""
+    from visform.camera.lens import ideal_canvas, warp_to_raw
+
+    R = cv2.Rodrigues(np.asarray(rvec, float))[0]
+    H = K @ np.column_stack([R[:, 0], R[:, 1], np.asarray(tvec, float)])     # local m -> ideal px
+    local = BoardSpec(spec.cols, spec.rows, spec.square, margin=spec.margin)
+    if lens is None:
+        return render_board(local, H / H[2, 2], size, background)
+    origin, canvas = ideal_canvas(lens, size)
+    shift = np.array([[1.0, 0.0, -origin[0]], [0.0, 1.0, -origin[1]], [0.0, 0.0, 1.0]])
+    M = shift @ H
+    return warp_to_raw(render_board(local, M / M[2, 2], canvas, background), lens, size, origin)
+
+
 def _px_per_square(spec: BoardSpec, H: Matrix3) -> float:
     """Largest image size of one square (px), to choose the texture's resolution."""
     c = corners_world(spec)

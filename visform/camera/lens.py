@@ -137,6 +137,34 @@ def ideal_to_raw_map(K: Matrix3, D: NDArray, model: str, size: tuple[int, int],
     return np.dstack([mx, my])
 
 
+CANVAS_MARGIN = 4     # px of ideal canvas beyond what the raw frame samples
+CANVAS_LIMIT = 2      # the canvas reaches at most this many frame sizes beyond each side
+
+
+def ideal_canvas(lens: "Lens", size: tuple[int, int], margin: int = 0) -> tuple[tuple[int, int], tuple[int, int]]:
+    """Top-left ideal pixel (origin) and size (width, height) of the ideal
+    image that holds every point the raw frame's pixels see, plus `margin`
+    and CANVAS_MARGIN px (at most CANVAS_LIMIT frame sizes beyond each side:
+    a fisheye's ideal image may be unbounded)."""
+    w, h = size
+    edge = np.concatenate([np.column_stack([np.arange(w), np.zeros(w)]),
+                           np.column_stack([np.arange(w), np.full(w, h - 1)]),
+                           np.column_stack([np.zeros(h), np.arange(h)]),
+                           np.column_stack([np.full(h, w - 1), np.arange(h)])]).astype(float)
+    q = lens.undistort(edge)
+    k = CANVAS_MARGIN + margin
+    lo = np.maximum(np.floor(q.min(axis=0)) - k, [-CANVAS_LIMIT * w, -CANVAS_LIMIT * h]).astype(int)
+    hi = np.minimum(np.ceil(q.max(axis=0)) + k + 1, [(CANVAS_LIMIT + 1) * w, (CANVAS_LIMIT + 1) * h]).astype(int)
+    return (int(lo[0]), int(lo[1])), (int(hi[0] - lo[0]), int(hi[1] - lo[1]))
+
+
+def warp_to_raw(canvas: NDArray, lens: "Lens", size: tuple[int, int], origin: tuple[int, int]) -> NDArray:
+    """A raw frame of `size` from an ideal-image `canvas` whose top-left pixel
+    is `origin` (one full-frame remap; the renderer keeps its maps instead)."""
+    m = raw_to_ideal_map(lens.K, lens.D, lens.model, size, origin)
+    return cv2.remap(canvas, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
 def check_lens(K: Matrix3, D: NDArray, model: str, size: tuple[int, int], where: str) -> None:
     """InputError unless the model is a one-to-one map over the frame `size`:
     every frame point undistorts and distorts back within 0.01 px and the

@@ -85,25 +85,6 @@ def _view(img: NDArray, r: Rect, origin: tuple[int, int] = (0, 0)) -> NDArray:
     return img[r[1] - origin[1]:r[3] - origin[1], r[0] - origin[0]:r[2] - origin[0]]
 
 
-CANVAS_MARGIN = 4                # px of ideal canvas beyond what the raw frame samples
-CANVAS_LIMIT = 2                 # the canvas reaches at most this many frame sizes beyond each side
-
-
-def _canvas(lens: ln.Lens, size: tuple[int, int], radius: int) -> tuple[tuple[int, int], tuple[int, int]]:
-    """Top-left ideal pixel (origin) and size of the ideal canvas that holds
-    every point the raw frame's pixels sample, plus the blur radius and a margin."""
-    w, h = size
-    edge = np.concatenate([np.column_stack([np.arange(w), np.zeros(w)]),
-                           np.column_stack([np.arange(w), np.full(w, h - 1)]),
-                           np.column_stack([np.zeros(h), np.arange(h)]),
-                           np.column_stack([np.full(h, w - 1), np.arange(h)])]).astype(float)
-    q = lens.undistort(edge)
-    k = CANVAS_MARGIN + radius
-    lo = np.maximum(np.floor(q.min(axis=0)) - k, [-CANVAS_LIMIT * w, -CANVAS_LIMIT * h]).astype(int)
-    hi = np.minimum(np.ceil(q.max(axis=0)) + k + 1, [(CANVAS_LIMIT + 1) * w, (CANVAS_LIMIT + 1) * h]).astype(int)
-    return (int(lo[0]), int(lo[1])), (int(hi[0] - lo[0]), int(hi[1] - lo[1]))
-
-
 class Renderer:
     """Renders robots (body, front and back colour marks of the marker model) on a floor seen by
     `camera`, with `effects`.  `colours[i]` is robot i's (front, back) RGB
@@ -130,7 +111,7 @@ class Renderer:
         if self.lens is None:                    # the canvas is the frame
             self._origin, self._csize, self._Hc = (0, 0), self.size, self.H
         else:                                    # an ideal canvas, remapped into the raw frame
-            self._origin, self._csize = _canvas(self.lens, self.size, self._radius)
+            self._origin, self._csize = ln.ideal_canvas(self.lens, self.size, self._radius)
             shift = np.array([[1.0, 0.0, -self._origin[0]], [0.0, 1.0, -self._origin[1]], [0.0, 0.0, 1.0]])
             self._Hc = shift @ self.H
             raw_to_canvas = ln.raw_to_ideal_map(*self._lens_args(), self.size, self._origin)

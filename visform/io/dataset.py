@@ -86,6 +86,7 @@ class Dataset:
     frame_pattern: str | None
     video: str | None
     marker: MarkerGeometry | None = None       # meta.json's optional marker model
+    lens: Any = None     # visform.camera.lens.Lens of distorted frames (meta.json's camera_matrix, distortion)
     _capture: Any = field(default=None, repr=False)
     _next: int = field(default=0, repr=False)
 
@@ -152,7 +153,7 @@ def read_dataset(path: str | Path) -> Dataset:
         what = f"has {n_frames} frames" if m["video"] else "missing"
         raise InputError(f"{missing}: {what} (labels.csv names frame {int(labels.frame[-1])})")
     return Dataset(root, meta, m["width"], m["height"], m["fps"], m["robots"], m["homography"],
-                   labels, n_frames, m["frame_pattern"], m["video"], m["marker"])
+                   labels, n_frames, m["frame_pattern"], m["video"], m["marker"], lens=m["lens"])
 
 
 def _parse_meta(meta: Any, where: str) -> dict:
@@ -177,6 +178,13 @@ def _parse_meta(meta: Any, where: str) -> dict:
     H = out["homography"]
     if H is not None and abs(np.linalg.det(H)) < 1e-12:
         raise InputError(f"{where} homography: singular matrix")
+    out["lens"] = None
+    if t.has("distortion") or t.has("camera_matrix"):     # optional: frames through a lens
+        from visform.camera.lens import lens_from_values
+
+        out["lens"] = lens_from_values(t.matrix("camera_matrix", (3, 3)), t.vector("distortion"),
+                                       t.str("lens_model", "standard"), (out["width"], out["height"]),
+                                       where.rstrip(":"))
     robots = []
     for r in t.tables("robots"):
         robots.append(MarkerColours(r.int("id", low=1), check_rgb(r.raw("front"), f"{r.where}.front"),

@@ -34,7 +34,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator, Protocol
+from typing import TYPE_CHECKING, Any, Iterator, Protocol
 
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")   # AV_LOG_QUIET
 
@@ -138,6 +138,7 @@ class DatasetFrames:
     robots: tuple[MarkerColours, ...]
     frames: int
     homography: NDArray[np.float64] | None = None
+    lens: Any = None             # the dataset's lens model, if its frames are distorted
 
     def __iter__(self) -> Iterator[Item]:
         for i, frame in enumerate(self.dataset):
@@ -151,7 +152,7 @@ def open_dataset(folder: str | Path) -> tuple["Dataset", DatasetFrames, tuple[Ma
     ds = read_dataset(folder)
     robots = robots_from_json(ds.meta["robots"], f"{Path(folder) / 'meta.json'}: robots")
     source = DatasetFrames(ds, (ds.width, ds.height), ds.fps, str(folder), robots, ds.n_frames,
-                           ds.homography)
+                           ds.homography, ds.lens)
     return ds, source, robots
 
 

@@ -4,7 +4,7 @@ the desired formation drawn over it, written with OpenCV's video I/O."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -20,18 +20,26 @@ def _pt(p: np.ndarray) -> tuple[int, int]:
 
 
 def draw_overlay(frame: np.ndarray, ids: Sequence[int], detected: np.ndarray, uv: np.ndarray,
-                 heading: np.ndarray, desired: np.ndarray | None = None, label: str = "") -> np.ndarray:
+                 heading: np.ndarray, desired: np.ndarray | None = None, label: str = "",
+                 distort: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
     """A copy of `frame` with each detected robot (circle, heading arrow, its
     id), the desired formation as a dotted polygon with crosses, and a text line.
-    The one overlay of `visform run` and `visform track`."""
+    The one overlay of `visform run` and `visform track`. `uv`, `heading` are
+    raw frame positions; `desired` is in ideal pixels, drawn through `distort`
+    (a lens's ideal -> raw map) when given, so that its edges bend as the lens
+    bends them."""
     img = frame.copy()
     if desired is not None:
         pts = np.vstack([desired, desired[:1]])
+        dashes = []
         for a, b in zip(pts[:-1], pts[1:]):
             seg = np.linspace(0.0, 1.0, max(2, int(np.hypot(*(b - a)) / 6)))
-            for s0, s1 in zip(seg[0::2], seg[1::2]):
-                cv2.line(img, _pt(a + s0 * (b - a)), _pt(a + s1 * (b - a)), (255, 255, 255), 1,
-                         cv2.LINE_AA, _SHIFT)
+            dashes += [(a + s0 * (b - a), a + s1 * (b - a)) for s0, s1 in zip(seg[0::2], seg[1::2])]
+        if distort is not None and len(dashes):
+            ends = distort(np.array(dashes).reshape(-1, 2)).reshape(-1, 2, 2)
+            dashes, desired = list(ends), distort(np.asarray(desired, float))
+        for a, b in dashes:
+            cv2.line(img, _pt(a), _pt(b), (255, 255, 255), 1, cv2.LINE_AA, _SHIFT)
         for d in desired:
             cv2.drawMarker(img, (int(round(d[0])), int(round(d[1]))), (255, 255, 255),
                            cv2.MARKER_TILTED_CROSS, 8, 1, cv2.LINE_AA)

@@ -98,11 +98,13 @@ class CameraSensing:
     """Measurement for image-plane runs from any frame source: perception, then
     speed and turn rate in the image and the online Jacobians J_v, J_phi
     (seed eqs. 17-20) learnt from the voltages applied. Writes the annotated
-    video when given a `video` writer; `desired` (t -> (n, 2) px) is drawn on it."""
+    video when given a `video` writer; `desired` (t -> (n, 2) ideal px) is
+    drawn on it through the perception's lens, if any."""
 
     def __init__(self, source: FrameSource, perception: Perception, jacobian: JacobianEstimator,
                  robot_ids, max_coast: float, homography=None, video=None, desired=None):
         self.source, self.perception, self.jacobian = source, perception, jacobian
+        self.distort = perception.lens.distort if perception.lens is not None else None
         self.ids, self.max_coast = list(robot_ids), max_coast
         self.homography, self.video, self.desired = homography, video, desired
         n = len(self.ids)
@@ -127,7 +129,7 @@ class CameraSensing:
                 desired = self.desired(t) if self.desired is not None else None
                 label = f"t = {t:5.2f} s   J_v = {np.nanmean(J_v):.0f} px/m"
                 self.video.write(draw_overlay(self.last_frame, self.ids, det.detected, det.uv,
-                                              det.heading, desired, label))
+                                              det.heading, desired, label, self.distort))
         return Measurement(f.pose, speed, turn, J_v, J_phi, f.coasting, f.age > self.max_coast)
 
     def applied(self, voltages: Voltages) -> None:
@@ -145,12 +147,23 @@ class CameraSensing:
         return out
 
 
+def calibrated_lens(calibration, size: tuple[int, int], where: str):
+    """The calibration's lens model, checked against the frames' `size`; None without one."""
+    cam = calibration.camera if calibration is not None else None
+    if cam is None or cam.lens is None:
+        return None
+    if tuple(cam.image_size) != tuple(size):
+        raise InputError(f"{calibration.path}: camera.image_size: the lens was calibrated on "
+                         f"{cam.image_size[0]}x{cam.image_size[1]} frames, {where} gives {size[0]}x{size[1]}")
+    return cam.lens
+
+
 def jacobian_priors(s: Scenario, calibration) -> tuple[np.ndarray, np.ndarray]:
     """J_v and J_phi starting values: the configured guesses, else the local
     Jacobians of a calibration homography at the image centre (never the true
     camera, which only the renderer knows)."""
     n, est = s.n, s.estimation
-    H = calibration.camera.homography if calibration is not None and calibration.camera else None
+    H = calibration.camera.homography if calibration is not None and calibration.camera else None   # ideal px
     if H is None and (est.jv_prior is None or est.jphi_prior is None):
         raise InputError(f"{s.name}: estimation.jv_prior and jphi_prior are needed when "
                          "no --calibration file gives a camera homography")
@@ -187,6 +200,10 @@ def estimators(s: Scenario, calibration, size: tuple[int, int]) -> tuple[Percept
     scenario `s`, with a calibration's colour classes and J priors: what any
     camera in the loop, simulated or live, is read through."""
     est, dt = s.estimation, s.timing.control_dt
+    if calibration is None and s.calibration is not None:     # the scenario's own calibration file
+        from visform.calibrate.file import read_calibration
+
+        calibration = read_calibration(s.calibration)
     J_v0, J_phi0 = jacobian_priors(s, calibration)
     robots = [MarkerColours(r.id, r.front, r.back) for r in s.robots]
     # the calibration's [markers], else the scenario's other than bars; mark sizes in px only from a
@@ -194,7 +211,8 @@ def estimators(s: Scenario, calibration, size: tuple[int, int]) -> tuple[Percept
     model = calibration_marker(calibration) or (None if s.markers.model == "bars" else s.markers)
     H = calibration.camera.homography if model is not None and calibration and calibration.camera else None
     perception = Perception(robots, size, dt, est, colour_classes=classes_from_calibration(calibration),
-                            homography=H, marker=model, roi=calibration_roi(calibration, size))
+                            homography=H, marker=model, roi=calibration_roi(calibration, size),
+                            lens=calibrated_lens(calibration, size, f"scenario {s.name}'s camera"))
     models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in s.robots])
     jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=J_v0, J_phi0=J_phi0, settings=est.jacobian,
                                  match_gains=perception.filter.speed_turn_gains(),

@@ -1,8 +1,15 @@
 """Perception: frames in, estimated robot poses out. The one pipeline that
 the camera loop, `visform track` and the benchmarks share:
 
-tracker (colour segmentation, blobs, marker pairs) -> alpha-beta (g-h) filters
--> coasting over missing frames -> optional world mapping through a homography.
+tracker (colour segmentation, blobs, marker pairs) -> optional undistortion
+through the lens model -> alpha-beta (g-h) filters -> coasting over missing
+frames -> optional world mapping through a homography.
+
+With a lens, the measured points are undistorted (cv2.undistortPoints,
+iterated to convergence) before filtering: the filters, their rates, the
+Jacobians and the world mapping all live in ideal (undistorted) pixels, the
+plane of the seed's image-plane model (see visform.camera.lens); the raw
+detections stay in the estimate for overlays on the raw frame.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ from numpy.typing import NDArray
 
 from visform.camera.homography import unproject, unproject_heading
 from visform.common.specs import MarkerGeometry
+from visform.camera.lens import Lens
 from visform.common.types import Frame, Matrix3, Poses
 from visform.estimation.alphabeta import FilteredPoses
 from visform.estimation.spec import EstimationSpec
@@ -26,13 +34,16 @@ from visform.vision.tracker import Detections, Tracker
 
 @dataclass(frozen=True)
 class Estimate:
-    """One frame's perception: the raw detections, the filtered poses and rates,
-    and (with a homography) the world poses (n, 6): raw x, y, theta then
+    """One frame's perception: the raw detections (raw frame pixels), the
+    measured poses the filter took (n, 3) (ideal pixels: the detections
+    undistorted; NaN where not detected), the filtered poses and rates, and
+    (with a homography) the world poses (n, 6): measured x, y, theta then
     filtered x_f, y_f, theta_f (m, rad; NaN where unknown)."""
 
     detections: Detections
     filtered: FilteredPoses
     world: Poses | None = None
+    measured: Poses | None = None
 
 
 def world_poses(H: Matrix3, pose: Poses) -> Poses:
@@ -47,17 +58,21 @@ class Perception:
     height) arriving every `dt` s. ``update(None)`` is a frame that never came
     (dropped): the filter coasts one period. `marker`: the marker model (None:
     bars, their geometry learned from the frames); `roi`: a polygon (k, 2) px
-    outside which nothing is searched or reported."""
+    outside which nothing is searched or reported; `lens` (the calibrated lens
+    model) undistorts the measurements; `homography` maps world metres to
+    ideal pixels."""
 
     def __init__(self, robots: Sequence[MarkerColours], size: tuple[int, int], dt: float,
                  estimation: EstimationSpec = EstimationSpec(),
                  colour_classes: ColourClasses | None = None, homography: Matrix3 | None = None,
-                 marker: MarkerGeometry | None = None, roi: NDArray | None = None):
+                 marker: MarkerGeometry | None = None, roi: NDArray | None = None,
+                 lens: Lens | None = None):
         n = len(robots)
         self.tracker = Tracker(robots, size, colour_classes=colour_classes,
                                **tracker_options(marker, homography, size, roi))
         self.filter = estimation.pose_filter(n, dt)
         self.homography = homography
+        self.lens = lens
         self.max_gap = int(math.ceil(estimation.max_coast / dt)) + 1   # coasting longer changes nothing
         self.missed = Detections(np.zeros(n, bool), np.full((n, 2), np.nan), np.full(n, np.nan))
         self._unseen = np.full((n, 3), np.nan)
@@ -68,10 +83,12 @@ class Perception:
         det = self.missed if frame is None else self.tracker.update(frame)
         for _ in range(min(missing, self.max_gap)):
             self.filter.update(self._unseen, self.missed.detected)
-        f = self.filter.update(np.column_stack([det.uv, det.heading]), det.detected)
+        z = np.column_stack([det.uv, det.heading])
+        if self.lens is not None and det.detected.any():
+            z[det.detected] = self.lens.undistort_poses(z[det.detected])
+        f = self.filter.update(z, det.detected)
         world = None
         if self.homography is not None:
             H = self.homography
-            world = np.column_stack([world_poses(H, np.column_stack([det.uv, det.heading])),
-                                     world_poses(H, f.pose)])
-        return Estimate(det, f, world)
+            world = np.column_stack([world_poses(H, z), world_poses(H, f.pose)])
+        return Estimate(det, f, world, z)

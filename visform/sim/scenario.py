@@ -125,6 +125,7 @@ class Scenario:
     board: BoardSpec | None = None   # a calibration chessboard lying on the floor, if any
     source: str = ""    # where it was read from
     safety: SafetySpec = SafetySpec()                # the barrier filter (off)
+    calibration: str | None = None   # a calibration file the run uses without --calibration
 
     @property
     def n(self) -> int:
@@ -224,6 +225,9 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
     step_test = StepTest.from_table(top.table("step_test")) if top.has("step_test") else None
     board = BoardSpec.from_table(top.table("board")) if top.has("board") else None
     safety = SafetySpec.from_table(top.table("safety"))
+    calibration = top.str("calibration", None)      # relative to the scenario's folder
+    if calibration is not None:
+        calibration = str((Path(source).parent if source else Path(".")) / calibration)
     top.done()
 
     if plane == "image":
@@ -232,7 +236,7 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
         timing = Timing(duration, physics_dt, control_dt)
     return Scenario(name, description, plane, seed, timing, controller,
                     formation, arena, robots, markers, camera,
-                    effects, estimation, faults, step_test, board, source, safety)
+                    effects, estimation, faults, step_test, board, source, safety, calibration)
 
 
 def _robot(t: Table) -> RobotSpec:

@@ -160,6 +160,46 @@ _render_case("stage.render.clean", "clean", Target("<=", 0.3))
 _render_case("stage.render.scenario_effects", "scenario", None)
 _render_case("stage.render.all_effects", "all", Target("<=", 1.5))
 
+WIDE_LENS = (-0.3, 0.1, 0.0, 0.0, 0.0)    # wide-lens's k1, k2, p1, p2, k3
+
+
+@case("stage.render.lens_all_effects")
+def _render_lens(b: Budget) -> list[Figure]:
+    """All effects through a k1 = -0.3 lens: the scene drawn on the ideal
+    canvas and remapped into the raw frame per moving rectangle."""
+    s = _scenario(EXPERIMENT)
+    s = replace(s, camera=replace(s.camera, distortion=WIDE_LENS))
+    r = _renderer(s, _all_effects(s))
+    dt = s.timing.control_dt
+    poses = _pose_sequence(s, b.frames)
+    k = iter(range(10**9))
+    return [times_ms("stage.render.lens_all_effects",
+                     per_call(lambda: r.render(poses[(i := next(k)) % len(poses)], i * dt), b),
+                     target=Target("<=", 1.5), baseline="stage.render.all_effects",
+                     note=f"{s.camera.width}x{s.camera.height_px}, n={s.n}, k1 = -0.3")]
+
+
+@case("tracker.undistort_1280x720_n10")
+def _undistort_share(b: Budget) -> list[Figure]:
+    """Undistorting the tracked points (centres and headings of 10 robots,
+    cv2.undistortPoints iterated to convergence) as a share of the tracker's
+    time per 1280x720 frame, both timed in the same repeats."""
+    from visform.camera.lens import Lens, intrinsics
+    from visform.vision.tracker import MarkerColours, Tracker
+    name = "tracker.undistort_1280x720_n10"
+    if 1280 * 720 > b.tracker_max_pixels:
+        return [Skipped(name, "--quick: run in the full suite only")]
+    frames, truth, pairs = _tracker_sequence(1280, 720, 10, b.frames)
+    t = Tracker([MarkerColours(i + 1, f, k) for i, (f, k) in enumerate(pairs)], (1280, 720))
+    t.update(frames[0])
+    lens = Lens(intrinsics(800.0, (639.5, 359.5)), WIDE_LENS)
+    poses = [np.column_stack([d.uv, d.heading]) for d in (t.update(f) for f in frames)]
+    track, undistort = per_call_many([Cycle(frames, t.update), Cycle(poses, lens.undistort_poses)], b)
+    share = tuple(100 * u / k for u, k in zip(undistort.cpu, track.cpu))
+    return [Figure(name, "%", share, target=Target("<=", 5),
+                   note=f"{1e3 * float(np.median(undistort.cpu)):.3f} ms of "
+                        f"{1e3 * float(np.median(track.cpu)):.3f} ms per frame")]
+
 
 @case("stage.classify")
 def _classify(b: Budget) -> list[Figure]:
