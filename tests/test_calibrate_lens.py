@@ -242,3 +242,28 @@ def test_wide_lens_converges(tmp_path):
         desired = unproject(H_TRUE, S.formation.at(row["t"])[0])
         assert np.linalg.norm(xy - desired, axis=1).max() < 0.01
     assert result.summary["frames"] == 1200
+
+
+def test_track_writes_lens_corrected_world_coordinates(tmp_path):
+    """dataset make through the wide lens (meta.json carries the lens), then
+    `visform track --calibration` (the shipped board calibration): poses.csv's
+    world positions within 3 mm of the labels' (bound: the world-error test's
+    max), pixel columns in ideal pixels (the labels' raw ones undistorted)."""
+    import csv
+
+    ds = tmp_path / "ds"
+    assert cli.main(["dataset", "make", "wide-lens", "--frames", "4", "--out", str(ds)]) == 0
+    out = tmp_path / "track"
+    assert cli.main(["track", str(ds), "--calibration", S.calibration, "--out", str(out)]) == 0
+    rows = list(csv.DictReader((out / "poses.csv").open()))
+    labels = list(csv.DictReader((ds / "labels.csv").open()))
+    truth = {(int(r["frame"]), int(r["robot"])): r for r in labels}
+    errs, px = [], []
+    for r in rows:
+        if r["detected"] != "1":
+            continue
+        t = truth[(int(r["frame"]), int(r["robot"]))]
+        errs.append(np.hypot(float(r["x"]) - float(t["x"]), float(r["y"]) - float(t["y"])))
+        ideal = TRUTH.undistort(np.array([[float(t["u"]), float(t["v"])]]))[0]
+        px.append(np.hypot(float(r["u"]) - ideal[0], float(r["v"]) - ideal[1]))
+    assert len(errs) == 12 and max(errs) < 0.003 and max(px) < 0.5

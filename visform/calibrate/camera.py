@@ -220,16 +220,28 @@ def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], 
         flags = cv2.CALIB_FIX_K3
         fixed: tuple[str, ...] = ("k3 = 0",)
         note = "k3 held at 0 (over a board it trades off against k1, k2)"
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+        fit = lambda fl: cv2.calibrateCameraExtended([obj] * n, img, size, K0.copy(), np.zeros(5),  # noqa: E731
+                                                     flags=fl, criteria=crit)
         if n < MIN_VIEWS_FULL:
             flags |= (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_PRINCIPAL_POINT
                       | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST)
             fixed += ("principal point = image centre", "fx = fy", "p1 = p2 = 0")
-            note = (f"{n} view(s) of a plane cannot determine the principal point, the aspect ratio or "
-                    f"the tangential terms: held at the image centre, square pixels and 0 (give "
+            # what the view still leaves undetermined (the standard deviation of
+            # its effect at the frame's corners over 0.5 px) is held too: the
+            # focal length of a board seen square-on, k2 (then k1) of a small board
+            r = float(np.hypot(w, h)) / 2 / K0[0, 0]
+            for flag, name, k, effect in ((cv2.CALIB_FIX_FOCAL_LENGTH, f"f = {K0[0, 0]:g} px", 0, None),
+                                          (cv2.CALIB_FIX_K2, "k2 = 0", 5, 5),
+                                          (cv2.CALIB_FIX_K1, "k1 = 0", 4, 3)):
+                std = fit(flags)[5].ravel()
+                spread = max(std[0], std[1]) * r if effect is None else std[k] * K0[0, 0] * r ** effect
+                if not np.isfinite(spread) or spread > 0.5:
+                    flags |= flag
+                    fixed += (name,)
+            note = (f"{n} view(s) of a plane cannot determine {', '.join(fixed[1:])}: held so (give "
                     f"{MIN_VIEWS_FULL} or more tilted views to fit them); k3 held at 0")
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-        _, K, D, rvecs, tvecs = cv2.calibrateCamera([obj] * n, img, size, K0.copy(), np.zeros(5),
-                                                    flags=flags, criteria=crit)
+        _, K, D, rvecs, tvecs = fit(flags)[:5]
         coefficients = D.ravel()[:5]
         project = lambda k: cv2.projectPoints(obj, rvecs[k], tvecs[k], K, D)[0]  # noqa: E731
     per_view = []
@@ -340,7 +352,10 @@ def calibrate_camera_command(args) -> int:
         image = lens.undistort(floor_corners)
         world = corners_world(spec)
         where, source = str(floor_name), str(args.board)
-        fit = floor_homography(world, image, lens.K, where)
+        if any(f.startswith("f = ") for f in table["fixed"]):   # focal length a guess: a free homography
+            fit = fit_homography(world, image, where=where)
+        else:
+            fit = floor_homography(world, image, lens.K, where)
     else:
         write_table(args.out, "camera", {**_lens_keys(lens, size), **table, "source": str(args.lines)})
         print(f"wrote [camera] (lens model, no homography: add --points CSV for one) to {args.out}")
