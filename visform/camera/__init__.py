@@ -5,10 +5,12 @@ synthetic BGR frames and its image effects. In: true poses (n, 3). Out: frames
 - `spec`: CameraSpec (pose or matrix -> homography), EffectsSpec (the marker
   geometry is shared: `visform.common.specs.MarkerGeometry`).
 - `homography`: project / unproject points and headings, Jacobian, J_v
-  (`local_scale`) and J_phi (`heading_rate_scale`).
+  (`local_scale`) and J_phi (`heading_rate_scale`), world <-> ideal pixels.
+- `lens`: OpenCV's standard and fisheye distortion models (distort /
+  undistort points and poses, remap maps) and `Lens`; raw <-> ideal pixels.
 - `render`: `Renderer(camera, markers, colours, effects, seed, arena)` with
   `render(poses, t)` and `labels(poses, t)`.
 - `raster`, `scene`, `effects`: sub-pixel AA drawing, the static floor and
   distractors, the image effects.
-- `board`: a chessboard lying on the floor (geometry, texture, its image), for
-  calibration."""
+- `board`: a chessboard lying on the floor or held in front of the camera
+  (geometry, texture, its image through the lens), for calibration."""
