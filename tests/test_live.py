@@ -195,10 +195,17 @@ def test_unreachable_camera_is_exit_2_within_5_s(tmp_path):
     assert took - baseline < 5.0, (took, baseline)
 
 
-def test_recorded_file_replays_in_real_time_with_dry_run(tmp_path):
-    rec = tmp_path / "cam.mkv"
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> pathlib.Path:
+    """2 s of paper-experiment's camera, recorded losslessly by `visform run`."""
+    d = tmp_path_factory.mktemp("rec")
     subprocess.run([sys.executable, "-m", "visform", "run", "--duration", "2", "--no-video",
-                    "--record", str(rec), "--out", str(tmp_path / "run")], check=True, capture_output=True)
+                    "--record", str(d / "cam.mkv"), "--out", str(d / "run")], check=True, capture_output=True)
+    return d / "cam.mkv"
+
+
+def test_recorded_file_replays_in_real_time_with_dry_run(tmp_path, recording):
+    rec = recording
     start = time.monotonic()
     proc = live(tmp_path / "live", str(rec), "--dry-run", "--duration", "30")   # the file ends first
     out, err = proc.communicate(timeout=60)
@@ -210,3 +217,58 @@ def test_recorded_file_replays_in_real_time_with_dry_run(tmp_path):
     assert summary["live"]["ended"].endswith("the source ended")          # the file ran out first
     assert 1.5 <= time.monotonic() - start                                 # 2 s of video, in real time
     assert 50 <= summary["steps"] < 30 * 30
+
+
+def test_sigterm_stops_the_robots_three_times_and_keeps_the_outputs(tmp_path, recording):
+    proc = live(tmp_path / "live", str(recording), "--dry-run", "--duration", "30")
+    log = tmp_path / "live" / "log.csv"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (log.exists() and len(log.read_text().splitlines()) > 10):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "interrupted" in err
+    commands = [line for line in out.splitlines() if line.startswith("seq=")]
+    assert [(" STOP " in c) for c in commands[-4:]] == [False, True, True, True]
+    summary = json.loads((tmp_path / "live" / "summary.json").read_text())
+    assert summary["interrupted"] and summary["steps"] == len(log.read_text().splitlines()) - 1
+
+
+def test_a_silent_camera_stops_every_robot_and_ends_the_run(tmp_path):
+    """Frames for 1.5 s, then none (the server stays up): the run ends 0.5 s
+    later with one line, exit 2, the robots stopped."""
+    from visform.io.stream_server import StreamServer
+    from visform.sim.camera_sensing import simulated_camera
+    from visform.world import World
+
+    s = scenario.load("paper-experiment")
+    camera, _ = simulated_camera(s, World.from_scenario(s))
+    frame = camera.capture(0.0).copy()
+    server = StreamServer(0)
+    first = threading.Event()
+    stop = threading.Event()
+
+    def publish():
+        while not stop.is_set():
+            server.publish_frame(frame)
+            if server.clients and not first.is_set():
+                first.set()
+                end = time.monotonic() + 1.5
+            if first.is_set() and time.monotonic() > end:
+                return
+            time.sleep(1 / 30)
+
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
+    try:
+        proc = live(tmp_path, f"{server.url}/stream.mjpg", "--dry-run", "--duration", "30")
+        out, err = proc.communicate(timeout=60)
+    finally:
+        stop.set()
+        thread.join()
+        server.close()
+    assert proc.returncode == 2, err
+    assert "no frame for 0.5 s" in err and "every robot stopped" in err and "Traceback" not in err
+    assert out.splitlines()[-1].endswith("STOP 1:+0.000,+0.000 2:+0.000,+0.000 3:+0.000,+0.000")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert 0.5 <= summary["duration"] < 10

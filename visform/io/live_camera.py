@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass
 
 from visform.common.errors import InputError
-from visform.io.sources import Frame, Source
+from visform.io.sources import STREAM_READ_TIMEOUT_S, Frame, Source
 
 
 @dataclass(frozen=True)
@@ -113,5 +113,10 @@ class LiveCamera:
         return a.frame
 
     def close(self) -> None:
+        """Stop reading; waits for the read in progress (a stream's read times out
+        within STREAM_READ_TIMEOUT_S), so no thread is left inside OpenCV."""
         self._closing = True
-        self._thread.join(timeout=2.0)
+        stop = getattr(self.source, "stop", None)
+        if stop is not None:
+            stop()
+        self._thread.join(timeout=STREAM_READ_TIMEOUT_S + 2.0)

@@ -55,6 +55,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DEFAULT_FPS = 30.0                  # nominal rate when a source states none
 CAMERA_PATIENCE = 5                 # failed reads in a row after which a camera has stopped
 STREAM_TIMEOUT_S = 4.0              # a stream URL that says nothing for this long is unreachable
+STREAM_READ_TIMEOUT_S = 1.0         # one read of an open stream gives up after this long
 STREAM_SCHEMES = ("http://", "https://", "rtsp://", "rtsps://", "rtmp://", "udp://", "tcp://")
 
 
@@ -385,15 +386,20 @@ class CameraSource:
     stop_reason: str | None = field(default=None, init=False)
     _cap: object = field(default=None, init=False, repr=False)
     _first: Frame | None = field(default=None, init=False, repr=False)
+    _stop: bool = field(default=False, init=False, repr=False)
+
+    def stop(self) -> None:
+        """End the iteration after the read in progress (from another thread)."""
+        self._stop = True
 
     @classmethod
     def open(cls, index: int | str, patience: int = CAMERA_PATIENCE) -> "CameraSource":
         url = isinstance(index, str)
         name = index if url else f"cam:{index}"
-        ms = int(STREAM_TIMEOUT_S * 1000)
         with _quiet_opencv():
-            cap = (cv2.VideoCapture(index, cv2.CAP_FFMPEG, [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms,
-                                                            cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms])
+            cap = (cv2.VideoCapture(index, cv2.CAP_FFMPEG,
+                                    [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(STREAM_TIMEOUT_S * 1000),
+                                     cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(STREAM_READ_TIMEOUT_S * 1000)])
                    if url else cv2.VideoCapture(index))
         if not cap.isOpened():
             raise InputError(f"{name}: cannot open the stream (unreachable, refused, or not a video "
@@ -426,6 +432,8 @@ class CameraSource:
                         t = stamp if good else max(time.monotonic() - clock0, t + 1e-6)
                     yield k, t, frame
                     k += 1
+                if self._stop:
+                    return
                 ok, frame = cap.read()
                 if not ok or frame is None:
                     frame = None
