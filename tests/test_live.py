@@ -22,6 +22,7 @@ import pytest
 from rig_helpers import Rig
 
 from visform.camera.homography import unproject
+from visform.common.errors import InputError
 from visform.io.runlog import TIMING_COLUMNS, settle_time
 from visform.sim import scenario
 
@@ -272,3 +273,17 @@ def test_a_silent_camera_stops_every_robot_and_ends_the_run(tmp_path):
     assert out.splitlines()[-1].endswith("STOP 1:+0.000,+0.000 2:+0.000,+0.000 3:+0.000,+0.000")
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert 0.5 <= summary["duration"] < 10
+
+
+def test_a_formation_file_replaces_the_scenarios_formation(tmp_path):
+    from visform.apps.live import with_formation
+
+    path = tmp_path / "f.toml"
+    path.write_text('desired = [100, 100, 150, 100, 125, 140]\nvelocity = [2.0, 0.0]\nunits = "px"\nt0 = 1.0\n')
+    s = with_formation(scenario.load("paper-experiment"), str(path))
+    xi, xi_dot = s.formation.at(1.0)
+    np.testing.assert_allclose(xi, [[100, 100], [150, 100], [125, 140]])
+    np.testing.assert_allclose(xi_dot, [[2.0, 0.0]] * 3)
+    path.write_text('desired = [0.1, 0.1, 0.2, 0.1, 0.15, 0.2]\nunits = "m"\n')
+    with pytest.raises(InputError, match="in px"):
+        with_formation(scenario.load("paper-experiment"), str(path))

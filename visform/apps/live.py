@@ -50,7 +50,7 @@ from visform.sim.loop import (
     summarise,
     write_figures,
 )
-from visform.sim.safety import VoltageGuard
+from visform.sim.safety import SafetyFilter, VoltageGuard
 from visform.sim.scenario import Scenario
 
 NO_FRAME_S = 0.5          # no frame for this long: every robot stopped, the run ends
@@ -153,8 +153,9 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
     sensing = CameraSensing(cam, perception, jacobian, ids, s.estimation.max_coast, homography=H,
                             video=frames, desired=lambda t: s.formation.at(t)[0])
     log = RunLog(out / "log.csv", s.n, TIMING_COLUMNS)
-    parts = Parts(None, sensing, SeedController.from_scenario(s), robots, VoltageGuard(s.controller.u_max),
-                  log, {})
+    safety = SafetyFilter(s, calibration) if s.safety.enabled else None      # as `visform run` has it
+    parts = Parts(None, sensing, SeedController.from_scenario(s, reference_filter=safety), robots,
+                  VoltageGuard(s.controller.u_max), log, {}, safety)
     timing = Timing(cam, robots)
     loop = ClosedLoop(s, parts, log_extra=timing)
     steps = round(s.timing.duration / s.timing.control_dt)
@@ -191,7 +192,7 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
     tmp = out / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2) + "\n")
     os.replace(tmp, out / "summary.json")
-    write_figures(s, log, out)
+    write_figures(s, log, out, loop.slots)
     return RunResult(summary, out), ended
 
 

@@ -159,8 +159,9 @@ class ClosedLoop:
             extra["slot_error_final_max"] = err if np.isfinite(err) else None
         if p.safety is not None:         # the log kept every step of a safety run
             H = self.s.camera.homography() if self.s.plane == "image" else None   # the true camera: the record only
-            extra["safety"] = {**p.safety.report(), **truth_report(
-                log.arrays()["truth"], self.s.safety.obstacles, body_radius(self.s.markers), H)}
+            truth = {} if p.world is None else truth_report(    # a live run has no truth
+                log.arrays()["truth"], self.s.safety.obstacles, body_radius(self.s.markers), H)
+            extra["safety"] = {**p.safety.report(), **truth}
         return extra
 
     def _fault_report(self) -> dict:
