@@ -54,7 +54,13 @@ class SeedController:
             return control_step(self.laws, m.pose[:, :2], m.pose[:, 2], m.speed, m.turn_rate,
                                 xi_d, xi_d_dot, self.kg, self.a, m.J_v, m.J_phi)[0]
         e = formation_error(m.pose[:, :2], xi_d)
-        xi_r_dot = self.reference_filter(reference_velocity_from_error(e, xi_d_dot, self.kg, self.a), m)
+        return self.track(reference_velocity_from_error(e, xi_d_dot, self.kg, self.a), m)
+
+    def track(self, xi_r_dot: Positions, m: Measurement) -> Voltages:
+        """Voltages that follow reference velocities xi_r' (n, 2) given from
+        outside the formation law: the reference filter, if any, then the robot laws."""
+        if self.reference_filter is not None:
+            xi_r_dot = self.reference_filter(xi_r_dot, m)
         return self.laws.voltages(xi_r_dot, m.speed, m.pose[:, 2], m.turn_rate, m.J_v, m.J_phi)
 
 

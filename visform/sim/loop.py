@@ -100,6 +100,16 @@ def build_parts(s: Scenario, out: Path, video: bool = True, record: str | None =
 
 
 @dataclass
+class Observed:
+    """What is known at the start of a control step, before any voltage."""
+
+    t: float
+    measurement: Measurement
+    desired: tuple[np.ndarray, np.ndarray]   # xi_d, xi_d_dot (n, 2) at t, slots assigned
+    error: np.ndarray    # (2n,) formation error, seed eq. (2) order, control-plane units
+
+
+@dataclass
 class StepRecord:
     """One control step as the log keeps it."""
 
@@ -112,7 +122,9 @@ class StepRecord:
 class ClosedLoop:
     """The fixed-step loop over assembled `parts`: ``step()`` runs one control
     step (or applies the given voltages in place of the controller's), writes
-    its log row and returns its record."""
+    its log row and returns its record. ``observe()`` gives the step's
+    measurement before its voltages are chosen (measured once a step: an
+    outside policy reads it, then passes its voltages to ``step``)."""
 
     def __init__(self, s: Scenario, parts: Parts, log_extra: Callable[[], tuple] | None = None):
         """`log_extra()`, called after each step's voltages went out, gives the
@@ -123,13 +135,22 @@ class ClosedLoop:
         self._no_truth = np.full((s.n, 3), np.nan)
         self.log_extra = log_extra
         self.slots = SlotAssignment(s.formation)     # robots to formation slots, per phase
+        self._observed: Observed | None = None
         parts.actuation.start(0.0)
 
+    def observe(self) -> Observed:
+        """The measurement at the current control time, the desired formation and the error."""
+        if self._observed is None:
+            t = self.k * self.dt
+            m = self.parts.sensing.measure(t)
+            desired = self.slots.desired(t, m.pose[:, :2])
+            self._observed = Observed(t, m, desired, formation_error(m.pose[:, :2], desired[0]))
+        return self._observed
+
     def step(self, voltages: Voltages | None = None) -> StepRecord:
-        p, t = self.parts, self.k * self.dt
-        m = p.sensing.measure(t)
-        desired = self.slots.desired(t, m.pose[:, :2])
-        e = formation_error(m.pose[:, :2], desired[0])
+        o, p = self.observe(), self.parts
+        t, m, desired, e = o.t, o.measurement, o.desired, o.error
+        self._observed = None
         u = p.controller.voltages(t, m, desired) if voltages is None else voltages
         u = p.guard(u, m.stale)   # last: non-finite -> 0 V, |u| <= u_max, long unseen -> 0 V
         truth = self._no_truth if p.world is None else p.world.poses    # before the world moves on

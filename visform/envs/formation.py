@@ -1,0 +1,375 @@
+"""FormationEnv: one scenario's closed loop as a Gymnasium environment.
+
+A thin wrapper over :func:`visform.sim.loop.build_parts` and
+:class:`visform.sim.loop.ClosedLoop`: ``reset(seed=s)`` builds the parts of the
+scenario with seed ``s`` (what ``visform run --seed s`` builds), ``step(a)``
+is one control step of the loop with the policy's voltages in place of the
+seed's controller. The world, the camera, the tracker and filters, the
+scenario's faults, the voltage guard and (with reference actions) the
+controller's reference filter are the loop's own objects.
+
+Observation (a dict; control-plane units, m on the world plane, px on the image plane):
+
+- ``pose`` (n, 3): estimated x, y, heading; ``rates`` (n, 2): speed, turn rate
+  (the measurement the seed's controller uses; on the image plane from the
+  tracker and filters, never from the simulator's truth);
+- ``known`` (n,): 1 where the robot has been measured (else its pose, rates and
+  the error entries it enters are 0);
+- ``desired``, ``desired_velocity`` (n, 2): xi_d(t), xi_d'(t);
+- ``error`` (2n,): the formation error y~ (seed eq. 2 order), the loop's;
+- ``frame`` (H, W, 3) RGB, with ``observe_frame=True``: the camera frame the
+  tracker saw (world plane: a top-down view through the scenario's camera).
+
+Action: voltages [uR, uL] per robot in Box(-u_max, u_max, (n, 2)); with
+``action="reference"``, reference velocities xi_r' (n, 2) that the seed's
+robot laws (eqs. 7/9 or 18/19) track, through the controller's reference filter.
+
+Reward (:class:`RewardSpec`): ``-(error |y~| + voltage mean((u/u_max)^2) +
+intervention count)`` with configurable weights, where the count is this
+step's safety interventions: voltages the guard clipped or zeroed, robots it
+stopped as unseen, references the reference filter changed.
+
+Episodes terminate when the error norm has stayed below `tolerance` (default
+1 % of the initial error norm) for `hold` s, and are truncated at the
+scenario's duration. ``info`` holds what the seed's controller needs
+(``measurement``: the fields of :class:`visform.sim.sensing.Measurement` as
+arrays, ``desired``: (xi_d, xi_d'), ``t``: see :class:`SeedPolicy`), and, on the last
+step, ``report``: the run's summary extras (faults and their recovery, guard counts).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.error import ClosedEnvironmentError, ResetNeeded
+
+from visform.camera.homography import project, project_heading
+from visform.camera.render import Renderer
+from visform.camera.spec import EffectsSpec
+from visform.common.errors import InputError
+from visform.formation.error_model import formation_error
+from visform.formation.law import reference_velocity_from_error
+from visform.report.overlay import draw_overlay, open_writer
+from visform.sim import scenario as scenarios
+from visform.sim.controller import ReferenceFilter, SeedController
+from visform.sim.loop import ClosedLoop, Observed, build_parts
+from visform.sim.scenario import Scenario
+from visform.sim.sensing import Measurement
+
+ACTIONS = ("voltages", "reference")
+
+
+@dataclass(frozen=True)
+class RewardSpec:
+    """Weights of the reward's terms (each subtracted)."""
+
+    error: float = 1.0          # per control-plane unit of the error norm |y~|
+    voltage: float = 0.0        # per unit of mean((u / u_max)^2) over all motors
+    intervention: float = 0.0   # per safety intervention this step
+
+
+class LastFrame:
+    """A frame source wrapper that keeps the last frame delivered (for render)."""
+
+    def __init__(self, source):
+        self.source, self.frame = source, None
+
+    def capture(self, t: float):
+        frame = self.source.capture(t)
+        if frame is not None:
+            self.frame = frame
+        return frame
+
+    def close(self) -> None:
+        self.source.close()
+
+
+def _scenario(scenario: str | Path | Scenario, plane: str | None, duration: float | None) -> Scenario:
+    s = scenario if isinstance(scenario, Scenario) else scenarios.load(str(scenario))
+    if plane is not None and s.plane != plane:
+        other = "visform/FormationCamera-v0" if s.plane == "image" else "visform/Formation-v0"
+        raise InputError(f"{s.name}: plane is {s.plane!r}, this environment's is {plane!r} (use {other})")
+    if s.step_test is not None:
+        raise InputError(f"{s.name}: a step-test scenario has no formation task")
+    return s.with_overrides(duration=duration)
+
+
+class FormationEnv(gym.Env):
+    """The formation task of `scenario` (a built-in name, a TOML path or a
+    :class:`~visform.sim.scenario.Scenario`); see the module's docstring."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, scenario: str | Path | Scenario = "paper-sim1", plane: str | None = None, *,
+                 action: str = "voltages", observe_frame: bool = False,
+                 reward: RewardSpec | dict | None = None, tolerance: float | None = None,
+                 hold: float = 1.0, duration: float | None = None, log_dir: str | Path | None = None,
+                 reference_filter: ReferenceFilter | None = None, render_mode: str | None = None):
+        if action not in ACTIONS:
+            raise InputError(f"action: {action!r} is not one of {', '.join(ACTIONS)}")
+        if render_mode not in (None, "rgb_array"):
+            raise InputError(f"render_mode: {render_mode!r}: only 'rgb_array' is supported")
+        if not hold >= 0 or (tolerance is not None and not tolerance >= 0):
+            raise InputError("hold and tolerance must be >= 0")
+        self.scenario = s = _scenario(scenario, plane, duration)
+        self.action_mode, self.observe_frame, self.render_mode = action, observe_frame, render_mode
+        self.reward_spec = RewardSpec(**reward) if isinstance(reward, dict) else (reward or RewardSpec())
+        self.tolerance, self.hold = tolerance, hold
+        self.log_dir = None if log_dir is None else Path(log_dir)
+        self.reference_filter = reference_filter
+        self.metadata = {**self.metadata, "render_fps": 1.0 / s.timing.control_dt}
+        self.steps = int(round(s.timing.duration / s.timing.control_dt))
+        n, u_max = s.n, s.controller.u_max
+        if action == "voltages":
+            self.action_space = spaces.Box(-u_max, u_max, (n, 2), np.float64)
+        else:
+            v = reference_speed_limit(s)
+            self.action_space = spaces.Box(-v, v, (n, 2), np.float64)
+        inf = np.inf
+        obs = {"pose": spaces.Box(-inf, inf, (n, 3), np.float64),
+               "rates": spaces.Box(-inf, inf, (n, 2), np.float64),
+               "known": spaces.MultiBinary(n),
+               "desired": spaces.Box(-inf, inf, (n, 2), np.float64),
+               "desired_velocity": spaces.Box(-inf, inf, (n, 2), np.float64),
+               "error": spaces.Box(-inf, inf, (2 * n,), np.float64)}
+        if observe_frame:
+            w, h = s.camera.size
+            obs["frame"] = spaces.Box(0, 255, (h, w, 3), np.uint8)
+        self.observation_space = spaces.Dict(obs)
+        self._loop: ClosedLoop | None = None
+        self._last: Observed | None = None      # the latest observation (render draws it)
+        self._frames: LastFrame | None = None
+        self._top_view: Renderer | None = None
+        self._closed = False
+        self._episodes = 0
+        self._tmp = None
+
+    # -- the episode ---------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """A new episode of the scenario with this seed (``visform run --seed``);
+        without one, a seed drawn from the generator of the last seeded reset."""
+        if self._closed:
+            raise ClosedEnvironmentError("FormationEnv.reset: the environment is closed; make a new one")
+        super().reset(seed=seed)
+        run_seed = seed if seed is not None else int(self.np_random.integers(2**31 - 1))
+        self._end_episode()
+        s = self.scenario.with_overrides(seed=run_seed)
+        self._episodes += 1
+        if self.log_dir is not None:
+            out = self.log_dir / f"episode-{self._episodes:04d}"
+            out.mkdir(parents=True, exist_ok=True)
+        else:   # the log goes to a directory of the env's own, removed on close
+            self._tmp = self._tmp or tempfile.TemporaryDirectory(prefix="visform-env-")
+            out = Path(self._tmp.name)
+        controller = None
+        if self.reference_filter is not None:
+            controller = SeedController.from_scenario(s, reference_filter=self.reference_filter)
+        parts = build_parts(s, out, video=False, controller=controller)
+        if self.action_mode == "reference":
+            self._count_filter(parts.controller)
+        if s.plane == "image":
+            parts.sensing.source = self._frames = LastFrame(parts.sensing.source)
+        self.run_scenario = s
+        self._loop = ClosedLoop(s, parts)
+        self._guard_seen = 0
+        self._filtered = 0
+        self._last_norm = 0.0
+        self._done = False
+        o = self._last = self._loop.observe()
+        norm = self._error_norm(o)
+        self._tol = self.tolerance if self.tolerance is not None else 0.01 * norm
+        self._held_since = o.t if norm < self._tol else None
+        return self._observation(o), self._info(o, norm)
+
+    def step(self, action):
+        if self._closed:
+            raise ClosedEnvironmentError("FormationEnv.step: the environment is closed")
+        if self._loop is None or self._done:
+            raise ResetNeeded("FormationEnv.step: call reset() first (the episode has ended)")
+        loop, r = self._loop, self.reward_spec
+        o = loop.observe()
+        a = np.asarray(action, dtype=np.float64)
+        if self.action_mode == "reference":
+            a = loop.parts.controller.track(a, o.measurement)
+        rec = loop.step(a)
+        guard = loop.parts.guard
+        counted = guard.clipped + guard.nonfinite
+        stale = o.measurement.stale
+        interventions = counted - self._guard_seen + self._filtered \
+            + (int(np.count_nonzero(stale)) if stale is not None else 0)
+        self._guard_seen, self._filtered = counted, 0
+
+        nxt = self._last = loop.observe()
+        norm = self._error_norm(nxt)
+        u_max = self.scenario.controller.u_max
+        reward = -(r.error * norm + r.voltage * float(np.mean((rec.voltages / u_max) ** 2))
+                   + r.intervention * interventions)
+        if norm < self._tol:
+            self._held_since = nxt.t if self._held_since is None else self._held_since
+        else:
+            self._held_since = None
+        terminated = self._held_since is not None and nxt.t - self._held_since >= self.hold - 1e-9
+        truncated = loop.k >= self.steps and not terminated
+        info = self._info(nxt, norm)
+        info.update(voltages=rec.voltages, interventions=interventions)
+        if terminated or truncated:
+            self._done = True
+            info["report"] = self._end_episode()
+        return self._observation(nxt), float(reward), bool(terminated), bool(truncated), info
+
+    def render(self):
+        """The camera frame (RGB) with the estimates, the desired formation and
+        the time drawn over it; on the world plane a top-down view through the
+        scenario's camera. None unless ``render_mode="rgb_array"``."""
+        if self.render_mode != "rgb_array" or self._last is None:
+            return None
+        return np.ascontiguousarray(self._overlay(self._last)[..., ::-1])
+
+    def close(self) -> None:
+        """End the episode and release the parts; `reset` afterwards raises."""
+        if not self._closed:
+            self._end_episode()
+            if self._tmp is not None:
+                self._tmp.cleanup()
+            self._closed = True
+
+    # -- pieces ----------------------------------------------------------------------------
+
+    def _end_episode(self) -> dict | None:
+        """Close the running episode's loop; its summary extras."""
+        loop, self._loop = self._loop, None
+        if loop is None:
+            return None
+        return loop.close()
+
+    def _count_filter(self, controller) -> None:
+        """Count the robots whose reference the controller's reference filter changes."""
+        if not isinstance(controller, SeedController):
+            raise InputError(f"{self.scenario.name}: reference actions need the seed's controller")
+        inner = controller.reference_filter
+        if inner is None:
+            return
+
+        def counted(xi_r_dot, m):
+            out = inner(xi_r_dot, m)
+            self._filtered += int(np.count_nonzero(np.any(out != xi_r_dot, axis=1)))
+            return out
+        controller.reference_filter = counted
+
+    def _error_norm(self, o: Observed) -> float:
+        """|y~|; while a robot is unknown, the last known norm (0 before any)."""
+        if np.all(np.isfinite(o.error)):
+            self._last_norm = float(np.linalg.norm(o.error))
+        return self._last_norm
+
+    def _observation(self, o: Observed) -> dict:
+        m = o.measurement
+        pose = np.array(m.pose, dtype=np.float64)
+        rates = np.column_stack([m.speed, m.turn_rate]).astype(np.float64)
+        known = np.all(np.isfinite(pose), axis=1)
+        obs = {"pose": np.nan_to_num(pose, nan=0.0, posinf=0.0, neginf=0.0),
+               "rates": np.nan_to_num(rates, nan=0.0, posinf=0.0, neginf=0.0),
+               "known": known.astype(np.int8),
+               "desired": np.array(o.desired[0], dtype=np.float64),
+               "desired_velocity": np.array(o.desired[1], dtype=np.float64),
+               "error": np.nan_to_num(np.array(o.error, dtype=np.float64), nan=0.0)}
+        if self.observe_frame:
+            obs["frame"] = np.ascontiguousarray(self._frame(o)[..., ::-1])
+        return obs
+
+    def _info(self, o: Observed, norm: float) -> dict:
+        # copies as plain arrays: infos are kept, compared and stored by their users
+        m = {k: None if v is None else np.array(v) for k, v in vars(o.measurement).items()}
+        desired = (np.array(o.desired[0]), np.array(o.desired[1]))
+        return {"t": o.t, "measurement": m, "desired": desired, "error_norm": norm,
+                "seed": self.run_scenario.seed}
+
+    def _frame(self, o: Observed) -> np.ndarray:
+        """BGR: the frame the tracker saw last, or the top-down view of the measured poses."""
+        s = self.scenario
+        if s.plane == "image":
+            if self._frames.frame is None:
+                return np.zeros((s.camera.height_px, s.camera.width, 3), np.uint8)
+            return self._frames.frame
+        if self._top_view is None:
+            colours = [(r.front, r.back) for r in s.robots]
+            self._top_view = Renderer(s.camera, s.markers, colours, EffectsSpec(), s.seed, arena=s.arena)
+        return self._top_view.render(o.measurement.pose, o.t)
+
+    def _overlay(self, o: Observed) -> np.ndarray:
+        s, pose = self.scenario, o.measurement.pose
+        known = np.all(np.isfinite(pose), axis=1)
+        uv, heading, desired = pose[:, :2], pose[:, 2], o.desired[0]
+        if s.plane == "world":
+            H = s.camera.homography()
+            uv, heading = project(H, pose[:, :2]), project_heading(H, pose[:, :2], pose[:, 2])
+            desired = project(H, desired)
+        label = f"t = {o.t:5.2f} s   |e| = {self._last_norm:.4g} {s.units}"
+        return draw_overlay(self._frame(o), [r.id for r in s.robots], known, uv, heading, desired, label)
+
+
+def reference_speed_limit(s: Scenario) -> float:
+    """Bound of reference actions: the fastest robot's top speed by the
+    controller's model (Kv u_max), in control-plane units (image plane: times
+    the J_v prior)."""
+    top = max(r.model.Kv for r in s.robots) * s.controller.u_max
+    if s.plane == "image":
+        if s.estimation.jv_prior is None:
+            raise InputError(f"{s.name}: estimation.jv_prior is needed for reference actions")
+        top *= abs(s.estimation.jv_prior)
+    return float(top)
+
+
+class SeedPolicy:
+    """The seed's controller as a policy of a :class:`FormationEnv`: the
+    formation law on ``info["measurement"]`` and ``info["desired"]``, then (for
+    voltage actions) the robot laws. Call ``reset()`` at each new episode.
+    Driven through the env it reproduces ``visform run`` step for step."""
+
+    def __init__(self, env: FormationEnv):
+        self.env = env.unwrapped if hasattr(env, "unwrapped") else env
+        self.reset()
+
+    def reset(self) -> None:
+        self.controller = SeedController.from_scenario(self.env.scenario)
+
+    def __call__(self, obs: dict, info: dict) -> np.ndarray:
+        m, desired = Measurement(**info["measurement"]), info["desired"]
+        if self.env.action_mode == "voltages":
+            return self.controller.voltages(info["t"], m, desired)
+        e = formation_error(m.pose[:, :2], desired[0])
+        if not np.all(np.isfinite(e)):      # as the seed's controller: wait until all are seen
+            return np.zeros_like(desired[0])
+        return reference_velocity_from_error(e, desired[1], self.controller.kg, self.controller.a)
+
+
+def record_episode(env: FormationEnv, policy: Callable[[dict, dict], np.ndarray], path: str | Path,
+                   seed: int | None = None) -> dict:
+    """Run one episode of `policy` ``(obs, info) -> action`` and write the
+    rendered frames (``render_mode="rgb_array"``) to the video `path` (mp4v).
+    Returns the episode's return, steps, final error norm and whether it terminated."""
+    if env.render_mode != "rgb_array":
+        raise InputError("record_episode: the environment needs render_mode='rgb_array'")
+    obs, info = env.reset(seed=seed)
+    if hasattr(policy, "reset"):
+        policy.reset()
+    first = env.render()
+    writer = open_writer(Path(path), env.metadata["render_fps"], (first.shape[1], first.shape[0]))
+    total, steps, done, terminated = 0.0, 0, False, False
+    try:
+        writer.write(first[..., ::-1])
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(policy(obs, info))
+            total, steps, done = total + reward, steps + 1, terminated or truncated
+            frame = env.render()
+            writer.write(np.ascontiguousarray(frame[..., ::-1]))
+    finally:
+        writer.release()
+    return {"return": total, "steps": steps, "error_norm": info["error_norm"], "terminated": terminated}
