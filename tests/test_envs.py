@@ -296,3 +296,16 @@ def test_parallel_observations_are_each_robots_view():
     obs, rew, term, trunc, infos = env.step({a: np.zeros(2) for a in env.agents})
     assert len(set(rew.values())) == 1                           # the team's reward
     env.close()
+
+
+def test_bench_case_is_loaded_through_its_entry_point():
+    # Speed is measured, never asserted: the case runs, beside the loop, with stable keys.
+    p = subprocess.run([sys.executable, "-m", "visform.apps.cli", "bench", "--quick", "--json",
+                        "--only", "envs.paper_sim1"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    import json
+    out = json.loads(p.stdout)
+    assert out["errors"] == {} and out["skipped"] == {}
+    assert out["envs.paper_sim1.env.baseline"] == "envs.paper_sim1.loop"
+    assert out["envs.paper_sim1.env_vs_loop.target"].startswith(">= 1")
+    assert out["envs.paper_sim1.env.median_steps/s"] > 0 and out["envs.paper_sim1.loop.median_steps/s"] > 0

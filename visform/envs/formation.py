@@ -39,6 +39,7 @@ step, ``report``: the run's summary extras (faults and their recovery, guard cou
 
 from __future__ import annotations
 
+import math
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -208,9 +209,10 @@ class FormationEnv(gym.Env):
 
         nxt = self._last = loop.observe()
         norm = self._error_norm(nxt)
-        u_max = self.scenario.controller.u_max
-        reward = -(r.error * norm + r.voltage * float(np.mean((rec.voltages / u_max) ** 2))
-                   + r.intervention * interventions)
+        reward = -(r.error * norm + r.intervention * interventions)
+        if r.voltage:
+            u = rec.voltages / self.scenario.controller.u_max
+            reward -= r.voltage * float(np.mean(u * u))
         if norm < self._tol:
             self._held_since = nxt.t if self._held_since is None else self._held_since
         else:
@@ -265,21 +267,27 @@ class FormationEnv(gym.Env):
 
     def _error_norm(self, o: Observed) -> float:
         """|y~|; while a robot is unknown, the last known norm (0 before any)."""
-        if np.all(np.isfinite(o.error)):
-            self._last_norm = float(np.linalg.norm(o.error))
+        norm = math.sqrt(o.error.dot(o.error))
+        if math.isfinite(norm):
+            self._last_norm = norm
         return self._last_norm
 
     def _observation(self, o: Observed) -> dict:
         m = o.measurement
         pose = np.array(m.pose, dtype=np.float64)
-        rates = np.column_stack([m.speed, m.turn_rate]).astype(np.float64)
-        known = np.all(np.isfinite(pose), axis=1)
-        obs = {"pose": np.nan_to_num(pose, nan=0.0, posinf=0.0, neginf=0.0),
-               "rates": np.nan_to_num(rates, nan=0.0, posinf=0.0, neginf=0.0),
-               "known": known.astype(np.int8),
+        rates = np.empty((len(pose), 2))
+        rates[:, 0], rates[:, 1] = m.speed, m.turn_rate
+        error = np.array(o.error, dtype=np.float64)
+        if math.isfinite(pose.sum() + rates.sum() + error.sum()):
+            known = np.ones(len(pose), np.int8)
+        else:
+            known = np.isfinite(pose).all(axis=1).astype(np.int8)
+            for a in (pose, rates, error):      # unknown: 0, with its `known` flag 0
+                a[~np.isfinite(a)] = 0.0
+        obs = {"pose": pose, "rates": rates, "known": known,
                "desired": np.array(o.desired[0], dtype=np.float64),
                "desired_velocity": np.array(o.desired[1], dtype=np.float64),
-               "error": np.nan_to_num(np.array(o.error, dtype=np.float64), nan=0.0)}
+               "error": error}
         if self.observe_frame:
             obs["frame"] = np.ascontiguousarray(self._frame(o)[..., ::-1])
         return obs

@@ -27,6 +27,7 @@ def bench_command(args) -> int:
         FULL,
         QUICK,
         limit_threads,
+        load_plugins,
         machine_info,
         run_suite,
         select,
@@ -42,6 +43,7 @@ def bench_command(args) -> int:
         print(markdown_table(load_saved(args.markdown)))
         return 0
     b = QUICK if args.quick else FULL
+    load_plugins()
     names = select(args.only)
     threads = limit_threads(THREAD_ENV, loaded_before)
     machine = machine_info()

@@ -9,6 +9,7 @@ import sys
 import time
 import traceback
 from dataclasses import dataclass, field
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -230,6 +231,7 @@ def limit_threads(env_names: Sequence[str], loaded_before: Sequence[str]) -> dic
 
 
 CASES: dict[str, Callable[[Budget], list["Figure | Skipped"]]] = {}
+PLUGINS = "visform.bench"   # entry-point group: case modules of layers above apps (visform.envs.bench)
 
 
 def case(name: str):
@@ -238,6 +240,21 @@ def case(name: str):
         CASES[name] = fn
         return fn
     return register
+
+
+def load_plugins() -> None:
+    """Import the case modules installed under the PLUGINS entry-point group;
+    one that cannot load (its optional extra is missing) becomes a case that
+    is reported as skipped with the reason."""
+    for ep in entry_points(group=PLUGINS):
+        try:
+            ep.load()
+        except ImportError as exc:
+            reason = f"{ep.value}: {exc}"
+
+            def unavailable(b: Budget, reason: str = reason) -> list:
+                raise Skip(reason)
+            CASES.setdefault(ep.name, unavailable)
 
 
 # -- the suite -------------------------------------------------------------------------------

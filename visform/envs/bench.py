@@ -1,0 +1,64 @@
+"""`visform bench` cases of the environments (loaded through the
+``visform.bench`` entry point): control steps per second of an episode of
+:class:`FormationEnv` driven by the seed's controller as a policy, beside
+``visform.sim.loop.run`` on the same scenario (no video, no figures), in one
+run, the two taking turns. Both by CPU time, set-up included (building the
+parts, the reset); the target is an env no slower per step than the loop."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+from visform.apps.bench.harness import Budget, Figure, Target, case
+from visform.envs.formation import FormationEnv, SeedPolicy
+from visform.sim import loop
+from visform.sim import scenario as scenarios
+
+
+def _episode(env: FormationEnv, policy: SeedPolicy, seed: int) -> int:
+    obs, info = env.reset(seed=seed)
+    policy.reset()
+    steps, done = 0, False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(policy(obs, info))
+        steps, done = steps + 1, terminated or truncated
+    return steps
+
+
+def _env_case(name: str, scenario_name: str):
+    @case(name)
+    def run(b: Budget) -> list[Figure]:
+        s = scenarios.load(scenario_name)
+        if b.loop_duration is not None:
+            s = s.with_overrides(duration=min(b.loop_duration, s.timing.duration))
+        env = FormationEnv(s, tolerance=0.0)          # never terminates early: the whole duration
+        policy = SeedPolicy(env)
+        loop_rate, env_rate = [], []
+        with tempfile.TemporaryDirectory() as d:
+            loop.run(s.with_overrides(duration=0.5), Path(d) / "warmup", video=False, progress=False,
+                     figures=False)
+            _episode(env, policy, s.seed)
+            for k in range(b.loop_repeats):
+                c0 = time.process_time()
+                steps = loop.run(s, Path(d) / f"r{k}", video=False, progress=False, figures=False).summary["steps"]
+                loop_rate.append(steps / (time.process_time() - c0))
+                c0 = time.process_time()
+                steps = _episode(env, policy, s.seed)
+                env_rate.append(steps / (time.process_time() - c0))
+        env.close()
+        note = f"{s.timing.duration:g} s simulated, n={s.n}, {s.plane} plane, set-up included"
+        base = f"{name}.loop"
+        return [
+            Figure(base, "steps/s", tuple(loop_rate), lower_is_better=False, note="visform.sim.loop.run, " + note),
+            Figure(f"{name}.env", "steps/s", tuple(env_rate), lower_is_better=False, baseline=base,
+                   note="FormationEnv + SeedPolicy, " + note),
+            Figure(f"{name}.env_vs_loop", "x", tuple(e / lp for e, lp in zip(env_rate, loop_rate)),
+                   lower_is_better=False, target=Target(">=", 1.0),
+                   note="env steps/s over loop steps/s, repeat by repeat"),
+        ]
+
+
+_env_case("envs.paper_sim1", "paper-sim1")
+_env_case("envs.paper_experiment", "paper-experiment")
