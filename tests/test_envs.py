@@ -309,3 +309,18 @@ def test_bench_case_is_loaded_through_its_entry_point():
     assert out["envs.paper_sim1.env.baseline"] == "envs.paper_sim1.loop"
     assert out["envs.paper_sim1.env_vs_loop.target"].startswith(">= 1")
     assert out["envs.paper_sim1.env.median_steps/s"] > 0 and out["envs.paper_sim1.loop.median_steps/s"] > 0
+
+
+@pytest.mark.slow
+def test_readme_envs_example_runs_as_printed(tmp_path):
+    import pathlib
+    import re
+    text = (pathlib.Path(__file__).parents[1] / "README.md").read_text()
+    section = text[text.index("## Learning environments"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    printed = re.search(r"# (\d+\.\d+ s: \|e\| = [\d.]+ px)", code).group(1)
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.splitlines()[0] == printed                  # the README's number is this run's
+    cap = cv2.VideoCapture(str(tmp_path / "random.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 301
