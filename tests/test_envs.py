@@ -178,6 +178,8 @@ def test_out_of_range_and_nan_actions_are_guarded_and_penalised():
     assert info["interventions"] == 6 and r == -6.0           # 1 non-finite + 5 clipped, weight 1
     _, r, _, _, info = env.step(np.zeros((3, 2)))
     assert info["interventions"] == 0 and r == 0.0
+    with pytest.raises(ValueError, match=r"action of shape \(6,\), expected \(3, 2\)"):
+        env.step(np.zeros(6))
 
 
 def test_reference_filter_interventions_are_counted():

@@ -22,7 +22,9 @@ Observation (a dict; control-plane units, m on the world plane, px on the image 
 
 Action: voltages [uR, uL] per robot in Box(-u_max, u_max, (n, 2)); with
 ``action="reference"``, reference velocities xi_r' (n, 2) that the seed's
-robot laws (eqs. 7/9 or 18/19) track, through the controller's reference filter.
+robot laws (eqs. 7/9 or 18/19) track, through the controller's reference
+filter (a safety filter acts on reference velocities, so it is on the path
+of reference actions only; voltages pass the voltage guard alone).
 
 Reward (:class:`RewardSpec`): ``-(error |y~| + voltage mean((u/u_max)^2) +
 intervention count)`` with configurable weights, where the count is this
@@ -197,6 +199,8 @@ class FormationEnv(gym.Env):
         loop, r = self._loop, self.reward_spec
         o = loop.observe()
         a = np.asarray(action, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"FormationEnv.step: action of shape {a.shape}, expected {self.action_space.shape}")
         if self.action_mode == "reference":
             a = loop.parts.controller.track(a, o.measurement)
         rec = loop.step(a)
