@@ -326,3 +326,22 @@ def test_readme_envs_example_runs_as_printed(tmp_path):
     assert p.stdout.splitlines()[0] == printed                  # the README's number is this run's
     cap = cv2.VideoCapture(str(tmp_path / "random.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 301
+
+
+def test_the_scenarios_safety_filter_acts_on_reference_actions(tmp_path):
+    # swap-4 ([safety] enabled): the seed's law through the env's reference
+    # actions goes through the scenario's barrier filter, as in visform run:
+    # the same errors, and the filter's changes are counted as interventions.
+    s = scenario.load("swap-4").with_overrides(duration=2.0)
+    ref_e, _ = _loop_errors(s, tmp_path / "run")
+    env = FormationEnv(s, action="reference", reward={"intervention": 0.0})
+    policy = SeedPolicy(env)
+    obs, info = env.reset(seed=s.seed)
+    errors, counted, done = [], 0, False
+    while not done:
+        errors.append(obs["error"])
+        obs, r, term, trunc, info = env.step(policy(obs, info))
+        counted += info["interventions"]
+        done = term or trunc
+    assert np.max(np.abs(np.array(errors) - ref_e)) <= 1e-9
+    assert counted > 0
