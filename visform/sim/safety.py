@@ -136,8 +136,11 @@ class SafetyFilter:
         if self._last is None:
             return
         p0, u0 = self._last
-        pairs = self.qp.last_pairs               # the QP's rows' pairs (a superset of the near ones)
+        pairs = self.qp.last_pairs               # the QP's rows' pairs, a superset
         err = 0.0
+        if len(pairs):
+            d = np.linalg.norm(p0[pairs[:, 0]] - p0[pairs[:, 1]], axis=1)
+            pairs = pairs[d < self.keep + self.margin]      # the pairs near the barrier
         if len(pairs):
             i, j = pairs[:, 0], pairs[:, 1]
             n = p0[i] - p0[j]
