@@ -69,13 +69,15 @@ def test_check_env_passes_on_both_ids(env_id, duration):
 
 def test_parallel_api_test_passes():
     env = FormationParallelEnv("paper-sim1", duration=0.6)     # 30 steps: the episodes end inside
-    parallel_api_test(env, num_cycles=40)
+    parallel_api_test(env, num_cycles=40)       # raises on any breach of the ParallelEnv API
+    assert env.possible_agents == ["robot_1", "robot_2", "robot_3"]
     env.close()
 
 
 def test_parallel_api_test_passes_on_the_camera():
     env = FormationParallelEnv("paper-experiment", duration=0.3)
     parallel_api_test(env, num_cycles=12)
+    assert env.possible_agents == ["robot_1", "robot_2", "robot_3"]
     env.close()
 
 
