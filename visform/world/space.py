@@ -12,6 +12,7 @@ import numpy as np
 import pymunk
 from numpy.typing import NDArray
 from pymunk import batch
+from scipy.spatial import cKDTree
 
 from visform.common.angles import wrap_angle
 from visform.common.errors import InputError
@@ -30,10 +31,13 @@ WALL_RADIUS = 0.05      # m: walls are 0.1 m thick, their inner faces on the are
 FRICTION = 0.5          # Coulomb coefficient, robot-robot and robot-wall contacts
 COLLISION_SLOP = 2e-4   # m of overlap pymunk tolerates (its default 0.1 assumes pixels)
 OVERLAP_FIX = 0.1       # fraction of overlap pushed out per physics step (pymunk's default per 1/60 s frame)
+FLIGHT_STEPS = 32       # physics steps at most per free-flight check (a 30 fps frame is 16-17)
+FLIGHT_MARGIN = 1e-3    # m kept clear, beyond the bounding circles and their travel, to fly freely
 
 _GET = batch.BodyFields.ANGLE | batch.BodyFields.VELOCITY | batch.BodyFields.ANGULAR_VELOCITY
 _SET = batch.BodyFields.VELOCITY | batch.BodyFields.ANGULAR_VELOCITY
 _POSE = batch.BodyFields.POSITION | batch.BodyFields.ANGLE
+_STATE = _POSE | _SET
 ROBOT, WALL, OBSTACLE = 1, 2, 3   # pymunk collision types: contacts of each kind are counted
 
 
@@ -68,12 +72,22 @@ class World:
     velocity since it was written (contacts, pushes) is projected.  In free
     motion v and omega are therefore exact at every step instant.
 
+    Free flight: when no body can touch another, a wall or an obstacle over
+    the coming steps (bounding circles grown by the path each body can drive,
+    checked against each other with a KD-tree, against the walls and the
+    obstacles' bounding circles), pymunk is not stepped: those steps are
+    advanced in closed form for all robots and steps at once and the end
+    state is written back to the bodies. It computes what pymunk's steps do
+    without contacts (the ZOH recurrence in closed form; positions and angles
+    summed in the order pymunk adds them), equal to round-off (1e-15
+    relative). ``free_flight=False`` steps pymunk always.
+
     The world draws no random numbers (pymunk is deterministic for a given
     order of operations); ``seed`` is kept for the run's record."""
 
     def __init__(self, robots: Sequence[RobotSpec], arena: NDArray[np.float64],
                  physics_dt: float, geometry: MarkerGeometry, seed: int = 0, *,
-                 where: str = "world", obstacles: Sequence[ObstacleSpec] = ()):
+                 where: str = "world", obstacles: Sequence[ObstacleSpec] = (), free_flight: bool = True):
         arena = np.asarray(arena, dtype=float)
         if not (len(robots) >= 1 and arena.shape == (4,) and np.all(np.isfinite(arena))
                 and arena[0] < arena[1] and arena[2] < arena[3]):
@@ -133,11 +147,27 @@ class World:
         self._poses_step = -1             # the physics step `_poses` was read at
         self._poses: Poses = np.empty((self.n, 3))
 
+        self.free_flight = free_flight
+        state_layout = batch.get_body_layout(_STATE)
+        self._state_cols = tuple(state_layout[f][0] for f in
+                                 (batch.BodyFields.POSITION, batch.BodyFields.ANGLE,
+                                  batch.BodyFields.VELOCITY, batch.BodyFields.ANGULAR_VELOCITY))
+        self._state_get = batch.Buffer()
+        self._state = np.zeros((len(order), state_layout.float_stride))   # every record, static ones too
+        self._state_set = batch.Buffer()
+        self._state_set.set_float_buf(self._state)
+        self._radius = math.hypot(geometry.body_length, geometry.body_width) / 2.0   # bounding circle
+        self._obstacle_circles = _bounding_circles(self.obstacles)
+        self._sums: NDArray[np.float64] | None = None   # lag powers and their sums, see _lag_sums
+        self.free_steps = 0               # physics steps advanced in free flight so far
+        self._x0 = np.empty((2, self.n))  # scratch: v, omega at the start; b u+, b u-
+        self._bu = np.empty((2, self.n))
+
     @classmethod
-    def from_scenario(cls, s: Scenario) -> "World":
+    def from_scenario(cls, s: Scenario, *, free_flight: bool = True) -> "World":
         where = Path(s.source).name if s.source else s.name
         return cls(s.robots, s.arena, s.timing.physics_dt, s.markers, s.seed, where=where,
-                   obstacles=s.safety.obstacles)
+                   obstacles=s.safety.obstacles, free_flight=free_flight)
 
     def _count(self, arbiter, space, kind: str) -> None:
         """pymunk's begin callback: one more pair of shapes started touching."""
@@ -195,8 +225,19 @@ class World:
         return u
 
     def _advance(self, u: Voltages, steps: int) -> None:
-        """The physics loop: ``steps`` ZOH steps of eq. (6) with pymunk in between."""
+        """``steps`` ZOH steps of eq. (6): in free flight where nothing can touch
+        over a stretch of at most FLIGHT_STEPS, else with pymunk in between."""
         u_plus, u_minus = common_differential(u)
+        done = 0
+        while done < steps:
+            k = min(steps - done, FLIGHT_STEPS)
+            if not (self.free_flight and self._fly(u_plus, u_minus, k)):
+                self._pymunk_steps(u_plus, u_minus, k)
+            done += k
+        self._steps += steps
+
+    def _pymunk_steps(self, u_plus: NDArray[np.float64], u_minus: NDArray[np.float64], steps: int) -> None:
+        """The physics loop: ``steps`` ZOH steps of eq. (6) with pymunk in between."""
         a_v, a_w = self._lags[:, 0], self._lags[:, 2]
         b_v, b_w = self._lags[:, 1] * u_plus, self._lags[:, 3] * u_minus
         v, c, s, tmp = self._v, self._c, self._s, self._tmp
@@ -221,7 +262,88 @@ class World:
             np.multiply(v, s, out=wy)
             batch.set_space_bodies(space, _SET, self._set)
             space.step(dt)
-        self._steps += steps
+
+    def _fly(self, u_plus: NDArray[np.float64], u_minus: NDArray[np.float64], steps: int) -> bool:
+        """Advance ``steps`` physics steps in closed form, all robots and steps at
+        once, if no body can touch anything meanwhile; False (nothing changed) if one can.
+
+        What pymunk's loop computes without contacts (damping 1, no forces: its
+        velocity update leaves v and omega as written; its position update adds
+        v dt and omega dt): step k writes v_k, omega_k, one ZOH step on from
+        the last, i.e. x_k = a^(k+1) x_0 + b u (1 + a + ... + a^k), and the
+        heading phi_k read before it; then p += v_k (cos, sin) phi_k dt and
+        phi += omega_k dt, summed in that order."""
+        buf, n, dt = self._state_get, self.n, self.physics_dt
+        buf.clear()
+        batch.get_space_bodies(self._space, _STATE, buf)
+        rec = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(self._state.shape)
+        p, a, vel, w = self._state_cols
+        phi = rec[:n, a]
+        c, s = np.cos(phi), np.sin(phi)
+        # a push or a contact since the last write: its component along the heading, as the loop takes it
+        v0 = self._v + (rec[:n, vel] - self._wx) * c + (rec[:n, vel + 1] - self._wy) * s
+        powers, sums = self._lag_sums(steps)                      # (steps, 2, n) each
+        x0, bu = self._x0, self._bu
+        x0[0], x0[1] = v0, rec[:n, w]
+        np.multiply(self._lags[:, 1], u_plus, out=bu[0])
+        np.multiply(self._lags[:, 3], u_minus, out=bu[1])
+        x = powers * x0
+        x += sums * bu
+        v, omega = x[:, 0], x[:, 1]                               # (steps, n): written at step k
+        if self._may_touch(rec[:n, p:p + 2], np.abs(v).sum(axis=0) * dt):
+            return False
+        heading = np.empty((steps + 1, n))                        # phi_0 .. phi_steps
+        heading[0] = phi
+        np.multiply(omega, dt, out=heading[1:])
+        np.cumsum(heading, axis=0, out=heading)
+        vxy = np.empty((steps, 2, n))
+        np.cos(heading[:-1], out=vxy[:, 0])
+        np.sin(heading[:-1], out=vxy[:, 1])
+        vxy *= v[:, None]
+        xy = np.empty((steps + 1, 2, n))
+        xy[0] = rec[:n, p:p + 2].T
+        np.multiply(vxy, dt, out=xy[1:])
+        np.cumsum(xy, axis=0, out=xy)
+        state = self._state
+        state[:] = rec
+        state[:n, p:p + 2] = xy[-1].T
+        state[:n, a] = heading[-1]
+        self._v[:] = v[-1]
+        self._wx[:] = state[:n, vel] = vxy[-1, 0]
+        self._wy[:] = state[:n, vel + 1] = vxy[-1, 1]
+        self._ww[:] = state[:n, w] = omega[-1]
+        batch.set_space_bodies(self._space, _STATE, self._state_set)
+        self.free_steps += steps
+        return True
+
+    def _lag_sums(self, steps: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """a^(k+1) and 1 + a + ... + a^k for k < steps, (steps, 2, n) each, of the
+        speed lag [:, 0] and the yaw-rate lag [:, 1]; kept until a motor changes."""
+        if self._sums is None or len(self._sums[0]) < steps:
+            a = self._lags[:, [0, 2]].T                           # (2, n)
+            powers = a ** np.arange(1, max(steps, FLIGHT_STEPS) + 1)[:, None, None]
+            sums = np.cumsum(np.concatenate([np.ones_like(a)[None], powers[:-1]]), axis=0)
+            self._sums = np.stack([powers, sums])
+        return self._sums[0, :steps], self._sums[1, :steps]
+
+    def _may_touch(self, xy: NDArray[np.float64], travel: NDArray[np.float64]) -> bool:
+        """Whether any robot, anywhere within ``travel`` (n,) m of its centre ``xy``
+        (n, 2), could touch a wall, an obstacle or another robot: bounding circles
+        (plus FLIGHT_MARGIN) against the arena bounds, the obstacles' bounding
+        circles and each other (pairs from a KD-tree: O(n log n))."""
+        reach = (travel + (self._radius + FLIGHT_MARGIN))[:, None]
+        if ((xy - reach <= self.arena[[0, 2]]) | (xy + reach >= self.arena[[1, 3]])).any():
+            return True
+        centres, radii = self._obstacle_circles
+        if len(radii):
+            if (np.linalg.norm(xy[:, None, :] - centres, axis=-1) <= radii + reach).any():
+                return True
+        if self.n > 1:
+            reach = reach[:, 0]
+            i, j = cKDTree(xy).query_pairs(2.0 * reach.max(), output_type="ndarray").T
+            if len(i) and (np.hypot(*(xy[i] - xy[j]).T) <= reach[i] + reach[j]).any():
+                return True
+        return False
 
     def push(self, index: int, impulse: tuple[float, float]) -> None:
         """Apply an impulse (N s, world frame) at robot ``index``'s centre."""
@@ -236,6 +358,7 @@ class World:
         i = self._index(index)
         self.motors[i] = motor
         self._lags[i] = lag_coefficients([motor], self.physics_dt)[0]
+        self._sums = None
 
     def _read(self) -> tuple[NDArray[np.float64], ...]:
         """Heading, velocity x, y and angular velocity (n,) views of the bodies' state."""
@@ -307,6 +430,14 @@ def _obstacle_shapes(static: pymunk.Body, obstacles: Sequence[ObstacleSpec]) -> 
         shape.collision_type = OBSTACLE
         shapes.append(shape)
     return shapes
+
+
+def _bounding_circles(obstacles: Sequence[ObstacleSpec]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Centres (m, 2) and radii (m,) of circles holding each obstacle (a rect's circumcircle)."""
+    centres = np.array([o.centre for o in obstacles], dtype=float).reshape(-1, 2)
+    radii = np.array([o.radius if o.shape == "circle" else math.hypot(*o.size) / 2.0
+                      for o in obstacles], dtype=float)
+    return centres, radii
 
 
 def _check_inside(poses: Poses, ids: Sequence[int], arena: NDArray[np.float64],
