@@ -16,7 +16,11 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
   camera (640x480, 3 robots): render (no effects, the scenario's effects, all
   effects), full-frame colour classification, full-frame blob labelling,
   tracking (tracked robots; first acquisition: blobs and pairing), estimation,
-  control, physics over one frame period, logging.
+  control, physics over one frame period (in free flight where nothing can
+  touch, against pymunk stepped every physics step: ``stage.physics.pymunk``),
+  logging.
+- ``world_step.nN``: one control step of the world for the scaling cases' grid
+  of N robots, free flight against pymunk every physics step.
 - ``tracker.WxH_nN``: tracker throughput on decoded frames (synthetic frames,
   mild noise and blur) against per-colour full-frame ``cv2.inRange`` +
   ``cv2.connectedComponentsWithStats``.
@@ -314,14 +318,42 @@ def _stage_control(b: Budget) -> list[Figure]:
 
 @case("stage.physics")
 def _physics(b: Budget) -> list[Figure]:
+    """One camera frame of the world (paper-experiment's three robots circling
+    near each other, so that some frames are pymunk's), in free flight where
+    nothing can touch, against pymunk stepped every physics step."""
     from visform.world import World
     s = _scenario(EXPERIMENT)
-    world = World.from_scenario(s)
     dt = s.timing.control_dt
     u = np.tile([1.5, 1.0], (s.n, 1))          # gentle circles, clear of the walls
-    k = iter(range(1, 10**9))
-    return [times_ms("stage.physics", per_call(lambda: world.step_to(u, next(k) * dt), b),
-                     note=f"one camera frame: {dt / s.timing.physics_dt:.1f} pymunk steps, n={s.n}")]
+    worlds = [World.from_scenario(s, free_flight=ff) for ff in (True, False)]
+    ks = [iter(range(1, 10**9)) for _ in worlds]
+    fast, slow = per_call_many([lambda w=w, k=k: w.step_to(u, next(k) * dt) for w, k in zip(worlds, ks)], b)
+    flown = worlds[0].free_steps / max(worlds[0]._steps, 1)
+    return [times_ms("stage.physics", fast, baseline="stage.physics.pymunk",
+                     note=f"one camera frame: {dt / s.timing.physics_dt:.1f} physics steps, n={s.n}, "
+                          f"{100 * flown:.0f} % of them in free flight"),
+            times_ms("stage.physics.pymunk", slow, note="the same frames, pymunk stepped every physics step")]
+
+
+@case("world_step")
+def _world_step(b: Budget) -> list[Figure]:
+    """One 20 ms control step (10 physics steps) of the scaling cases' grid of
+    robots, free flight against pymunk every physics step, n = 22 and 1000."""
+    from visform.apps.bench.scale import grid_scenario
+    from visform.world import World
+    figs: list[Figure] = []
+    for n in (22, 1000):
+        s = grid_scenario(n)
+        dt = s.timing.control_dt
+        u = np.tile([1.2, 0.8], (n, 1))         # the whole grid circling in place (0.35 m radius)
+        worlds = [World.from_scenario(s, free_flight=ff) for ff in (True, False)]
+        ks = [iter(range(1, 10**9)) for _ in worlds]
+        fast, slow = per_call_many([lambda w=w, k=k: w.step_to(u, next(k) * dt) for w, k in zip(worlds, ks)], b)
+        flown = worlds[0].free_steps / max(worlds[0]._steps, 1)
+        figs += [times_ms(f"world_step.n{n}", fast, baseline=f"world_step.n{n}.pymunk",
+                          note=f"one control step: 10 physics steps, {100 * flown:.0f} % in free flight"),
+                 times_ms(f"world_step.n{n}.pymunk", slow, note="the same steps, pymunk every physics step")]
+    return figs
 
 
 @case("stage.log")
