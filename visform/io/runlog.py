@@ -25,6 +25,7 @@ by two when full.
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import time
@@ -38,10 +39,11 @@ import numpy as np
 TIMING_COLUMNS = ("t_capture", "latency_ms", "t_send")   # live runs: monotonic s, ms, monotonic s
 
 LOG_FORMATS = ("csv", "npz")
-BLOCK_BYTES = 1 << 18     # numbers kept before a block is written (256 KB)
+BLOCK_BYTES = 1 << 22     # numbers kept before a block is summarised and written (4 MB)
 FLUSH_S = 0.5             # wall seconds after which a block is written anyway
 HISTORY_BYTES = 1 << 24   # the bounded history's budget (16 MB)
 HISTORY_ROWS = 4096       # ... and its row cap: full rate for runs up to 4096 steps
+ZIP_TIME = (1980, 1, 1, 0, 0, 0)   # the members' time stamp in log.npz (the zip's earliest)
 
 
 def log_header(n: int) -> list[str]:
@@ -57,22 +59,23 @@ def _fmt(x: float) -> str:
 
 class CsvSink:
     """log.csv: the header, then rows, each row one ``%`` format call
-    (``%.9g`` is ``format(x, '.9g')``, digit for digit); rows with a
-    non-finite number format cell by cell (empty fields). Lines end in CRLF, as
+    (``%.9g`` is ``format(x, '.9g')``, digit for digit); a row with a
+    non-finite number (its line holds "nan" or "inf": no finite ``%.9g`` has an
+    "n") formats again cell by cell (empty fields). Lines end in CRLF, as
     Python's csv writer ends them. Every call writes and flushes."""
 
     def __init__(self, path: Path, columns: list[str]):
-        self._fh = open(path, "w", newline="", encoding="utf-8")
-        self._fh.write(",".join(columns) + "\r\n")
+        self._fh = open(path, "wb")
+        self._fh.write((",".join(columns) + "\r\n").encode())
         self._fh.flush()
         self._row = ",".join(["%.9g"] * len(columns)) + "\r\n"
 
     def write(self, block: np.ndarray) -> None:
-        fine = np.isfinite(block).all(axis=1)
-        row = self._row
-        lines = [row % tuple(r) if ok else ",".join(map(_fmt, r)) + "\r\n"
-                 for r, ok in zip(block.tolist(), fine.tolist())]
-        self._fh.write("".join(lines))
+        lines = []
+        for r in block.tolist():
+            line = self._row % tuple(r)
+            lines.append(line if "n" not in line else ",".join(map(_fmt, r)) + "\r\n")
+        self._fh.write("".join(lines).encode())
         self._fh.flush()
 
     def close(self) -> None:
@@ -81,26 +84,35 @@ class CsvSink:
 
 class NpzSink:
     """log.npz: blocks are appended column-major to ``log.npz.part`` as they
-    come; closing turns the part file into the zip, one ``.npy`` array per
-    column streamed from it, and removes it."""
+    come (transposed into one buffer kept for the run); closing turns the part
+    file into the zip, one ``.npy`` array per column streamed from it (sizes
+    known up front, one header for all), and removes it."""
 
-    def __init__(self, path: Path, columns: list[str]):
+    def __init__(self, path: Path, columns: list[str], rows: int):
+        """`rows`: the most rows a block has."""
         self.path, self.columns = path, columns
         self.part = path.with_name(path.name + ".part")
         self._fh = open(self.part, "wb")
         self._blocks: list[tuple[int, int]] = []     # (offset, rows) of each block in the part file
         self._rows = 0
+        self._t = np.empty(rows * len(columns))      # the block, column-major
 
     def write(self, block: np.ndarray) -> None:
-        self._blocks.append((self._fh.tell(), len(block)))
-        self._fh.write(np.ascontiguousarray(block.T).tobytes())
+        m = len(block)
+        self._blocks.append((self._fh.tell(), m))
+        cols = self._t[:m * len(self.columns)].reshape(len(self.columns), m)
+        np.copyto(cols, block.T)
+        self._fh.write(cols.data)
         self._fh.flush()
-        self._rows += len(block)
+        self._rows += m
 
     def close(self) -> None:
         self._fh.close()
         tmp = self.path.with_name(self.path.name + ".tmp")
-        header = {"descr": "<f8", "fortran_order": False, "shape": (self._rows,)}
+        head = io.BytesIO()
+        np.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False,
+                                                    "shape": (self._rows,)})
+        header = head.getvalue()
         # columns in groups of about BLOCK_BYTES of the whole log: one read per block and group
         group = max(1, BLOCK_BYTES // max(1, 8 * self._rows))
         with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as z, open(self.part, "rb") as f:
@@ -112,9 +124,11 @@ class NpzSink:
                     pieces.append(np.frombuffer(f.read(8 * len(cols) * rows)).reshape(len(cols), rows))
                 data = np.concatenate(pieces, axis=1) if pieces else np.zeros((len(cols), 0))
                 for name, column in zip(cols, data):
-                    with z.open(f"{name}.npy", "w", force_zip64=True) as m:
-                        np.lib.format.write_array_header_1_0(m, header)
-                        m.write(column.tobytes())
+                    member = zipfile.ZipInfo(f"{name}.npy", ZIP_TIME)
+                    member.file_size = len(header) + column.nbytes    # zip64 only where it is needed
+                    with z.open(member, "w") as m:
+                        m.write(header)
+                        m.write(column.data)
         os.replace(tmp, self.path)
         self.part.unlink()
 
@@ -145,15 +159,16 @@ class History:
         m = len(series["t"])
         start = (-k0) % self.stride                # first row of the block on the stride
         while start < m:
-            sel = np.arange(start, m, self.stride)
+            due = len(range(start, m, self.stride))
             room = len(self._a["t"]) - self.rows
-            put = sel[:room]
+            put = min(due, room)
+            rows = slice(start, start + put * self.stride, self.stride)
             for name, arr in self._a.items():
-                arr[self.rows:self.rows + len(put)] = series[name][put]
-            self.rows += len(put)
-            if len(sel) <= room:
+                arr[self.rows:self.rows + put] = series[name][rows]
+            self.rows += put
+            if due <= room:
                 return
-            start = int(sel[room])                 # the first row that did not fit
+            start += room * self.stride            # the first row that did not fit
             self._make_room()
             start += (-(k0 + start)) % self.stride
 
@@ -205,9 +220,9 @@ class RunLog:
         self.n, self.path, self.every = n, path, every
         self.extra = tuple(extra)
         columns = log_header(n) + list(self.extra)
-        self._sink = (CsvSink if fmt == "csv" else NpzSink)(path, columns)
-        self._per_row = fmt == "csv"
         rows = max(1, BLOCK_BYTES // (8 * len(columns)))
+        self._sink = CsvSink(path, columns) if fmt == "csv" else NpzSink(path, columns, rows)
+        self._per_row = fmt == "csv"
         self._block = np.empty((rows, len(columns)))
         self._robot = self._block[:, 1:1 + 8 * n].reshape(rows, n, 8)
         self._coast = np.zeros((rows, n), bool)
@@ -223,7 +238,7 @@ class RunLog:
         self.path_length = 0.0                    # m the robots' centres travelled (true poses)
         self.t_last: float | None = None          # the last step's time and measured pose
         self.measured_last: np.ndarray | None = None
-        self._truth_last: np.ndarray | None = None
+        self._xy_last: np.ndarray | None = None     # the last step's true centres
         self._settle: float | None = None
         self._above = True                        # the last step's norm was not below 1 % of the first
         self._closed = False
@@ -260,11 +275,13 @@ class RunLog:
         if m:
             block, robot = self._block[:m], self._robot[:m]
             errors = block[:, 1 + 8 * n:1 + 10 * n]
-            truth = robot[..., 0:3]
-            if self._truth_last is not None:
-                truth = np.concatenate([self._truth_last[None], truth])
-            self.path_length += float(np.sum(np.linalg.norm(np.diff(truth[:, :, :2], axis=0), axis=2)))
-            self._truth_last = robot[-1, :, 0:3].copy()
+            xy = robot[..., 0:2]
+            if self._xy_last is not None:
+                xy = np.concatenate([self._xy_last[None], xy])
+            d = np.diff(xy, axis=0)
+            dx, dy = d[..., 0], d[..., 1]
+            self.path_length += float(np.sum(np.sqrt(dx * dx + dy * dy)))    # the steps' norms, summed
+            self._xy_last = robot[-1, :, 0:2].copy()
             self.t_last, self.measured_last = float(block[-1, 0]), robot[-1, :, 3:6].copy()
             self._summarise(block[:, 0], robot[..., 6:8], errors, self._coast[:m], self._stale[:m])
             self.history.add(self.steps, t=block[:, 0], truth=robot[..., 0:3], measured=robot[..., 3:6],
