@@ -11,5 +11,6 @@ _TWO_PI = 2.0 * np.pi
 def wrap_angle(x: ArrayLike) -> NDArray[np.float64]:
     """Angles wrapped to (-pi, pi]."""
     x = np.asarray(x, dtype=np.float64)
-    w = x - _TWO_PI * np.round(x / _TWO_PI)            # [-pi, pi], faster than np.mod
+    w = x - _TWO_PI * np.rint(x / _TWO_PI)             # [-pi, pi], faster than np.mod (rint: np.round's
+                                                       # values without its Python wrapper)
     return np.where(w <= -np.pi, w + _TWO_PI, w)

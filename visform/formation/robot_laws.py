@@ -35,7 +35,8 @@ its estimator state is left unchanged; outputs are never NaN or inf.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import math
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -66,7 +67,7 @@ def speed_voltage(v_err: PerRobot, v_r_dot: PerRobot, v: PerRobot, phi_err: PerR
 def saturate(u_plus: PerRobot, u_minus: PerRobot, u_max: float) -> tuple[Voltages, Mask]:
     """[uR, uL] (n, 2) from common and differential voltages, differential part first,
     and the mask of robots whose voltages were limited."""
-    um = np.clip(u_minus, -2.0 * u_max, 2.0 * u_max)
+    um = np.minimum(np.maximum(u_minus, -2.0 * u_max), 2.0 * u_max)   # np.clip's values (bounds != 0)
     room = 2.0 * u_max - np.abs(um)
     up = np.minimum(np.maximum(u_plus, -room), room)
     limited = (um != u_minus) | (up != u_plus)
@@ -74,7 +75,8 @@ def saturate(u_plus: PerRobot, u_minus: PerRobot, u_max: float) -> tuple[Voltage
     np.add(up, um, out=u[:, 0])
     np.subtract(up, um, out=u[:, 1])
     u *= 0.5
-    return np.clip(u, -u_max, u_max, out=u), limited   # the final clip is for rounding only
+    np.maximum(u, -u_max, out=u)                        # the final clip is for rounding only
+    return np.minimum(u, u_max, out=u), limited
 
 
 def low_pass(prev: PerRobot, raw: PerRobot, beta: float, fresh: Mask) -> PerRobot:
@@ -82,9 +84,8 @@ def low_pass(prev: PerRobot, raw: PerRobot, beta: float, fresh: Mask) -> PerRobo
     return np.where(fresh, 0.0, prev + beta * (raw - prev))
 
 
-@dataclass(frozen=True)
-class LawDiagnostics:
-    """One control step's internals, each (n,), for logging."""
+class LawDiagnostics(NamedTuple):
+    """One control step's internals, each (n,), for logging (a named tuple: cheap to make)."""
 
     v_r: PerRobot          # reference speed |xi_ri'|
     phi_r: PerRobot        # reference heading (held while v_r < v_hold)
@@ -133,6 +134,7 @@ class RobotLaws:
             raise ValueError("need u_max > 0, v_hold >= 0, dt > 0, tau >= 0, j_min > 0")
         self.u_max, self.v_hold, self.dt, self.tau, self.j_min = u_max, v_hold, dt, tau, j_min
         self._beta = dt / (tau + dt)
+        self._all = np.ones(n, dtype=bool)
         self.diagnostics: LawDiagnostics | None = None
         self.reset()
 
@@ -168,8 +170,14 @@ class RobotLaws:
                 or v.shape != (self.n,):
             raise ValueError(f"expected xi_r_dot ({self.n}, 2) and v, phi, phi_dot ({self.n},)")
         r = xr.ravel()
-        total = r.dot(r) + v.sum() + phi.sum() + phi_dot.sum() + np.sum(jv) + np.sum(jphi)
-        if np.isfinite(total):     # r.r: a reference beyond 1e154 would overflow v_r
+        # finite only if every input is (r.r: a reference beyond 1e154 would overflow v_r);
+        # anything else takes the per-robot path, which gives the same for finite inputs
+        total = r.dot(r) + v.dot(v) + phi.dot(phi) + phi_dot.dot(phi_dot)
+        if J_v is not None:
+            total += jv.dot(jv)
+        if J_phi is not None:
+            total += jphi.dot(jphi)
+        if math.isfinite(total):
             return self._step(xr, v, phi, phi_dot, jv, jphi)
         return self._step_missing(xr, v, phi, phi_dot, jv, jphi)
 
@@ -200,7 +208,7 @@ class RobotLaws:
 
         self._phi_r, self._phi_r_dot, self._phi_r_ddot = phi_r, phi_r_dot, phi_r_ddot
         self._v_r, self._v_r_dot, self._held = v_r, v_r_dot, hold
-        self._started = np.ones(self.n, dtype=bool)
+        self._started = self._all.copy()
         self.diagnostics = LawDiagnostics(v_r, phi_r, v_r_dot, phi_r_dot, phi_r_ddot, v_err,
                                           phi_err, u_plus, u_minus, hold, saturated)
         return u
@@ -220,7 +228,7 @@ class RobotLaws:
             getattr(self, k)[bad] = old[bad]
         u[bad] = 0.0
         d = self.diagnostics
-        self.diagnostics = replace(d, u_plus=np.where(bad, 0.0, d.u_plus),
-                                   u_minus=np.where(bad, 0.0, d.u_minus),
-                                   saturated=d.saturated & ~bad)
+        self.diagnostics = d._replace(u_plus=np.where(bad, 0.0, d.u_plus),
+                                      u_minus=np.where(bad, 0.0, d.u_minus),
+                                      saturated=d.saturated & ~bad)
         return u
