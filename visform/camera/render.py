@@ -168,7 +168,7 @@ class Renderer:
         if effects.jpeg_quality or self._noise is not None:
             count = (JPEG_BANK if effects.jpeg_quality else NOISE_BANK) if self._noise is not None else 1
             for offset in noise_rng.integers(0, self._noise.offsets if self._noise else 1, count):
-                base = self._add_noise(self._floor_u8.copy(), int(offset))
+                base = self._add_noise(self._floor_u8.copy(), self._noise_at(int(offset)))
                 if effects.jpeg_quality:
                     base = fx.jpeg(base, effects.jpeg_quality)
                 self._bases.append((int(offset), base))
@@ -197,7 +197,8 @@ class Renderer:
 
     def _scene(self, sprites: list[Sprite], rs: Rect) -> NDArray[np.float32]:
         """The lit scene over canvas rectangle `rs` (with a lens: a view of the
-        scratch canvas, overwritten by the next call)."""
+        scratch canvas, overwritten by the next call), of `sprites` in order
+        (those that miss `rs` may be left out)."""
         if self.lens is None:
             scene = _view(self._floor, rs).copy()
         else:
@@ -250,13 +251,18 @@ class Renderer:
         k = 2 * self._radius + 1
         return cv2.GaussianBlur(img, (k, k), self.effects.blur_sigma)
 
-    def _add_noise(self, img: Frame, offset: int | None, r: Rect | None = None) -> Frame:
-        if self._noise is None or offset is None:
+    def _noise_at(self, offset: int | None) -> tuple[Frame, Frame] | None:
+        """The noise bank's (positive, negative) frame at `offset`; None without noise."""
+        return None if self._noise is None or offset is None else self._noise.frame(offset)
+
+    @staticmethod
+    def _add_noise(img: Frame, noise: tuple[Frame, Frame] | None, r: Rect | None = None) -> Frame:
+        """img plus the frame rectangle `r` (default: all) of `noise` (None: none)."""
+        if noise is None:
             return img
-        pos, neg = self._noise.frame(offset)
         if r is not None:
-            pos, neg = _view(pos, r), _view(neg, r)
-        return fx.add_noise(img, (pos, neg), dst=img)
+            noise = _view(noise[0], r), _view(noise[1], r)
+        return fx.add_noise(img, noise, dst=img)
 
     def _pick(self) -> tuple[int, int | None, Frame]:
         """This frame's base: its index (-1: the clean floor), its noise offset
@@ -322,12 +328,12 @@ class Renderer:
     def _lit(self, r: Rect, colour: NDArray[np.float32]) -> NDArray[np.float32]:
         return colour if self._gain is None else colour * _view(self._gain, r)
 
-    def _finish(self, sprites: list[Sprite], rs: Rect, re: Rect, offset: int | None) -> Frame:
+    def _finish(self, sprites: list[Sprite], rs: Rect, re: Rect, noise: tuple[Frame, Frame] | None) -> Frame:
         """The final pixels of frame rectangle `re` (before brightness): the
         scene over canvas rectangle `rs` (`_source(re)`), lit, blurred,
         (remapped through the lens), rounded, noisy, compressed."""
         patch = self._develop(self._scene(sprites, rs), rs, re)
-        self._add_noise(patch, offset, re)
+        self._add_noise(patch, noise, re)
         if self.effects.jpeg_quality:
             patch = fx.jpeg(patch, self.effects.jpeg_quality)
         return patch
@@ -372,8 +378,14 @@ class Renderer:
             else:
                 enc = paste
             rects.append((paste, enc))
-        for (paste, enc), rs in zip(rects, self._sources([enc for _, enc in rects])):
-            patch = _view(self._finish(sprites, rs, enc, offset), paste, enc[:2])
+        sources = self._sources([enc for _, enc in rects])
+        noise = self._noise_at(offset)
+        drawn = [s.rect for s in sprites]
+        for (paste, enc), rs in zip(rects, sources):
+            # only the sprites that reach this rectangle (a plain test: n x n of them)
+            here = [s for s, d in zip(sprites, drawn)
+                    if d[0] < rs[2] and rs[0] < d[2] and d[1] < rs[3] and rs[1] < d[3]]
+            patch = _view(self._finish(here, rs, enc, noise), paste, enc[:2])
             if gain != 1.0:
                 cv2.convertScaleAbs(patch, dst=_view(out, paste), alpha=gain)
             else:
@@ -388,7 +400,7 @@ class Renderer:
         _, offset, _ = self._pick()
         sprites = self._robot_sprites(np.asarray(poses, float)) + self._occluder_sprites(t)
         whole = (0, 0, *self.size)
-        return cv2.convertScaleAbs(self._finish(sprites, (0, 0, *self._csize), whole, offset),
+        return cv2.convertScaleAbs(self._finish(sprites, (0, 0, *self._csize), whole, self._noise_at(offset)),
                                    alpha=self._gain_at(t))
 
     def labels(self, poses: Poses, t: float = 0.0) -> tuple[NDArray, NDArray, NDArray]:
