@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from visform.camera import effects as fx
 from visform.camera import homography as hg
 from visform.camera.raster import robot_quads
 from visform.camera.render import Renderer
@@ -175,6 +176,23 @@ def test_noise_has_the_configured_sigma():
     d = (noisy - clean)[clean.min(axis=2) > 20]          # away from clipping at 0
     # rounded Gaussian: sqrt(4^2 + 1/12) = 4.01 grey levels; 3 % tolerance at ~9e5 samples
     assert abs(d.std() - 4.01) < 0.12 and abs(d.mean()) < 0.05
+
+
+def test_noise_bank_drawn_in_blocks_is_the_one_draw_bank(monkeypatch):
+    """The bank, drawn a block of normals at a time, holds exactly the rounded,
+    clipped values of one draw of the whole bank from the same stream (blocks of
+    1000 over a bank of 2 x 2310 values; sigma 150 so that the clipping at
+    +-255 is reached), and leaves the stream where one draw would."""
+    monkeypatch.setattr(fx.NoiseBank, "BLOCK", 1000)
+    bank = fx.NoiseBank((22, 35, 3), 150.0, rng := np.random.default_rng(11))
+    ref = np.random.default_rng(11)
+    n = np.clip(np.rint(ref.normal(0.0, 150.0, 2 * 22 * 35 * 3)), -255, 255)
+    pos, neg = bank.frame(0)
+    assert np.abs(n).max() == 255
+    assert np.array_equal(bank.frame(2310)[0].ravel(), np.maximum(n[2310:], 0))
+    assert np.array_equal(pos.ravel(), np.maximum(n[:2310], 0))
+    assert np.array_equal(neg.ravel(), np.maximum(-n[:2310], 0))
+    assert rng.integers(1 << 30) == ref.integers(1 << 30)
 
 
 def test_blur_matches_opencv_gaussian_of_the_sharp_frame():

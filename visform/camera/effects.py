@@ -46,13 +46,20 @@ class NoiseBank:
     its positive and negative parts (uint8) so that adding it is two saturating
     OpenCV operations.  `frame(offset)` views one frame's worth of it."""
 
+    BLOCK = 1 << 18                           # normals drawn at a time (the same stream as one draw)
+
     def __init__(self, shape: tuple[int, int, int], sigma: float, rng: np.random.Generator):
         self.shape = shape
         self.size = int(np.prod(shape))
         self.offsets = self.size + 1          # offsets 0 .. size: a bank two frames long
-        n = np.clip(np.rint(rng.normal(0.0, sigma, 2 * self.size)), -255, 255).astype(np.int16)
-        self._pos = np.maximum(n, 0).astype(np.uint8)
-        self._neg = np.maximum(-n, 0).astype(np.uint8)
+        total = 2 * self.size
+        self._pos = np.empty(total, np.uint8)
+        self._neg = np.empty(total, np.uint8)
+        for a in range(0, total, self.BLOCK):     # in blocks: no float temporaries of the bank's size
+            n = rng.normal(0.0, sigma, min(self.BLOCK, total - a))
+            np.clip(np.rint(n, out=n), -255, 255, out=n)      # whole numbers: exact in uint8 below
+            self._pos[a:a + len(n)] = np.maximum(n, 0.0)
+            self._neg[a:a + len(n)] = np.maximum(np.negative(n, out=n), 0.0)
 
     def frame(self, offset: int) -> tuple[Image, Image]:
         """(positive, negative) parts, each (h, w, 3), for the frame at `offset`."""
