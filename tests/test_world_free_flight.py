@@ -113,3 +113,40 @@ def test_no_flight_within_reach_of_a_wall():
     w.step(np.full((1, 2), 12.0), 3.0)
     assert w.contacts["robot_wall"] == 1
     assert 0 < w.free_steps < w._steps
+
+
+def test_a_robot_pushed_fast_at_another_meets_it_as_in_pymunk():
+    """1.7 m/s after a 0.5 N s push, 64 ms steps (32 physics steps): more than
+    half the neighbour list's skin a stretch, so the pairs come from that
+    stretch's own query; the contact is counted alike and the states agree
+    until it."""
+    robots = [RobotSpec(i + 1, np.array(p), np.ones(3), SEED_ROBOT1, SEED_ROBOT1, (i, 0, 0), (0, 0, i))
+              for i, p in enumerate([[0.0, 0.0, 0.0], [0.25, 0.01, 0.3], [0.0, 0.5, 1.0]])]
+    fast, slow = _both(lambda ff: World(robots, np.array([-1.0, 2.0, -1.0, 1.0]), 0.002, MarkerGeometry(),
+                                        free_flight=ff))
+    for w in (fast, slow):
+        w.push(0, (0.5, 0.0))
+    for k in range(30):
+        for w in (fast, slow):
+            w.step(np.zeros((3, 2)), 0.064)
+        assert fast.contacts == slow.contacts
+        if not sum(slow.contacts.values()):
+            np.testing.assert_allclose(fast.poses, slow.poses, rtol=0, atol=EXACT)
+    assert fast.contacts["robot_robot"] >= 1 and fast.free_steps >= 64
+
+
+def test_box_gaps_are_the_separating_axis_gaps_of_the_corners():
+    """Against the faults' corner-based separating-axis gap (1e-12 m: round-off)."""
+    from visform.sim.faults.world import box_gap
+    from visform.world import footprint
+    from visform.world.space import box_gaps
+    g = MarkerGeometry()
+    rng = np.random.default_rng(4)
+    a = np.column_stack([rng.uniform(-0.1, 0.1, (200, 2)), rng.uniform(-np.pi, np.pi, 200)])
+    b = np.column_stack([rng.uniform(-0.1, 0.1, (200, 2)), rng.uniform(-np.pi, np.pi, 200)])
+    got = box_gaps(b[:, :2] - a[:, :2], np.cos(a[:, 2]), np.sin(a[:, 2]), np.cos(b[:, 2]), np.sin(b[:, 2]),
+                   g.body_length / 2, g.body_width / 2)
+    ca, cb = footprint(a, g), footprint(b, g)
+    want = [box_gap(ca[k], cb[k]) for k in range(200)]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert (got < 0).any() and (got > 0).any()

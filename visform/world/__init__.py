@@ -11,7 +11,9 @@ arena bounds, contacts left to pymunk.  ``step(voltages, duration)`` holds
 step nearest to t, for control periods such as 1/30 s.  Each physics step
 advances the forward speed and yaw rate by an exact zero-order-hold step of
 both lags of eq. (6) (``motors.lag_coefficients``) and drops any sideways
-velocity.  ``poses``, ``velocities`` and ``time`` read the truth; ``push`` and
+velocity; stretches where nothing can touch are advanced in closed form
+without stepping pymunk (free flight, equal to round-off; ``free_flight=False``
+turns it off).  ``poses``, ``velocities`` and ``time`` read the truth; ``push`` and
 ``set_motor`` inject faults.  Same inputs, same trajectory, to the bit."""
 
 from visform.world.motors import lag_coefficients

@@ -33,6 +33,8 @@ COLLISION_SLOP = 2e-4   # m of overlap pymunk tolerates (its default 0.1 assumes
 OVERLAP_FIX = 0.1       # fraction of overlap pushed out per physics step (pymunk's default per 1/60 s frame)
 FLIGHT_STEPS = 32       # physics steps at most per free-flight check (a 30 fps frame is 16-17)
 FLIGHT_MARGIN = 1e-3    # m kept clear, beyond the bounding circles and their travel, to fly freely
+FLIGHT_BACKOFF = 8      # stretches at most between checks while something could touch
+FLIGHT_SKIN = 0.05      # m: the neighbour list's reach beyond two bounding circles and margins
 
 _GET = batch.BodyFields.ANGLE | batch.BodyFields.VELOCITY | batch.BodyFields.ANGULAR_VELOCITY
 _SET = batch.BodyFields.VELOCITY | batch.BodyFields.ANGULAR_VELOCITY
@@ -73,14 +75,13 @@ class World:
     motion v and omega are therefore exact at every step instant.
 
     Free flight: when no body can touch another, a wall or an obstacle over
-    the coming steps (bounding circles grown by the path each body can drive,
-    checked against each other with a KD-tree, against the walls and the
-    obstacles' bounding circles), pymunk is not stepped: those steps are
-    advanced in closed form for all robots and steps at once and the end
-    state is written back to the bodies. It computes what pymunk's steps do
-    without contacts (the ZOH recurrence in closed form; positions and angles
-    summed in the order pymunk adds them), equal to round-off (1e-15
-    relative). ``free_flight=False`` steps pymunk always.
+    the coming stretch of at most FLIGHT_STEPS steps (see ``_may_touch``),
+    pymunk is not stepped: the stretch is advanced in closed form for all
+    robots and steps at once and the end state written back to the bodies.
+    It computes what pymunk's steps do without contacts (the ZOH recurrence
+    in closed form; positions and angles summed in the order pymunk adds
+    them), equal to round-off (1e-15 relative). ``free_flight=False`` steps
+    pymunk always; ``free_steps`` counts the steps flown.
 
     The world draws no random numbers (pymunk is deterministic for a given
     order of operations); ``seed`` is kept for the run's record."""
@@ -160,6 +161,9 @@ class World:
         self._obstacle_circles = _bounding_circles(self.obstacles)
         self._sums: NDArray[np.float64] | None = None   # lag powers and their sums, see _lag_sums
         self.free_steps = 0               # physics steps advanced in free flight so far
+        self._backoff = self._wait = 0    # stretches to wait before the next free-flight check
+        self._listed_at: NDArray[np.float64] | None = None   # where the bodies were when ...
+        self._listed = np.empty((2, 0), dtype=np.intp)       # ... these pairs were near
         self._x0 = np.empty((2, self.n))  # scratch: v, omega at the start; b u+, b u-
         self._bu = np.empty((2, self.n))
 
@@ -231,10 +235,25 @@ class World:
         done = 0
         while done < steps:
             k = min(steps - done, FLIGHT_STEPS)
-            if not (self.free_flight and self._fly(u_plus, u_minus, k)):
+            if not self._flew(u_plus, u_minus, k):
                 self._pymunk_steps(u_plus, u_minus, k)
             done += k
         self._steps += steps
+
+    def _flew(self, u_plus: NDArray[np.float64], u_minus: NDArray[np.float64], steps: int) -> bool:
+        """Whether the stretch was flown. After a stretch where something could
+        touch, wait 1, 2, 4, then 8 stretches before checking again: bodies in
+        contact stay so a while, and a check that fails costs time for nothing."""
+        if not self.free_flight:
+            return False
+        if self._wait:
+            self._wait -= 1
+            return False
+        if self._fly(u_plus, u_minus, steps):
+            self._backoff = 0
+            return True
+        self._backoff = self._wait = min(2 * self._backoff or 1, FLIGHT_BACKOFF)
+        return False
 
     def _pymunk_steps(self, u_plus: NDArray[np.float64], u_minus: NDArray[np.float64], steps: int) -> None:
         """The physics loop: ``steps`` ZOH steps of eq. (6) with pymunk in between."""
@@ -282,16 +301,19 @@ class World:
         c, s = np.cos(phi), np.sin(phi)
         # a push or a contact since the last write: its component along the heading, as the loop takes it
         v0 = self._v + (rec[:n, vel] - self._wx) * c + (rec[:n, vel + 1] - self._wy) * s
-        powers, sums = self._lag_sums(steps)                      # (steps, 2, n) each
         x0, bu = self._x0, self._bu
         x0[0], x0[1] = v0, rec[:n, w]
         np.multiply(self._lags[:, 1], u_plus, out=bu[0])
         np.multiply(self._lags[:, 3], u_minus, out=bu[1])
+        powers, sums = self._lag_sums(steps)                      # (steps, 2, n) each
+        # the lags take v and omega monotonically from x0 to their last value: a bound of each step's
+        bound = np.maximum(np.abs(x0), np.abs(powers[-1] * x0 + sums[-1] * bu))
+        bound *= steps * dt                                       # distance, angle
+        if self._may_touch(rec[:n, p:p + 2], c, s, bound[0], bound[1]):
+            return False
         x = powers * x0
         x += sums * bu
         v, omega = x[:, 0], x[:, 1]                               # (steps, n): written at step k
-        if self._may_touch(rec[:n, p:p + 2], np.abs(v).sum(axis=0) * dt):
-            return False
         heading = np.empty((steps + 1, n))                        # phi_0 .. phi_steps
         heading[0] = phi
         np.multiply(omega, dt, out=heading[1:])
@@ -303,10 +325,10 @@ class World:
         xy = np.empty((steps + 1, 2, n))
         xy[0] = rec[:n, p:p + 2].T
         np.multiply(vxy, dt, out=xy[1:])
-        np.cumsum(xy, axis=0, out=xy)
+        xy = np.add.reduce(xy, axis=0)                            # p_0 + d_0 + d_1 + ..., in that order
         state = self._state
         state[:] = rec
-        state[:n, p:p + 2] = xy[-1].T
+        state[:n, p:p + 2] = xy.T
         state[:n, a] = heading[-1]
         self._v[:] = v[-1]
         self._wx[:] = state[:n, vel] = vxy[-1, 0]
@@ -326,24 +348,53 @@ class World:
             self._sums = np.stack([powers, sums])
         return self._sums[0, :steps], self._sums[1, :steps]
 
-    def _may_touch(self, xy: NDArray[np.float64], travel: NDArray[np.float64]) -> bool:
-        """Whether any robot, anywhere within ``travel`` (n,) m of its centre ``xy``
-        (n, 2), could touch a wall, an obstacle or another robot: bounding circles
-        (plus FLIGHT_MARGIN) against the arena bounds, the obstacles' bounding
-        circles and each other (pairs from a KD-tree: O(n log n))."""
-        reach = (travel + (self._radius + FLIGHT_MARGIN))[:, None]
+    def _may_touch(self, xy: NDArray[np.float64], c: NDArray[np.float64], s: NDArray[np.float64],
+                   travel: NDArray[np.float64], turn: NDArray[np.float64]) -> bool:
+        """Whether any body, its centre ``xy`` (n, 2) heading (cos, sin) ``c``, ``s``
+        moving at most ``travel`` m and turning at most ``turn`` rad, could come
+        within FLIGHT_MARGIN of a wall, an obstacle or another body. Walls: the
+        box's extents; obstacles: bounding circles; bodies: pairs whose bounding
+        circles could meet (from a neighbour list), then their boxes' separation
+        on their own axes (a lower bound of their distance)."""
+        g = self.geometry
+        hl, hw = g.body_length / 2.0, g.body_width / 2.0
+        ac, as_ = np.abs(c), np.abs(s)
+        move = travel + self._radius * turn + FLIGHT_MARGIN       # of any point of a body
+        reach = np.column_stack([hl * ac + hw * as_, hl * as_ + hw * ac]) + move[:, None]
         if ((xy - reach <= self.arena[[0, 2]]) | (xy + reach >= self.arena[[1, 3]])).any():
             return True
+        circle = travel + (self._radius + FLIGHT_MARGIN)          # turning moves no point out of it
         centres, radii = self._obstacle_circles
-        if len(radii):
-            if (np.linalg.norm(xy[:, None, :] - centres, axis=-1) <= radii + reach).any():
-                return True
-        if self.n > 1:
-            reach = reach[:, 0]
-            i, j = cKDTree(xy).query_pairs(2.0 * reach.max(), output_type="ndarray").T
-            if len(i) and (np.hypot(*(xy[i] - xy[j]).T) <= reach[i] + reach[j]).any():
-                return True
-        return False
+        if len(radii) and (np.linalg.norm(xy[:, None, :] - centres, axis=-1) <= radii + circle[:, None]).any():
+            return True
+        if self.n == 1:
+            return False
+        i, j = self._near_pairs(xy, travel)
+        d = xy[j] - xy[i]
+        near = np.hypot(d[:, 0], d[:, 1]) <= circle[i] + circle[j]
+        if not near.any():
+            return False
+        i, j, d = i[near], j[near], d[near]
+        gap = box_gaps(d, c[i], s[i], c[j], s[j], hl, hw)
+        return bool((gap <= move[i] + move[j]).any())
+
+    def _near_pairs(self, xy: NDArray[np.float64], travel: NDArray[np.float64]) -> NDArray[np.intp]:
+        """Pairs (2, m) of bodies whose bounding circles, each grown by its
+        ``travel`` and FLIGHT_MARGIN, might meet; no pair left out could. A
+        neighbour list: the pairs within 2 (radius + margin) + FLIGHT_SKIN of each
+        other (KD-tree, O(n log n)) when it was made, kept while no body has
+        moved, travel included, half the skin since."""
+        reach = 2.0 * (self._radius + FLIGHT_MARGIN)
+        if self._listed_at is not None:
+            drift = np.hypot(*(xy - self._listed_at).T) + travel
+            if drift.max() < FLIGHT_SKIN / 2.0:
+                return self._listed
+        top = travel.max()
+        if top >= FLIGHT_SKIN / 2.0:                  # too fast for a list: the pairs for this stretch only
+            return cKDTree(xy).query_pairs(reach + 2.0 * top, output_type="ndarray").T
+        self._listed_at = xy.copy()
+        self._listed = cKDTree(xy).query_pairs(reach + FLIGHT_SKIN, output_type="ndarray").T
+        return self._listed
 
     def push(self, index: int, impulse: tuple[float, float]) -> None:
         """Apply an impulse (N s, world frame) at robot ``index``'s centre."""
@@ -430,6 +481,21 @@ def _obstacle_shapes(static: pymunk.Body, obstacles: Sequence[ObstacleSpec]) -> 
         shape.collision_type = OBSTACLE
         shapes.append(shape)
     return shapes
+
+
+def box_gaps(d: NDArray[np.float64], ci: NDArray[np.float64], si: NDArray[np.float64],
+             cj: NDArray[np.float64], sj: NDArray[np.float64], hl: float, hw: float) -> NDArray[np.float64]:
+    """The largest separation (m) of pairs of boxes of half-length hl and
+    half-width hw along the four axes of the pair (separating axes): <= 0 when
+    they overlap, else a lower bound of their distance. ``d`` (m, 2): centre j
+    minus centre i; c, s: cos and sin of each box's heading."""
+    cd = np.abs(ci * cj + si * sj)          # |cos|, |sin| of the angle between them
+    sd = np.abs(si * cj - ci * sj)
+    along = hl * cd + hw * sd               # one box's half-extent along the other's heading
+    across = hl * sd + hw * cd              # ... and along its lateral axis
+    dx, dy = d[:, 0], d[:, 1]
+    return np.maximum(np.maximum(np.abs(dx * ci + dy * si) - hl - along, np.abs(dy * ci - dx * si) - hw - across),
+                      np.maximum(np.abs(dx * cj + dy * sj) - hl - along, np.abs(dy * cj - dx * sj) - hw - across))
 
 
 def _bounding_circles(obstacles: Sequence[ObstacleSpec]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

@@ -318,9 +318,10 @@ def _stage_control(b: Budget) -> list[Figure]:
 
 @case("stage.physics")
 def _physics(b: Budget) -> list[Figure]:
-    """One camera frame of the world (paper-experiment's three robots circling
-    near each other, so that some frames are pymunk's), in free flight where
-    nothing can touch, against pymunk stepped every physics step."""
+    """One camera frame of the world, in free flight where nothing can touch,
+    against pymunk stepped every physics step: paper-experiment's three robots
+    circling from its start, two of which soon meet and stay pressed together
+    against a wall, so that most frames are pymunk's (the note says how many)."""
     from visform.world import World
     s = _scenario(EXPERIMENT)
     dt = s.timing.control_dt
