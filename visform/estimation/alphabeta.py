@@ -51,6 +51,7 @@ Mask = NDArray[np.bool_]       # (n,)
 Vector = NDArray[np.float64]   # (n,)
 
 HEADING = 2  # column of the angle
+_all_of_rows = np.logical_and.reduce   # ndarray.all's values without its Python wrapper
 
 
 def gains_critically_damped(theta: float) -> tuple[float, float]:
@@ -141,8 +142,14 @@ class GH:
     def __init__(self, x: NDArray, dx: NDArray, dt: float, g: NDArray, h: NDArray):
         self.x, self.dx, self.dt, self.g, self.h = x, dx, dt, g, h
 
-    def update(self, z: NDArray) -> tuple[NDArray, NDArray]:
-        x_prediction = self.x + (self.dx * self.dt)
+    def predict(self) -> NDArray:
+        """The prediction of x at the next step."""
+        return self.x + (self.dx * self.dt)
+
+    def update(self, z: NDArray, x_prediction: NDArray | None = None) -> tuple[NDArray, NDArray]:
+        """One step toward `z`; `x_prediction`: :meth:`predict`'s, if the caller has it."""
+        if x_prediction is None:
+            x_prediction = self.predict()
         y = z - x_prediction
         self.dx = self.dx + self.h * y / self.dt
         self.x = x_prediction + self.g * y
@@ -183,18 +190,22 @@ class PoseFilter:
         """One step: `z` (n, 3) measurements, `detected` (n,) bool (rows of `z`
         where it is False, or not finite, are ignored)."""
         z = np.asarray(z, dtype=float).reshape(self.n, 3)
-        seen = np.asarray(detected, dtype=bool).reshape(self.n) & np.isfinite(z).all(axis=1)
+        seen = np.asarray(detected, dtype=bool).reshape(self.n) & _all_of_rows(np.isfinite(z), axis=1)
         gh = self.gh
         gap = self.age + self.dt                      # s since the last detection, now
-        gh.dx[~seen & (gap > self.max_coast)] = 0.0   # stale: hold the pose
-        fresh = seen & (~self.started | (gap > self.max_coast))
+        late = gap > self.max_coast
+        stale = ~seen & late
+        if np.count_nonzero(stale):
+            gh.dx[stale] = 0.0                        # stale: hold the pose
+        fresh = seen & (~self.started | late)
 
-        x_pred = gh.x + gh.dx * self.dt
+        x_pred = gh.predict()
         zf = np.where(seen[:, None], z, x_pred)
         zf[:, HEADING] = x_pred[:, HEADING] + wrap(zf[:, HEADING] - x_pred[:, HEADING])
-        gh.update(zf)
-        gh.x[fresh] = z[fresh]
-        gh.dx[fresh] = 0.0
+        gh.update(zf, x_pred)
+        if np.count_nonzero(fresh):
+            gh.x[fresh] = z[fresh]
+            gh.dx[fresh] = 0.0
         gh.x[:, HEADING] = wrap(gh.x[:, HEADING])
         self.started |= seen
         self.age = np.where(seen, 0.0, gap)

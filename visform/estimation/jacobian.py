@@ -57,10 +57,12 @@ Voltages = NDArray[np.float64]    # (n, 2) [uR, uL]
 Matrix3 = NDArray[np.float64]     # (3, 3)
 
 
-def zoh_step(rate: Vector, gain: Vector, tau: Vector, u: Vector, dt: float) -> tuple[Vector, Vector]:
+def zoh_step(rate: Vector, gain: Vector, tau: Vector, u: Vector, dt: float,
+             decay: Vector | None = None) -> tuple[Vector, Vector]:
     """Exact step of ``rate + tau rate' = gain u`` with `u` held over `dt`:
-    the rate at the end and its integral over the interval."""
-    a = np.exp(-dt / tau)
+    the rate at the end and its integral over the interval. `decay`:
+    ``exp(-dt / tau)``, if the caller keeps it."""
+    a = np.exp(-dt / tau) if decay is None else decay
     target = gain * u
     return target + (rate - target) * a, target * dt + (rate - target) * tau * (1.0 - a)
 
@@ -130,11 +132,12 @@ class _RateLag:
     def __init__(self, shape: tuple[int, ...], dt: float, g: NDArray, h: NDArray):
         self.e, self.dx = np.zeros(shape), np.zeros(shape)
         self.dt, self.g, self.h = dt, g, h
+        self._keep = 1.0 - g
 
     def update(self, displacement: NDArray) -> NDArray:
         y = self.e + displacement - self.dx * self.dt    # residual against the prediction
         self.dx = self.dx + self.h * y / self.dt
-        self.e = (1.0 - self.g) * y
+        self.e = self._keep * y
         return self.dx
 
 
@@ -164,7 +167,11 @@ class JacobianEstimator:
         self.xmin = np.array([settings.v_min, settings.omega_min])
         self.lo, self.hi = np.abs(J0) / settings.bound_ratio, np.abs(J0) * settings.bound_ratio
         self.rate = np.zeros((n, 2))                    # model v, omega
-        self.history = np.zeros((delay + 1, n, 2))      # model rates, newest last
+        self.decay = np.exp(-self.dt / self.T)          # the model's exp(-dt / T) over one step
+        self.history = np.zeros((delay + 1, n, 2))      # model rates, a ring: the oldest at `_oldest`
+        self._oldest = 0
+        self._u = np.empty((n, 2))                      # this step's u+, u-
+        self._y = np.empty((n, 2))                      # this step's image rates
         self.lag = None if match_gains is None else _RateLag(
             (n, 2), self.dt, np.asarray(match_gains[0], float), np.asarray(match_gains[1], float))
         # rls sums, or alphabeta state (J, dJ)
@@ -182,11 +189,12 @@ class JacobianEstimator:
         self.rearm_samples = max(1, int(round(settings.rearm_s / self.dt)))
         self.rejected = 0                                          # outlier samples, for the record
         self.rearmed = 0
+        self._episodes = False     # some episode state is not zero (an episode is open or just closed)
 
     @property
     def model_rates(self) -> NDArray[np.float64]:
         """(n, 2) the model's world v, omega that the image rates are compared with now."""
-        return self.history[0]
+        return self.history[self._oldest]
 
     def update(self, voltages_applied: ArrayLike, image_speed: ArrayLike, image_turn_rate: ArrayLike,
                valid: ArrayLike | None = None) -> tuple[Vector, Vector]:
@@ -194,12 +202,17 @@ class JacobianEstimator:
         instant the image rates (n,) refer to; `valid` (n,) bool marks robots whose
         rates are measured (not coasting)."""
         u = np.asarray(voltages_applied, dtype=float).reshape(self.n, 2)
-        uc = np.column_stack([u[:, 0] + u[:, 1], u[:, 0] - u[:, 1]])    # u+, u-
-        self.rate, moved = zoh_step(self.rate, self.K, self.T, uc, self.dt)
+        uc = self._u
+        np.add(u[:, 0], u[:, 1], out=uc[:, 0])                          # u+
+        np.subtract(u[:, 0], u[:, 1], out=uc[:, 1])                     # u-
+        self.rate, moved = zoh_step(self.rate, self.K, self.T, uc, self.dt, self.decay)
         x_now = self.rate if self.lag is None else self.lag.update(moved)
-        self.history = np.concatenate([self.history[1:], x_now[None]])
-        x = self.history[0]
-        y = np.column_stack([np.asarray(image_speed, float), np.asarray(image_turn_rate, float)])
+        self.history[self._oldest] = x_now                              # the oldest makes room
+        self._oldest = (self._oldest + 1) % len(self.history)
+        x = self.history[self._oldest]
+        y = self._y
+        y[:, 0] = image_speed
+        y[:, 1] = image_turn_rate
         ok = np.isfinite(y) & (np.abs(x) >= self.xmin)
         if valid is not None:
             ok &= np.asarray(valid, dtype=bool).reshape(self.n)[:, None]
@@ -212,8 +225,9 @@ class JacobianEstimator:
             r = np.where(ok, y / np.where(ok, x, 1.0) - J_pred, 0.0)
             J = np.where(ok, J_pred + self.s.g * r, self.J)
             self.dJ = np.where(ok, self.dJ + self.s.h * r / self.dt, self.dJ)
-        sign = np.column_stack([np.ones(self.n), np.where(J[:, 1] < 0, -1.0, 1.0)])
-        self.J = sign * np.clip(np.abs(J), self.lo, self.hi)
+        bounded = np.minimum(np.maximum(np.abs(J), self.lo), self.hi)     # np.clip's values (bounds > 0)
+        bounded[:, 1] *= np.where(J[:, 1] < 0, -1.0, 1.0)                # J_phi keeps its sign
+        self.J = bounded
         return self.J[:, 0].copy(), self.J[:, 1].copy()
 
     def _robust_rls(self, x: NDArray, y: NDArray, ok: NDArray) -> NDArray:
@@ -235,6 +249,14 @@ class JacobianEstimator:
         out = ok & ~inside
         self.quiet = np.where(out, 0, self.quiet + ok)
         episode = self.quiet < self.hold_samples
+        if not (self._episodes or np.count_nonzero(episode)):
+            # no episode open or just closed (so no outlier either): the plain RLS step, the
+            # episode's state stays zero
+            lam_in = np.where(ok, lam, 1.0)
+            self.sxx = lam_in * self.sxx + np.where(ok, x * x, 0.0)
+            self.sxy = lam_in * self.sxy + np.where(ok, x * y, 0.0)
+            return self.sxy / self.sxx
+        self._episodes = bool(np.count_nonzero(episode))
         use = ok & ~episode
         lam_in = np.where(use, lam, 1.0)
         self.sxx = lam_in * self.sxx + np.where(use, x * x, 0.0)
@@ -243,8 +265,8 @@ class JacobianEstimator:
         self.cxx = np.where(episode, np.where(in_ep, lam * self.cxx + x * x, self.cxx), 0.0)
         self.cxy = np.where(episode, np.where(in_ep, lam * self.cxy + x * y, self.cxy), 0.0)
         self.episode_len = np.where(episode, self.episode_len + in_ep, 0)
-        self.rejected += int(out.sum())
-        if np.any(self.episode_len >= self.rearm_samples):
+        self.rejected += int(np.count_nonzero(out))
+        if np.count_nonzero(self.episode_len >= self.rearm_samples):
             cand = self.cxy / np.where(self.cxx > 0, self.cxx, 1.0)
             fits = np.where(in_ep, self._inside_gate(cand, x, y), False)
             self.episode_fit = np.where(episode, lam * self.episode_fit + in_ep * (fits - self.episode_fit), 0.0)

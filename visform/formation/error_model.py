@@ -18,8 +18,6 @@ Positions = NDArray[np.float64]   # (n, 2) robot positions (or velocities) xi_i 
 Outputs = NDArray[np.float64]     # (2n,) output or error vector in eq. (2) order
 Matrix = NDArray[np.float64]      # (2n, 2n)
 
-_sum = np.add.reduce    # ndarray.sum's values without its Python wrapper
-
 
 def _positions(xi: ArrayLike) -> Positions:
     xi = np.asarray(xi, dtype=np.float64)
@@ -34,8 +32,8 @@ def output(xi: ArrayLike) -> Outputs:
     n = xi.shape[0]
     y = np.empty(2 * n)
     np.subtract(xi[1:], xi[:-1], out=y[:-2].reshape(n - 1, 2))
-    y[-2] = _sum(xi[:, 0]) / n    # column sums: much faster than sum(axis=0) on (n, 2)
-    y[-1] = _sum(xi[:, 1]) / n
+    y[-2] = xi[:, 0].sum() / n    # column sums: much faster than sum(axis=0) on (n, 2)
+    y[-1] = xi[:, 1].sum() / n
     return y
 
 
@@ -71,8 +69,8 @@ def solve_jacobian(dy: ArrayLike) -> Positions:
     xi = np.empty((n, 2))
     xi[0] = 0.0
     np.cumsum(dy[:-2].reshape(n - 1, 2), axis=0, out=xi[1:])
-    xi[:, 0] += dy[-2] - _sum(xi[:, 0]) / n
-    xi[:, 1] += dy[-1] - _sum(xi[:, 1]) / n
+    xi[:, 0] += dy[-2] - xi[:, 0].sum() / n
+    xi[:, 1] += dy[-1] - xi[:, 1].sum() / n
     return xi
 
 

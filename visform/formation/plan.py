@@ -17,7 +17,9 @@ positions at the start and at each switch.
 
 from __future__ import annotations
 
+from bisect import bisect_right
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -70,8 +72,13 @@ class FormationPlan:
     def moving(self) -> bool:
         return self.path.moving or self.rotation_rate != 0.0 or len(self.phases) > 1
 
+    @cached_property
+    def starts(self) -> tuple[float, ...]:
+        """Each phase's start time (s), in order."""
+        return tuple(p.start for p in self.phases)
+
     def phase_index(self, t: float) -> int:
-        return max(0, int(np.searchsorted([p.start for p in self.phases], t, side="right")) - 1)
+        return max(0, bisect_right(self.starts, t) - 1)
 
     def slots(self, t: float) -> tuple[int, Positions, Positions]:
         """Phase index, slot positions (n, 2) and slot velocities (n, 2) at t."""
@@ -79,7 +86,9 @@ class FormationPlan:
         phase = self.phases[k]
         d, d_dot = self.path.at(t)
         if self.rotation_rate == 0.0:
-            return k, phase.anchor + d, np.broadcast_to(d_dot, phase.anchor.shape)
+            slot_dot = np.empty_like(phase.anchor)    # every slot moves with the centroid
+            slot_dot[:] = d_dot
+            return k, phase.anchor + d, slot_dot
         w = self.rotation_rate
         s = rotate(phase.offsets, w * t)
         return k, self.centre + d + s, d_dot + w * np.column_stack([-s[:, 1], s[:, 0]])

@@ -83,7 +83,9 @@ class Perception:
         det = self.missed if frame is None else self.tracker.update(frame)
         for _ in range(min(missing, self.max_gap)):
             self.filter.update(self._unseen, self.missed.detected)
-        z = np.column_stack([det.uv, det.heading])
+        z = np.empty((len(det.heading), 3))          # the measured poses [u, v, heading]
+        z[:, :2] = det.uv
+        z[:, 2] = det.heading
         if self.lens is not None and det.detected.any():
             z[det.detected] = self.lens.undistort_poses(z[det.detected])
         f = self.filter.update(z, det.detected)

@@ -820,7 +820,8 @@ def _log_share(b: Budget) -> list[Figure]:
 
 @case("stage.log.n100")
 def _log_rows_100(b: Budget) -> list[Figure]:
-    """One 100-robot log row, block-formatted, against the row-by-row csv writer it replaced."""
+    """One 100-robot log row, block-formatted, against the row-by-row csv writer it
+    replaced, and against formatting the row's numbers alone (the floor of text)."""
     import csv as csv_mod
 
     from visform.io.runlog import RunLog, log_header
@@ -828,6 +829,8 @@ def _log_rows_100(b: Budget) -> list[Figure]:
     rng = np.random.default_rng(0)
     truth, meas, u, e = rng.standard_normal((n, 3)), rng.standard_normal((n, 3)), rng.standard_normal((n, 2)), \
         rng.standard_normal(2 * n)
+    values = tuple([0.5, *np.concatenate([truth, meas, u], axis=1).ravel().tolist(), *e.tolist()])
+    row = ",".join(["%.9g"] * len(values)) + "\r\n"
     with tempfile.TemporaryDirectory() as d:
         log = RunLog(Path(d) / "log.csv", n)
         fh = open(Path(d) / "old.csv", "w", newline="")
@@ -839,13 +842,16 @@ def _log_rows_100(b: Budget) -> list[Figure]:
             w.writerow([f"{v:.9g}" for v in [0.5, *per.ravel().tolist(), *e.tolist()]])
             fh.flush()
         try:
-            ours, base = per_call_many([lambda: log.write(0.5, truth, meas, u, e), row_by_row], b)
+            ours, base, floor = per_call_many([lambda: log.write(0.5, truth, meas, u, e), row_by_row,
+                                               lambda: row % values], b)
         finally:
             log.close()
             fh.close()
     bname = "stage.log.n100.row_by_row"
     return [times_ms("stage.log.n100", ours, baseline=bname, note="block-formatted log.csv, per row (1001 numbers)"),
-            times_ms(bname, base, note="csv.writer row by row, flushed (the writer before blocks)")]
+            times_ms(bname, base, note="csv.writer row by row, flushed (the writer before blocks)"),
+            times_ms("stage.log.n100.format_only", floor,
+                     note="the row's 1001 numbers through one %.9g format call, no file: the floor of text")]
 
 # -- cases: sweeps on Dask -------------------------------------------------------------------
 
