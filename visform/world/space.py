@@ -141,6 +141,7 @@ class World:
         self._wx = self._written[:self.n, vcol]
         self._wy = self._written[:self.n, vcol + 1]
         self._ww = self._written[:self.n, wcol]
+        self._written_cols = [vcol, vcol + 1, wcol]
         self._v = np.zeros(self.n)        # forward speed state, m/s
         self._c = np.empty(self.n)        # scratch: cos, sin of heading, products
         self._s = np.empty(self.n)
@@ -154,13 +155,18 @@ class World:
                                  (batch.BodyFields.POSITION, batch.BodyFields.ANGLE,
                                   batch.BodyFields.VELOCITY, batch.BodyFields.ANGULAR_VELOCITY))
         self._state_get = batch.Buffer()
-        self._state = np.zeros((len(order), state_layout.float_stride))   # every record, static ones too
+        batch.get_space_bodies(space, _STATE, self._state_get)
+        self._state = np.frombuffer(self._state_get.float_buf(), dtype=np.float64).reshape(
+            len(order), state_layout.float_stride).copy()        # every record, static ones too
         self._state_set = batch.Buffer()
         self._state_set.set_float_buf(self._state)
         self._radius = math.hypot(geometry.body_length, geometry.body_width) / 2.0   # bounding circle
+        hl, hw = geometry.body_length / 2.0, geometry.body_width / 2.0
+        self._extents = np.array([[hl, hw], [hw, hl]])   # |cos|, |sin| @ this: a box's half-extents in x, y
         self._obstacle_circles = _bounding_circles(self.obstacles)
         self._sums: NDArray[np.float64] | None = None   # lag powers and their sums, see _lag_sums
         self.free_steps = 0               # physics steps advanced in free flight so far
+        self._synced = False              # the bodies hold exactly _state's rows, as the last flight wrote them
         self._backoff = self._wait = 0    # stretches to wait before the next free-flight check
         self._listed_at: NDArray[np.float64] | None = None   # where the bodies were when ...
         self._listed = np.empty((2, 0), dtype=np.intp)       # ... these pairs were near
@@ -194,11 +200,15 @@ class World:
         return self._poses
 
     def _read_poses(self) -> Poses:
-        buf = self._pose_buf
-        buf.clear()
-        batch.get_space_bodies(self._space, _POSE, buf)
-        rec = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, self._pose_stride)
-        a, p, n = self._pose_cols[0], self._pose_cols[1], self.n
+        if self._synced:                  # the bodies hold what the last flight wrote
+            rec, (p, a) = self._state, self._state_cols[:2]
+        else:
+            buf = self._pose_buf
+            buf.clear()
+            batch.get_space_bodies(self._space, _POSE, buf)
+            rec = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, self._pose_stride)
+            a, p = self._pose_cols
+        n = self.n
         return np.column_stack([rec[:n, p], rec[:n, p + 1], wrap_angle(rec[:n, a])])
 
     @property
@@ -257,6 +267,7 @@ class World:
 
     def _pymunk_steps(self, u_plus: NDArray[np.float64], u_minus: NDArray[np.float64], steps: int) -> None:
         """The physics loop: ``steps`` ZOH steps of eq. (6) with pymunk in between."""
+        self._synced = False
         a_v, a_w = self._lags[:, 0], self._lags[:, 2]
         b_v, b_w = self._lags[:, 1] * u_plus, self._lags[:, 3] * u_minus
         v, c, s, tmp = self._v, self._c, self._s, self._tmp
@@ -292,24 +303,34 @@ class World:
         the last, i.e. x_k = a^(k+1) x_0 + b u (1 + a + ... + a^k), and the
         heading phi_k read before it; then p += v_k (cos, sin) phi_k dt and
         phi += omega_k dt, summed in that order."""
-        buf, n, dt = self._state_get, self.n, self.physics_dt
-        buf.clear()
-        batch.get_space_bodies(self._space, _STATE, buf)
-        rec = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(self._state.shape)
+        n, dt = self.n, self.physics_dt
+        if self._synced:                  # the bodies hold what the last flight wrote: no need to read
+            rec = self._state
+        else:
+            buf = self._state_get
+            buf.clear()
+            batch.get_space_bodies(self._space, _STATE, buf)
+            rec = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(self._state.shape)
         p, a, vel, w = self._state_cols
         phi = rec[:n, a]
-        c, s = np.cos(phi), np.sin(phi)
-        # a push or a contact since the last write: its component along the heading, as the loop takes it
-        v0 = self._v + (rec[:n, vel] - self._wx) * c + (rec[:n, vel + 1] - self._wy) * s
+        cs = np.empty((n, 2))                                     # heading cos, sin
+        np.cos(phi, out=cs[:, 0])
+        np.sin(phi, out=cs[:, 1])
+        c, s = cs[:, 0], cs[:, 1]
         x0, bu = self._x0, self._bu
-        x0[0], x0[1] = v0, rec[:n, w]
+        # a push or a contact since the last write: its component along the heading, as the loop takes it
+        if self._synced:
+            x0[0] = self._v
+        else:
+            x0[0] = self._v + (rec[:n, vel] - self._wx) * c + (rec[:n, vel + 1] - self._wy) * s
+        x0[1] = rec[:n, w]
         np.multiply(self._lags[:, 1], u_plus, out=bu[0])
         np.multiply(self._lags[:, 3], u_minus, out=bu[1])
         powers, sums = self._lag_sums(steps)                      # (steps, 2, n) each
         # the lags take v and omega monotonically from x0 to their last value: a bound of each step's
         bound = np.maximum(np.abs(x0), np.abs(powers[-1] * x0 + sums[-1] * bu))
         bound *= steps * dt                                       # distance, angle
-        if self._may_touch(rec[:n, p:p + 2], c, s, bound[0], bound[1]):
+        if self._may_touch(rec[:n, p:p + 2], cs, bound[0], bound[1]):
             return False
         x = powers * x0
         x += sums * bu
@@ -326,15 +347,15 @@ class World:
         xy[0] = rec[:n, p:p + 2].T
         np.multiply(vxy, dt, out=xy[1:])
         xy = np.add.reduce(xy, axis=0)                            # p_0 + d_0 + d_1 + ..., in that order
-        state = self._state
-        state[:] = rec
+        state = self._state                                       # its static rows stay as read first
         state[:n, p:p + 2] = xy.T
         state[:n, a] = heading[-1]
+        state[:n, vel:vel + 2] = vxy[-1].T
+        state[:n, w] = omega[-1]
         self._v[:] = v[-1]
-        self._wx[:] = state[:n, vel] = vxy[-1, 0]
-        self._wy[:] = state[:n, vel + 1] = vxy[-1, 1]
-        self._ww[:] = state[:n, w] = omega[-1]
+        self._written[:n, self._written_cols] = state[:n, [vel, vel + 1, w]]
         batch.set_space_bodies(self._space, _STATE, self._state_set)
+        self._synced = True
         self.free_steps += steps
         return True
 
@@ -348,34 +369,28 @@ class World:
             self._sums = np.stack([powers, sums])
         return self._sums[0, :steps], self._sums[1, :steps]
 
-    def _may_touch(self, xy: NDArray[np.float64], c: NDArray[np.float64], s: NDArray[np.float64],
+    def _may_touch(self, xy: NDArray[np.float64], cs: NDArray[np.float64],
                    travel: NDArray[np.float64], turn: NDArray[np.float64]) -> bool:
-        """Whether any body, its centre ``xy`` (n, 2) heading (cos, sin) ``c``, ``s``
-        moving at most ``travel`` m and turning at most ``turn`` rad, could come
-        within FLIGHT_MARGIN of a wall, an obstacle or another body. Walls: the
-        box's extents; obstacles: bounding circles; bodies: pairs whose bounding
-        circles could meet (from a neighbour list), then their boxes' separation
-        on their own axes (a lower bound of their distance)."""
-        g = self.geometry
-        hl, hw = g.body_length / 2.0, g.body_width / 2.0
-        ac, as_ = np.abs(c), np.abs(s)
+        """Whether any body, its centre ``xy`` (n, 2) heading (cos, sin) ``cs``
+        (n, 2), moving at most ``travel`` m and turning at most ``turn`` rad,
+        could come within FLIGHT_MARGIN of a wall, an obstacle or another body.
+        Walls: the box's extents; obstacles: bounding circles; bodies: the pairs
+        of a neighbour list, by their boxes' separation on the pair's four axes
+        (a lower bound of their distance)."""
         move = travel + self._radius * turn + FLIGHT_MARGIN       # of any point of a body
-        reach = np.column_stack([hl * ac + hw * as_, hl * as_ + hw * ac]) + move[:, None]
+        reach = np.abs(cs) @ self._extents + move[:, None]        # half-extents along x, y, and move
         if ((xy - reach <= self.arena[[0, 2]]) | (xy + reach >= self.arena[[1, 3]])).any():
             return True
-        circle = travel + (self._radius + FLIGHT_MARGIN)          # turning moves no point out of it
         centres, radii = self._obstacle_circles
-        if len(radii) and (np.linalg.norm(xy[:, None, :] - centres, axis=-1) <= radii + circle[:, None]).any():
-            return True
-        if self.n == 1:
-            return False
+        if len(radii):
+            circle = travel + (self._radius + FLIGHT_MARGIN)      # turning moves no point out of it
+            if (np.linalg.norm(xy[:, None, :] - centres, axis=-1) <= radii + circle[:, None]).any():
+                return True
         i, j = self._near_pairs(xy, travel)
-        d = xy[j] - xy[i]
-        near = np.hypot(d[:, 0], d[:, 1]) <= circle[i] + circle[j]
-        if not near.any():
+        if not len(i):
             return False
-        i, j, d = i[near], j[near], d[near]
-        gap = box_gaps(d, c[i], s[i], c[j], s[j], hl, hw)
+        hl, hw = self._extents[0]
+        gap = box_gaps(xy[j] - xy[i], cs[i, 0], cs[i, 1], cs[j, 0], cs[j, 1], hl, hw)
         return bool((gap <= move[i] + move[j]).any())
 
     def _near_pairs(self, xy: NDArray[np.float64], travel: NDArray[np.float64]) -> NDArray[np.intp]:
@@ -402,6 +417,7 @@ class World:
         if j.shape != (2,) or not np.all(np.isfinite(j)):
             raise ValueError(f"World.push: impulse must be two finite numbers, got {impulse!r}")
         body = self._bodies[self._index(index)]
+        self._synced = False
         body.apply_impulse_at_world_point((float(j[0]), float(j[1])), body.position)
 
     def set_motor(self, index: int, motor: MotorModel) -> None:

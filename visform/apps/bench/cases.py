@@ -339,11 +339,11 @@ def _physics(b: Budget) -> list[Figure]:
 @case("world_step")
 def _world_step(b: Budget) -> list[Figure]:
     """One 20 ms control step (10 physics steps) of the scaling cases' grid of
-    robots, free flight against pymunk every physics step, n = 22 and 1000."""
+    robots, free flight against pymunk every physics step, n = 3, 22 and 1000."""
     from visform.apps.bench.scale import grid_scenario
     from visform.world import World
     figs: list[Figure] = []
-    for n in (22, 1000):
+    for n in (3, 22, 1000):
         s = grid_scenario(n)
         dt = s.timing.control_dt
         u = np.tile([1.2, 0.8], (n, 1))         # the whole grid circling in place (0.35 m radius)
