@@ -40,14 +40,16 @@ def _constraints(p, obstacles, arena):
     return [{"type": "ineq", "fun": c} for c in cons]
 
 
-def test_qp_matches_an_independent_solver():
+@pytest.mark.parametrize("exact_rounds", [4, 0])
+def test_qp_matches_an_independent_solver(exact_rounds):
+    """Both ways to the optimum: the active-set step (exact_rounds 4) and OSQP (0)."""
     rng = np.random.default_rng(3)
     arena = np.array([-0.6, 0.6, -0.6, 0.6])
     obstacles = Obstacles(circles=np.array([[0.3, 0.3]]), radii=np.array([0.05]),
                           rects=np.array([[-0.3, 0.25]]), half_sizes=np.array([[0.08, 0.04]]),
                           angles=np.array([0.4]))
-    checked = 0
-    for _ in range(300):
+    checked, solved_by = 0, {"exact": 0, "osqp": 0}
+    for _ in range(2000):
         if checked == 6:
             break
         p = rng.uniform(-0.45, 0.45, size=(6, 2))
@@ -55,9 +57,13 @@ def test_qp_matches_an_independent_solver():
             continue
         if np.min(obstacle_distances(p, obstacles)[0]) < D / 2 + 0.01:
             continue
-        ref = rng.normal(scale=0.06, size=(6, 2))
-        f = BarrierFilter(6, D, GAMMA, arena, obstacles, sidestep_gain=0.0, eps=1e-7)
+        ref = rng.normal(scale=0.12, size=(6, 2))
+        f = BarrierFilter(6, D, GAMMA, arena, obstacles, sidestep_gain=0.0, eps=1e-7,
+                          exact_rounds=exact_rounds)
         got, stopped = f.filter(p, ref, V)
+        if f.stats.active_steps == 0:
+            continue                   # the reference met every row: not a test of the solution
+        solved_by["exact" if f.stats.exact_solves else "osqp"] += 1
         clipped = ref * np.minimum(1, OCTAGON * V / np.linalg.norm(ref, axis=1))[:, None]
         best = minimize(lambda u: np.sum((u - clipped.ravel()) ** 2), clipped.ravel(),
                         constraints=_constraints(p, obstacles, arena), method="SLSQP",
@@ -66,6 +72,10 @@ def test_qp_matches_an_independent_solver():
         np.testing.assert_allclose(got.ravel(), best.x, atol=1e-4 * V)
         checked += 1
     assert checked == 6
+    if exact_rounds:
+        assert solved_by["exact"] >= 3          # most found by the active-set step, the rest by OSQP
+    else:
+        assert solved_by == {"exact": 0, "osqp": 6}
 
 
 def test_far_apart_the_reference_passes_unchanged():
@@ -107,7 +117,8 @@ def test_single_integrators_through_the_filter_stay_apart_and_arrive(n, seed, st
         omin = min(omin, obstacle_distances(p, obstacles)[0].min())
     assert dmin >= D - 1e-3 and omin >= D / 2 - 1e-3
     assert np.max(np.linalg.norm(p - goal, axis=1)) < 0.01      # no deadlock
-    assert f.stats.setups < f.stats.solves / 3                  # warm-started updates, mostly
+    st = f.stats                        # the binding rows solved exactly, mostly; OSQP for the rest
+    assert st.exact_solves + st.solves == st.active_steps and st.exact_solves > 0.9 * st.active_steps
 
 
 def test_obstacle_distances_closed_forms():

@@ -113,7 +113,7 @@ class SafetyFilter:
                                 sidestep_gain=spec.sidestep)
         self.stopped = np.zeros(s.n, dtype=bool)
         self.dt = s.timing.control_dt
-        self._last: tuple | None = None        # (p, u) of the last step, for the closing error
+        self._last: tuple | None = None        # the last step's near pairs, for the closing error
         self.deficit = self.deficit_max = 0.0
 
     def __call__(self, xi_r_dot: np.ndarray, m) -> np.ndarray:
@@ -125,8 +125,18 @@ class SafetyFilter:
             v_max = v_max * np.abs(m.J_v)
         self._note_closing(p)
         u, self.stopped = self.qp.filter(p, xi_r_dot, v_max)
-        self._last = (p.copy(), u.copy())
+        self._remember(u)
         return u
+
+    def _remember(self, u: np.ndarray) -> None:
+        """The pairs near the barrier (within distance + 2 margins) at this step,
+        from the QP's rows' geometry (a superset), with their normals, distances
+        and commanded closing speeds, for the next step's closing error."""
+        g = self.qp.last_geometry
+        near = g.d < self.keep + self.margin
+        i, j, nrm = g.i[near], g.j[near], g.nrm[near]
+        rel = u[i] - u[j]
+        self._last = (i, j, nrm, g.d[near], nrm[:, 0] * rel[:, 0] + nrm[:, 1] * rel[:, 1])
 
     def _note_closing(self, p: np.ndarray) -> None:
         """The bound on how far the true robots are inside the QP's barrier: the
@@ -135,18 +145,11 @@ class SafetyFilter:
         (h_true >= -z; the distance holds while z <= margin)."""
         if self._last is None:
             return
-        p0, u0 = self._last
-        pairs = self.qp.last_pairs               # the QP's rows' pairs, a superset
+        i, j, nrm, d0, asked = self._last
         err = 0.0
-        if len(pairs):
-            d = np.linalg.norm(p0[pairs[:, 0]] - p0[pairs[:, 1]], axis=1)
-            pairs = pairs[d < self.keep + self.margin]      # the pairs near the barrier
-        if len(pairs):
-            i, j = pairs[:, 0], pairs[:, 1]
-            n = p0[i] - p0[j]
-            n /= np.maximum(np.linalg.norm(n, axis=1), 1e-12)[:, None]
-            moved = np.sum(n * ((p[i] - p0[i]) - (p[j] - p0[j])), axis=1) / self.dt
-            asked = np.sum(n * (u0[i] - u0[j]), axis=1)
+        if len(i):
+            diff = p[i] - p[j]             # moved along the last normal: n . (p_i - p_j) - d0
+            moved = (nrm[:, 0] * diff[:, 0] + nrm[:, 1] * diff[:, 1] - d0) / self.dt
             err = max(0.0, float(np.max(asked - moved)))
         self.deficit = self.deficit * np.exp(-self.spec.gamma * self.dt) + err * self.dt
         self.deficit_max = max(self.deficit_max, self.deficit)
@@ -252,9 +255,18 @@ def truth_report(truth: np.ndarray, obstacles, body_radius: float, H=None) -> di
 
 
 def _min_pair_distance(points: np.ndarray) -> float:
-    """Smallest distance between two of the n points at any of the T instants (T, n, 2)."""
-    dmin = np.inf
-    for p in points:
-        d, _ = cKDTree(p).query(p, k=2)
-        dmin = min(dmin, float(d[:, 1].min()))
-    return dmin
+    """Smallest distance between two of the n points at any of the T instants
+    (T, n, 2): for a few robots all pairs of a block of instants at once (about
+    a million differences a block), else a KD-tree an instant."""
+    T, n = points.shape[:2]
+    if n < 2:
+        return np.inf
+    if n > 64:
+        return min(float(cKDTree(p).query(p, k=2)[0][:, 1].min()) for p in points)
+    i, j = np.triu_indices(n, 1)
+    block = max(1, 1_000_000 // len(i))
+    d2 = np.inf
+    for k in range(0, T, block):
+        diff = points[k:k + block, i] - points[k:k + block, j]
+        d2 = min(d2, float(np.min(diff[..., 0] ** 2 + diff[..., 1] ** 2)))
+    return float(np.sqrt(d2))
