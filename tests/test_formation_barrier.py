@@ -141,6 +141,16 @@ def test_head_on_pair_sidesteps_to_the_right_and_passes():
     assert u[0, 1] < 0 < u[1, 1]        # robot 1 (heading +x) steps to -y, robot 2 (heading -x) to +y
 
 
+def test_a_pair_measured_inside_the_distance_is_pushed_apart():
+    """A live run's robots start where they are: 0.8 D apart and told to stay,
+    the rows ask for gamma (D - d) of opening speed, shared between the two."""
+    f = BarrierFilter(2, D, GAMMA, sidestep_gain=0.0)
+    p = np.array([[0.0, 0.0], [0.8 * D, 0.0]])
+    u, stopped = f.filter(p, np.zeros((2, 2)), V)
+    assert not stopped.any()
+    np.testing.assert_allclose(u, [[-0.1 * GAMMA * D, 0.0], [0.1 * GAMMA * D, 0.0]], atol=1e-9)
+
+
 def test_infeasible_rows_stop_the_robots_involved():
     """A robot boxed in by four neighbours, all inside the distance: separating
     them needs 0.08 m/s per pair, beyond the speed bound (0.92 x 0.05); a fifth

@@ -180,3 +180,29 @@ def test_assignment_waits_for_every_robot_to_be_measured():
     xi[1] = [0.5, 0.0]
     a.desired(0.1, xi)
     assert a.records[0]["slot_of_robot"] == [3, 2, 1, 0]
+
+
+def test_reordered_plan_lists_the_slots_in_the_new_order_in_every_phase():
+    plan = _plan('shape = "line"\nsize = 1.0\n[[switch]]\nat = 1.0\nshape = "column"\nsize = 1.0')
+    order = [2, 0, 3, 1]
+    again = plan.reordered(order)
+    for t in (0.0, 1.5):
+        np.testing.assert_array_equal(again.at(t)[0], plan.at(t)[0][order])
+
+
+def test_overlay_labels_each_robots_assigned_slot():
+    """The crosses are the same slots either way; only the robot ids beside
+    them move with the assignment (robot i's id beside slot slot_of[i])."""
+    from visform.report.overlay import draw_overlay
+
+    frame = np.zeros((120, 200, 3), np.uint8)
+    slots = np.array([[40.0, 40.0], [100.0, 40.0], [160.0, 40.0]])
+    args = (frame, [7, 8, 9], np.zeros(3, bool), np.zeros((3, 2)), np.zeros(3), slots)
+    plain = draw_overlay(*args)
+    swapped = draw_overlay(*args, slot_of=np.array([2, 1, 0]))      # robots 7 and 9 exchange slots
+    diff = np.any(plain != swapped, axis=2)
+    ys, xs = np.nonzero(diff)
+    assert len(xs) and np.all(ys > 40) and np.all(ys < 60)          # text rows below the crosses
+    near = lambda x0: (xs > x0) & (xs < x0 + 30)
+    assert near(40).any() and near(160).any() and not near(100).any()   # slot 2 keeps robot 8
+    np.testing.assert_array_equal(draw_overlay(*args, slot_of=np.arange(3)), plain)

@@ -299,3 +299,44 @@ def test_dropped_frames_are_coasted_over(video, tmp_path, capsys, monkeypatch):
     after = body[2 * 20]                                  # robot 7, the first frame after the gap
     np.testing.assert_allclose([float(after[10]), float(after[11])], SPEED[0] * FPS, rtol=0.03)
     np.testing.assert_allclose([float(after[7]), float(after[8])], truth(23)[0], atol=0.1)
+
+
+@pytest.mark.parametrize("assignment", ["optimal", "fixed"])
+def test_scenario_formation_plan_switches_and_assigns(tmp_path, capsys, assignment):
+    # A scenario whose [formation] is a plan: a small triangle, then from 0.1 s
+    # a twice larger one turned by 60 deg. The robots sit still on the second
+    # triangle's slots, each on its neighbour's slot: far from the first
+    # triangle before the switch; after it, with optimal assignment, every
+    # robot is assigned the slot it stands on (error about 0), with fixed
+    # assignment it stays one slot off.
+    from visform.sim import scenario
+
+    text = scenario.builtin_path("paper-experiment").read_text().replace(
+        "desired = [70.0, 109.0, 31.0, 31.0, 109.0, 31.0]\nvelocity = [10.0, 8.1]\n",
+        f'shape = "polygon"\nsides = 3\nsize = 60.0\ncentre = [320.0, 240.0]\n'
+        f'assignment = "{assignment}"\n[[formation.switch]]\nat = 0.1\nshape = "polygon"\nsides = 3\n'
+        f'size = 120.0\nrotation = 60.0\n')
+    path = tmp_path / "plan.toml"
+    path.write_text(text)
+    s = scenario.load(str(path))
+    _, later, _ = s.formation.slots(1.0)
+    stand = later[[1, 2, 0]]                  # robot i on slot i + 1
+    d = tmp_path / "frames"
+    d.mkdir()
+    for k in range(8):
+        f = sy.floor(s.camera.size)
+        sy.draw_robots(f, stand, np.zeros(3), [(r.front, r.back) for r in s.robots])
+        cv2.imwrite(str(d / f"{k:03d}.png"), f)
+    out = tmp_path / "o"
+    code, cap = track([d, "--formation", path, "--out", out], capsys)
+    assert code == 0, cap.err
+    rows = rows_of(out / "errors.csv")[1:]
+    t = np.array([float(r[1]) for r in rows])
+    errs = np.abs(np.array([[float(x) for x in r[2:]] for r in rows]))
+    before, after = errs[t < 0.1 - 1e-9], errs[t >= 0.1 - 1e-9]
+    assert len(before) == 3 and len(after) == 5
+    assert np.all(before[:, :4].max(axis=1) > 30)        # the first triangle: far from it
+    if assignment == "optimal":
+        assert after.max() < 0.3                          # each robot on the slot assigned at the switch
+    else:
+        assert np.all(after[:, :4].max(axis=1) > 30)      # robot i still goes to slot i

@@ -136,6 +136,19 @@ def test_image_plane_needs_a_margin_in_pixels_and_a_homography_for_obstacles():
         SafetyFilter(scenario.parse(data, "x.toml"))
 
 
+def test_image_plane_robots_starting_too_close_in_pixels_are_bad_input_unless_live():
+    """camera-swap (48 px at 400 px/m) with robot 2 started 0.1 m from robot 1:
+    40 px through the scenario's camera, the pixels the filter will measure.
+    A live run (start_known=False) starts wherever the robots are: no check."""
+    data = tomllib.loads(scenario.builtin_path("camera-swap").read_text())
+    data["robots"][1]["pose"] = [-0.2, 0.0, 3.1416]
+    s = scenario.parse(data, "camera-swap.toml")
+    with pytest.raises(InputError, match=r"safety\.distance: robots 1 and 2 start 40 px apart, closer "
+                                         r"than the safety distance 48 px"):
+        SafetyFilter(s)
+    SafetyFilter(s, start_known=False)
+
+
 def test_an_infeasible_qp_stops_the_robots_involved_and_is_counted(tmp_path):
     """Five robots in a plus, 0.125 m apart (>= the distance, inside distance +
     margin): the rows ask each outer robot to move away faster than the speed

@@ -10,14 +10,17 @@ file::
 
 The desired positions at time t are ``desired + velocity (t - t0)``, as in the
 seed's experiment (a triangle whose centroid moves at a constant velocity). A
-scenario gives its ``[formation]``, its plane's units (image: px, world: m),
-t0 = 0 and its robots' ids and marker colours. Without `robots`, a small
-file's positions are in the order of the tracked robots.
+scenario gives its whole ``[formation]`` plan (shapes, centroid path,
+rotation, switches and its assignment: ``optimal`` assigns the tracked robots
+to the slots from their measured positions at the start and at each switch),
+its plane's units (image: px, world: m), t0 = 0 and its robots' ids and marker
+colours. Without `robots`, a small file's positions are in the order of the
+tracked robots.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -26,6 +29,7 @@ from numpy.typing import NDArray
 
 from visform.common.errors import InputError
 from visform.common.tables import Table, check_vector, load_toml
+from visform.formation.plan import FormationPlan, SlotAssignment
 from visform.sim import scenario as scenario_mod
 from visform.vision.colours import MarkerColours
 
@@ -36,12 +40,12 @@ UNITS = ("px", "m")
 
 @dataclass(frozen=True)
 class DesiredFormation:
-    """Desired positions (n, 2) at `t0` moving at `velocity` (2,), in `units`;
-    `ids` the robots they belong to (None: the tracked order); `robots` the
-    marker colours when the file is a scenario."""
+    """A formation plan (a small file's: `desired` moving at `velocity`) whose
+    time 0 is the recording's `t0`, in `units`; `ids` the robots its slots
+    belong to (None: the tracked order); `robots` the marker colours when the
+    file is a scenario."""
 
-    desired: Positions
-    velocity: Vector
+    plan: FormationPlan
     units: str
     t0: float
     source: str
@@ -50,15 +54,28 @@ class DesiredFormation:
 
     @property
     def n(self) -> int:
-        return len(self.desired)
+        return self.plan.n
+
+    @property
+    def desired(self) -> Positions:
+        """The slots (n, 2) at t0, in slot order."""
+        return self.plan.desired
+
+    @property
+    def velocity(self) -> Vector:
+        return self.plan.velocity
 
     @property
     def moving(self) -> bool:
-        return bool(np.any(self.velocity != 0.0))
+        return self.plan.moving
 
     def at(self, t: float) -> Positions:
-        """Desired positions (n, 2) at time t (s)."""
-        return self.desired + self.velocity * (float(t) - self.t0)
+        """Desired positions (n, 2) at time t (s) of the recording, in slot order."""
+        return self.plan.at(float(t) - self.t0)[0]
+
+    def assignment(self) -> SlotAssignment:
+        """Robots to slots over the recording (call ``desired(t - t0, xi)``)."""
+        return SlotAssignment(self.plan)
 
     def for_robots(self, ids: Sequence[int]) -> "DesiredFormation":
         """The formation reordered to the tracked robots `ids`; InputError if
@@ -68,16 +85,14 @@ class DesiredFormation:
             raise InputError(f"{self.source}: the formation has {self.n} robots, "
                              f"{len(ids)} are tracked ({', '.join(map(str, ids))})")
         if self.ids is None:
-            return DesiredFormation(self.desired, self.velocity, self.units, self.t0, self.source, ids,
-                                    self.robots)
+            return replace(self, ids=ids)
         missing = [i for i in ids if i not in self.ids]
         if missing:
             raise InputError(f"{self.source}: robots: no robot {missing[0]} in the formation "
                              f"(it names {', '.join(map(str, self.ids))})")
         order = [self.ids.index(i) for i in ids]
         robots = None if self.robots is None else tuple(self.robots[k] for k in order)
-        return DesiredFormation(self.desired[order], self.velocity, self.units, self.t0, self.source,
-                                ids, robots)
+        return replace(self, plan=self.plan.reordered(order), ids=ids, robots=robots)
 
 
 def read_formation(arg: str) -> DesiredFormation:
@@ -115,10 +130,10 @@ def read_formation(arg: str) -> DesiredFormation:
             raise InputError(f"{path}: robots: duplicate robot id")
         ids = tuple(value)
     top.done()
-    return DesiredFormation(desired, velocity, units, t0, str(path), ids)
+    return DesiredFormation(FormationPlan.from_desired(desired, velocity), units, t0, str(path), ids)
 
 
 def _from_scenario(s: scenario_mod.Scenario) -> DesiredFormation:
     robots = tuple(MarkerColours(r.id, r.front, r.back) for r in s.robots)
-    return DesiredFormation(np.array(s.formation.desired, float), np.array(s.formation.velocity, float),
-                            s.units, 0.0, s.source or s.name, tuple(r.id for r in s.robots), robots)
+    return DesiredFormation(s.formation, s.units, 0.0, s.source or s.name, tuple(r.id for r in s.robots),
+                            robots)

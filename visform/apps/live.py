@@ -151,9 +151,10 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
                 close()
         raise
     sensing = CameraSensing(cam, perception, jacobian, ids, s.estimation.max_coast, homography=H,
-                            video=frames, desired=lambda t: s.formation.at(t)[0])
+                            video=frames, desired=lambda t: (s.formation.at(t)[0], None))
     log = RunLog(out / "log.csv", s.n, TIMING_COLUMNS)
-    safety = SafetyFilter(s, calibration) if s.safety.enabled else None      # as `visform run` has it
+    # as `visform run` has it, but the robots start wherever they are: the filter separates them
+    safety = SafetyFilter(s, calibration, start_known=False) if s.safety.enabled else None
     parts = Parts(None, sensing, SeedController.from_scenario(s, reference_filter=safety), robots,
                   VoltageGuard(s.controller.u_max), log, {}, safety)
     timing = Timing(cam, robots)
@@ -204,6 +205,8 @@ def with_formation(s: Scenario, path: str) -> Scenario:
     if f.units != "px":
         raise InputError(f"{f.source}: units = {f.units!r}: the live loop controls in the image, "
                          "give the formation in px")
+    if f.t0 == 0.0:         # the file's whole plan (a scenario's: its shapes, switches, assignment)
+        return replace(s, formation=f.plan)
     return replace(s, formation=FormationPlan.from_desired(f.desired - f.velocity * f.t0, f.velocity))
 
 

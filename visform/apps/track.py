@@ -18,7 +18,8 @@ before it:
 - with ``--video``, ``OUT/annotated.mp4``;
 - with ``--formation FILE`` (visform.apps.formation_file), ``OUT/errors.csv``
   (``frame,t,e1..e{2n}``, seed eq. (2) order, in the formation's units: the
-  filtered image positions for px, their world positions for m),
+  filtered image positions for px, their world positions for m; against each
+  robot's slot of the formation's plan, assigned as its ``assignment`` says),
   ``OUT/errors.png`` and ``OUT/trajectories.png``, as the seed's Figs. 10-11.
 
 Frames are decoded in a reader thread running ahead of the tracker
@@ -174,12 +175,15 @@ def _lens(args: argparse.Namespace, source: Source):
     return getattr(source, "lens", None)
 
 
-def _write_figures(out: Path, form, t: NDArray, poses: NDArray, errors: NDArray, name: str) -> None:
+def _write_figures(out: Path, form, slots, t: NDArray, poses: NDArray, errors: NDArray, name: str) -> None:
+    """Figures of the run; `slots` the assignment of robots to the formation's slots it made."""
     from visform.report.figures import errors_figure, trajectories_figure
 
     image = form.units == "px"
-    trajectories_figure(out / "trajectories.png", t, poses, form.at, form.units,
-                        f"{name}: formation evolution", image_plane=image, moving=form.moving)
+    links = ([(r["t"] + form.t0, slots.at(r["t"])[0]) for r in slots.records]
+             if form.plan.assignment == "optimal" else None)
+    trajectories_figure(out / "trajectories.png", t, poses, lambda tk: slots.at(tk - form.t0)[0], form.units,
+                        f"{name}: formation evolution", image_plane=image, moving=form.moving, links=links)
     errors_figure(out / "errors.png", t, errors, form.units, f"{name}: formation error")
 
 
@@ -226,6 +230,7 @@ def track_command(args: argparse.Namespace) -> int:
                             marker=model, roi=_roi(args, cal, source.size), lens=lens)
     writer = PosesWriter(out / "poses.csv", ids, world=H is not None)
     errors = ErrorsWriter(out / "errors.csv", len(robots)) if form is not None else None
+    slots = form.assignment() if form is not None else None
     video = open_writer(out / "annotated.mp4", source.fps, source.size) if args.video else None
     publish = None
     if getattr(args, "publish", None):
@@ -249,18 +254,18 @@ def track_command(args: argparse.Namespace) -> int:
             writer.write(k, t, det, f.pose, f.rates, est.world, est.measured)
             if publish is not None:
                 publish.send(k, t, det.detected, est.measured, np.column_stack([f.pose, f.rates]), est.world)
-            desired = None
+            drawn = (None, None)
             if form is not None:
                 pose = f.pose if form.units == "px" else est.world[:, 3:]
-                e = formation_error(pose[:, :2], form.at(t))
+                e = formation_error(pose[:, :2], slots.desired(t - form.t0, pose[:, :2])[0])
                 errors.write(k, t, e)
                 times.append(t)
                 plane.append(pose)
                 errs.append(e)
-                desired = form.at(t) if form.units == "px" else None
+                drawn = slots.drawn(t - form.t0) if form.units == "px" else (None, None)
             if video is not None:
-                video.write(draw_overlay(frame, ids, det.detected, det.uv, det.heading, desired,
-                                         distort=None if lens is None else lens.distort))
+                video.write(draw_overlay(frame, ids, det.detected, det.uv, det.heading, drawn[0],
+                                         distort=None if lens is None else lens.distort, slot_of=drawn[1]))
             frames += 1
             seen += int(det.detected.sum())
     except InputError as exc:                           # the source failed mid-way
@@ -278,7 +283,7 @@ def track_command(args: argparse.Namespace) -> int:
         if publish is not None:
             publish.close()
     if form is not None and frames >= 2:
-        _write_figures(out, form, np.array(times), np.array(plane), np.array(errs), Path(args.source).name)
+        _write_figures(out, form, slots, np.array(times), np.array(plane), np.array(errs), Path(args.source).name)
     if fault is not None:
         raise InputError(f"{fault}; {out / 'poses.csv'} keeps the {frames} frames tracked before it")
     print(f"tracked {frames} frames, {len(robots)} robots, {seen} detections -> {out / 'poses.csv'}")

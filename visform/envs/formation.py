@@ -181,6 +181,7 @@ class FormationEnv(gym.Env):
             parts.sensing.source = self._frames = LastFrame(parts.sensing.source)
         self.run_scenario = s
         self._loop = ClosedLoop(s, parts)
+        self._slots = self._loop.slots        # kept for render() after the episode's loop closed
         self._guard_seen = 0
         self._filtered = 0
         self._last_norm = 0.0
@@ -318,13 +319,15 @@ class FormationEnv(gym.Env):
     def _overlay(self, o: Observed) -> np.ndarray:
         s, pose = self.scenario, o.measurement.pose
         known = np.all(np.isfinite(pose), axis=1)
-        uv, heading, desired = pose[:, :2], pose[:, 2], o.desired[0]
+        uv, heading = pose[:, :2], pose[:, 2]
+        slots, slot_of = self._slots.drawn(o.t)          # each robot's slot as assigned
         if s.plane == "world":
             H = s.camera.homography()
             uv, heading = project(H, pose[:, :2]), project_heading(H, pose[:, :2], pose[:, 2])
-            desired = project(H, desired)
+            slots = project(H, slots)
         label = f"t = {o.t:5.2f} s   |e| = {self._last_norm:.4g} {s.units}"
-        return draw_overlay(self._frame(o), [r.id for r in s.robots], known, uv, heading, desired, label)
+        return draw_overlay(self._frame(o), [r.id for r in s.robots], known, uv, heading, slots, label,
+                            slot_of=slot_of)
 
 
 def reference_speed_limit(s: Scenario) -> float:

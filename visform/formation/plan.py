@@ -102,6 +102,13 @@ class FormationPlan:
     def switch_times(self) -> list[float]:
         return [p.start for p in self.phases]
 
+    def reordered(self, order: ArrayLike) -> "FormationPlan":
+        """The plan with slot i taken from slot order[i] in every phase (the
+        robots listed in another order)."""
+        order = np.asarray(order, dtype=int)
+        phases = tuple(Phase(p.start, p.shape, p.offsets[order], p.anchor[order]) for p in self.phases)
+        return FormationPlan(phases, self.path, self.centre, self.rotation_rate, self.assignment)
+
     @classmethod
     def from_desired(cls, desired: ArrayLike, velocity: ArrayLike = (0.0, 0.0)) -> "FormationPlan":
         """The seed's formation: xi_d(0) (n, 2) moving at the centroid velocity (2,),
@@ -275,6 +282,11 @@ class SlotAssignment:
             if r["phase"] == k:
                 slot_of = np.asarray(r["slot_of_robot"])
         return slots[slot_of], slot_dot[slot_of]
+
+    def drawn(self, t: float) -> tuple[Positions, np.ndarray]:
+        """For overlays: the slots (n, 2) at t in slot order (the shape's
+        outline) and the slot of each robot (n,) as assigned now."""
+        return self.plan.slots(t)[1], self.slot_of
 
     def report(self) -> dict:
         return {"assignment": self.plan.assignment, "assignments": self.records}

@@ -21,13 +21,15 @@ def _pt(p: np.ndarray) -> tuple[int, int]:
 
 def draw_overlay(frame: np.ndarray, ids: Sequence[int], detected: np.ndarray, uv: np.ndarray,
                  heading: np.ndarray, desired: np.ndarray | None = None, label: str = "",
-                 distort: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+                 distort: Callable[[np.ndarray], np.ndarray] | None = None,
+                 slot_of: np.ndarray | None = None) -> np.ndarray:
     """A copy of `frame` with each detected robot (circle, heading arrow, its
-    id), the desired formation as a dotted polygon with crosses, and a text line.
-    The one overlay of `visform run` and `visform track`. `uv`, `heading` are
-    raw frame positions; `desired` is in ideal pixels, drawn through `distort`
-    (a lens's ideal -> raw map) when given, so that its edges bend as the lens
-    bends them."""
+    id), the desired formation as a dotted polygon through its slots (n, 2) in
+    slot order, a cross on each robot's slot with the robot's id, and a text
+    line. `slot_of` (n,): each robot's slot (None: robot i has slot i). The one
+    overlay of `visform run` and `visform track`. `uv`, `heading` are raw frame
+    positions; `desired` is in ideal pixels, drawn through `distort` (a lens's
+    ideal -> raw map) when given, so that its edges bend as the lens bends them."""
     img = frame.copy()
     if desired is not None:
         pts = np.vstack([desired, desired[:1]])
@@ -40,9 +42,12 @@ def draw_overlay(frame: np.ndarray, ids: Sequence[int], detected: np.ndarray, uv
             dashes, desired = list(ends), distort(np.asarray(desired, float))
         for a, b in dashes:
             cv2.line(img, _pt(a), _pt(b), (255, 255, 255), 1, cv2.LINE_AA, _SHIFT)
-        for d in desired:
-            cv2.drawMarker(img, (int(round(d[0])), int(round(d[1]))), (255, 255, 255),
-                           cv2.MARKER_TILTED_CROSS, 8, 1, cv2.LINE_AA)
+        goals = desired if slot_of is None else np.asarray(desired)[np.asarray(slot_of)]
+        for robot, d in zip(ids, goals):
+            x, y = int(round(d[0])), int(round(d[1]))
+            cv2.drawMarker(img, (x, y), (255, 255, 255), cv2.MARKER_TILTED_CROSS, 8, 1, cv2.LINE_AA)
+            cv2.putText(img, str(robot), (x + 5, y + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                        (255, 255, 255), 1, cv2.LINE_AA)
     colour = (255, 255, 0)   # cyan: not one of the usual marker colours
     for i in np.nonzero(detected)[0]:
         c = uv[i]

@@ -98,8 +98,9 @@ class CameraSensing:
     """Measurement for image-plane runs from any frame source: perception, then
     speed and turn rate in the image and the online Jacobians J_v, J_phi
     (seed eqs. 17-20) learnt from the voltages applied. Writes the annotated
-    video when given a `video` writer; `desired` (t -> (n, 2) ideal px) is
-    drawn on it through the perception's lens, if any."""
+    video when given a `video` writer; `desired` (t -> slots (n, 2) in slot
+    order, ideal px, and each robot's slot (n,) or None) is drawn on it through
+    the perception's lens, if any (:meth:`draw_slots`: a run's assignment)."""
 
     def __init__(self, source: FrameSource, perception: Perception, jacobian: JacobianEstimator,
                  robot_ids, max_coast: float, homography=None, video=None, desired=None):
@@ -126,11 +127,16 @@ class CameraSensing:
         if self.video is not None:
             self.last_frame = frame if frame is not None else self.last_frame
             if self.last_frame is not None:
-                desired = self.desired(t) if self.desired is not None else None
+                slots, slot_of = self.desired(t) if self.desired is not None else (None, None)
                 label = f"t = {t:5.2f} s   J_v = {np.nanmean(J_v):.0f} px/m"
                 self.video.write(draw_overlay(self.last_frame, self.ids, det.detected, det.uv,
-                                              det.heading, desired, label, self.distort))
+                                              det.heading, slots, label, self.distort, slot_of))
         return Measurement(f.pose, speed, turn, J_v, J_phi, f.coasting, f.age > self.max_coast)
+
+    def draw_slots(self, assignment) -> None:
+        """Draw each robot's slot as `assignment` (a SlotAssignment) assigns it."""
+        if self.video is not None:
+            self.desired = assignment.drawn
 
     def applied(self, voltages: Voltages) -> None:
         self.last_u = voltages
@@ -231,5 +237,5 @@ def camera_sensing(s: Scenario, world, out: Path, video: bool = True, record: st
     writer = open_writer(out / "video.mp4", cam.fps, cam.size) if video else None
     sensing = CameraSensing(source, perception, jacobian, [r.id for r in s.robots], est.max_coast,
                             homography=cam.homography(), video=writer,
-                            desired=lambda t: s.formation.at(t)[0])
+                            desired=lambda t: (s.formation.at(t)[0], None))
     return sensing, dropped

@@ -135,6 +135,9 @@ class ClosedLoop:
         self._no_truth = np.full((s.n, 3), np.nan)
         self.log_extra = log_extra
         self.slots = SlotAssignment(s.formation)     # robots to formation slots, per phase
+        draw = getattr(parts.sensing, "draw_slots", None)
+        if draw is not None:                         # a camera's video shows each robot's slot
+            draw(self.slots)
         self._observed: Observed | None = None
         parts.actuation.start(0.0)
 

@@ -80,9 +80,16 @@ class VoltageGuard:
 
 
 class SafetyFilter:
-    """``reference_filter`` for a scenario with ``[safety] enabled = true``."""
+    """``reference_filter`` for a scenario with ``[safety] enabled = true``.
 
-    def __init__(self, s: Scenario, calibration=None):
+    `start_known`: the scenario's start poses are where the robots start (a
+    simulated run), so robots starting too close are bad input (see
+    :func:`check_start_and_slots`); a live run's robots start wherever they
+    are (False): a pair measured inside the distance is separated by the
+    filter (its rows ask for gamma (D + m - d) of opening speed; beyond the
+    speed bound the QP is infeasible and the robots involved stop, counted)."""
+
+    def __init__(self, s: Scenario, calibration=None, start_known: bool = True):
         spec = s.safety
         where = f"{Path(s.source).name or s.name}: safety"
         self.spec = spec
@@ -108,7 +115,7 @@ class SafetyFilter:
         else:
             arena = s.arena
         self.obstacles = plane_obstacles(spec.obstacles, H)
-        check_start_and_slots(s, self.obstacles, where, H)
+        check_start_and_slots(s, self.obstacles, where, start_known)
         self.qp = BarrierFilter(s.n, self.keep, spec.gamma, arena, self.obstacles,
                                 sidestep_gain=spec.sidestep)
         self.stopped = np.zeros(s.n, dtype=bool)
@@ -183,26 +190,31 @@ def plane_obstacles(obstacles, H=None) -> Obstacles:
                      (lo + hi) / 2, (hi - lo) / 2, np.zeros(len(rects)))
 
 
-def check_start_and_slots(s: Scenario, obstacles: Obstacles, where: str, H=None) -> None:
-    """Bad input: robots starting closer than the safety distance (world plane),
-    a robot starting within half of it of an obstacle, or a formation slot
-    there when its phase ends (slots may pass over an obstacle on the way:
-    the robots go around)."""
+def check_start_and_slots(s: Scenario, obstacles: Obstacles, where: str, start_known: bool = True) -> None:
+    """Bad input, in control-plane units (`obstacles` already in them): robots
+    starting closer than the safety distance, or within half of it of an
+    obstacle (when `start_known`; on the image plane the start poses are
+    mapped through the scenario's camera, the pixels the filter will measure),
+    or a formation slot there when its phase ends (slots may pass over an
+    obstacle on the way: the robots go around)."""
     D = s.safety.distance
-    if s.plane == "world":
+    if start_known:
         start = np.array([r.pose[:2] for r in s.robots])
+        unit = "m"
+        if s.plane == "image":
+            start, unit = project(s.camera.homography(), start), "px"
         pairs = cKDTree(start).query_pairs(D, output_type="ndarray")
         if len(pairs):
             i, j = pairs[0]
             d = np.linalg.norm(start[i] - start[j])
             raise InputError(f"{where}.distance: robots {s.robots[i].id} and {s.robots[j].id} start "
-                             f"{d:.4g} m apart, closer than the safety distance {D:g} m")
+                             f"{d:.4g} {unit} apart, closer than the safety distance {D:g} {unit}")
         if obstacles.count:
             dist, _ = obstacle_distances(start, obstacles)
             if np.any(dist < D / 2):
                 i, k = np.argwhere(dist < D / 2)[0]
                 raise InputError(f"{where}.obstacles[{_index(s, k)}]: robot {s.robots[i].id} starts "
-                                 f"within {D / 2:g} m (half the safety distance) of it")
+                                 f"within {D / 2:g} {unit} (half the safety distance) of it")
     if not obstacles.count:
         return
     f = s.formation
