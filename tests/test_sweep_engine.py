@@ -151,6 +151,18 @@ def _rows_in(path: Path) -> int:
     return max(0, path.read_bytes().count(b"\n") - 1) if path.exists() else 0
 
 
+def _scheduler_address(info: Path, deadline: float) -> str:
+    """The address in the scheduler file, once the scheduler has written it
+    whole (the file appears empty first)."""
+    while True:
+        try:
+            return json.loads(info.read_text())["address"]
+        except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
 @pytest.fixture(scope="module")
 def cluster(files):
     """`dask scheduler` and two `dask worker`s (one thread each) on 127.0.0.1;
@@ -160,10 +172,7 @@ def cluster(files):
     loopback = ("--host", "127.0.0.1", "--no-dashboard", "--dashboard-address", "127.0.0.1:0")
     procs = [_dask("scheduler", *loopback, "--port", "0",
                    "--idle-timeout", "300", "--scheduler-file", str(info), log=tmp / "scheduler.log")]
-    deadline = time.monotonic() + WAIT_S
-    while not info.exists() and time.monotonic() < deadline:
-        time.sleep(0.1)
-    address = json.loads(info.read_text())["address"]
+    address = _scheduler_address(info, time.monotonic() + WAIT_S)
     assert address.startswith("tcp://127.0.0.1:")
     workers = [_dask("worker", "--scheduler-file", str(info), "--nthreads", "1", "--nworkers", "1",
                      *loopback, "--death-timeout", "60", "--name", f"w{i}",
