@@ -571,6 +571,21 @@ for _n, _t in ((3, None), (30, None), (300, None), (3000, Target("<=", 0.5))):
 
 # -- cases: closed loop ----------------------------------------------------------------------
 
+@case("stage.render.n30_1080p")
+def _render_30(b: Budget) -> list[Figure]:
+    """The camera of the 30-robot loop alone: 1920x1080, noise and blur, every
+    robot moving (the render share of closed_loop.camera_n30_1080p)."""
+    from visform.apps.bench.scale import camera_grid_scenario
+    s = camera_grid_scenario(30, (1920, 1080), 5.0)
+    r = _renderer(s)
+    dt = s.timing.control_dt
+    poses = _pose_sequence(s, b.frames)
+    k = iter(range(10**9))
+    return [times_ms("stage.render.n30_1080p",
+                     per_call(lambda: r.render(poses[(i := next(k)) % len(poses)], i * dt), b),
+                     note=f"{s.camera.width}x{s.camera.height_px}, n={s.n}, noise and blur")]
+
+
 TOP_STAGES = ("sense", "control", "physics", "log")
 
 
