@@ -69,12 +69,11 @@ def load_colour_classes(path: str | Path) -> ColourClasses | None:
     return ColourClasses.from_table(Table(data["colours"], f"{path}: colours"))
 
 
-def _num(x: float) -> str:
-    return "" if not math.isfinite(x) else f"{x:.4f}"
-
-
-def _num_world(x: float) -> str:
-    return "" if not math.isfinite(x) else f"{x:.6f}"
+def _texts(values: NDArray, digits: int) -> list[str]:
+    """`values` with `digits` decimals, "" where not finite (one format per value,
+    no per-value test: a non-finite value formats as nan, inf or -inf)."""
+    fmt = f"%.{digits}f"
+    return [t if t[-1] not in "nf" else "" for t in map(fmt.__mod__, values.ravel().tolist())]
 
 
 class _Flushing:
@@ -96,8 +95,8 @@ class _Flushing:
 
 
 class PosesWriter(_Flushing):
-    """Writes poses.csv rows, a whole frame at a time; `world` adds the
-    WORLD_COLUMNS after the spec's."""
+    """Writes poses.csv rows, a whole frame at a time (the text of csv.writer,
+    formatted a frame at once); `world` adds the WORLD_COLUMNS after the spec's."""
 
     def __init__(self, path: Path, ids: Sequence[int], world: bool = False):
         super().__init__(path)
@@ -110,15 +109,19 @@ class PosesWriter(_Flushing):
         """One frame's rows; `measured` (n, 3) the measurement the filter
         took (default: the detections), `world` (n, 6) measured and filtered
         world poses."""
-        rows = []
         z = np.column_stack([det.uv, det.heading]) if measured is None else measured
-        for i, rid in enumerate(self.ids):
-            d = bool(det.detected[i])
-            raw = [_num(z[i, 0]), _num(z[i, 1]), _num(z[i, 2])] if d else ["", "", ""]
-            extra = [] if world is None else [_num_world(x) for x in world[i]]
-            rows.append([frame, f"{t:.6f}", rid, int(d), *raw,
-                         *(_num(x) for x in pose_f[i]), *(_num(x) for x in rates[i]), *extra])
-        self.csv.writerows(rows)   # one call: an interrupt never leaves half a frame
+        z = np.where(det.detected[:, None], z, np.nan)      # no raw columns for a robot not seen
+        cells = _texts(np.concatenate([z, pose_f, rates], axis=1), 4)
+        k = len(cells) // len(self.ids)
+        extra = None if world is None else _texts(world, 6)
+        head = f"{frame},{t:.6f},"
+        lines = []
+        for i, (rid, d) in enumerate(zip(self.ids, det.detected.tolist())):
+            row = cells[i * k:(i + 1) * k]
+            if extra is not None:
+                row += extra[i * 6:(i + 1) * 6]
+            lines.append(f"{head}{rid},{int(d)},{','.join(row)}\r\n")
+        self.fh.write("".join(lines))   # one call: an interrupt never leaves half a frame
         self._written()
 
 

@@ -1,14 +1,12 @@
 """Blobs of one colour class, found in many patches at once.
 
 Patches of equal size are stacked into one mosaic image, one patch under the
-other with a blank row between, so one ``cv2.connectedComponentsWithStats`` call
+other with a blank (spacer) row between, so one ``cv2.connectedComponentsWithStats`` call
 labels the blobs of every patch (one patch per robot bar, or per colour class
 of a full-frame search) and each blob knows its patch from its row.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -18,9 +16,6 @@ Frame = NDArray[np.uint8]       # (H, W, 3) BGR
 Patches = NDArray[np.uint8]     # (b, h, w, 3) BGR
 Points = NDArray[np.float64]    # (m, 2) u, v px
 
-_KERNEL = np.ones((3, 3), np.uint8)
-
-
 def patch_origins(centres: Points, side: int, size: tuple[int, int]) -> NDArray[np.intp]:
     """Top-left corners (b, 2) of `side`-px square patches centred near `centres`,
     moved inside a frame of `size` (width, height) so that none is cut."""
@@ -29,16 +24,22 @@ def patch_origins(centres: Points, side: int, size: tuple[int, int]) -> NDArray[
 
 
 def gather(frame: Frame, origins: NDArray[np.intp], side: int) -> Patches:
-    """The patches at `origins` (b, 2), copied in one indexing call, as (b, side
-    + 1, side, 3): a zero spacer row under each keeps stacked patches apart in
-    a mosaic."""
+    """The patches at `origins` (b, 2), copied in one indexing call, as (b,
+    side, side, 3)."""
     frame = np.ascontiguousarray(frame)
     h, w = frame.shape[:2]
     s0, s1, s2 = frame.strides
     win = np.ndarray((h - side + 1, w - side + 1, side, side, 3), np.uint8, frame,
                      strides=(s0, s1, s0, s1, s2))     # every window, as a view
-    out = np.zeros((len(origins), side + 1, side, 3), np.uint8)
-    out[:, :side] = win[origins[:, 1], origins[:, 0]]
+    return win[origins[:, 1], origins[:, 0]]
+
+
+def spaced(patches: NDArray, dtype=None) -> NDArray:
+    """(b, h, w, ...) patches as (b, h + 1, w, ...) with a zero spacer row under
+    each, which keeps them apart when stacked into a mosaic (in `dtype`)."""
+    out = np.empty((patches.shape[0], patches.shape[1] + 1) + patches.shape[2:], dtype or patches.dtype)
+    out[:, :-1] = patches
+    out[:, -1] = 0
     return out
 
 
@@ -50,34 +51,39 @@ def mosaic(masks: NDArray) -> NDArray[np.uint8]:
     return m.reshape(b * h1, w)
 
 
-@dataclass(frozen=True)
 class Blobs:
-    """Connected components of a mosaic of `h`-row patches."""
+    """Connected components of a mosaic of patches of `h` rows (+ a spacer row);
+    `patch`, `area` and `centroid` are computed once, the bounding boxes and
+    extents on demand (the tracked path needs them for its chosen blobs only)."""
 
-    labels: NDArray             # (b (h + 1), w) int: 0 background, k + 1 for blob k
-    patch: NDArray[np.intp]     # (m,) which patch
-    area: NDArray[np.float64]   # (m,) px
-    centroid: Points            # (m, 2) u, v inside its patch
-    extent: NDArray[np.float64]  # (m,) longer side of the bounding box, px
-    box: NDArray[np.intp]       # (m, 4) first and last column and row inside its patch
+    __slots__ = ("labels", "stats", "rows", "patch", "area", "centroid")
+
+    def __init__(self, labels: NDArray, stats: NDArray[np.int32], centroids: Points, h: int):
+        self.labels = labels            # (b (h + 1), w) int: 0 background, k + 1 for blob k
+        self.stats = stats              # (m, 5) OpenCV's left, top, width, height, area
+        self.rows = h + 1               # rows of a patch in the mosaic
+        self.patch = stats[:, cv2.CC_STAT_TOP] // (h + 1)     # (m,) which patch
+        self.area = stats[:, cv2.CC_STAT_AREA].astype(float)  # (m,) px
+        centroids[:, 1] -= self.patch * (h + 1.0)
+        self.centroid = centroids       # (m, 2) u, v inside its patch
+
+    def extent(self, k: NDArray[np.intp] | slice = slice(None)) -> NDArray[np.float64]:
+        """Longer side of the bounding box of blobs `k`, px."""
+        return self.stats[k, 2:4].max(axis=-1).astype(float)
+
+    def box(self, k: NDArray[np.intp] | slice = slice(None)) -> NDArray[np.intp]:
+        """(len(k), 4) first and last column and row of blobs `k` inside their patch."""
+        x, y, w, h = self.stats[k, :4].astype(np.intp).T
+        y = y - self.patch[k] * self.rows
+        return np.stack([x, x + w - 1, y, y + h - 1], axis=1)
 
 
 def blobs(masks: NDArray, small: bool = True) -> Blobs:
     """Label the blobs of (b, h + 1, w) masks (last row a spacer) in one pass;
     `small`: fewer than 65535 blobs (16-bit labels, several times faster)."""
-    h = masks.shape[1] - 1
     _, labels, stats, cents = cv2.connectedComponentsWithStats(
         mosaic(masks), connectivity=8, ltype=cv2.CV_16U if small else cv2.CV_32S)
-    stats = stats[1:].astype(np.intp)
-    x, y, w, hh = (stats[:, k] for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
-                                         cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
-    patch = y // (h + 1)
-    centroid = cents[1:].copy()
-    centroid[:, 1] -= patch * (h + 1.0)
-    y = y - patch * (h + 1)
-    box = np.stack([x, x + w - 1, y, y + hh - 1], axis=1)
-    return Blobs(labels, patch, stats[:, cv2.CC_STAT_AREA].astype(float), centroid,
-                 np.maximum(w, hh).astype(float), box)
+    return Blobs(labels, stats[1:], cents[1:], masks.shape[1] - 1)
 
 
 def second_moments(b: Blobs) -> NDArray[np.float64]:
@@ -113,24 +119,44 @@ def nearest(b: Blobs, targets: Points, max_dist: float, area_lo: NDArray,
     return chosen
 
 
+def grow(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """A (rows, w) mask grown by one pixel (3 x 3 dilation, nothing from
+    beyond the edges), by shifts of the flat mask: as ``cv2.dilate`` with a 3 x
+    3 kernel, without its row-by-row cost on narrow mosaics."""
+    rows, w = mask.shape
+    flat = mask.ravel()
+    across = flat.copy()
+    across[1:] |= flat[:-1]
+    across[:-1] |= flat[1:]
+    grid = across.reshape(rows, w)          # the first and last columns took the next rows' ends: redo them
+    np.logical_or(mask[:, 0], mask[:, 1], out=grid[:, 0])
+    np.logical_or(mask[:, -1], mask[:, -2], out=grid[:, -1])
+    out = across.copy()
+    out[w:] |= across[:-w]
+    out[:-w] |= across[w:]
+    return out.reshape(rows, w)
+
+
 def soft_centroids(b: Blobs, chosen: NDArray[np.intp], pixels: Patches, directions: NDArray,
-                   levels: NDArray, exclude: NDArray | None = None) -> tuple[Points, NDArray[np.float32]]:
-    """Sub-pixel centroids (b, 2) inside each patch of its chosen blob, and the
-    pixel weights (b, (h + 1) w). The support is the blob grown by one pixel;
+                   levels: NDArray, keep: NDArray | None = None) -> tuple[Points, NDArray[np.float32]]:
+    """Sub-pixel centroids (b, 2) inside each patch (b, h, w, 3) of its chosen
+    blob, and the pixel weights (b, (h + 1) w) (a zero spacer row under each
+    patch, as in the mosaic). The support is the blob grown by one pixel;
     each pixel weighs its colour's projection on the patch's class direction
     (b, 3) minus the background's projection `levels` (b,), which is
     proportional to the bar's coverage of an anti-aliased pixel, so edge pixels
-    count by the part of them the bar covers. `exclude` (b, h + 1, w) takes
-    pixels out of the support (those of another class: a touching mark)."""
-    npatch, h1, w = pixels.shape[:3]
+    count by the part of them the bar covers. Where `keep` (b, h, w) is False,
+    pixels are left out of the support (those of another class: a touching mark)."""
+    npatch, h, w = pixels.shape[:3]
+    h1 = h + 1
     # label k + 1 of blob k; -1 (65535 in 16-bit labels, of which there are fewer) matches none
     target = np.where(chosen >= 0, chosen + 1, -1).astype(b.labels.dtype)
-    support = b.labels.reshape(npatch, h1, w) == target[:, None, None]
-    support = cv2.dilate(support.view(np.uint8).reshape(npatch * h1, w), _KERNEL).reshape(npatch, h1, w)
-    support[:, -1] = 0
-    if exclude is not None:
-        support[exclude] = 0
-    weights = (pixels.reshape(npatch, h1 * w, 3).astype(np.float32)
+    support = grow((b.labels.reshape(npatch, h1, w) == target[:, None, None]).reshape(npatch * h1, w))
+    support = support.reshape(npatch, h1, w)
+    support[:, -1] = False
+    if keep is not None:
+        support[:, :-1] &= keep
+    weights = (spaced(pixels, np.float32).reshape(npatch, h1 * w, 3)
                @ directions.astype(np.float32, copy=False)[:, :, None])[:, :, 0]
     weights -= levels.astype(np.float32)[:, None]
     weights *= support.reshape(npatch, h1 * w)

@@ -7,7 +7,9 @@ every other class and to the grey point, within `radius`, and its brightest
 channel reaches `min_value` (dark body, shadows and grey floor are class 0).
 The rule is evaluated once per quantised colour into a lookup table (5 bits per
 channel: 32 KB, cache-resident; RoboCup's SSL-Vision uses the same scheme), so
-classifying a pixel is one table read whatever the number of classes.
+classifying a pixel is one table read whatever the number of classes; the read
+goes through the pixel's BGR565 code (one OpenCV conversion), which names the
+same cell.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import functools
 from dataclasses import dataclass
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -199,17 +202,30 @@ def _lut(classes: ColourClasses, clutter: bool) -> Lut:
     return table
 
 
-def lut_index(pixels: Image) -> NDArray[np.uint16]:
-    """Quantised BGR index of (..., 3) uint8 pixels into a :meth:`ColourClasses.lut`."""
-    q = pixels >> _SHIFT
-    idx = q[..., 0].astype(np.uint16)
-    idx <<= BITS
-    idx |= q[..., 1]
-    idx <<= BITS
-    idx |= q[..., 2]
-    return idx
+# A lookup table's cell of a pixel is b5 << 10 | g5 << 5 | r5 (each channel's top 5 bits).
+# OpenCV's BGR565 code of the pixel (one SIMD pass: blue's top 5 bits lowest, then green's
+# top 6, red's top 5) names the same cell: g5 is the top 5 of its 6 green bits
+_CODE = np.arange(1 << 16)
+_CELL_OF_565 = (((_CODE & 31) << 10) | (((_CODE >> 6) & 31) << 5) | (_CODE >> 11)).astype(np.intp)
+_BY_565: dict[int, tuple[Lut, Lut]] = {}
+
+
+def _lut565(lut: Lut) -> Lut:
+    """`lut` indexed by BGR565 codes (64 KB); kept for read-only tables (those of
+    :meth:`ColourClasses.lut`), made anew for a writable one."""
+    if lut.flags.writeable:
+        return lut.take(_CELL_OF_565)
+    hit = _BY_565.get(id(lut))
+    if hit is None or hit[0] is not lut:
+        if len(_BY_565) >= 64:
+            _BY_565.clear()
+        hit = _BY_565[id(lut)] = (lut, lut.take(_CELL_OF_565))
+    return hit[1]
 
 
 def classify(pixels: Image, lut: Lut) -> NDArray[np.uint8]:
-    """Class number of every pixel of (..., 3) BGR uint8 `pixels`."""
-    return lut.take(lut_index(pixels))
+    """Class number of every pixel of (..., 3) BGR uint8 `pixels`, looked up by
+    its BGR565 code (``cv2.cvtColor``): two passes over the pixels."""
+    image = pixels.reshape(-1, pixels.shape[-2] if pixels.ndim >= 3 else 1, 3)
+    code = cv2.cvtColor(image, cv2.COLOR_BGR2BGR565).view(np.uint16)
+    return _lut565(lut).take(code).reshape(pixels.shape[:-1])

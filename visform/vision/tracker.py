@@ -58,6 +58,7 @@ is; avoid reversed twins in marker sets where that matters.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -185,6 +186,7 @@ class Tracker:
         self.travel = np.zeros(n)                # px driven along the heading since acquisition
         self._nan_bars, self._nan_meas = np.full((n, 2, 2), np.nan), np.full((n, 4), np.nan)
         self._log_tol, self._turn_gate = np.log1p(params.spacing_tol), np.radians(params.turn_gate_deg)
+        self._short = max(params.whole_fraction, params.hidden_fraction)   # bar area fractions worth a look
 
     # -- per frame --------------------------------------------------------------------------
     def update(self, frame: Frame) -> Detections:
@@ -193,13 +195,14 @@ class Tracker:
             raise ValueError(f"expected a {self.size[0]}x{self.size[1]} BGR uint8 frame, "
                              f"got shape {frame.shape} {frame.dtype}")
         p = self.params
-        found = np.zeros(self.n, bool)
-        bars = self._nan_bars.copy()
-        meas = self._nan_meas.copy()
-
         # robots seen last frame, with a learned marker geometry (a marker first seen
         # partly hidden or cut by the edge has none yet: it is searched for again)
         idx = np.flatnonzero(self.tracked & np.isfinite(self.geom).all(axis=1))
+        everyone = len(idx) == self.n           # the usual frame: all tracked, rows need no scatter
+        if not everyone:
+            found = np.zeros(self.n, bool)
+            bars = self._nan_bars.copy()
+            meas = self._nan_meas.copy()
         if len(idx):
             pred = self.pose[idx] + self.rate[idx]
             g = self.geom[idx]
@@ -216,7 +219,10 @@ class Tracker:
             if self.roi is not None:
                 ok &= self._in_roi((b[:, 0] + b[:, 1]) / 2)
                 b[~ok] = np.nan
-            found[idx], bars[idx], meas[idx] = ok, b, mm
+            if everyone:
+                found, bars, meas = ok, b, mm
+            else:
+                found[idx], bars[idx], meas[idx] = ok, b, mm
             if len(self._same[0]):
                 clash = self._clashes(bars, found)
                 found &= ~clash
@@ -257,13 +263,14 @@ class Tracker:
         extent), heading and gates: ok (m,), bars (m, 2, 2), geometry (m, 4)."""
         p = self.params
         m = len(robots)
-        side = int(min(np.ceil(np.max(geom[:, 3]) + 2 * margin) // 2 * 2 + 1, min(self.size) - 1))
+        side = min(math.ceil(float(geom[:, 3].max()) + 2 * margin) // 2 * 2 + 1, min(self.size) - 1)
         flat = targets.reshape(-1, 2)
         origins = bl.patch_origins(flat, side, self.size)
         pixels = bl.gather(frame, origins, side)
         cls = self.cls[robots].ravel()
         classes = classify(pixels, self.lut)
-        mask = classes == cls[:, None, None]
+        mask = np.zeros((2 * m, side + 1, side), bool)        # a spacer row under each patch
+        np.equal(classes, cls[:, None, None], out=mask[:, :side])
         found = bl.blobs(mask)
         a = geom[:, 1:3].ravel()
         chosen = bl.nearest(found, flat - origins, margin + 1.0, p.area_lo * a - 2.0, p.area_hi * a + 4.0)
@@ -283,12 +290,12 @@ class Tracker:
             ok &= body.max(axis=1) < p.body_dark * px[:2 * m].max(axis=1).reshape(m, 2).min(axis=1)
         else:       # no body to check; grey and dark surroundings weigh ~0; a touching mark's pixels none
             soft, weights = bl.soft_centroids(found, chosen, pixels, dirs, np.zeros(2 * m),
-                                              (classes != 0) & ~mask)
+                                              (classes == 0) | mask[:, :side])
         soft += origins
         area = np.where(have, found.area[c], np.nan).reshape(m, 2)
         edge = bool((origins == 0).any() or (origins == np.subtract(self.size, side)).any())
         if edge:        # a patch at the frame's edge: bars cut by it
-            box = found.box[c] + np.repeat(origins, 2, axis=1)
+            box = found.box(c) + np.repeat(origins, 2, axis=1)
             cut = (have & ((box[:, 0] <= 0) | (box[:, 2] <= 0) | (box[:, 1] >= self.size[0] - 1)
                            | (box[:, 3] >= self.size[1] - 1))).reshape(m, 2)
             ok &= ~cut.all(axis=1)
@@ -303,33 +310,36 @@ class Tracker:
         # partner's axis and the learned spacing
         learned = self.geom[robots]
         frac = area / np.where(np.isfinite(learned[:, 1:3]), learned[:, 1:3], area)
-        damaged = (frac < p.whole_fraction) & (frac < 0.9 * frac[:, ::-1])
+        partial = None                          # (m,) robots whose marker is partly seen, if any
+        if (frac < self._short).any():          # some bar smaller than whole (the usual frame: none)
+            damaged = (frac < p.whole_fraction) & (frac < 0.9 * frac[:, ::-1])
+            if edge:
+                damaged &= ~cut
+            ok &= ~(frac < p.hidden_fraction).all(axis=1)
+            partial = damaged.any(axis=1)
+            one = np.flatnonzero(partial & ~damaged.all(axis=1) & ok & np.isfinite(learned[:, 0])) \
+                if partial.any() else ()
+            if len(one) and not self._rebuild:      # a disc has no axis to rebuild it from: kept if mostly seen
+                ok[one] &= frac[one].min(axis=1) >= p.hidden_fraction
+            elif len(one):
+                b = damaged[one].argmax(axis=1)
+                pc, pp = 2 * one + b, 2 * one + 1 - b
+                across = _axis(weights[pp], side) + np.pi / 2
+                normal = np.column_stack([np.cos(across), np.sin(across)])
+                sign = np.where(np.einsum("kc,kc->k", soft[pc] - soft[pp], normal) < 0, -1.0, 1.0)
+                soft[pc] = soft[pp] + (sign * learned[one, 0])[:, None] * normal
         if edge:
-            damaged &= ~cut
-        ok &= ~(frac < p.hidden_fraction).all(axis=1)
-        partial = damaged.any(axis=1)
-        one = np.flatnonzero(partial & ~damaged.all(axis=1) & ok & np.isfinite(learned[:, 0])) \
-            if partial.any() else ()
-        if len(one) and not self._rebuild:      # a disc has no axis to rebuild it from: kept if mostly seen
-            ok[one] &= frac[one].min(axis=1) >= p.hidden_fraction
-        elif len(one):
-            b = damaged[one].argmax(axis=1)
-            pc, pp = 2 * one + b, 2 * one + 1 - b
-            across = _axis(weights[pp], side) + np.pi / 2
-            normal = np.column_stack([np.cos(across), np.sin(across)])
-            sign = np.where(np.einsum("kc,kc->k", soft[pc] - soft[pp], normal) < 0, -1.0, 1.0)
-            soft[pc] = soft[pp] + (sign * learned[one, 0])[:, None] * normal
-        if edge:
-            partial |= cut.any(axis=1)
+            partial = cut.any(axis=1) if partial is None else partial | cut.any(axis=1)
         bars = soft.reshape(m, 2, 2)
         fb = bars[:, 0] - bars[:, 1]
         spacing = np.hypot(fb[:, 0], fb[:, 1])
         ok &= ((np.abs(np.log(spacing / geom[:, 0])) <= log_tol)
                & (np.abs(wrap(np.arctan2(fb[:, 1], fb[:, 0]) - heading)) <= turn_gate))
         bars[~ok] = np.nan
-        extent = np.where(have, found.extent[c], np.nan).reshape(m, 2).max(axis=1)
+        extent = np.where(have, found.extent(c), np.nan).reshape(m, 2).max(axis=1)
         geometry = np.concatenate([spacing[:, None], area, extent[:, None]], axis=1)
-        geometry[partial] = np.nan           # nothing to learn from a partly seen marker
+        if partial is not None:
+            geometry[partial] = np.nan       # nothing to learn from a partly seen marker
         return ok, bars, geometry
 
     def _clashes(self, bars: Bars, found: Mask) -> Mask:
@@ -391,7 +401,8 @@ class Tracker:
         barea = b.area * (s * s)
         fill = barea / np.maximum(12.0 * np.sqrt(ev[:, 0] * ev[:, 1]), 1e-9)
         hs, ws = small.shape
-        edge = (b.box[:, 0] <= 0) | (b.box[:, 1] >= ws - 1) | (b.box[:, 2] <= 0) | (b.box[:, 3] >= hs - 1)
+        box = b.box()
+        edge = (box[:, 0] <= 0) | (box[:, 1] >= ws - 1) | (box[:, 2] <= 0) | (box[:, 3] >= hs - 1)
         keep = (barea >= amin) & ((b.area < 15) | edge | ((fill > 0.6) & (fill < 1.4)))
         if not self.bars:
             keep &= barea <= amax
@@ -467,7 +478,7 @@ class Tracker:
         side = int(min(np.ceil(np.max(half) * 2 * np.sqrt(2)) // 2 * 2 + 3, min(self.size) - 1))
         mid = (ci + cj) / 2
         origins = bl.patch_origins(mid, side, self.size)
-        cls = classify(bl.gather(frame, origins, side), self.lut)       # (q, side + 1, side)
+        cls = bl.spaced(classify(bl.gather(frame, origins, side), self.lut))   # (q, side + 1, side)
         marks = ((cls != 0) & (cls != CLUTTER)).view(np.uint8)
         rim = cv2.dilate(marks.reshape(-1, side), _RIM).reshape(cls.shape)
         along = (d / spacing[:, None])[:, None, :]
