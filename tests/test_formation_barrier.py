@@ -141,6 +141,19 @@ def test_head_on_pair_sidesteps_to_the_right_and_passes():
     assert u[0, 1] < 0 < u[1, 1]        # robot 1 (heading +x) steps to -y, robot 2 (heading -x) to +y
 
 
+def test_a_wall_slows_a_robot_heading_into_it():
+    """0.1 m from the wall, D/2 = 0.075 m: the wall's row allows gamma (0.1 - D/2)
+    = 0.05 m/s towards it; far from every wall the reference passes (the wall
+    rows are only filled in while a robot is near one)."""
+    f = BarrierFilter(2, D, GAMMA, [-0.6, 0.6, -0.6, 0.6], sidestep_gain=0.0)
+    far = np.array([[0.0, -0.3], [0.0, 0.3]])
+    ref = np.array([[-0.08, 0.0], [0.0, 0.0]])
+    np.testing.assert_array_equal(f.filter(far, ref, V)[0], ref)
+    near = np.array([[-0.5, -0.3], [0.0, 0.3]])
+    u, _ = f.filter(near, ref, V)
+    np.testing.assert_allclose(u, [[-GAMMA * (0.1 - D / 2), 0.0], [0.0, 0.0]], atol=1e-9)
+
+
 def test_a_pair_measured_inside_the_distance_is_pushed_apart():
     """A live run's robots start where they are: 0.8 D apart and told to stay,
     the rows ask for gamma (D - d) of opening speed, shared between the two."""

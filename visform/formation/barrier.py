@@ -228,12 +228,13 @@ class RowsPattern:
     csc_order: NDArray[np.int64]
     indices: NDArray[np.int64]
     indptr: NDArray[np.int64]
+    near_wall: bool = True            # False: no wall bound can bind, the box rows stay the octagon's
 
     def __post_init__(self):
         self._w = np.zeros(len(self.indptr))       # w and the dummy column's 0, for products
 
     @classmethod
-    def build(cls, n: int, p, reach: float, pairs, obs_pairs) -> "RowsPattern":
+    def build(cls, n: int, p, reach: float, pairs, obs_pairs, near_wall: bool = True) -> "RowsPattern":
         m_p, m_o = len(pairs), len(obs_pairs)
         m = 4 * n + m_p + m_o
         dummy = 2 * n
@@ -248,23 +249,25 @@ class RowsPattern:
             vals[rows, 0], vals[rows, 1] = r2, sign * r2
         cols[4 * n:4 * n + m_p] = np.stack([2 * i, 2 * i + 1, 2 * j, 2 * j + 1], 1)
         cols[4 * n + m_p:, 0], cols[4 * n + m_p:, 1] = 2 * robot, 2 * robot + 1
-        lower = np.concatenate([np.zeros(2 * n), np.full(2 * n, -OCTAGON), np.zeros(m_p + m_o)])
-        upper = np.concatenate([np.zeros(2 * n), np.full(2 * n, OCTAGON), np.full(m_p + m_o, np.inf)])
+        lower = np.concatenate([np.full(4 * n, -OCTAGON), np.zeros(m_p + m_o)])
+        upper = np.concatenate([np.full(4 * n, OCTAGON), np.full(m_p + m_o, np.inf)])
         flat_cols = cols.ravel()
         used = np.nonzero(flat_cols != dummy)[0]
         row_of = used // 4
         order = used[np.lexsort((row_of, flat_cols[used]))]     # CSC: by column, then row
         indptr = np.concatenate([[0], np.cumsum(np.bincount(flat_cols[used], minlength=2 * n))])
-        return cls(pairs, obs_pairs, p, reach, cols, vals, lower, upper, order, order // 4, indptr)
+        return cls(pairs, obs_pairs, p, reach, cols, vals, lower, upper, order, order // 4, indptr, near_wall)
 
     def fill(self, geo: Geometry, v_scale, lo, hi, distance: float, gamma: float) -> None:
-        """This step's coefficients and bounds."""
-        n2 = len(lo.ravel())
+        """This step's coefficients and bounds (lo, hi (n, 2) of w from the walls
+        and the octagon's box; None: the box alone, as built)."""
+        n2 = 2 * len(v_scale)
         m_p = len(geo.i)
         first = 2 * n2
         self.vals[first:first + m_p] = pair_values(geo, v_scale)
         self.vals[first + m_p:, :2] = geo.obs_nrm * v_scale[geo.robot, None]
-        self.lower[:n2], self.upper[:n2] = lo.ravel(), hi.ravel()
+        if lo is not None:
+            self.lower[:n2], self.upper[:n2] = lo.ravel(), hi.ravel()
         self.lower[first:first + m_p], self.lower[first + m_p:] = lower_bounds(geo, distance, gamma)
 
     def products(self, w: NDArray) -> NDArray:
@@ -399,7 +402,7 @@ class BarrierFilter:
         pat = self._rows_pattern(p, 2.0 * float(vs.max()) / g)
         geo = self.last_geometry = geometry(p, pat.pairs, self.obstacles, pat.obs_pairs)
         w_ref = sidestep(w_ref, geo, D, self.band, self.sidestep_gain)
-        lo, hi = wall_bounds(p, self.arena, D / 2, g, vs)
+        lo, hi = wall_bounds(p, self.arena, D / 2, g, vs) if pat.near_wall else (None, None)
         pat.fill(geo, vs, lo, hi, D, g)
         stopped = np.zeros(n, dtype=bool)
         w0 = w_ref.ravel()
@@ -457,7 +460,10 @@ class BarrierFilter:
         pairs = near_pairs(p, D + reach + self.hysteresis)
         dist = obstacle_distances(p, self.obstacles)[0] if self.obstacles.count else np.zeros((n, 0))
         obs_pairs = np.argwhere(dist < D / 2 + reach / 2 + self.hysteresis).astype(np.int64).reshape(-1, 2)
-        self._pattern = RowsPattern.build(n, p.copy(), reach, pairs, obs_pairs)
+        near_wall = self.arena is not None and bool(         # a wall's bound binds only within D/2 + reach/2
+            np.min(np.concatenate([p - self.arena[[0, 2]], self.arena[[1, 3]] - p]))
+            < D / 2 + reach / 2 + self.hysteresis)
+        self._pattern = RowsPattern.build(n, p.copy(), reach, pairs, obs_pairs, near_wall)
         self._active = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool))
         self._prob = None
         return self._pattern
