@@ -159,3 +159,12 @@ def test_formation_22_scenario_is_the_stated_ring_and_converges(tmp_path):
     # it forms: the error norm ends under 1 mm (as paper-sim1's test asks of sim 1)
     r = loop.run(s, tmp_path, video=False, progress=False)
     assert r.summary["error_norm_final"] < 1e-3 < r.summary["error_norm_initial"]
+
+
+def test_only_takes_comma_separated_names():
+    import visform.apps.bench.cases  # noqa: F401  (registers the cases)
+    from visform.apps.bench.harness import CASES, select
+
+    both = select("control_step.n30,stage.log")
+    assert both == [n for n in CASES if "control_step.n30" in n or "stage.log" in n]
+    assert "control_step.n300" in both and "stage.log.n100" in both and "stage.physics" not in both

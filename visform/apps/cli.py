@@ -219,7 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="the performance suite")
     bench.add_argument("--quick", action="store_true", help="short runs (under a minute)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
-    bench.add_argument("--only", metavar="NAME", help="run only the benchmarks whose name contains NAME")
+    bench.add_argument("--only", metavar="NAME[,NAME...]",
+                       help="run only the benchmarks whose name contains NAME (any of several, comma-separated)")
     bench.add_argument("--markdown", nargs="?", const="", metavar="FILE.json",
                        help="print the table as Markdown; given a saved --json output, render it without measuring")
     bench.set_defaults(handler="visform.apps.bench:bench_command")

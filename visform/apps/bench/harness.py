@@ -269,7 +269,9 @@ class Results:
 
 
 def select(only: str | None) -> list[str]:
-    names = [n for n in CASES if only is None or only in n]
+    """The cases whose name contains `only`, or any of its comma-separated parts."""
+    parts = None if only is None else [p for p in only.split(",") if p]
+    names = [n for n in CASES if parts is None or any(p in n for p in parts)]
     if not names:
         raise InputError(f"--only {only}: no benchmark matches; names: {', '.join(CASES)}")
     return names
