@@ -805,7 +805,7 @@ for _n in SCALE_N:
     _scale_case(_n)
 
 LOG_N = 100
-LOG_VARIANTS = (("csv", 1), ("npz", 1), ("csv", 5))   # (format, every k-th step)
+LOG_VARIANTS = (("csv", 1), ("npz", 1), ("csv", 5), ("npz", 2))   # (format, every k-th step)
 
 
 @case("log_share.n100")
