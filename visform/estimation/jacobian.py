@@ -249,18 +249,16 @@ class JacobianEstimator:
         out = ok & ~inside
         self.quiet = np.where(out, 0, self.quiet + ok)
         episode = self.quiet < self.hold_samples
-        if not (self._episodes or np.count_nonzero(episode)):
-            # no episode open or just closed (so no outlier either): the plain RLS step, the
-            # episode's state stays zero
-            lam_in = np.where(ok, lam, 1.0)
-            self.sxx = lam_in * self.sxx + np.where(ok, x * x, 0.0)
-            self.sxy = lam_in * self.sxy + np.where(ok, x * y, 0.0)
-            return self.sxy / self.sxx
-        self._episodes = bool(np.count_nonzero(episode))
         use = ok & ~episode
         lam_in = np.where(use, lam, 1.0)
         self.sxx = lam_in * self.sxx + np.where(use, x * x, 0.0)
         self.sxy = lam_in * self.sxy + np.where(use, x * y, 0.0)
+        open_now = bool(np.count_nonzero(episode))
+        if not (self._episodes or open_now):
+            # no episode open or just closed (so no outlier either): the plain RLS step is
+            # all, the episode's state stays zero
+            return self.sxy / self.sxx
+        self._episodes = open_now
         in_ep = ok & episode
         self.cxx = np.where(episode, np.where(in_ep, lam * self.cxx + x * x, self.cxx), 0.0)
         self.cxy = np.where(episode, np.where(in_ep, lam * self.cxy + x * y, self.cxy), 0.0)
