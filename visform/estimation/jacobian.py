@@ -264,10 +264,10 @@ class JacobianEstimator:
         self.cxy = np.where(episode, np.where(in_ep, lam * self.cxy + x * y, self.cxy), 0.0)
         self.episode_len = np.where(episode, self.episode_len + in_ep, 0)
         self.rejected += int(np.count_nonzero(out))
+        cand = self.cxy / np.where(self.cxx > 0, self.cxx, 1.0)
+        fits = np.where(in_ep, self._inside_gate(cand, x, y), False)
+        self.episode_fit = np.where(episode, lam * self.episode_fit + in_ep * (fits - self.episode_fit), 0.0)
         if np.count_nonzero(self.episode_len >= self.rearm_samples):
-            cand = self.cxy / np.where(self.cxx > 0, self.cxx, 1.0)
-            fits = np.where(in_ep, self._inside_gate(cand, x, y), False)
-            self.episode_fit = np.where(episode, lam * self.episode_fit + in_ep * (fits - self.episode_fit), 0.0)
             rearm = ((self.episode_len >= self.rearm_samples) & (self.episode_fit >= 0.8)
                      & (np.abs(cand) >= self.lo) & (np.abs(cand) <= self.hi))
             rearm[:, 0] &= cand[:, 0] > 0                  # J_v stays positive
@@ -276,9 +276,6 @@ class JacobianEstimator:
             self.quiet = np.where(rearm, self.hold_samples, self.quiet)
             self.episode_len = np.where(rearm, 0, self.episode_len)
             self.rearmed += int(rearm.sum())
-        else:
-            self.episode_fit = np.where(episode, lam * self.episode_fit + in_ep * (
-                self._inside_gate(self.cxy / np.where(self.cxx > 0, self.cxx, 1.0), x, y) - self.episode_fit), 0.0)
         return self.sxy / self.sxx
 
     def _inside_gate(self, J: NDArray, x: NDArray, y: NDArray) -> NDArray:
