@@ -61,7 +61,7 @@ from visform.formation.law import reference_velocity_from_error
 from visform.report.overlay import draw_overlay, open_writer
 from visform.sim import scenario as scenarios
 from visform.sim.controller import ReferenceFilter, SeedController
-from visform.sim.loop import ClosedLoop, Observed, build_parts
+from visform.sim.loop import ClosedLoop, Observed, build_parts, planned_steps
 from visform.sim.scenario import Scenario
 from visform.sim.sensing import Measurement
 
@@ -127,7 +127,7 @@ class FormationEnv(gym.Env):
         self.log_dir = None if log_dir is None else Path(log_dir)
         self.reference_filter = reference_filter
         self.metadata = {**self.metadata, "render_fps": 1.0 / s.timing.control_dt}
-        self.steps = int(round(s.timing.duration / s.timing.control_dt))
+        self.steps = planned_steps(s)
         n, u_max = s.n, s.controller.u_max
         if action == "voltages":
             self.action_space = spaces.Box(-u_max, u_max, (n, 2), np.float64)

@@ -11,10 +11,11 @@ arrays, one float64 array per column, named as the CSV's header, NaN where
 the CSV is empty; ``np.load(path)["x1"]``). Live runs (no truth: those
 columns empty) add TIMING_COLUMNS at the end: the frame's capture time and
 the send time of its commands on the monotonic clock (s), and the processing
-latency between them (ms), whose rows go to disk a block at
-a time (at most BLOCK_BYTES of numbers or FLUSH_S of wall time) and become
-the zip when the log is closed. ``every = k`` writes every k-th control step
-only.
+latency between them (ms). The npz's rows go to disk a block at a time (at
+most BLOCK_BYTES of numbers or FLUSH_S of wall time), each column straight
+into its place in the zip, laid out for the rows the run plans
+(:mod:`visform.io.npz_columns`): written once, finished at close. ``every =
+k`` writes every k-th control step only.
 
 Nothing grows with the run's length: the summary's figures (initial and final
 error norm, settle time, largest voltage, frames coasted and stopped) are
@@ -25,16 +26,15 @@ by two when full.
 
 from __future__ import annotations
 
-import io
 import math
-import os
 import time
-import zipfile
 from math import isfinite
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from visform.io.npz_columns import NpzColumns
 
 TIMING_COLUMNS = ("t_capture", "latency_ms", "t_send")   # live runs: monotonic s, ms, monotonic s
 
@@ -43,7 +43,6 @@ BLOCK_BYTES = 1 << 22     # numbers kept before a block is summarised and writte
 FLUSH_S = 0.5             # wall seconds after which a block is written anyway
 HISTORY_BYTES = 1 << 24   # the bounded history's budget (16 MB)
 HISTORY_ROWS = 4096       # ... and its row cap: full rate for runs up to 4096 steps
-ZIP_TIME = (1980, 1, 1, 0, 0, 0)   # the members' time stamp in log.npz (the zip's earliest)
 
 
 def log_header(n: int) -> list[str]:
@@ -83,54 +82,30 @@ class CsvSink:
 
 
 class NpzSink:
-    """log.npz: blocks are appended column-major to ``log.npz.part`` as they
-    come (transposed into one buffer kept for the run); closing turns the part
-    file into the zip, one ``.npy`` array per column streamed from it (sizes
-    known up front, one header for all), and removes it."""
+    """log.npz: each block's columns, transposed a few at a time (into a small
+    buffer kept for the run, so that they are written while in cache), go
+    in place into the zip (:class:`NpzColumns`), laid out for the rows the
+    run plans."""
 
-    def __init__(self, path: Path, columns: list[str], rows: int):
-        """`rows`: the most rows a block has."""
-        self.path, self.columns = path, columns
-        self.part = path.with_name(path.name + ".part")
-        self._fh = open(self.part, "wb")
-        self._blocks: list[tuple[int, int]] = []     # (offset, rows) of each block in the part file
-        self._rows = 0
-        self._t = np.empty(rows * len(columns))      # the block, column-major
+    CHUNK_BYTES = 1 << 18     # transposed columns written at a time (fits in a core's cache)
+
+    def __init__(self, path: Path, columns: list[str], rows: int, planned: int):
+        """`rows`: the most rows a block has; `planned`: the rows the run will write."""
+        self._zip = NpzColumns(path, columns, planned)
+        self._chunk = max(1, self.CHUNK_BYTES // (8 * rows))
+        self._t = np.empty(self._chunk * rows)
 
     def write(self, block: np.ndarray) -> None:
-        m = len(block)
-        self._blocks.append((self._fh.tell(), m))
-        cols = self._t[:m * len(self.columns)].reshape(len(self.columns), m)
-        np.copyto(cols, block.T)
-        self._fh.write(cols.data)
-        self._fh.flush()
-        self._rows += m
+        m, k = block.shape
+        for j in range(0, k, self._chunk):
+            part = block[:, j:j + self._chunk]
+            cols = self._t[:m * part.shape[1]].reshape(part.shape[1], m)
+            np.copyto(cols, part.T)
+            self._zip.write(cols, first=j)
+        self._zip.advance(m)
 
     def close(self) -> None:
-        self._fh.close()
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        head = io.BytesIO()
-        np.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False,
-                                                    "shape": (self._rows,)})
-        header = head.getvalue()
-        # columns in groups of about BLOCK_BYTES of the whole log: one read per block and group
-        group = max(1, BLOCK_BYTES // max(1, 8 * self._rows))
-        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as z, open(self.part, "rb") as f:
-            for j0 in range(0, len(self.columns), group):
-                cols = self.columns[j0:j0 + group]
-                pieces = []
-                for offset, rows in self._blocks:
-                    f.seek(offset + 8 * j0 * rows)
-                    pieces.append(np.frombuffer(f.read(8 * len(cols) * rows)).reshape(len(cols), rows))
-                data = np.concatenate(pieces, axis=1) if pieces else np.zeros((len(cols), 0))
-                for name, column in zip(cols, data):
-                    member = zipfile.ZipInfo(f"{name}.npy", ZIP_TIME)
-                    member.file_size = len(header) + column.nbytes    # zip64 only where it is needed
-                    with z.open(member, "w") as m:
-                        m.write(header)
-                        m.write(column.data)
-        os.replace(tmp, self.path)
-        self.part.unlink()
+        self._zip.close()
 
 
 class History:
@@ -209,8 +184,10 @@ class RunLog:
     the history see all); `keep_all` keeps every step's history (fault reports)."""
 
     def __init__(self, path: Path, n: int, extra: Sequence[str] = (), every: int = 1,
-                 keep_all: bool = False):
-        """`extra`: columns after the spec's (live runs: TIMING_COLUMNS)."""
+                 keep_all: bool = False, planned_steps: int | None = None):
+        """`extra`: columns after the spec's (live runs: TIMING_COLUMNS);
+        `planned_steps`: the control steps the run plans (sizes log.npz; any
+        other count works, at the cost of moving its columns)."""
         path = Path(path)
         fmt = path.suffix[1:]
         if fmt not in LOG_FORMATS:
@@ -221,7 +198,11 @@ class RunLog:
         self.extra = tuple(extra)
         columns = log_header(n) + list(self.extra)
         rows = max(1, BLOCK_BYTES // (8 * len(columns)))
-        self._sink = CsvSink(path, columns) if fmt == "csv" else NpzSink(path, columns, rows)
+        if fmt == "csv":
+            self._sink: CsvSink | NpzSink = CsvSink(path, columns)
+        else:
+            planned = rows if planned_steps is None else -(-planned_steps // every)
+            self._sink = NpzSink(path, columns, rows, planned)
         self._per_row = fmt == "csv"
         self._block = np.empty((rows, len(columns)))
         self._robot = self._block[:, 1:1 + 8 * n].reshape(rows, n, 8)

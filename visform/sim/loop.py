@@ -95,7 +95,7 @@ def build_parts(s: Scenario, out: Path, video: bool = True, record: str | None =
         actuation = FaultyActuation(actuation, s.faults, s.robots)
     # fault recovery and the safety report read every step: those runs keep their whole history
     log = RunLog(out / f"log.{log_format}", s.n, every=log_every,
-                 keep_all=bool(s.faults.faults) or safety is not None)
+                 keep_all=bool(s.faults.faults) or safety is not None, planned_steps=planned_steps(s))
     return Parts(world, sense, controller, actuation, VoltageGuard(s.controller.u_max), log, dropped, safety)
 
 
@@ -261,7 +261,7 @@ def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = N
         instrument(parts)
     loop = ClosedLoop(s, parts)
     log = parts.log
-    steps = int(round(s.timing.duration / s.timing.control_dt))
+    steps = planned_steps(s)
     interrupted = False
     wall0 = time.perf_counter()
     show = sys.stderr.isatty() if progress is None else progress
@@ -288,6 +288,11 @@ def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = N
         if figures:
             write_figures(s, log, out, loop.slots)
     return RunResult(summary, out)
+
+
+def planned_steps(s: Scenario) -> int:
+    """The control steps of a whole run of `s`."""
+    return int(round(s.timing.duration / s.timing.control_dt))
 
 
 def _progress_bar(steps: int, name: str):
