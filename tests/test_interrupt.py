@@ -92,6 +92,28 @@ def test_interrupted_run_keeps_complete_outputs(tmp_path, sig):
         assert count == summary["steps"]
 
 
+def test_interrupted_npz_run_is_a_complete_log(tmp_path):
+    """log.npz is laid out for the planned 600 s; an interrupt after a few
+    seconds compacts it to the steps done: numpy reads every column, one row a
+    step, as many as the summary counts."""
+    out = tmp_path / "out"
+    proc = _start(["run", "paper-sim1", "--duration", "600", "--no-video", "--log-format", "npz",
+                   "--out", str(out)])
+    deadline = time.monotonic() + WAIT_S
+    while not (out / "log.npz.part").exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    time.sleep(1.0)                                                  # some blocks written
+    code, _, stderr = _interrupt(proc, signal.SIGINT)
+    assert code == 130, stderr
+    assert not (out / "log.npz.part").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    z = np.load(out / "log.npz")
+    assert list(z.files) == log_header(3)
+    t = z["t"]
+    assert summary["interrupted"] is True and 0 < len(t) == summary["steps"]
+    np.testing.assert_allclose(np.diff(t), summary["duration"] / summary["steps"], rtol=1e-9)
+
+
 @pytest.fixture(scope="module")
 def long_folder(tmp_path_factory):
     """An image folder of 4000 frames (hard links to 4 PNGs) and its markers file."""

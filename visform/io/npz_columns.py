@@ -30,7 +30,7 @@ from typing import Sequence
 
 import numpy as np
 
-RESERVE_MAX = 1 << 30       # bytes of layout reserved on disk up front (beyond: a sparse file)
+RESERVE_MAX = 1 << 28       # bytes of layout reserved on disk up front (beyond: a sparse file)
 NPY_HEADER = 128            # bytes of every member's .npy header (numpy's 1-D float64 header)
 _LOCAL = struct.Struct("<IHHHHHIIIHH")              # zip local file header
 _CENTRAL = struct.Struct("<IHHHHHHIIIHHHHHII")      # central directory entry
