@@ -92,6 +92,30 @@ def calibration(tmp_path):
     return p
 
 
+@pytest.mark.parametrize("fourcc,ext", [("FFV1", ".mkv"), ("mp4v", ".mp4")])
+def test_read_ahead_gives_the_bytes_of_the_sequential_path(tmp_path, capsys, monkeypatch, fourcc, ext):
+    """poses.csv of `visform track` (frames decoded ahead, into reused arrays)
+    byte for byte as when the frames are decoded one by one in the loop."""
+    path = tmp_path / f"run{ext}"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), FPS, SIZE)
+    for k in range(N):
+        w.write(frame_at(k))
+    w.release()
+    markers = tmp_path / "markers.json"
+    markers.write_text(json.dumps(MARKERS))
+    code, cap = track([path, "--markers", markers, "--out", tmp_path / "ahead"], capsys)
+    assert code == 0, cap.err
+
+    def sequential(source, **_):
+        yield from source
+    monkeypatch.setattr("visform.apps.track.read_ahead", sequential)
+    code, cap = track([path, "--markers", markers, "--out", tmp_path / "seq"], capsys)
+    assert code == 0, cap.err
+    ahead, seq = (tmp_path / d / "poses.csv" for d in ("ahead", "seq"))
+    assert len(rows_of(seq)) == 1 + N * len(IDS)
+    assert ahead.read_bytes() == seq.read_bytes()
+
+
 def test_calibration_adds_world_columns_after_the_spec_columns(video, tmp_path, capsys):
     path, markers = video
     out = tmp_path / "o"
@@ -240,11 +264,16 @@ class StoppingCamera:
     def isOpened(self):
         return True
 
-    def read(self):
+    def read(self, image=None):
+        """As cv2.VideoCapture.read: into `image` when given (of the frame's shape)."""
         if self.k >= len(self.frames):
             return False, None
         self.k += 1
-        return True, self.frames[self.k - 1].copy()
+        frame = self.frames[self.k - 1]
+        if image is None:
+            return True, frame.copy()
+        image[...] = frame
+        return True, image
 
     def get(self, prop):
         if prop == cv2.CAP_PROP_POS_MSEC:

@@ -67,3 +67,39 @@ def test_early_stop_ends_the_reader_and_closes_the_source():
 def test_depth_must_be_positive():
     with pytest.raises(ValueError):
         next(read_ahead(range(3), depth=0))
+
+
+def test_decoded_into_a_ring_is_the_same_frames_in_reused_arrays(video):
+    seq = list(video)
+    got, arrays = [], set()
+    for k, t, frame in video.decoded(ring=3):
+        got.append((k, t, frame.copy()))
+        arrays.add(id(frame))
+    assert [(k, t) for k, t, _ in got] == [(k, t) for k, t, _ in seq]
+    assert all(np.array_equal(a[2], b[2]) for a, b in zip(got, seq))
+    assert len(arrays) == 3
+
+
+def test_decoding_threads_do_not_change_the_frames(video):
+    from dataclasses import replace
+    one = list(replace(video, threads=1))
+    assert all(np.array_equal(a[2], b[2]) for a, b in zip(one, video))
+    assert [(k, t) for k, t, _ in one] == [(k, t) for k, t, _ in video]
+
+
+def test_reused_frame_stays_valid_until_the_next_is_taken(video):
+    """The reader runs as far ahead as it can (the consumer waits before taking
+    the next item), and the frame the consumer holds is never overwritten."""
+    import time
+    seq = list(video)
+    n = 0
+    for (k, t, frame), (k0, t0, frame0) in zip(read_ahead(video, depth=2, reuse=True), seq):
+        time.sleep(0.004)                   # the reader fills the queue and decodes the next one
+        assert (k, t) == (k0, t0) and np.array_equal(frame, frame0), f"frame {k} overwritten"
+        n += 1
+    assert n == len(seq)
+
+
+def test_reuse_leaves_other_sources_as_they_are():
+    items = [object() for _ in range(5)]
+    assert list(read_ahead(items, depth=2, reuse=True)) == items

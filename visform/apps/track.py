@@ -23,7 +23,9 @@ before it:
   ``OUT/errors.png`` and ``OUT/trajectories.png``, as the seed's Figs. 10-11.
 
 Frames are decoded in a reader thread running ahead of the tracker
-(visform.io.read_ahead), in order, so decoding overlaps tracking.
+(visform.io.read_ahead), in order, so decoding overlaps tracking; a video
+file's frames are decoded into reused arrays (each is used only until the
+next frame is taken).
 The filter steps at the nominal frame period; when a frame's time says frames
 were dropped, it coasts over the missing periods first, so its rates stay true.
 Exit status: a truncated or corrupt file is an InputError (2) raised after the
@@ -244,7 +246,7 @@ def track_command(args: argparse.Namespace) -> int:
     frames = seen = 0
     fault: InputError | None = None
     interrupted = False
-    decoded = read_ahead(source)       # the next frames decode while this one is tracked
+    decoded = read_ahead(source, reuse=True)    # the next frames decode while this one is tracked
     bar = tqdm(decoded, total=source.frames, disable=not sys.stderr.isatty(), unit="frame", desc="track",
                leave=False)
     try:

@@ -7,6 +7,13 @@ The items come out in the order the source yields them, the same objects
 source raises (a truncated file) is raised to the consumer after every item
 decoded before it; a consumer that stops early (an interrupt, an error of its
 own) stops the reader, which releases the source as its own iteration ends.
+
+With ``reuse=True``, a source that can decode into a ring of reused arrays
+(``decoded(ring)``: VideoFile) does so, with RING_SPARE more arrays than the
+queue's depth (the one the consumer holds, the one being decoded): a frame
+then stays valid until the consumer takes the next one, no later. This saves
+the reader an allocation per frame, and with it a wait for the GIL (the
+array is allocated under it, in the middle of the decoding call).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ T = TypeVar("T")
 
 DEPTH = 8       # items decoded ahead at most (8 frames of 1920x1080 BGR: 50 MB)
 _POLL_S = 0.05  # how often a reader blocked on a full queue looks whether to stop
+RING_SPARE = 2  # reused arrays beyond `depth`: the consumer's and the reader's
 
 
 class _End:
@@ -28,10 +36,15 @@ class _End:
         self.error = error
 
 
-def read_ahead(source: Iterable[T], depth: int = DEPTH) -> Iterator[T]:
-    """Iterate `source` in a reader thread at most `depth` items ahead of the caller."""
+def read_ahead(source: Iterable[T], depth: int = DEPTH, reuse: bool = False) -> Iterator[T]:
+    """Iterate `source` in a reader thread at most `depth` items ahead of the
+    caller; `reuse`: frames decoded into reused arrays where the source can
+    (each valid until the next is taken)."""
     if depth < 1:
         raise ValueError(f"read_ahead: depth must be >= 1, got {depth!r}")
+    decoded = getattr(source, "decoded", None)
+    if reuse and decoded is not None:
+        source = decoded(ring=depth + RING_SPARE)
     items: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
 

@@ -283,7 +283,11 @@ def _open_failure(path: Path) -> InputError:
 class VideoFile:
     """A video file decoded by OpenCV's FFmpeg back end, with container timestamps.
     `frames` is the container's frame count (None if it gives none); `codec`
-    its FOURCC."""
+    its FOURCC; `threads` FFmpeg's decoding threads (None: OpenCV's default,
+    one per CPU; the frames are the same whatever the count).
+
+    Iterating gives a fresh array per frame; :meth:`decoded` can decode into
+    a ring of reused arrays instead."""
 
     path: Path
     size: tuple[int, int]
@@ -294,6 +298,7 @@ class VideoFile:
     robots: None = None
     homography: None = None
     exact_count: bool = False       # the container counts its frames (MP4, AVI), not estimates them
+    threads: int | None = None
 
     @classmethod
     def open(cls, path: str | Path) -> "VideoFile":
@@ -319,15 +324,24 @@ class VideoFile:
         return cls(path, (w, h), fps, count if count > 0 else None, codec, str(path), exact_count=exact)
 
     def __iter__(self) -> Iterator[Item]:
-        cap = _capture(self.path)
+        return self.decoded()
+
+    def decoded(self, ring: int = 0) -> Iterator[Item]:
+        """The frames in order, each a fresh array; with `ring` >= 1, decoded
+        into `ring` arrays taken in turn (OpenCV writes into them: no
+        allocation per frame), so that a frame is overwritten `ring` frames
+        later."""
+        cap = _capture(self.path, self.threads)
         if not cap.isOpened():
             raise _open_failure(self.path)
+        w, h = self.size
+        buffers = [np.empty((h, w, 3), np.uint8) for _ in range(ring)]
         dt = 1.0 / self.fps
         t: float | None = None
         k = 0
         try:
             while True:
-                ok, frame = cap.read()
+                ok, frame = cap.read(image=buffers[k % ring]) if ring else cap.read()
                 if not ok or frame is None:
                     break
                 if frame.ndim != 3 or (frame.shape[1], frame.shape[0]) != self.size:
@@ -358,9 +372,10 @@ class VideoFile:
                          f"(the last at t = {last_t:.3f} s of {duration:.3f} s)")
 
 
-def _capture(path: Path) -> cv2.VideoCapture:
+def _capture(path: Path, threads: int | None = None) -> cv2.VideoCapture:
+    params = [] if threads is None else [cv2.CAP_PROP_N_THREADS, threads]
     with _quiet_opencv():
-        return cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        return cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, params)
 
 
 # -- live cameras ---------------------------------------------------------------------------

@@ -20,9 +20,10 @@ from visform.vision.colours import MarkerColours
 
 
 def decode_seconds(video: VideoFile) -> tuple[int, float]:
-    """(frames, seconds) of one decoding pass."""
+    """(frames, seconds) of one decoding pass, as fast as decoding alone goes
+    (into one reused array: no allocation per frame)."""
     t0 = time.perf_counter()
-    frames = sum(1 for _ in video)
+    frames = sum(1 for _ in video.decoded(ring=1))
     return frames, time.perf_counter() - t0
 
 
