@@ -181,18 +181,36 @@ def test_noise_has_the_configured_sigma():
 def test_noise_bank_drawn_in_blocks_is_the_one_draw_bank(monkeypatch):
     """The bank, drawn a block of normals at a time, holds exactly the rounded,
     clipped values of one draw of the whole bank from the same stream (blocks of
-    1000 over a bank of 2 x 2310 values; sigma 150 so that the clipping at
-    +-255 is reached), and leaves the stream where one draw would."""
+    1000 over a bank of 2 x 2310 values), and leaves the stream where one draw
+    would: at sigma 150 (the clipping at +-255 reached: int16 from the first
+    block), at sigma 35 (two blocks fit int8, the third holds 131: the bank
+    widens to int16 with the first two kept) and at sigma 4 (int8 throughout)."""
     monkeypatch.setattr(fx.NoiseBank, "BLOCK", 1000)
-    bank = fx.NoiseBank((22, 35, 3), 150.0, rng := np.random.default_rng(11))
-    ref = np.random.default_rng(11)
-    n = np.clip(np.rint(ref.normal(0.0, 150.0, 2 * 22 * 35 * 3)), -255, 255)
-    pos, neg = bank.frame(0)
-    assert np.abs(n).max() == 255
-    assert np.array_equal(bank.frame(2310)[0].ravel(), np.maximum(n[2310:], 0))
-    assert np.array_equal(pos.ravel(), np.maximum(n[:2310], 0))
-    assert np.array_equal(neg.ravel(), np.maximum(-n[:2310], 0))
-    assert rng.integers(1 << 30) == ref.integers(1 << 30)
+    for sigma, dtype in ((150.0, np.int16), (35.0, np.int16), (4.0, np.int8)):
+        bank = fx.NoiseBank((22, 35, 3), sigma, rng := np.random.default_rng(11))
+        ref = np.random.default_rng(11)
+        n = np.clip(np.rint(ref.normal(0.0, sigma, 2 * 22 * 35 * 3)), -255, 255)
+        assert bank.frame(0).dtype == dtype
+        assert np.array_equal(bank.frame(0).ravel(), n[:2310])
+        assert np.array_equal(bank.frame(2310).ravel(), n[2310:])
+        assert rng.integers(1 << 30) == ref.integers(1 << 30)
+        if sigma == 150.0:
+            assert np.abs(n).max() == 255
+        if sigma == 35.0:
+            assert np.abs(n[:2000]).max() <= 127 < np.abs(n[2000:3000]).max()
+
+
+def test_noise_is_added_with_saturation_as_two_saturating_parts():
+    """One saturating add of the signed noise equals adding its positive part
+    and subtracting its negative part, each saturated (the bank's former
+    form): at 0, at 255 and in between, for int8 and int16 noise."""
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    img[:5], img[5:10] = 0, 255
+    for dtype, top in ((np.int8, 127), (np.int16, 255)):
+        noise = rng.integers(-top, top + 1, img.shape).astype(dtype)
+        pos, neg = np.maximum(noise, 0).astype(np.uint8), np.maximum(-noise.astype(int), 0).astype(np.uint8)
+        assert np.array_equal(fx.add_noise(img, noise), cv2.subtract(cv2.add(img, pos), neg))
 
 
 def test_blur_matches_opencv_gaussian_of_the_sharp_frame():

@@ -2,7 +2,7 @@
 
 Cost notes (640x480, one core): drawing fresh Gaussian noise per frame takes
 ~11 ms, so noise comes from a bank generated once and read at a random offset
-per frame (two saturating adds, ~0.14 ms); a full-frame JPEG round trip takes
+per frame (one saturating add); a full-frame JPEG round trip takes
 ~1.3 ms, so the renderer encodes only the 16-px-aligned blocks a moving object
 touches (see render.py).
 """
@@ -43,8 +43,9 @@ def brightness(t: float, amplitude: float, period: float, phase: float) -> float
 
 class NoiseBank:
     """Rounded Gaussian noise, sigma grey levels, for frames of `shape`, stored as
-    its positive and negative parts (uint8) so that adding it is two saturating
-    OpenCV operations.  `frame(offset)` views one frame's worth of it."""
+    signed whole levels (int8 when every value fits, else int16) so that adding
+    it is one saturating OpenCV operation.  `frame(offset)` views one frame's
+    worth of it."""
 
     BLOCK = 1 << 18                           # normals drawn at a time (the same stream as one draw)
 
@@ -53,24 +54,22 @@ class NoiseBank:
         self.size = int(np.prod(shape))
         self.offsets = self.size + 1          # offsets 0 .. size: a bank two frames long
         total = 2 * self.size
-        self._pos = np.empty(total, np.uint8)
-        self._neg = np.empty(total, np.uint8)
+        self._bank = np.empty(total, np.int8)
         for a in range(0, total, self.BLOCK):     # in blocks: no float temporaries of the bank's size
             n = rng.normal(0.0, sigma, min(self.BLOCK, total - a))
-            np.clip(np.rint(n, out=n), -255, 255, out=n)      # whole numbers: exact in uint8 below
-            self._pos[a:a + len(n)] = np.maximum(n, 0.0)
-            self._neg[a:a + len(n)] = np.maximum(np.negative(n, out=n), 0.0)
+            np.clip(np.rint(n, out=n), -255, 255, out=n)      # whole numbers: exact in the integers below
+            if self._bank.dtype == np.int8 and not -128 <= n.min() <= n.max() <= 127:
+                self._bank = self._bank.astype(np.int16)      # the part drawn so far, widened
+            self._bank[a:a + len(n)] = n
 
-    def frame(self, offset: int) -> tuple[Image, Image]:
-        """(positive, negative) parts, each (h, w, 3), for the frame at `offset`."""
-        s = slice(offset, offset + self.size)
-        return self._pos[s].reshape(self.shape), self._neg[s].reshape(self.shape)
+    def frame(self, offset: int) -> Image:
+        """The signed noise (h, w, 3) of the frame at `offset`."""
+        return self._bank[offset:offset + self.size].reshape(self.shape)
 
 
-def add_noise(img: Image, noise: tuple[Image, Image], dst: Image | None = None) -> Image:
-    """img + noise with saturation, into dst (may be img)."""
-    dst = cv2.add(img, noise[0], dst=dst)
-    return cv2.subtract(dst, noise[1], dst=dst)
+def add_noise(img: Image, noise: NDArray, dst: Image | None = None) -> Image:
+    """img + signed noise, saturated to 0..255, into dst (may be img)."""
+    return cv2.add(img, noise, dst=dst, dtype=cv2.CV_8U)
 
 
 def jpeg(img: Image, quality: int) -> Image:

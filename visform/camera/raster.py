@@ -162,11 +162,11 @@ def box_coverage(x0: float, y0: float, x1: float, y1: float, rect: Rect) -> NDAr
 
 @dataclass
 class Sprite:
-    """A layer over a pixel rectangle, composited as dst * keep + add (float32)."""
+    """A layer over a pixel rectangle, composited as dst * keep + add (in float32)."""
 
     rect: Rect
     keep: NDArray[np.float32]   # (h, w, 3): 1 - coverage
-    add: NDArray[np.float32]    # (h, w, 3): lit premultiplied colour
+    add: NDArray                # (h, w, 3): lit premultiplied colour, float32 (or uint8: whole levels, exact)
 
     def clipped(self, bounds: Rect) -> "Sprite | None":
         """This sprite restricted to `bounds`, or None when they do not meet."""

@@ -65,9 +65,7 @@ VISIBLE_FRACTION = 0.75          # spec: markers at least three quarters unocclu
 JPEG_BANK = 8                    # compressed noisy floors kept when JPEG and noise are on
 NOISE_BANK = 8                   # noisy floors kept when noise is on without JPEG
 _LINES = [cv2.LINE_8, cv2.LINE_AA, cv2.LINE_AA]   # body, front bar, back bar
-_SPLIT = [3, 0, 3, 1, 3, 2, 0, 3, 1, 4, 2, 5]      # BGRA -> (A, A, A), (B, G, R)
 _KEEP = (1.0 - np.arange(256, dtype=np.float32) / 255).reshape(1, 256)   # alpha -> 1 - coverage
-_FLOAT = np.arange(256, dtype=np.float32).reshape(1, 256)
 _BAR_SAMPLES = (8, 16)           # quadrature grid over each mark (along, across) for `visible`
 
 
@@ -136,7 +134,8 @@ class Renderer:
         polys = robot_polygons(markers, AA_GROWTH / scale)
         local = np.concatenate(polys)
         self._local = local[:, 0] + 1j * local[:, 1]                     # (k,) complex
-        self._parts = np.cumsum([len(p) for p in polys])[:-1]          # body | front | back
+        ends = np.cumsum([len(p) for p in polys]).tolist()
+        self._parts = [slice(a, b) for a, b in zip([0] + ends[:-1], ends)]    # body | front | back
         self._body = bgr(markers.body_colour)
         self._Hxy, self._Hw = self._Hc[:, :2].T.copy(), self._Hc[:, 2].copy()
 
@@ -210,11 +209,12 @@ class Renderer:
                 c.composite(scene, rs[:2])
         return scene
 
-    def _develop(self, scene: NDArray[np.float32], rs: Rect, re: Rect) -> Frame:
+    def _develop(self, scene: NDArray[np.float32], rs: Rect, re: Rect, dst: Frame | None = None) -> Frame:
         """The 8-bit pixels of frame rectangle `re` from the `_scene` over `rs`:
-        blurred, rounded, and cropped or, with a lens, remapped through it."""
+        blurred, rounded, and cropped or, with a lens, remapped through it
+        (without a lens: into `dst` when given)."""
         if self.lens is None:
-            return cv2.convertScaleAbs(_view(self._blur(scene), re, rs[:2]))
+            return cv2.convertScaleAbs(_view(self._blur(scene), re, rs[:2]), dst=dst)
         if self._radius:
             k = 2 * self._radius + 1
             cv2.GaussianBlur(scene, (k, k), self.effects.blur_sigma, dst=scene)
@@ -251,17 +251,17 @@ class Renderer:
         k = 2 * self._radius + 1
         return cv2.GaussianBlur(img, (k, k), self.effects.blur_sigma)
 
-    def _noise_at(self, offset: int | None) -> tuple[Frame, Frame] | None:
-        """The noise bank's (positive, negative) frame at `offset`; None without noise."""
+    def _noise_at(self, offset: int | None) -> NDArray | None:
+        """The noise bank's signed frame at `offset`; None without noise."""
         return None if self._noise is None or offset is None else self._noise.frame(offset)
 
     @staticmethod
-    def _add_noise(img: Frame, noise: tuple[Frame, Frame] | None, r: Rect | None = None) -> Frame:
+    def _add_noise(img: Frame, noise: NDArray | None, r: Rect | None = None) -> Frame:
         """img plus the frame rectangle `r` (default: all) of `noise` (None: none)."""
         if noise is None:
             return img
         if r is not None:
-            noise = _view(noise[0], r), _view(noise[1], r)
+            noise = _view(noise, r)
         return fx.add_noise(img, noise, dst=img)
 
     def _pick(self) -> tuple[int, int | None, Frame]:
@@ -293,7 +293,7 @@ class Renderer:
         sprites = []
         for i, r, p in self._robot_shapes(poses):
             f, b = self._colours[i]
-            patch = draw_patch(np.split(p, self._parts), [self._body, f, b], (r[3] - r[1], r[2] - r[0]),
+            patch = draw_patch([p[s] for s in self._parts], [self._body, f, b], (r[3] - r[1], r[2] - r[0]),
                                line_types=_LINES)
             sprites.append(self._sprite(r, patch))
         return sprites
@@ -319,16 +319,17 @@ class Renderer:
         return sprites
 
     def _sprite(self, r: Rect, patch: NDArray[np.uint8]) -> Sprite:
-        """A sprite from a premultiplied BGRA patch (uint8 -> float32 by lookup tables)."""
-        alpha3 = np.empty(patch.shape[:2] + (3,), np.uint8)
-        colour = np.empty_like(alpha3)
-        cv2.mixChannels([patch], [alpha3, colour], _SPLIT)
-        return Sprite(r, cv2.LUT(alpha3, _KEEP), self._lit(r, cv2.LUT(colour, _FLOAT)))
+        """A sprite from a premultiplied BGRA patch: 1 - alpha / 255 by a lookup
+        table on the alpha channel, repeated over B, G, R; the colour stays in
+        whole levels (uint8) unless the light scales it."""
+        keep = cv2.cvtColor(cv2.LUT(cv2.extractChannel(patch, 3), _KEEP), cv2.COLOR_GRAY2BGR)
+        return Sprite(r, keep, self._lit(r, cv2.cvtColor(patch, cv2.COLOR_BGRA2BGR)))
 
-    def _lit(self, r: Rect, colour: NDArray[np.float32]) -> NDArray[np.float32]:
+    def _lit(self, r: Rect, colour: NDArray) -> NDArray:
+        """`colour` (whole levels, uint8, or float32) under the lighting gain of canvas rectangle `r`."""
         return colour if self._gain is None else colour * _view(self._gain, r)
 
-    def _finish(self, sprites: list[Sprite], rs: Rect, re: Rect, noise: tuple[Frame, Frame] | None) -> Frame:
+    def _finish(self, sprites: list[Sprite], rs: Rect, re: Rect, noise: NDArray | None) -> Frame:
         """The final pixels of frame rectangle `re` (before brightness): the
         scene over canvas rectangle `rs` (`_source(re)`), lit, blurred,
         (remapped through the lens), rounded, noisy, compressed."""
@@ -381,15 +382,18 @@ class Renderer:
         sources = self._sources([enc for _, enc in rects])
         noise = self._noise_at(offset)
         drawn = [s.rect for s in sprites]
+        direct = self.lens is None and not jpeg and gain == 1.0     # rounded straight into the frame
         for (paste, enc), rs in zip(rects, sources):
             # only the sprites that reach this rectangle (a plain test: n x n of them)
             here = [s for s, d in zip(sprites, drawn)
                     if d[0] < rs[2] and rs[0] < d[2] and d[1] < rs[3] and rs[1] < d[3]]
-            patch = _view(self._finish(here, rs, enc, noise), paste, enc[:2])
-            if gain != 1.0:
-                cv2.convertScaleAbs(patch, dst=_view(out, paste), alpha=gain)
+            if direct:      # `_finish` into the frame: paste == enc == the developed rectangle
+                self._add_noise(self._develop(self._scene(here, rs), rs, paste, _view(out, paste)), noise, paste)
+            elif gain != 1.0:
+                cv2.convertScaleAbs(_view(self._finish(here, rs, enc, noise), paste, enc[:2]),
+                                    dst=_view(out, paste), alpha=gain)
             else:
-                _view(out, paste)[...] = patch
+                _view(out, paste)[...] = _view(self._finish(here, rs, enc, noise), paste, enc[:2])
             if dirty is not None:
                 dirty.append(paste)
         return out
