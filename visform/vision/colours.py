@@ -225,7 +225,12 @@ def _lut565(lut: Lut) -> Lut:
 
 def classify(pixels: Image, lut: Lut) -> NDArray[np.uint8]:
     """Class number of every pixel of (..., 3) BGR uint8 `pixels`, looked up by
-    its BGR565 code (``cv2.cvtColor``): two passes over the pixels."""
-    image = pixels.reshape(-1, pixels.shape[-2] if pixels.ndim >= 3 else 1, 3)
+    its BGR565 code (``cv2.cvtColor``): two passes over the pixels. Short rows
+    (patches) of contiguous pixels go to OpenCV as one long row: its cost per
+    row would outweigh the pixels'."""
+    if pixels.ndim >= 3 and pixels.shape[-2] < 256 and pixels.flags.c_contiguous:
+        image = pixels.reshape(1, -1, 3)
+    else:
+        image = pixels.reshape(-1, pixels.shape[-2] if pixels.ndim >= 3 else 1, 3)
     code = cv2.cvtColor(image, cv2.COLOR_BGR2BGR565).view(np.uint16)
     return _lut565(lut).take(code).reshape(pixels.shape[:-1])

@@ -171,7 +171,9 @@ class Tracker:
             cv2.fillPoly(mask, [np.round(np.asarray(roi, float)).astype(np.int32).reshape(-1, 1, 2)], 1)
             self.roi = mask
         self.dirs = self.classes.directions().astype(np.float32)
-        self.cls = np.array([[self.classes.index(r.front), self.classes.index(r.back)] for r in self.robots])
+        # class numbers in the lookup's own dtype: compared with classified pixels without a wider copy
+        self.cls = np.array([[self.classes.index(r.front), self.classes.index(r.back)] for r in self.robots],
+                            np.uint8)
         n = self.n = len(self.robots)
         # bar slots (2 robot + bar) of one class on different robots: they may claim one blob
         flat = self.cls.ravel()
@@ -204,17 +206,18 @@ class Tracker:
             bars = self._nan_bars.copy()
             meas = self._nan_meas.copy()
         if len(idx):
-            pred = self.pose[idx] + self.rate[idx]
-            g = self.geom[idx]
+            rows = slice(None) if everyone else idx               # a view of every row, or a copy of some
+            rate, g = self.rate[rows], self.geom[rows]
+            pred = self.pose[rows] + rate
             half = np.empty((len(idx), 1, 2))
             np.cos(pred[:, 2], out=half[:, 0, 0])
             np.sin(pred[:, 2], out=half[:, 0, 1])
-            half *= (g[:, 0] / 2)[:, None, None]
+            half_spacing = g[:, 0] / 2
+            half *= half_spacing[:, None, None]
             targets = pred[:, None, :2] + half * _FRONT_BACK          # front = centre + half, back = - half
-            turn = np.abs(self.rate[idx, 2])
-            margin = p.margin_px + float(np.max(np.hypot(self.rate[idx, 0], self.rate[idx, 1])
-                                                + g[:, 0] / 2 * turn))
-            ok, b, mm = self._measure(frame, idx, targets, margin, g, self._log_tol,
+            turn = np.abs(rate[:, 2])
+            margin = p.margin_px + float(np.max(np.hypot(rate[:, 0], rate[:, 1]) + half_spacing * turn))
+            ok, b, mm = self._measure(frame, rows, targets, margin, g, self._log_tol,
                                       pred[:, 2], self._turn_gate + 2 * turn)
             if self.roi is not None:
                 ok &= self._in_roi((b[:, 0] + b[:, 1]) / 2)
@@ -228,9 +231,8 @@ class Tracker:
                 found &= ~clash
                 bars[clash] = np.nan
 
-        lost = np.flatnonzero(~found)
-        if len(lost):
-            self._acquire(frame, lost, found, bars, meas)
+        if not found.all():
+            self._acquire(frame, np.flatnonzero(~found), found, bars, meas)
 
         uv = (bars[:, 0] + bars[:, 1]) / 2
         d = bars[:, 0] - bars[:, 1]
@@ -255,14 +257,14 @@ class Tracker:
         return out
 
     # -- stages -----------------------------------------------------------------------------
-    def _measure(self, frame: Frame, robots: NDArray[np.intp], targets: Bars, margin: float,
+    def _measure(self, frame: Frame, robots: NDArray[np.intp] | slice, targets: Bars, margin: float,
                  geom: NDArray, log_tol: float, heading: Vector,
                  turn_gate: float | Vector) -> tuple[Mask, Bars, NDArray]:
         """Measure `robots` with full-resolution bar patches around `targets`
         (m, 2, 2), given their expected geometry (m, 4) (spacing, bar areas,
         extent), heading and gates: ok (m,), bars (m, 2, 2), geometry (m, 4)."""
         p = self.params
-        m = len(robots)
+        m = len(targets)
         side = min(math.ceil(float(geom[:, 3].max()) + 2 * margin) // 2 * 2 + 1, min(self.size) - 1)
         flat = targets.reshape(-1, 2)
         origins = bl.patch_origins(flat, side, self.size)
@@ -498,11 +500,14 @@ class Tracker:
         step = pose - self.pose
         step[:, 2] = wrap(step[:, 2])
         cont = found & self.tracked
-        self.rate = np.where(cont[:, None], step, 0.0)
-        self.travel = np.where(cont, self.travel + step[:, 0] * np.cos(self.pose[:, 2])
-                               + step[:, 1] * np.sin(self.pose[:, 2]), 0.0)
+        travel = self.travel + step[:, 0] * np.cos(self.pose[:, 2]) + step[:, 1] * np.sin(self.pose[:, 2])
         f = found[:, None]
-        self.pose = np.where(f, pose, self.pose)
+        if cont.all():          # the usual frame: every robot seen in both frames
+            self.rate, self.travel, self.pose = step, travel, pose
+        else:
+            self.rate = np.where(cont[:, None], step, 0.0)
+            self.travel = np.where(cont, travel, 0.0)
+            self.pose = np.where(f, pose, self.pose)
         self.tracked = found.copy()
         old = self.geom
         new = np.where(np.isfinite(old), (1 - a) * old + a * meas, meas)
