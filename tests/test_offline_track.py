@@ -94,8 +94,9 @@ def calibration(tmp_path):
 
 @pytest.mark.parametrize("fourcc,ext", [("FFV1", ".mkv"), ("mp4v", ".mp4")])
 def test_read_ahead_gives_the_bytes_of_the_sequential_path(tmp_path, capsys, monkeypatch, fourcc, ext):
-    """poses.csv of `visform track` (frames decoded ahead, into reused arrays)
-    byte for byte as when the frames are decoded one by one in the loop."""
+    """poses.csv of `visform track` (frames decoded ahead, into reused arrays;
+    on OpenCV's default FFmpeg threads and on one) byte for byte as when the
+    frames are decoded one by one in the loop."""
     path = tmp_path / f"run{ext}"
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), FPS, SIZE)
     for k in range(N):
@@ -105,15 +106,25 @@ def test_read_ahead_gives_the_bytes_of_the_sequential_path(tmp_path, capsys, mon
     markers.write_text(json.dumps(MARKERS))
     code, cap = track([path, "--markers", markers, "--out", tmp_path / "ahead"], capsys)
     assert code == 0, cap.err
+    code, cap = track([path, "--markers", markers, "--out", tmp_path / "one", "--decode-threads", "1"], capsys)
+    assert code == 0, cap.err
 
     def sequential(source, **_):
         yield from source
     monkeypatch.setattr("visform.apps.track.read_ahead", sequential)
     code, cap = track([path, "--markers", markers, "--out", tmp_path / "seq"], capsys)
     assert code == 0, cap.err
-    ahead, seq = (tmp_path / d / "poses.csv" for d in ("ahead", "seq"))
+    ahead, one, seq = (tmp_path / d / "poses.csv" for d in ("ahead", "one", "seq"))
     assert len(rows_of(seq)) == 1 + N * len(IDS)
     assert ahead.read_bytes() == seq.read_bytes()
+    assert one.read_bytes() == seq.read_bytes()
+
+
+def test_negative_decode_threads_exit_2(video, tmp_path, capsys):
+    path, markers = video
+    code, cap = track([path, "--markers", markers, "--out", tmp_path / "o", "--decode-threads", "-1"], capsys)
+    assert code == 2
+    assert cap.err.count("\n") == 1 and "--decode-threads" in cap.err and "-1" in cap.err
 
 
 def test_calibration_adds_world_columns_after_the_spec_columns(video, tmp_path, capsys):

@@ -112,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument("--video", action="store_true", help="write annotated.mp4")
     track.add_argument("--publish", metavar="udp://HOST:PORT", help="send each frame's poses as one JSON line")
     track.add_argument("--roi", metavar="CSV", help="region of interest: clicked polygon points (u,v per line)")
+    track.add_argument("--decode-threads", type=int, metavar="N",
+                       help="FFmpeg threads decoding a video file (default 0: OpenCV's, one per CPU)")
     track.set_defaults(handler="visform.apps.track:track_command")
 
     ev = sub.add_parser("eval", help="score the tracker on a labelled-frames dataset")

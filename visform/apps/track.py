@@ -40,6 +40,7 @@ import csv
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
 
@@ -50,7 +51,7 @@ from visform.common.errors import InputError
 from visform.common.tables import Table, load_csv_rows, load_toml
 from visform.io.markers import calibration_marker, calibration_roi, read_markers, read_roi
 from visform.io.read_ahead import read_ahead
-from visform.io.sources import Source, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
+from visform.io.sources import Source, VideoFile, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
 from visform.vision.colours import ColourClasses
 from visform.vision.tracker import Detections
 
@@ -192,6 +193,16 @@ def _write_figures(out: Path, form, slots, t: NDArray, poses: NDArray, errors: N
     errors_figure(out / "errors.png", t, errors, form.units, f"{name}: formation error")
 
 
+def with_decode_threads(source: Source, threads: int | None) -> Source:
+    """`source` decoding on `threads` FFmpeg threads if it is a video file
+    (None or 0: OpenCV's default, one per CPU); other sources as they are."""
+    if threads is not None and threads < 0:
+        raise InputError(f"--decode-threads: must be 0 (OpenCV's default) or more, got {threads}")
+    if threads and isinstance(source, VideoFile):
+        return replace(source, threads=threads)
+    return source
+
+
 def track_command(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -202,7 +213,7 @@ def track_command(args: argparse.Namespace) -> int:
     from visform.sim.perception import Perception
 
     form = read_formation(args.formation) if args.formation else None
-    source = open_source(args.source)
+    source = with_decode_threads(open_source(args.source), getattr(args, "decode_threads", None))
     robots = source.robots
     dataset = getattr(source, "dataset", None)
     model = dataset.marker if dataset is not None else None

@@ -32,10 +32,11 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
   of each stage inside the loop.
 - ``offline_tracking.FMT``: `visform track` of a 1280x720 file (decoding in a
   reader thread ahead of the tracker) against decoding it alone, by the wall
-  clock (the ratio's target) and by CPU time; decoding alone on one FFmpeg
-  thread beside it (the baseline is the faster, OpenCV's default of one
-  thread per CPU), and the floor of the wall ratio that the CPU time of
-  `visform track` sets on this machine's cores.
+  clock (the ratio's target) and by CPU time, and the floor of the wall
+  ratio that the CPU time of `visform track` sets on this machine's cores;
+  for mp4v also decoding alone and `visform track --decode-threads 1` on one
+  FFmpeg thread (the baseline stays the faster decoding, OpenCV's default of
+  one thread per CPU).
 - ``sweep.*``: runs per second of a sweep on a Dask LocalCluster of one and of
   two worker processes (wall clock), the scheduler's overhead per task and
   the projected speed-up of larger clusters (``visform.apps.bench.sweep``).
@@ -897,6 +898,7 @@ def _write_video(path: Path, frames: list, fourcc: str, fps: float = 30.0) -> No
 OFFLINE_FORMATS = (("mp4v", ".mp4", "mp4v"), ("ffv1", ".mkv", "FFV1"))
 OFFLINE_SCENE = (1280, 720, 10)     # width, height, robots
 OFFLINE_PERIODS = 4                 # the tracker sequence's period, repeated in the file
+OFFLINE_ONE_THREAD = ("mp4v",)      # also measured on one FFmpeg thread (FFV1 needs its threads)
 
 
 def _offline_case(label: str, suffix: str, fourcc: str):
@@ -916,33 +918,47 @@ def _offline_case(label: str, suffix: str, fourcc: str):
             _write_video(path, frames * OFFLINE_PERIODS, fourcc)
             mfile.write_text(json.dumps(markers))
             video = VideoFile.open(path)
-            one = replace(video, threads=1)
-            decode_seconds(video)                 # warm-up of the passes
-            visform_track_seconds(path, mfile, Path(d) / "out")
-            dec, dec1, trk = ([], []), ([], []), ([], [])     # (cpu, wall) seconds per frame
+            out = Path(d) / "out"
+            passes = {"decode": lambda: decode_seconds(video),
+                      "track": lambda: visform_track_seconds(path, mfile, out)}
+            if label in OFFLINE_ONE_THREAD:
+                passes["decode1"] = lambda: decode_seconds(replace(video, threads=1))
+                passes["track1"] = lambda: visform_track_seconds(path, mfile, out, decode_threads=1)
+            for run_pass in passes.values():      # warm-up
+                run_pass()
+            got = {k: ([], []) for k in passes}   # (cpu, wall) seconds per frame
             for _ in range(max(3, b.loop_repeats)):   # the passes take turns
-                for out, run_pass in ((dec, lambda: decode_seconds(video)), (dec1, lambda: decode_seconds(one)),
-                                      (trk, lambda: visform_track_seconds(path, mfile, Path(d) / "out"))):
+                for key, run_pass in passes.items():
                     c0 = time.process_time()
                     count, sec = run_pass()
-                    out[0].append((time.process_time() - c0) / count)   # all threads: decoder's too
-                    out[1].append(sec / count)
+                    got[key][0].append((time.process_time() - c0) / count)   # all threads: decoder's too
+                    got[key][1].append(sec / count)
         base = f"{name}.decode_only"
-        dec_t, dec1_t, trk_t = (Timing(*map(tuple, x)) for x in (dec, dec1, trk))
+        t = {k: Timing(*map(tuple, v)) for k, v in got.items()}
+        dec_t, trk_t = t["decode"], t["track"]
         scene = f"{len(frames) * OFFLINE_PERIODS} frames, {w}x{h}, {n} robots, {fourcc} {suffix}"
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        return [times_ms(name, trk_t, baseline=base,
-                         note="`visform track FILE --markers M`: read-ahead decoding, tracker, filter, poses.csv"),
-                times_ms(base, dec_t, note=f"{scene}, decoding alone (FFmpeg's threads: OpenCV's default)"),
-                times_ms(f"{base}.one_thread", dec1_t, baseline=base, note="decoding alone on one FFmpeg thread"),
-                Figure(f"{name}.wall_ratio", "x", tuple(t / d for t, d in zip(trk_t.wall, dec_t.wall)),
-                       target=Target("<=", 1.15),
-                       note="wall time of visform track / wall time of decoding alone (2 threads overlap)"),
-                Figure(f"{name}.wall_ratio_floor", "x", tuple(t / cores / d for t, d in zip(trk_t.cpu, dec_t.wall)),
-                       note=f"CPU time of visform track spread over {cores} cores / wall time of decoding alone: "
-                            "no overlap does better at today's costs"),
-                Figure(f"{name}.cpu_overhead", "%", tuple(100 * (t / d - 1) for t, d in zip(trk_t.cpu, dec_t.cpu)),
-                       note="CPU time of tracking on top of decoding, both threads")]
+        figures = [times_ms(name, trk_t, baseline=base,
+                            note="`visform track FILE --markers M`: read-ahead decoding, tracker, filter, poses.csv"),
+                   times_ms(base, dec_t, note=f"{scene}, decoding alone (FFmpeg's threads: OpenCV's default)"),
+                   Figure(f"{name}.wall_ratio", "x", tuple(a / b for a, b in zip(trk_t.wall, dec_t.wall)),
+                          target=Target("<=", 1.15),
+                          note="wall time of visform track / wall time of decoding alone (2 threads overlap)"),
+                   Figure(f"{name}.wall_ratio_floor", "x", tuple(a / cores / b for a, b in zip(trk_t.cpu, dec_t.wall)),
+                          note=f"CPU time of visform track spread over {cores} cores / wall time of decoding alone: "
+                               "no overlap does better at today's costs"),
+                   Figure(f"{name}.cpu_overhead", "%", tuple(100 * (a / b - 1) for a, b in zip(trk_t.cpu, dec_t.cpu)),
+                          note="CPU time of tracking on top of decoding, both threads")]
+        if "track1" in t:
+            figures += [times_ms(f"{base}.one_thread", t["decode1"], baseline=base,
+                                 note="decoding alone on one FFmpeg thread"),
+                        times_ms(f"{name}.one_thread", t["track1"], baseline=name,
+                                 note="`visform track ... --decode-threads 1`: the tracker has the other core"),
+                        Figure(f"{name}.one_thread.wall_ratio", "x",
+                               tuple(a / b for a, b in zip(t["track1"].wall, dec_t.wall)),
+                               note="wall time of visform track --decode-threads 1 / wall time of decoding alone "
+                                    "(OpenCV's default threads)")]
+        return figures
 
 
 for _fmt in OFFLINE_FORMATS:

@@ -27,16 +27,17 @@ def decode_seconds(video: VideoFile) -> tuple[int, float]:
     return frames, time.perf_counter() - t0
 
 
-def visform_track_seconds(path: Path, markers: Path, out: Path) -> tuple[int, float]:
-    """(frames, wall seconds) of one `visform track FILE --markers M --out OUT`
-    (the command itself: reader thread, tracker, filter, poses.csv)."""
+def visform_track_seconds(path: Path, markers: Path, out: Path,
+                          decode_threads: int | None = None) -> tuple[int, float]:
+    """(frames, wall seconds) of one `visform track FILE --markers M --out OUT
+    [--decode-threads N]` (the command itself: reader thread, tracker, filter, poses.csv)."""
     import argparse
     import contextlib
     import io
 
     from visform.apps.track import track_command
     args = argparse.Namespace(source=str(path), markers=str(markers), calibration=None, formation=None,
-                              out=str(out), video=False)
+                              out=str(out), video=False, decode_threads=decode_threads)
     printed = io.StringIO()
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(printed):
