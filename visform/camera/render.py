@@ -382,18 +382,20 @@ class Renderer:
         sources = self._sources([enc for _, enc in rects])
         noise = self._noise_at(offset)
         drawn = [s.rect for s in sprites]
-        direct = self.lens is None and not jpeg and gain == 1.0     # rounded straight into the frame
+        direct = self.lens is None and not jpeg      # rounded straight into the frame
         for (paste, enc), rs in zip(rects, sources):
             # only the sprites that reach this rectangle (a plain test: n x n of them)
             here = [s for s, d in zip(sprites, drawn)
                     if d[0] < rs[2] and rs[0] < d[2] and d[1] < rs[3] and rs[1] < d[3]]
             if direct:      # `_finish` into the frame: paste == enc == the developed rectangle
-                self._add_noise(self._develop(self._scene(here, rs), rs, paste, _view(out, paste)), noise, paste)
-            elif gain != 1.0:
-                cv2.convertScaleAbs(_view(self._finish(here, rs, enc, noise), paste, enc[:2]),
-                                    dst=_view(out, paste), alpha=gain)
+                patch = _view(out, paste)
+                self._add_noise(self._develop(self._scene(here, rs), rs, paste, patch), noise, paste)
             else:
-                _view(out, paste)[...] = _view(self._finish(here, rs, enc, noise), paste, enc[:2])
+                patch = _view(self._finish(here, rs, enc, noise), paste, enc[:2])
+            if gain != 1.0:
+                cv2.convertScaleAbs(patch, dst=_view(out, paste), alpha=gain)
+            elif not direct:
+                _view(out, paste)[...] = patch
             if dirty is not None:
                 dirty.append(paste)
         return out
