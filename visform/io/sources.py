@@ -184,6 +184,17 @@ _CONTAINERS = ((b"\x1aE\xdf\xa3", "Matroska/WebM"), (b"RIFF", "AVI"), (b"ftyp", 
                (b"moov", "MP4/MOV"), (b"mdat", "MP4/MOV"))
 
 
+def _container(head: bytes) -> str | None:
+    """The container whose magic bytes start `head` (a file's first bytes), if known."""
+    return next((name for magic, name in _CONTAINERS if head.startswith(magic) or head[4:8] == magic), None)
+
+
+def container_of(path: Path) -> str | None:
+    """The container of a file, from its first 8 bytes (None if unknown)."""
+    with path.open("rb") as fh:
+        return _container(fh.read(8))
+
+
 def sniff(path: Path) -> tuple[str | None, str | None]:
     """(container, codec) from a file's own headers, for error messages: the
     container from its magic bytes, the codec from an AVI stream header, a
@@ -193,8 +204,7 @@ def sniff(path: Path) -> tuple[str | None, str | None]:
         head = fh.read(1 << 16)
         fh.seek(max(0, size - (1 << 20)))
         tail = fh.read()
-    container = next((name for magic, name in _CONTAINERS
-                      if head.startswith(magic) or head[4:8] == magic), None)
+    container = _container(head)
     codec = None
     if container == "AVI":
         m = re.search(rb"strh.{4}vids(.{4})", head, re.S)
@@ -320,7 +330,7 @@ class VideoFile:
         cap.release()
         if w <= 0 or h <= 0:
             raise _open_failure(path)
-        exact = sniff(path)[0] in ("MP4/MOV", "AVI")
+        exact = container_of(path) in ("MP4/MOV", "AVI")
         return cls(path, (w, h), fps, count if count > 0 else None, codec, str(path), exact_count=exact)
 
     def __iter__(self) -> Iterator[Item]:
