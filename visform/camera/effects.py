@@ -62,7 +62,7 @@ class NoiseBank:
                 self._bank = self._bank.astype(np.int16)      # the part drawn so far, widened
             self._bank[a:a + len(n)] = n
 
-    def frame(self, offset: int) -> Image:
+    def frame(self, offset: int) -> NDArray:
         """The signed noise (h, w, 3) of the frame at `offset`."""
         return self._bank[offset:offset + self.size].reshape(self.shape)
 
