@@ -103,3 +103,50 @@ def test_reused_frame_stays_valid_until_the_next_is_taken(video):
 def test_reuse_leaves_other_sources_as_they_are():
     items = [object() for _ in range(5)]
     assert list(read_ahead(items, depth=2, reuse=True)) == items
+
+
+def test_an_interrupt_at_any_moment_of_the_consumer_ends_the_reader():
+    """KeyboardInterrupt raised in the consuming thread at 300 seeded random
+    moments while it takes items (a timer signal): every time the reader thread ends and releases
+    the source it began within a second (no lock left held by the interrupt)."""
+    import signal
+    import time
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    opened, closed = [], []
+
+    def source():
+        opened.append(True)
+        try:
+            for k in range(10 ** 6):
+                yield k
+        finally:
+            closed.append(True)
+
+    def readers():
+        return [t for t in threading.enumerate() if t.name == "read-ahead" and t.is_alive()]
+
+    rng = np.random.default_rng(11)
+    old = signal.signal(signal.SIGALRM, handler)
+    try:
+        for _ in range(300):
+            ahead = read_ahead(source(), depth=2)
+            next(ahead)                   # the reader runs (an interrupt inside Thread.start is CPython's)
+            try:
+                signal.setitimer(signal.ITIMER_REAL, float(rng.uniform(1e-5, 2e-3)))
+                for _ in ahead:
+                    pass
+            except KeyboardInterrupt:
+                pass
+            finally:
+                signal.setitimer(signal.ITIMER_REAL, 0.0)
+            t0 = time.monotonic()
+            ahead.close()
+            while readers() and time.monotonic() - t0 < 1.0:
+                time.sleep(0.001)
+            assert not readers(), "the reader thread outlived its consumer"
+    finally:
+        signal.signal(signal.SIGALRM, old)
+    assert len(closed) == len(opened) == 300     # every source released

@@ -14,6 +14,13 @@ queue's depth (the one the consumer holds, the one being decoded): a frame
 then stays valid until the consumer takes the next one, no later. This saves
 the reader an allocation per frame, and with it a wait for the GIL (the
 array is allocated under it, in the middle of the decoding call).
+
+The two threads meet only in C: the items go through a ``queue.SimpleQueue``
+and the free places ahead are tokens in another, so a KeyboardInterrupt
+landing in the consumer at any moment cannot leave a Python-level lock held
+(``queue.Queue``'s mutex, taken by a ``with``, could stay held if the
+interrupt came between taking it and entering the block, and the reader
+would then wait on it for ever).
 """
 
 from __future__ import annotations
@@ -45,16 +52,20 @@ def read_ahead(source: Iterable[T], depth: int = DEPTH, reuse: bool = False) -> 
     decoded = getattr(source, "decoded", None)
     if reuse and decoded is not None:
         source = decoded(ring=depth + RING_SPARE)
-    items: queue.Queue = queue.Queue(maxsize=depth)
+    items: queue.SimpleQueue = queue.SimpleQueue()
+    places: queue.SimpleQueue = queue.SimpleQueue()     # a token for each item the queue may still take
+    for _ in range(depth):
+        places.put(None)
     stop = threading.Event()
 
     def put(item) -> bool:
         while not stop.is_set():
             try:
-                items.put(item, timeout=_POLL_S)
-                return True
-            except queue.Full:
-                pass
+                places.get(timeout=_POLL_S)
+            except queue.Empty:
+                continue
+            items.put(item)
+            return True
         return False
 
     def reader() -> None:
@@ -72,10 +83,11 @@ def read_ahead(source: Iterable[T], depth: int = DEPTH, reuse: bool = False) -> 
                 close()
 
     thread = threading.Thread(target=reader, name="read-ahead", daemon=True)
-    thread.start()
     try:
+        thread.start()
         while True:
             item = items.get()
+            places.put(None)
             if isinstance(item, _End):
                 if item.error is not None:
                     raise item.error
@@ -83,4 +95,5 @@ def read_ahead(source: Iterable[T], depth: int = DEPTH, reuse: bool = False) -> 
             yield item
     finally:
         stop.set()
-        thread.join()
+        if thread.ident is not None:     # started (a reader not yet running sees `stop` first)
+            thread.join()

@@ -8,7 +8,7 @@
   skipped (the loop fell behind the camera); --quick runs 5 s, full 60 s.
 - ``live.soak`` (full runs only; ``visform bench --only live.soak``): 10 minutes
   of rig + live; the live process's resident memory growth from minute 1 to
-  the end (target <= 5 %) and the latency drift, the last minute's median over
+  the end of its control loop (target <= 5 %; the figures drawn after it are left out) and the latency drift, the last minute's median over
   the first minute's (target <= 1.2).
 """
 
@@ -97,7 +97,9 @@ def _soak(b: Budget) -> list[Figure]:
     if len(samples) < 120:
         raise RuntimeError("too few memory samples")
     t0 = samples[0][0]
-    rss = np.array([r for t, r in samples if t - t0 >= 60.0])
+    # from minute 1 to the control's end (live's start-up shifts it later still): not the
+    # final figures, whose drawing (matplotlib) is no part of the loop's memory
+    rss = np.array([r for t, r in samples if 60.0 <= t - t0 <= seconds])
     growth = 100.0 * (rss[-1] - rss[0]) / rss[0]
     lat, t = cols["latency_ms"], cols["t"]
     first = np.nanmedian(lat[t < 60.0])
