@@ -40,6 +40,7 @@ _LOCATOR64 = struct.Struct("<IIQI")                 # zip64 end of central direc
 _ZIP32_MAX = 0xFFFFFFFF     # the largest size or offset of a plain zip record (tests lower it)
 _ZIP16_MAX = 0xFFFF         # the most members a plain zip record counts (tests lower it)
 _SEE64_32, _SEE64_16 = 0xFFFFFFFF, 0xFFFF   # what plain records hold where zip64 ones hold the value
+_EXTRA64 = 20              # a local header's zip64 field: id, length, two 8-byte sizes
 _DOS_DATE = (1 << 5) | 1    # 1980-01-01 (the zip's earliest), time 00:00:00: reproducible files
 _UNIX = 3 << 8              # "version made by": Unix
 
@@ -80,7 +81,7 @@ class NpzColumns:
         whether the members need zip64 sizes (the data begins 30 + name +
         extra + NPY_HEADER bytes after its header)."""
         big = NPY_HEADER + 8 * capacity > _ZIP32_MAX
-        extra = 20 if big else 0
+        extra = _EXTRA64 if big else 0
         sizes = [_LOCAL.size + len(name) + extra + NPY_HEADER + 8 * capacity for name in self._names]
         return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64).tolist(), big
 
@@ -92,7 +93,7 @@ class NpzColumns:
                 os.posix_fallocate(self._fd, 0, self._offsets[-1])
             except OSError:                        # not on this file system (or no room yet): sparse
                 pass
-        self._data = [o + _LOCAL.size + len(name) + (20 if self._big else 0) + NPY_HEADER
+        self._data = [o + _LOCAL.size + len(name) + (_EXTRA64 if self._big else 0) + NPY_HEADER
                       for o, name in zip(self._offsets, self._names)]
 
     def append(self, columns: np.ndarray) -> None:
