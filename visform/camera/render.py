@@ -329,11 +329,13 @@ class Renderer:
         """`colour` (whole levels, uint8, or float32) under the lighting gain of canvas rectangle `r`."""
         return colour if self._gain is None else colour * _view(self._gain, r)
 
-    def _finish(self, sprites: list[Sprite], rs: Rect, re: Rect, noise: NDArray | None) -> Frame:
+    def _finish(self, sprites: list[Sprite], rs: Rect, re: Rect, noise: NDArray | None,
+                dst: Frame | None = None) -> Frame:
         """The final pixels of frame rectangle `re` (before brightness): the
         scene over canvas rectangle `rs` (`_source(re)`), lit, blurred,
-        (remapped through the lens), rounded, noisy, compressed."""
-        patch = self._develop(self._scene(sprites, rs), rs, re)
+        (remapped through the lens), rounded, noisy, compressed (without a
+        lens or JPEG: into `dst` when given)."""
+        patch = self._develop(self._scene(sprites, rs), rs, re, dst)
         self._add_noise(patch, noise, re)
         if self.effects.jpeg_quality:
             patch = fx.jpeg(patch, self.effects.jpeg_quality)
@@ -387,11 +389,9 @@ class Renderer:
             # only the sprites that reach this rectangle (a plain test: n x n of them)
             here = [s for s, d in zip(sprites, drawn)
                     if d[0] < rs[2] and rs[0] < d[2] and d[1] < rs[3] and rs[1] < d[3]]
-            if direct:      # `_finish` into the frame: paste == enc == the developed rectangle
-                patch = _view(out, paste)
-                self._add_noise(self._develop(self._scene(here, rs), rs, paste, patch), noise, paste)
-            else:
-                patch = _view(self._finish(here, rs, enc, noise), paste, enc[:2])
+            # direct: straight into the frame (paste == enc, the developed rectangle)
+            patch = _view(self._finish(here, rs, enc, noise, _view(out, paste) if direct else None),
+                          paste, enc[:2])
             if gain != 1.0:
                 cv2.convertScaleAbs(patch, dst=_view(out, paste), alpha=gain)
             elif not direct:
