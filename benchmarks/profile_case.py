@@ -14,9 +14,11 @@ import argparse
 import cProfile
 import functools
 import importlib
+import os
 import pstats
+import sys
 
-from visform import bench
+from visform.apps.bench import THREAD_ENV
 
 # (module, attribute): the calls inside which the suite measures
 MEASURED = (("visform.apps.bench.harness", "per_call_many"), ("visform.sim.loop", "run"),
@@ -29,8 +31,15 @@ def main() -> None:
     p.add_argument("--full", action="store_true", help="the full budget instead of --quick's")
     p.add_argument("--top", type=int, default=15, help="rows of each listing (default 15)")
     args = p.parse_args()
-    bench.limit_threads()
-    names = bench.select(args.name)
+    loaded_before = [m for m in ("numpy", "cv2") if m in sys.modules]
+    for name in THREAD_ENV:        # one thread per pool, as `visform bench` times
+        os.environ[name] = "1"
+    from visform.apps.bench import cases, live  # noqa: F401  (registers the cases)
+    from visform.apps.bench.harness import FULL, QUICK, limit_threads, load_plugins, run_suite, select
+
+    load_plugins()
+    limit_threads(THREAD_ENV, loaded_before)
+    names = select(args.name)
     prof = cProfile.Profile()
     depth = [0]
 
@@ -53,7 +62,7 @@ def main() -> None:
         except ImportError:
             continue
         setattr(mod, attr, profiled(getattr(mod, attr)))
-    res = bench.run_suite(names, bench.FULL if args.full else bench.QUICK)
+    res = run_suite(names, FULL if args.full else QUICK)
     print(f"cases: {', '.join(names)}; skipped: {res.skipped or 'none'}; errors: {res.errors or 'none'}")
     stats = pstats.Stats(prof)
     stats.sort_stats("tottime").print_stats(args.top)
