@@ -65,6 +65,22 @@ def test_poses_map_both_ways_and_headings_follow_lines(model, D):
     assert np.abs(np.angle(np.exp(1j * (raw[:, 2] - np.arctan2(tangent[:, 1], tangent[:, 0]))))).max() < 1e-5
 
 
+def test_pose_headings_are_in_minus_pi_to_pi_and_nan_rows_stay_nan():
+    """Spec convention (-pi, pi]: a pose heading -pi on the principal row of a
+    camera whose principal point is at v = 0 maps its -+ 0.5 px finite difference
+    to (-1 px, -1.2e-16 px), whose atan2 is -pi; it must come back as +pi. A
+    pose with a NaN stays NaN and leaves the others as they are alone."""
+    K0, D0 = ln.intrinsics(900.0, (639.5, 0.0)), np.zeros(5)
+    on_axis = np.array([[400.0, 0.0, -np.pi], [400.0, 0.0, np.pi]])
+    for mapped in (ln.undistort_poses(K0, D0, "standard", on_axis), ln.distort_poses(K0, D0, "standard", on_axis)):
+        assert np.all(mapped[:, 2] == np.pi)
+    D = np.array([-0.2, 0.05, 0.0, 0.0, 0.0])
+    poses = np.array([[300.0, 200.0, 0.3], [np.nan, 100.0, 0.0], [1000.0, 600.0, -2.0]])
+    got = ln.undistort_poses(K, D, "standard", poses)
+    assert np.isnan(got[1, :2]).all()
+    assert np.array_equal(got[[0, 2]], ln.undistort_poses(K, D, "standard", poses[[0, 2]]))
+
+
 @pytest.mark.parametrize("coefficients,message", [
     ([float("nan"), 0, 0, 0, 0], "finite"),
     ([-0.3, 0.0, 0.0, 0.0, 0.0], "one-to-one"),      # r_d = r (1 - 0.3 r^2) folds before the corner

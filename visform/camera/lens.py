@@ -24,7 +24,6 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.common.angles import wrap_angle
 from visform.common.errors import InputError
 
 Points = NDArray[np.float64]    # (N, 2) pixels
@@ -37,6 +36,7 @@ MODELS = {"standard": 5, "fisheye": 4}      # model -> number of coefficients
 # or radians of the incidence angle (fisheye).
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
 _STEP = 0.5          # px: half the baseline of the finite differences for headings
+_SIDES = np.array([0.0, -1.0, 1.0])[:, None, None]     # a pose's centre, and -+ _STEP along its heading
 _ZERO3 = np.zeros(3)
 
 
@@ -64,20 +64,19 @@ def undistort_points(K: Matrix3, D: NDArray, model: str, raw: Points) -> Points:
     """Raw pixels (N, 2) to ideal pixels (N, 2), iterated to convergence
     (round trip within 1e-9 px). NaN rows stay NaN."""
     raw = np.asarray(raw, float)
+    ok = np.isfinite(raw).all(axis=-1)
+    if ok.all():                        # the usual call: the detected robots only
+        return _undistort(K, D, model, raw)
     out = np.full(raw.shape, np.nan)
-    ok = np.all(np.isfinite(raw), axis=-1)
     if ok.any():
-        src = raw[ok].reshape(-1, 1, 2)
-        if model == "fisheye":
-            dst = cv2.fisheye.undistortPoints(src, K, D, P=K, criteria=_CRITERIA)
-        else:
-            dst = cv2.undistortPoints(src, K, D, P=K, criteria=_CRITERIA)
-        out[ok] = dst.reshape(-1, 2)
+        out[ok] = _undistort(K, D, model, raw[ok])
     return out
 
 
-def _directions(heading: NDArray) -> Points:
-    return np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+def _undistort(K: Matrix3, D: NDArray, model: str, raw: Points) -> Points:
+    """`undistort_points` of finite points."""
+    undistort = cv2.fisheye.undistortPoints if model == "fisheye" else cv2.undistortPoints
+    return undistort(raw.reshape(-1, 1, 2), K, D, P=K, criteria=_CRITERIA).reshape(-1, 2)
 
 
 def _map_poses(fn, poses: Poses) -> Poses:
@@ -85,11 +84,15 @@ def _map_poses(fn, poses: Poses) -> Poses:
     of centre -+ _STEP px along it (central differences: the heading's error
     is of the order of _STEP^2 times the map's third derivative)."""
     poses = np.asarray(poses, float)
-    c, d = poses[:, :2], _STEP * _directions(poses[:, 2])
-    q = fn(np.concatenate([c, c - d, c + d]))
     n = len(poses)
+    step = _STEP * np.exp(1j * poses[:, 2]).view(np.float64).reshape(n, 2)    # _STEP (cos, sin)
+    q = fn((poses[:, :2] + _SIDES * step).reshape(-1, 2))       # centres, centres - step, + step
+    out = np.empty((n, 3))
+    out[:, :2] = q[:n]
     ahead = q[2 * n:] - q[n:2 * n]
-    return np.column_stack([q[:n], wrap_angle(np.arctan2(ahead[:, 1], ahead[:, 0]))])
+    heading = np.arctan2(ahead[:, 1], ahead[:, 0], out=out[:, 2])
+    heading[heading == -np.pi] = np.pi        # atan2's [-pi, pi] to the spec's (-pi, pi]
+    return out
 
 
 def distort_poses(K: Matrix3, D: NDArray, model: str, ideal: Poses) -> Poses:
