@@ -22,7 +22,7 @@ from visform.apps.bench import THREAD_ENV
 
 # (module, attribute): the calls inside which the suite measures
 MEASURED = (("visform.apps.bench.harness", "per_call_many"), ("visform.sim.loop", "run"),
-            ("visform.apps.bench.offline", "decode_seconds"), ("visform.apps.bench.offline", "track_seconds"))
+            ("visform.apps.bench.offline", "decode_seconds"), ("visform.apps.bench.offline", "visform_track_seconds"))
 
 
 def main() -> None:
@@ -35,7 +35,14 @@ def main() -> None:
     for name in THREAD_ENV:        # one thread per pool, as `visform bench` times
         os.environ[name] = "1"
     from visform.apps.bench import cases, live  # noqa: F401  (registers the cases)
-    from visform.apps.bench.harness import FULL, QUICK, limit_threads, load_plugins, run_suite, select
+    from visform.apps.bench.harness import (
+        FULL,
+        QUICK,
+        limit_threads,
+        load_plugins,
+        run_suite,
+        select,
+    )
 
     load_plugins()
     limit_threads(THREAD_ENV, loaded_before)

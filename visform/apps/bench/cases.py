@@ -35,8 +35,9 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
   clock (the ratio's target) and by CPU time, and the floor of the wall
   ratio that the CPU time of `visform track` sets on this machine's cores;
   for mp4v also decoding alone and `visform track --decode-threads 1` on one
-  FFmpeg thread (the baseline stays the faster decoding, OpenCV's default of
-  one thread per CPU).
+  FFmpeg thread (the baseline stays OpenCV's default of one thread per CPU),
+  and decoding on one thread while another process tracks on the other core:
+  the contention floor, what sharing the machine alone costs the decoder.
 - ``sweep.*``: runs per second of a sweep on a Dask LocalCluster of one and of
   two worker processes (wall clock), the scheduler's overhead per task and
   the projected speed-up of larger clusters (``visform.apps.bench.sweep``).
@@ -906,7 +907,7 @@ def _offline_case(label: str, suffix: str, fourcc: str):
 
     @case(name)
     def run(b: Budget) -> list[Figure]:
-        from visform.apps.bench.offline import decode_seconds, visform_track_seconds
+        from visform.apps.bench.offline import decode_beside_tracking, decode_seconds, visform_track_seconds
         from visform.io.sources import VideoFile
         if label == "ffv1" and b is QUICK:
             return [Skipped(name, "--quick: run in the full suite only")]
@@ -933,6 +934,9 @@ def _offline_case(label: str, suffix: str, fourcc: str):
                     count, sec = run_pass()
                     got[key][0].append((time.process_time() - c0) / count)   # all threads: decoder's too
                     got[key][1].append(sec / count)
+            if label in OFFLINE_ONE_THREAD:
+                got["beside"] = tuple(map(list, zip(*decode_beside_tracking(
+                    replace(video, threads=1), path, mfile, max(3, b.loop_repeats)))))
         base = f"{name}.decode_only"
         t = {k: Timing(*map(tuple, v)) for k, v in got.items()}
         dec_t, trk_t = t["decode"], t["track"]
@@ -957,7 +961,15 @@ def _offline_case(label: str, suffix: str, fourcc: str):
                         Figure(f"{name}.one_thread.wall_ratio", "x",
                                tuple(a / b for a, b in zip(t["track1"].wall, dec_t.wall)),
                                note="wall time of visform track --decode-threads 1 / wall time of decoding alone "
-                                    "(OpenCV's default threads)")]
+                                    "(OpenCV's default threads)"),
+                        times_ms(f"{base}.beside_tracking", t["beside"], baseline=f"{base}.one_thread",
+                                 note="decoding alone on one FFmpeg thread while another process tracks "
+                                      "the scene on the other core (no GIL or queue shared)"),
+                        Figure(f"{name}.contention_floor", "x",
+                               tuple(a / float(np.median(dec_t.wall)) for a in t["beside"].wall),
+                               note="decoding on one core beside a tracker on the other / decoding alone "
+                                    "(OpenCV's default threads): the best split of this machine between the "
+                                    "two, so the lowest wall ratio visform track can reach here")]
         return figures
 
 

@@ -1,22 +1,17 @@
-"""What tracking adds on top of decoding, measured on one video file in one run.
-
-Two passes over the same file take turns: decoding alone (iterating the
-source), and decoding plus the tracker and the pose filter (what `visform
-track` does per frame, less writing poses.csv). The overhead is their ratio
-less one; each figure is the median over `repeats` turns.
-"""
+"""The passes of the offline-tracking benchmark, over one video file: decoding
+alone (the baseline), `visform track` itself, and decoding while another
+process tracks on the other core (what sharing the machine alone costs the
+decoder: the bound of any overlap of decoding and tracking)."""
 
 from __future__ import annotations
 
+import itertools
+import multiprocessing
 import time
 from pathlib import Path
-from typing import Sequence
-
-import numpy as np
 
 from visform.io.sources import VideoFile
 from visform.sim.perception import Perception
-from visform.vision.colours import MarkerColours
 
 
 def decode_seconds(video: VideoFile) -> tuple[int, float]:
@@ -48,33 +43,48 @@ def visform_track_seconds(path: Path, markers: Path, out: Path,
     return int(printed.getvalue().split()[1]), sec     # "tracked N frames, ..."
 
 
-def track_seconds(video: VideoFile, robots: Sequence[MarkerColours]) -> tuple[int, float, int]:
-    """(frames, seconds, detections) of one pass decoding, tracking and filtering."""
-    t0 = time.perf_counter()
-    perception = Perception(robots, video.size, 1.0 / video.fps)
-    frames = seen = 0
-    for _, _, frame in video:
-        seen += int(perception.update(frame).detections.detected.sum())
-        frames += 1
-    return frames, time.perf_counter() - t0, seen
+LOAD_FRAMES = 64       # frames the load process tracks over and over (its file's first)
+LOAD_START_S = 60.0    # the load process must be tracking within this (spawn, imports, decoding)
 
 
-def tracking_overhead(path: str | Path, robots: Sequence[MarkerColours], repeats: int = 5) -> dict:
-    """Decode-only and decode+track seconds per frame of the file at `path`
-    (medians over `repeats` alternating passes, after one warm-up of each), and
-    ``overhead`` = track / decode - 1 (0.3 is the 30 % target)."""
+def _track_forever(path: str, markers: str, ready, stop) -> None:
+    """The load of `decode_beside_tracking`: track the file's first frames, in
+    a loop, until `stop` is set (a child process: its own GIL and core)."""
+    import cv2
+
+    from visform.io.markers import load_markers
+    cv2.setNumThreads(1)
     video = VideoFile.open(path)
-    decode_seconds(video)
-    track_seconds(video, robots)
-    dec, trk = [], []
-    frames = seen = 0
-    for _ in range(repeats):
-        frames, s = decode_seconds(video)
-        dec.append(s / frames)
-        frames, s, seen = track_seconds(video, robots)
-        trk.append(s / frames)
-    d, t = float(np.median(dec)), float(np.median(trk))
-    return {"file": str(path), "codec": video.codec, "size": list(video.size), "frames": frames,
-            "detections": seen, "decode_ms_per_frame": 1e3 * d, "track_ms_per_frame": 1e3 * t,
-            "tracking_ms_per_frame": 1e3 * (t - d), "overhead": t / d - 1.0,
-            "overhead_per_repeat": [b / a - 1.0 for a, b in zip(dec, trk)]}
+    frames = [f.copy() for _, _, f in itertools.islice(video, LOAD_FRAMES)]
+    perception = Perception(load_markers(markers), video.size, 1.0 / video.fps)
+    ready.set()
+    while not stop.is_set():
+        for f in frames:
+            perception.update(f)
+
+
+def decode_beside_tracking(video: VideoFile, path: Path, markers: Path,
+                           repeats: int) -> list[tuple[float, float]]:
+    """(CPU, wall) seconds per frame of `repeats` decoding passes of `video`
+    while another process tracks the same scene on the other core: how fast
+    the decoder goes when the machine is shared but nothing else is (no GIL,
+    no queue), the bound of any decoder-tracker overlap on this machine."""
+    ctx = multiprocessing.get_context("spawn")
+    ready, stop = ctx.Event(), ctx.Event()
+    load = ctx.Process(target=_track_forever, args=(str(path), str(markers), ready, stop), daemon=True)
+    load.start()
+    try:
+        if not ready.wait(LOAD_START_S):
+            raise RuntimeError(f"the tracking load process did not start within {LOAD_START_S:g} s")
+        out = []
+        for _ in range(repeats):
+            c0 = time.process_time()
+            frames, sec = decode_seconds(video)
+            out.append(((time.process_time() - c0) / frames, sec / frames))
+        return out
+    finally:
+        stop.set()
+        load.join(10.0)
+        if load.is_alive():
+            load.terminate()
+            load.join()
