@@ -12,7 +12,9 @@ import pytest
 
 from visform.common.specs import MarkerGeometry, MotorModel, ObstacleSpec, RobotSpec
 from visform.sim import scenario
+from visform.sim.faults.world import box_gap
 from visform.world import World
+from visform.world.space import FLIGHT_MARGIN, footprint
 
 EXACT = 1e-9
 SEED_ROBOT1 = MotorModel(0.0119, 0.132, 0.17, 0.365)
@@ -135,9 +137,44 @@ def test_a_robot_pushed_fast_at_another_meets_it_as_in_pymunk():
     assert fast.contacts["robot_robot"] >= 1 and fast.free_steps >= 64
 
 
+def test_room_left_by_a_check_covers_later_stretches_up_to_the_contact():
+    """Two robots 1 m apart driving slowly head-on: most stretches fly on the
+    room the last full check left (no check of their own), each flown frame
+    still ends with the bodies more than FLIGHT_MARGIN apart (the flights'
+    guarantee; without charging each stretch's motion to that room they
+    would fly 27 mm into each other here), and the contact comes at the same
+    frame as in pymunk's loop, the states agreeing until then."""
+    robots = [RobotSpec(i + 1, np.array(p), np.ones(3), SEED_ROBOT1, SEED_ROBOT1, (i, 0, 0), (0, 0, i))
+              for i, p in enumerate([[-0.5, 0.0, 0.0], [0.5, 0.0, np.pi]])]
+    fast, slow = _both(lambda ff: World(robots, np.array([-1.5, 1.5, -1.0, 1.0]), 0.002, MarkerGeometry(),
+                                        free_flight=ff))
+    passed, check = [0], fast._may_touch
+
+    def counted(*args):
+        touch = check(*args)
+        passed[0] += not touch
+        return touch
+    fast._may_touch = counted
+    volts, first = np.full((2, 2), 2.0), None
+    for k in range(320):
+        flown = fast.free_steps
+        for w in (fast, slow):
+            w.step_to(volts, (k + 1) / 30.0)
+        if fast.free_steps - flown >= 16:                 # the whole frame flew
+            corners = footprint(fast.poses, fast.geometry)
+            assert box_gap(corners[0], corners[1]) > FLIGHT_MARGIN
+        assert fast.contacts == slow.contacts
+        if first is None and sum(slow.contacts.values()):
+            first = k
+        if first is None:
+            np.testing.assert_allclose(fast.poses, slow.poses, rtol=0, atol=EXACT)
+    assert first is not None and fast.contacts["robot_robot"] == 1
+    stretches = fast.free_steps // 16
+    assert stretches > 200 and passed[0] < stretches / 5     # most flew without a check of their own
+
+
 def test_box_gaps_are_the_separating_axis_gaps_of_the_corners():
     """Against the faults' corner-based separating-axis gap (1e-12 m: round-off)."""
-    from visform.sim.faults.world import box_gap
     from visform.world import footprint
     from visform.world.space import box_gaps
     g = MarkerGeometry()

@@ -170,6 +170,9 @@ class World:
         self._backoff = self._wait = 0    # stretches to wait before the next free-flight check
         self._listed_at: NDArray[np.float64] | None = None   # where the bodies were when ...
         self._listed = np.empty((2, 0), dtype=np.intp)       # ... these pairs were near
+        # room the last full check left (see _clear): m that bodies may still move, any point of
+        # them (both sides of a pair summed), and m their centres may still drift on the list
+        self._slack = self._list_slack = -math.inf
         self._x0 = np.empty((2, self.n))  # scratch: v, omega at the start; b u+, b u-
         self._bu = np.empty((2, self.n))
 
@@ -330,7 +333,7 @@ class World:
         # the lags take v and omega monotonically from x0 to their last value: a bound of each step's
         bound = np.maximum(np.abs(x0), np.abs(powers[-1] * x0 + sums[-1] * bu))
         bound *= steps * dt                                       # distance, angle
-        if self._may_touch(rec[:n, p:p + 2], cs, bound[0], bound[1]):
+        if not self._clear(bound[0], bound[1]) and self._may_touch(rec[:n, p:p + 2], cs, bound[0], bound[1]):
             return False
         x = powers * x0
         x += sums * bu
@@ -369,6 +372,26 @@ class World:
             self._sums = np.stack([powers, sums])
         return self._sums[0, :steps], self._sums[1, :steps]
 
+    def _clear(self, travel: NDArray[np.float64], turn: NDArray[np.float64]) -> bool:
+        """Whether the room the last full check left (``_may_touch``) covers this
+        stretch too, all stretches since having been flown (the bodies moved no
+        more than their bounds); if so, the stretch's motion is taken from it.
+
+        That check found each gap (wall, obstacle, pair) at least its bodies'
+        moves (motion bound + FLIGHT_MARGIN) plus ``_slack``. A flown stretch
+        shrinks a gap by no more than its bodies' motion bounds, so the next
+        stretch is clear while two of the largest motion bounds fit in the
+        slack, and the neighbour list stays valid while the largest travel fits
+        in its drift room. One scalar test instead of the full check."""
+        if not self._synced:              # pymunk stepped or a push came: nothing is known
+            return False
+        moved, drift = 2.0 * float((travel + self._radius * turn).max()), float(travel.max())
+        if not (moved < self._slack and drift < self._list_slack):     # (NaN: no room)
+            return False
+        self._slack -= moved
+        self._list_slack -= drift
+        return True
+
     def _may_touch(self, xy: NDArray[np.float64], cs: NDArray[np.float64],
                    travel: NDArray[np.float64], turn: NDArray[np.float64]) -> bool:
         """Whether any body, its centre ``xy`` (n, 2) heading (cos, sin) ``cs``
@@ -376,22 +399,31 @@ class World:
         could come within FLIGHT_MARGIN of a wall, an obstacle or another body.
         Walls: the box's extents; obstacles: bounding circles; bodies: the pairs
         of a neighbour list, by their boxes' separation on the pair's four axes
-        (a lower bound of their distance)."""
+        (a lower bound of their distance). When none can, the room left over
+        is kept for ``_clear``."""
+        self._slack = -math.inf
         move = travel + self._radius * turn + FLIGHT_MARGIN       # of any point of a body
         reach = np.abs(cs) @ self._extents + move[:, None]        # half-extents along x, y, and move
-        if ((xy - reach <= self.arena[[0, 2]]) | (xy + reach >= self.arena[[1, 3]])).any():
+        low, high = xy - reach - self.arena[[0, 2]], self.arena[[1, 3]] - xy - reach
+        slack = min(float(low.min()), float(high.min()))
+        if slack <= 0:
             return True
         centres, radii = self._obstacle_circles
         if len(radii):
             circle = travel + (self._radius + FLIGHT_MARGIN)      # turning moves no point out of it
-            if (np.linalg.norm(xy[:, None, :] - centres, axis=-1) <= radii + circle[:, None]).any():
+            clearance = np.linalg.norm(xy[:, None, :] - centres, axis=-1) - (radii + circle[:, None])
+            slack = min(slack, float(clearance.min()))
+            if slack <= 0:
                 return True
         i, j = self._near_pairs(xy, travel)
-        if not len(i):
-            return False
-        hl, hw = self._extents[0]
-        gap = box_gaps(xy[j] - xy[i], cs[i, 0], cs[i, 1], cs[j, 0], cs[j, 1], hl, hw)
-        return bool((gap <= move[i] + move[j]).any())
+        if len(i):
+            hl, hw = self._extents[0]
+            gap = box_gaps(xy[j] - xy[i], cs[i, 0], cs[i, 1], cs[j, 0], cs[j, 1], hl, hw)
+            slack = min(slack, float((gap - (move[i] + move[j])).min()))
+            if slack <= 0:
+                return True
+        self._slack = slack
+        return False
 
     def _near_pairs(self, xy: NDArray[np.float64], travel: NDArray[np.float64]) -> NDArray[np.intp]:
         """Pairs (2, m) of bodies whose bounding circles, each grown by its
@@ -401,14 +433,17 @@ class World:
         moved, travel included, half the skin since."""
         reach = 2.0 * (self._radius + FLIGHT_MARGIN)
         if self._listed_at is not None:
-            drift = np.hypot(*(xy - self._listed_at).T) + travel
-            if drift.max() < FLIGHT_SKIN / 2.0:
+            drift = float((np.hypot(*(xy - self._listed_at).T) + travel).max())
+            if drift < FLIGHT_SKIN / 2.0:
+                self._list_slack = FLIGHT_SKIN / 2.0 - drift
                 return self._listed
-        top = travel.max()
+        top = float(travel.max())
         if top >= FLIGHT_SKIN / 2.0:                  # too fast for a list: the pairs for this stretch only
+            self._list_slack = -math.inf
             return cKDTree(xy).query_pairs(reach + 2.0 * top, output_type="ndarray").T
         self._listed_at = xy.copy()
         self._listed = cKDTree(xy).query_pairs(reach + FLIGHT_SKIN, output_type="ndarray").T
+        self._list_slack = FLIGHT_SKIN / 2.0 - top
         return self._listed
 
     def push(self, index: int, impulse: tuple[float, float]) -> None:
