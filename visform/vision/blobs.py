@@ -51,6 +51,59 @@ def mosaic(masks: NDArray) -> NDArray[np.uint8]:
     return m.reshape(b * h1, w)
 
 
+class PatchBuffers:
+    """Arrays reused by every frame that measures `count` patches of `side` px
+    (the tracked path's usual frame), in the mosaic's layout (a spacer row
+    under each patch, which stays False or zero):
+
+    - `masks` (count, side + 1, side), the patches' masks going in `patch_masks`;
+      `mosaic`, the same as one uint8 image to label;
+    - `colours` (count, side + 1, side, 3) float32, the patches' colours going
+      in `patch_colours`;
+    - the pixel weights (count, (side + 1) side), also seen as a column and as
+      patches, and the support's steps.
+    """
+
+    def __init__(self, count: int, side: int):
+        h1, w = side + 1, side
+        size = count * h1 * w
+        self.masks = np.zeros((count, h1, w), bool)
+        self.patch_masks = self.masks[:, :side]
+        self.mosaic = self.masks.view(np.uint8).reshape(count * h1, w)
+        self.colours = np.zeros((count, h1, w, 3), np.float32)
+        self.patch_colours = self.colours[:, :side]
+        self.pixels = self.colours.reshape(count, h1 * w, 3)
+        self.weights = np.empty((count, h1 * w), np.float32)
+        self.weights_column, self.weights_patches = self.weights[:, :, None], self.weights.reshape(count, h1, w)
+        self.grid = moment_grid(h1, w)
+        # the chosen blobs, grown across, then down (3 x 3), by shifts of the flat
+        # mosaic; the first two with a False row before and after it
+        blob, across = np.zeros(size + 2 * w, bool), np.zeros(size + 2 * w, bool)
+        self._blob = blob[w:-w].reshape(count, h1, w)
+        self._left, self._right, self._mid = blob[w - 1:-w - 1], blob[w + 1:-w + 1], blob[w:-w]
+        self._across, self._up, self._down = across[w:-w], across[:-2 * w], across[2 * w:]
+        rows, grown = self._blob.reshape(-1, w), self._across.reshape(-1, w)
+        self._ends = [(rows[:, 0], rows[:, 1], grown[:, 0]), (rows[:, -1], rows[:, -2], grown[:, -1])]
+        self._support = np.empty(size, bool)
+        self.support = self._support.reshape(count, h1, w)
+        self._spacer = self.support[:, side]
+
+    def grow(self, labels: NDArray, target: NDArray) -> NDArray[np.bool_]:
+        """The blob labelled `target` (count,) of each patch in `labels` (the
+        mosaic's), grown by one pixel (as ``cv2.dilate`` with a 3 x 3 kernel,
+        nothing from beyond the mosaic's edges, without its row-by-row cost on
+        narrow mosaics), spacer rows cleared: `support` (count, side + 1, side)."""
+        np.equal(labels.reshape(self._blob.shape), target[:, None, None], out=self._blob)
+        np.logical_or(self._left, self._right, out=self._across)
+        self._across |= self._mid
+        for a, b, out in self._ends:        # the first and last columns took the next rows' ends: redo them
+            np.logical_or(a, b, out=out)
+        np.logical_or(self._up, self._down, out=self._support)
+        self._support |= self._across
+        self._spacer[...] = False
+        return self.support
+
+
 class Blobs:
     """Connected components of a mosaic of patches of `h` rows (+ a spacer row);
     `patch`, `area` and `centroid` are computed once, the bounding boxes and
@@ -81,9 +134,14 @@ class Blobs:
 def blobs(masks: NDArray, small: bool = True) -> Blobs:
     """Label the blobs of (b, h + 1, w) masks (last row a spacer) in one pass;
     `small`: fewer than 65535 blobs (16-bit labels, several times faster)."""
+    return label(mosaic(masks), masks.shape[1] - 1, small)
+
+
+def label(image: NDArray[np.uint8], h: int, small: bool = True) -> Blobs:
+    """The blobs of a mosaic `image` of patches of `h` rows (+ a spacer row)."""
     _, labels, stats, cents = cv2.connectedComponentsWithStats(
-        mosaic(masks), connectivity=8, ltype=cv2.CV_16U if small else cv2.CV_32S)
-    return Blobs(labels, stats[1:], cents[1:], masks.shape[1] - 1)
+        image, connectivity=8, ltype=cv2.CV_16U if small else cv2.CV_32S)
+    return Blobs(labels, stats[1:], cents[1:], h)
 
 
 def second_moments(b: Blobs) -> NDArray[np.float64]:
@@ -119,48 +177,29 @@ def nearest(b: Blobs, targets: Points, max_dist: float, area_lo: NDArray,
     return chosen
 
 
-def grow(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
-    """A (rows, w) mask grown by one pixel (3 x 3 dilation, nothing from
-    beyond the edges), by shifts of the flat mask: as ``cv2.dilate`` with a 3 x
-    3 kernel, without its row-by-row cost on narrow mosaics."""
-    rows, w = mask.shape
-    flat = mask.ravel()
-    across = flat.copy()
-    across[1:] |= flat[:-1]
-    across[:-1] |= flat[1:]
-    grid = across.reshape(rows, w)          # the first and last columns took the next rows' ends: redo them
-    np.logical_or(mask[:, 0], mask[:, 1], out=grid[:, 0])
-    np.logical_or(mask[:, -1], mask[:, -2], out=grid[:, -1])
-    out = across.copy()
-    out[w:] |= across[:-w]
-    out[:-w] |= across[w:]
-    return out.reshape(rows, w)
-
-
-def soft_centroids(b: Blobs, chosen: NDArray[np.intp], pixels: Patches, directions: NDArray,
-                   levels: NDArray, keep: NDArray | None = None) -> tuple[Points, NDArray[np.float32]]:
+def soft_centroids(b: Blobs, chosen: NDArray[np.intp], pixels: Patches, buffers: PatchBuffers,
+                   directions: NDArray, levels: NDArray,
+                   keep: NDArray | None = None) -> tuple[Points, NDArray[np.float32]]:
     """Sub-pixel centroids (b, 2) inside each patch (b, h, w, 3) of its chosen
     blob, and the pixel weights (b, (h + 1) w) (a zero spacer row under each
-    patch, as in the mosaic). The support is the blob grown by one pixel;
-    each pixel weighs its colour's projection on the patch's class direction
-    (b, 3) minus the background's projection `levels` (b,), which is
-    proportional to the bar's coverage of an anti-aliased pixel, so edge pixels
-    count by the part of them the bar covers. Where `keep` (b, h, w) is False,
-    pixels are left out of the support (those of another class: a touching mark)."""
-    npatch, h, w = pixels.shape[:3]
-    h1 = h + 1
+    patch, as in the mosaic; they live in `buffers`, the patches' buffers,
+    until their next use). The support is the blob grown by one pixel; each pixel
+    weighs its colour's projection on the patch's class direction (b, 3) float32
+    minus the background's projection `levels` (b,), which is proportional to
+    the bar's coverage of an anti-aliased pixel, so edge pixels count by the
+    part of them the bar covers. Where `keep` (b, h, w) is False, pixels are
+    left out of the support (those of another class: a touching mark)."""
     # label k + 1 of blob k; -1 (65535 in 16-bit labels, of which there are fewer) matches none
     target = np.where(chosen >= 0, chosen + 1, -1).astype(b.labels.dtype)
-    support = grow((b.labels.reshape(npatch, h1, w) == target[:, None, None]).reshape(npatch * h1, w))
-    support = support.reshape(npatch, h1, w)
-    support[:, -1] = False
+    support = buffers.grow(b.labels, target)
     if keep is not None:
         support[:, :-1] &= keep
-    weights = (spaced(pixels, np.float32).reshape(npatch, h1 * w, 3)
-               @ directions.astype(np.float32, copy=False)[:, :, None])[:, :, 0]
+    buffers.patch_colours[...] = pixels
+    weights = buffers.weights
+    np.matmul(buffers.pixels, directions[:, :, None], out=buffers.weights_column)
     weights -= levels.astype(np.float32)[:, None]
-    weights *= support.reshape(npatch, h1 * w)
-    m = weights @ moment_grid(h1, w)
+    np.multiply(buffers.weights_patches, support, out=buffers.weights_patches)
+    m = weights @ buffers.grid
     total = m[:, 0].astype(np.float64)
     return m[:, 1:] / np.where(total > 0, total, np.nan)[:, None], weights
 

@@ -233,4 +233,5 @@ def classify(pixels: Image, lut: Lut) -> NDArray[np.uint8]:
     else:
         image = pixels.reshape(-1, pixels.shape[-2] if pixels.ndim >= 3 else 1, 3)
     code = cv2.cvtColor(image, cv2.COLOR_BGR2BGR565).view(np.uint16)
-    return _lut565(lut).take(code).reshape(pixels.shape[:-1])
+    # every code names a cell of the 2^16 table: "wrap" changes nothing, but reads faster than "raise"
+    return _lut565(lut).take(code, mode="wrap").reshape(pixels.shape[:-1])

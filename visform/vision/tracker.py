@@ -175,10 +175,12 @@ class Tracker:
         self.cls = np.array([[self.classes.index(r.front), self.classes.index(r.back)] for r in self.robots],
                             np.uint8)
         n = self.n = len(self.robots)
+        self._bar_dirs = self.dirs[self.cls]                 # (n, 2, 3) each bar's class direction
         # bar slots (2 robot + bar) of one class on different robots: they may claim one blob
         flat = self.cls.ravel()
         slot = np.arange(2 * n)
         self._same = np.nonzero((flat[:, None] == flat[None]) & (slot[:, None] // 2 < slot[None] // 2))
+        self._same_pairs = np.stack(self._same)
         self.tracked = np.zeros(n, bool)
         self.pose = np.full((n, 3), np.nan)      # last u, v, heading
         self.rate = np.zeros((n, 3))             # change per frame, while tracked
@@ -189,6 +191,7 @@ class Tracker:
         self._nan_bars, self._nan_meas = np.full((n, 2, 2), np.nan), np.full((n, 4), np.nan)
         self._log_tol, self._turn_gate = np.log1p(params.spacing_tol), np.radians(params.turn_gate_deg)
         self._short = max(params.whole_fraction, params.hidden_fraction)   # bar area fractions worth a look
+        self._buffers: dict[tuple[int, int], bl.PatchBuffers] = {}           # by patch count and size
 
     # -- per frame --------------------------------------------------------------------------
     def update(self, frame: Frame) -> Detections:
@@ -199,24 +202,25 @@ class Tracker:
         p = self.params
         # robots seen last frame, with a learned marker geometry (a marker first seen
         # partly hidden or cut by the edge has none yet: it is searched for again)
-        idx = np.flatnonzero(self.tracked & np.isfinite(self.geom).all(axis=1))
-        everyone = len(idx) == self.n           # the usual frame: all tracked, rows need no scatter
+        ready = self.tracked & np.isfinite(self.geom).all(axis=1)
+        everyone = np.count_nonzero(ready) == self.n     # the usual frame: all tracked, rows need no scatter
         if not everyone:
+            idx = np.flatnonzero(ready)
             found = np.zeros(self.n, bool)
             bars = self._nan_bars.copy()
             meas = self._nan_meas.copy()
-        if len(idx):
+        if everyone or len(idx):
             rows = slice(None) if everyone else idx               # a view of every row, or a copy of some
             rate, g = self.rate[rows], self.geom[rows]
             pred = self.pose[rows] + rate
-            half = np.empty((len(idx), 1, 2))
+            half = np.empty((len(pred), 1, 2))
             np.cos(pred[:, 2], out=half[:, 0, 0])
             np.sin(pred[:, 2], out=half[:, 0, 1])
             half_spacing = g[:, 0] / 2
             half *= half_spacing[:, None, None]
             targets = pred[:, None, :2] + half * _FRONT_BACK          # front = centre + half, back = - half
             turn = np.abs(rate[:, 2])
-            margin = p.margin_px + float(np.max(np.hypot(rate[:, 0], rate[:, 1]) + half_spacing * turn))
+            margin = p.margin_px + float((np.hypot(rate[:, 0], rate[:, 1]) + half_spacing * turn).max())
             ok, b, mm = self._measure(frame, rows, targets, margin, g, self._log_tol,
                                       pred[:, 2], self._turn_gate + 2 * turn)
             if self.roi is not None:
@@ -227,17 +231,15 @@ class Tracker:
             else:
                 found[idx], bars[idx], meas[idx] = ok, b, mm
             if len(self._same[0]):
-                clash = self._clashes(bars, found)
-                found &= ~clash
-                bars[clash] = np.nan
+                self._drop_clashes(bars, found)
 
-        if not found.all():
+        if np.count_nonzero(found) < self.n:
             self._acquire(frame, np.flatnonzero(~found), found, bars, meas)
 
         uv = (bars[:, 0] + bars[:, 1]) / 2
         d = bars[:, 0] - bars[:, 1]
         heading = np.arctan2(d[:, 1], d[:, 0])
-        self._learn(found, uv, heading, meas)
+        self._learn(found, uv, heading, meas, everyone)
         if self._twins:
             self._untwin()
             found = self.tracked.copy()
@@ -258,43 +260,51 @@ class Tracker:
 
     # -- stages -----------------------------------------------------------------------------
     def _measure(self, frame: Frame, robots: NDArray[np.intp] | slice, targets: Bars, margin: float,
-                 geom: NDArray, log_tol: float, heading: Vector,
-                 turn_gate: float | Vector) -> tuple[Mask, Bars, NDArray]:
+                 geom: NDArray, log_tol: float, heading: Vector, turn_gate: float | Vector,
+                 learned: NDArray | None = None) -> tuple[Mask, Bars, NDArray]:
         """Measure `robots` with full-resolution bar patches around `targets`
         (m, 2, 2), given their expected geometry (m, 4) (spacing, bar areas,
-        extent), heading and gates: ok (m,), bars (m, 2, 2), geometry (m, 4)."""
+        extent), heading and gates: ok (m,), bars (m, 2, 2), geometry (m, 4).
+        `learned`: their learned geometry, NaN where there is none, when it is
+        not `geom` (tracking: `geom` is, all of it known)."""
         p = self.params
         m = len(targets)
         side = min(math.ceil(float(geom[:, 3].max()) + 2 * margin) // 2 * 2 + 1, min(self.size) - 1)
+        buf = self._patch_buffers(2 * m, side)
         flat = targets.reshape(-1, 2)
         origins = bl.patch_origins(flat, side, self.size)
         pixels = bl.gather(frame, origins, side)
         cls = self.cls[robots].ravel()
         classes = classify(pixels, self.lut)
-        mask = np.zeros((2 * m, side + 1, side), bool)        # a spacer row under each patch
-        np.equal(classes, cls[:, None, None], out=mask[:, :side])
-        found = bl.blobs(mask)
+        np.equal(classes, cls[:, None, None], out=buf.patch_masks)
+        found = bl.label(buf.mosaic, side)
         a = geom[:, 1:3].ravel()
         chosen = bl.nearest(found, flat - origins, margin + 1.0, p.area_lo * a - 2.0, p.area_hi * a + 4.0)
         have = chosen >= 0
-        if not have.any():
+        seen = np.count_nonzero(have)
+        if not seen:
             return np.zeros(m, bool), np.full((m, 2, 2), np.nan), np.full((m, 4), np.nan)
-        c = np.where(have, chosen, 0)
-        dirs = self.dirs[cls]
-        ok = have.reshape(m, 2).all(axis=1)
+        every = seen == 2 * m                   # the usual frame: a blob in every patch
+        c = chosen if every else np.where(have, chosen, 0)
+        dirs = self._bar_dirs[robots].reshape(-1, 3)
+        ok = np.ones(m, bool) if every else have.reshape(m, 2).all(axis=1)
         if self.bars:
             hard = found.centroid[c] + origins
             # the body between the bars: darker than both, and the background level of the weights
             px = _sample(frame, np.concatenate([hard, (hard[0::2] + hard[1::2]) / 2]))
             body = px[2 * m:]
             levels = np.einsum("bc,bc->b", np.repeat(body, 2, axis=0), dirs)
-            soft, weights = bl.soft_centroids(found, chosen, pixels, dirs, levels)
-            ok &= body.max(axis=1) < p.body_dark * px[:2 * m].max(axis=1).reshape(m, 2).min(axis=1)
+            soft, weights = bl.soft_centroids(found, chosen, pixels, buf, dirs, levels)
+            bright = px.max(axis=1)
+            ok &= bright[2 * m:] < p.body_dark * bright[:2 * m].reshape(m, 2).min(axis=1)
         else:       # no body to check; grey and dark surroundings weigh ~0; a touching mark's pixels none
-            soft, weights = bl.soft_centroids(found, chosen, pixels, dirs, np.zeros(2 * m),
-                                              (classes == 0) | mask[:, :side])
+            soft, weights = bl.soft_centroids(found, chosen, pixels, buf, dirs, np.zeros(2 * m),
+                                              (classes == 0) | buf.patch_masks)
         soft += origins
-        area = np.where(have, found.area[c], np.nan).reshape(m, 2)
+        area, extent = found.area[c], found.extent(c)
+        if not every:
+            area[~have] = extent[~have] = np.nan
+        area = area.reshape(m, 2)
         edge = bool((origins == 0).any() or (origins == np.subtract(self.size, side)).any())
         if edge:        # a patch at the frame's edge: bars cut by it
             box = found.box(c) + np.repeat(origins, 2, axis=1)
@@ -310,10 +320,12 @@ class Tracker:
         # bars partly hidden (by an occluder, another robot, a hand): against the learned
         # areas, both much smaller -> not reported; one smaller -> rebuilt from its
         # partner's axis and the learned spacing
-        learned = self.geom[robots]
-        frac = area / np.where(np.isfinite(learned[:, 1:3]), learned[:, 1:3], area)
+        if learned is None:
+            learned, frac = geom, area / geom[:, 1:3]
+        else:
+            frac = area / np.where(np.isfinite(learned[:, 1:3]), learned[:, 1:3], area)
         partial = None                          # (m,) robots whose marker is partly seen, if any
-        if (frac < self._short).any():          # some bar smaller than whole (the usual frame: none)
+        if np.count_nonzero(frac < self._short):    # some bar smaller than whole (the usual frame: none)
             damaged = (frac < p.whole_fraction) & (frac < 0.9 * frac[:, ::-1])
             if edge:
                 damaged &= ~cut
@@ -337,23 +349,35 @@ class Tracker:
         spacing = np.hypot(fb[:, 0], fb[:, 1])
         ok &= ((np.abs(np.log(spacing / geom[:, 0])) <= log_tol)
                & (np.abs(wrap(np.arctan2(fb[:, 1], fb[:, 0]) - heading)) <= turn_gate))
-        bars[~ok] = np.nan
-        extent = np.where(have, found.extent(c), np.nan).reshape(m, 2).max(axis=1)
-        geometry = np.concatenate([spacing[:, None], area, extent[:, None]], axis=1)
+        if np.count_nonzero(ok) < m:
+            bars[~ok] = np.nan
+        geometry = np.concatenate([spacing[:, None], area, extent.reshape(m, 2).max(axis=1)[:, None]], axis=1)
         if partial is not None:
             geometry[partial] = np.nan       # nothing to learn from a partly seen marker
         return ok, bars, geometry
 
-    def _clashes(self, bars: Bars, found: Mask) -> Mask:
-        """Robots with a bar within 2 px of another robot's bar of the same class."""
-        flat = bars.reshape(-1, 2)
+    def _patch_buffers(self, count: int, side: int) -> bl.PatchBuffers:
+        """The buffers of `count` patches of `side` px (a few sizes kept)."""
+        buf = self._buffers.get((count, side))
+        if buf is None:
+            if len(self._buffers) >= 8:
+                self._buffers.clear()
+            buf = self._buffers[count, side] = bl.PatchBuffers(count, side)
+        return buf
+
+    def _drop_clashes(self, bars: Bars, found: Mask) -> None:
+        """Robots with a bar within 2 px of another robot's bar of the same class
+        are not found (`found` and `bars` changed in place)."""
         i, j = self._same
-        d = flat[i] - flat[j]
-        hit = np.hypot(d[:, 0], d[:, 1]) < 2.0
-        out = np.zeros(self.n, bool)
-        out[i[hit] // 2] = True
-        out[j[hit] // 2] = True
-        return out & found
+        d = bars.reshape(-1, 2)[self._same_pairs]       # (2, k, 2): the two bars of each pair
+        hit = np.hypot(*(d[0] - d[1]).T) < 2.0
+        if np.count_nonzero(hit):                       # (the usual frame: no clash)
+            clash = np.zeros(self.n, bool)
+            clash[i[hit] // 2] = True
+            clash[j[hit] // 2] = True
+            clash &= found
+            found &= ~clash
+            bars[clash] = np.nan
 
     def _acquire(self, frame: Frame, lost: NDArray[np.intp], found: Mask, bars: Bars,
                  meas: NDArray) -> None:
@@ -455,7 +479,8 @@ class Tracker:
         major = 2 * np.sqrt(3 * np.maximum(ev[i, 0], ev[j, 0]))      # bar length, px
         coarse = np.column_stack([np.hypot(fb[:, 0], fb[:, 1]), barea[i], barea[j], major + s])
         ok, b2, mm = self._measure(frame, robots, targets, s + 2.0, coarse, np.log(1.4),
-                                   np.arctan2(fb[:, 1], fb[:, 0]), np.radians(20.0 + 10.0 * s))
+                                   np.arctan2(fb[:, 1], fb[:, 0]), np.radians(20.0 + 10.0 * s),
+                                   self.geom[robots])
         found[robots], bars[robots], meas[robots] = ok, b2, mm
 
     def _roi_at(self, s: int) -> NDArray[np.uint8]:
@@ -493,25 +518,28 @@ class Tracker:
         other = (c != 0) & ~own & ((c != CLUTTER) | (rim[row, q[..., 1], q[..., 0]] == 0))
         return other.sum(axis=1) <= self.params.clutter_fraction * own.sum(axis=1)
 
-    def _learn(self, found: Mask, uv: Points, heading: Vector, meas: NDArray) -> None:
-        """Motion and the learned marker geometry from this frame."""
+    def _learn(self, found: Mask, uv: Points, heading: Vector, meas: NDArray, known: bool) -> None:
+        """Motion and the learned marker geometry from this frame (`known`: every
+        robot was tracked, with a learned geometry)."""
         a = self.params.learn_rate
         pose = np.concatenate([uv, heading[:, None]], axis=1)
         step = pose - self.pose
         step[:, 2] = wrap(step[:, 2])
-        cont = found & self.tracked
         travel = self.travel + step[:, 0] * np.cos(self.pose[:, 2]) + step[:, 1] * np.sin(self.pose[:, 2])
-        f = found[:, None]
-        if cont.all():          # the usual frame: every robot seen in both frames
+        cont = found & self.tracked
+        self.tracked = found.copy()
+        if np.count_nonzero(cont) == self.n:        # the usual frame: every robot seen in both frames
             self.rate, self.travel, self.pose = step, travel, pose
+            if known and np.isfinite(meas).all():   # ... its geometry learned before and measured whole
+                self.geom = (1 - a) * self.geom + a * meas
+                return
         else:
             self.rate = np.where(cont[:, None], step, 0.0)
             self.travel = np.where(cont, travel, 0.0)
-            self.pose = np.where(f, pose, self.pose)
-        self.tracked = found.copy()
+            self.pose = np.where(found[:, None], pose, self.pose)
         old = self.geom
         new = np.where(np.isfinite(old), (1 - a) * old + a * meas, meas)
-        self.geom = np.where(f & np.isfinite(meas), new, old)
+        self.geom = np.where(found[:, None] & np.isfinite(meas), new, old)
 
     def _untwin(self) -> None:
         """Relabel reversed twins that drove backwards (see the module docstring)."""
@@ -563,10 +591,9 @@ def _axis(weights: NDArray, side: int) -> Vector:
 
 
 def _sample(frame: Frame, pts: Points) -> NDArray[np.float64]:
-    """BGR (m, 3) of the pixels nearest `pts` (m, 2), clipped to the frame (NaN: pixel 0, 0)."""
-    h, w = frame.shape[:2]
-    q = np.rint(np.where(np.isnan(pts), 0.0, pts)).astype(np.intp)
-    np.minimum(np.maximum(q, 0, out=q), (w - 1, h - 1), out=q)      # np.clip, without its overhead
+    """BGR (m, 3) of the pixels nearest `pts` (m, 2), points inside the frame
+    (blob centroids and their midpoints)."""
+    q = np.rint(pts).astype(np.intp)
     return frame[q[:, 1], q[:, 0]].astype(float)
 
 
