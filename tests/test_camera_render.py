@@ -222,6 +222,30 @@ def test_blur_matches_opencv_gaussian_of_the_sharp_frame():
     assert np.abs(blurred.astype(float) - sharp).max() > 30   # and it did blur the edges
 
 
+def test_separable_filter_with_the_kernel_is_gaussian_blur_bit_for_bit():
+    """The renderer blurs with sepFilter2D and GaussianBlur's kernel, in place:
+    the same float32 values as GaussianBlur (sigmas of the bench, the tests
+    and the hash checks; odd widths, so the SIMD tails are covered)."""
+    rng = np.random.default_rng(3)
+    for sigma in (0.3, 0.6, 0.8, 1.5):
+        k = 2 * int(np.ceil(3 * sigma)) + 1
+        kernel = cv2.getGaussianKernel(k, sigma, cv2.CV_32F)
+        for h, w in ((9, 13), (37, 45), (40, 61)):
+            img = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+            ref = cv2.GaussianBlur(img, (k, k), sigma)
+            cv2.sepFilter2D(img, -1, kernel, kernel, dst=img)
+            assert np.array_equal(img, ref)
+
+
+def test_batched_base_picks_are_the_one_a_frame_draws():
+    """The renderer draws its frames' base indices in batches: numpy gives the
+    same numbers as one draw a frame from the same stream."""
+    for bases in (1, 3, 8):
+        one, batched = np.random.default_rng(21), np.random.default_rng(21)
+        singles = [int(one.integers(bases)) for _ in range(700)]
+        assert singles == batched.integers(bases, size=256).tolist() + batched.integers(bases, size=444).tolist()
+
+
 def test_lighting_gradient_and_vignette_scale_the_floor():
     plain = np.array(EffectsSpec().floor_colour[::-1], float)
     g = _renderer(EffectsSpec(gradient=0.4), arena=None).render(np.zeros((0, 3)), 0.0)

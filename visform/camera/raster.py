@@ -145,8 +145,10 @@ def bounding_rects(points: NDArray, margin: int = 1) -> NDArray[np.int64]:
     """Integer pixel rectangles (n, 4) x0, y0, x1, y1 (exclusive) holding every
     pixel that the hull of each set of points (n, k, 2) touches, anti-aliasing
     included."""
-    lohi = np.concatenate([points.min(axis=1), points.max(axis=1)], axis=1)
-    return np.floor(lohi + 0.5).astype(np.int64) + np.array([-margin, -margin, margin + 1, margin + 1])
+    lohi = np.concatenate([np.minimum.reduce(points, axis=1), np.maximum.reduce(points, axis=1)], axis=1)
+    rects = np.floor(lohi + 0.5).astype(np.int64)
+    rects += (-margin, -margin, margin + 1, margin + 1)
+    return rects
 
 
 def box_coverage(x0: float, y0: float, x1: float, y1: float, rect: Rect) -> NDArray[np.float32]:
@@ -160,7 +162,7 @@ def box_coverage(x0: float, y0: float, x1: float, y1: float, rect: Rect) -> NDAr
     return (cy[:, None] * cx[None, :]).astype(np.float32)
 
 
-@dataclass
+@dataclass(slots=True)
 class Sprite:
     """A layer over a pixel rectangle, composited as dst * keep + add (in float32)."""
 
@@ -168,22 +170,18 @@ class Sprite:
     keep: NDArray[np.float32]   # (h, w, 3): 1 - coverage
     add: NDArray                # (h, w, 3): lit premultiplied colour, float32 (or uint8: whole levels, exact)
 
-    def clipped(self, bounds: Rect) -> "Sprite | None":
-        """This sprite restricted to `bounds`, or None when they do not meet."""
+    def composite(self, dst: NDArray[np.float32], bounds: Rect) -> None:
+        """Paint the part inside `bounds` onto `dst` (float32, h, w, 3), the
+        pixels of rectangle `bounds`."""
         x0, y0, x1, y1 = self.rect
         cx0, cy0 = max(x0, bounds[0]), max(y0, bounds[1])
         cx1, cy1 = min(x1, bounds[2]), min(y1, bounds[3])
         if cx0 >= cx1 or cy0 >= cy1:
-            return None
-        if (cx0, cy0, cx1, cy1) == self.rect:
-            return self
-        s = (slice(cy0 - y0, cy1 - y0), slice(cx0 - x0, cx1 - x0))
-        return Sprite((cx0, cy0, cx1, cy1), self.keep[s], self.add[s])
-
-    def composite(self, dst: NDArray[np.float32], origin: tuple[int, int]) -> None:
-        """Paint onto `dst` (float32, h, w, 3) whose top-left pixel is `origin`;
-        the sprite must already lie inside it."""
-        x0, y0, x1, y1 = self.rect
-        view = dst[y0 - origin[1]:y1 - origin[1], x0 - origin[0]:x1 - origin[0]]
-        view *= self.keep
-        view += self.add
+            return
+        keep, add = self.keep, self.add
+        if (cx0, cy0, cx1, cy1) != self.rect:
+            part = slice(cy0 - y0, cy1 - y0), slice(cx0 - x0, cx1 - x0)
+            keep, add = keep[part], add[part]
+        view = dst[cy0 - bounds[1]:cy1 - bounds[1], cx0 - bounds[0]:cx1 - bounds[0]]
+        cv2.multiply(view, keep, dst=view)     # OpenCV: faster than numpy on strided views
+        cv2.add(view, add, dst=view, dtype=cv2.CV_32F)

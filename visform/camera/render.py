@@ -66,6 +66,7 @@ JPEG_BANK = 8                    # compressed noisy floors kept when JPEG and no
 NOISE_BANK = 8                   # noisy floors kept when noise is on without JPEG
 _LINES = [cv2.LINE_8, cv2.LINE_AA, cv2.LINE_AA]   # body, front bar, back bar
 _KEEP = (1.0 - np.arange(256, dtype=np.float32) / 255).reshape(1, 256)   # alpha -> 1 - coverage
+_PICKS = 256                     # frames' base picks drawn at a time
 _BAR_SAMPLES = (8, 16)           # quadrature grid over each mark (along, across) for `visible`
 
 
@@ -106,6 +107,7 @@ class Renderer:
         self.size = camera.size
         self.lens = camera.lens()
         self._radius = int(ceil(3 * effects.blur_sigma)) if effects.blur_sigma > 0 else 0
+        self._kernel = cv2.getGaussianKernel(2 * self._radius + 1, effects.blur_sigma, cv2.CV_32F)
         if self.lens is None:                    # the canvas is the frame
             self._origin, self._csize, self._Hc = (0, 0), self.size, self.H
         else:                                    # an ideal canvas, remapped into the raw frame
@@ -172,7 +174,8 @@ class Renderer:
                     base = fx.jpeg(base, effects.jpeg_quality)
                 self._bases.append((int(offset), base))
         self._out = np.empty((h, w, 3), np.uint8)      # frames under a brightness change
-        self._held: dict[int, tuple[Frame, list[Rect]]] = {}   # base index -> its frame, rects drawn
+        self._held: dict[int, tuple[Frame, list[tuple[slice, slice]]]] = {}   # base -> its frame, areas drawn
+        self._picks: list[int] = []                    # the next frames' bases, last first
 
     def _paint_field(self, floor: NDArray[np.float32], effects: EffectsSpec, rng: np.random.Generator) -> None:
         """The field's lines and rails, the ball and the opponents (static, in the arena)."""
@@ -204,20 +207,16 @@ class Renderer:
             scene = _view(self._scratch, rs)
             np.copyto(scene, _view(self._floor, rs))
         for s in sprites:
-            c = s.clipped(rs)
-            if c is not None:
-                c.composite(scene, rs[:2])
+            s.composite(scene, rs)
         return scene
 
     def _develop(self, scene: NDArray[np.float32], rs: Rect, re: Rect, dst: Frame | None = None) -> Frame:
         """The 8-bit pixels of frame rectangle `re` from the `_scene` over `rs`:
         blurred, rounded, and cropped or, with a lens, remapped through it
         (without a lens: into `dst` when given)."""
+        self._blur(scene)
         if self.lens is None:
-            return cv2.convertScaleAbs(_view(self._blur(scene), re, rs[:2]), dst=dst)
-        if self._radius:
-            k = 2 * self._radius + 1
-            cv2.GaussianBlur(scene, (k, k), self.effects.blur_sigma, dst=scene)
+            return cv2.convertScaleAbs(_view(scene, re, rs[:2]), dst=dst)
         cv2.convertScaleAbs(scene, dst=_view(self._scratch_u8, rs))
         return cv2.remap(self._scratch_u8, _view(self._map1, re), _view(self._map2, re), cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)
@@ -245,11 +244,11 @@ class Renderer:
         return [_grow((a[0], a[1], b[0] + 2, b[1] + 2), 1, self.size)
                 for a, b in zip(np.floor(lo).astype(int).tolist(), np.floor(hi).astype(int).tolist())]
 
-    def _blur(self, img: NDArray[np.float32]) -> NDArray[np.float32]:
-        if not self._radius:
-            return img
-        k = 2 * self._radius + 1
-        return cv2.GaussianBlur(img, (k, k), self.effects.blur_sigma)
+    def _blur(self, img: NDArray[np.float32]) -> None:
+        """Gaussian blur of `img` in place (GaussianBlur's own separable filter,
+        its kernel made once)."""
+        if self._radius:
+            cv2.sepFilter2D(img, -1, self._kernel, self._kernel, dst=img)
 
     def _noise_at(self, offset: int | None) -> NDArray | None:
         """The noise bank's signed frame at `offset`; None without noise."""
@@ -268,7 +267,9 @@ class Renderer:
         """This frame's base: its index (-1: the clean floor), its noise offset
         (None without noise) and its pixels."""
         if self._bases:
-            k = int(self._rng.integers(len(self._bases)))
+            if not self._picks:     # drawn in batches: the same numbers as one draw a frame
+                self._picks = self._rng.integers(len(self._bases), size=_PICKS).tolist()[::-1]
+            k = self._picks.pop()
             offset, base = self._bases[k]
             return k, offset if self._noise is not None else None, base
         return -1, None, self._floor_u8
@@ -284,10 +285,11 @@ class Renderer:
         P = z.view(np.float64).reshape(n, len(self._local), 2) @ self._Hxy + self._Hw     # (n, k, 3)
         uv = P[..., :2] / P[..., 2:]
         ahead = (P[..., 2].min(axis=1) > 0) if self._sign > 0 else (P[..., 2].max(axis=1) < 0)
-        rects = np.minimum(np.maximum(bounding_rects(uv), 0), self._clip)
+        rects = bounding_rects(uv)
+        np.minimum(np.maximum(rects, 0, out=rects), self._clip, out=rects)
         polys = to_fixed(uv, rects[:, None, :2])
-        return [(i, tuple(r), polys[i]) for i, r in enumerate(rects.tolist())
-                if ahead[i] and r[0] < r[2] and r[1] < r[3]]
+        return [(i, tuple(r), p) for i, (r, p, a) in enumerate(zip(rects.tolist(), polys, ahead.tolist()))
+                if a and r[0] < r[2] and r[1] < r[3]]
 
     def _robot_sprites(self, poses: Poses) -> list[Sprite]:
         sprites = []
@@ -366,8 +368,8 @@ class Renderer:
             if k not in self._held:
                 self._held[k] = (base.copy(), [])
             out, dirty = self._held[k]
-            for r in dirty:
-                _view(out, r)[...] = _view(base, r)
+            for area in dirty:
+                out[area] = base[area]
             dirty.clear()
         sprites = self._robot_sprites(np.asarray(poses, float)) + self._occluder_sprites(t)
         jpeg = bool(self.effects.jpeg_quality)
@@ -397,7 +399,7 @@ class Renderer:
             elif not direct:
                 _view(out, paste)[...] = patch
             if dirty is not None:
-                dirty.append(paste)
+                dirty.append((slice(paste[1], paste[3]), slice(paste[0], paste[2])))
         return out
 
     def render_reference(self, poses: Poses, t: float) -> Frame:
