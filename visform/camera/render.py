@@ -281,10 +281,11 @@ class Renderer:
         if n > len(self._colours):
             raise ValueError(f"Renderer: {n} poses for {len(self._colours)} robots' colours")
         # world corners as complex numbers: centre + local corner * exp(i phi)
-        z = (poses[:, 0] + 1j * poses[:, 1])[:, None] + self._local * np.exp(1j * poses[:, 2])[:, None]
+        z = poses[:, :2].copy().view(np.complex128) + self._local * np.exp(1j * poses[:, 2])[:, None]
         P = z.view(np.float64).reshape(n, len(self._local), 2) @ self._Hxy + self._Hw     # (n, k, 3)
         uv = P[..., :2] / P[..., 2:]
-        ahead = (P[..., 2].min(axis=1) > 0) if self._sign > 0 else (P[..., 2].max(axis=1) < 0)
+        ahead = (np.minimum.reduce(P[..., 2], axis=1) > 0) if self._sign > 0 else \
+            (np.maximum.reduce(P[..., 2], axis=1) < 0)
         rects = bounding_rects(uv)
         np.minimum(np.maximum(rects, 0, out=rects), self._clip, out=rects)
         polys = to_fixed(uv, rects[:, None, :2])
@@ -391,15 +392,15 @@ class Renderer:
             # only the sprites that reach this rectangle (a plain test: n x n of them)
             here = [s for s, d in zip(sprites, drawn)
                     if d[0] < rs[2] and rs[0] < d[2] and d[1] < rs[3] and rs[1] < d[3]]
+            area = slice(paste[1], paste[3]), slice(paste[0], paste[2])
             # direct: straight into the frame (paste == enc, the developed rectangle)
-            patch = _view(self._finish(here, rs, enc, noise, _view(out, paste) if direct else None),
-                          paste, enc[:2])
+            patch = self._finish(here, rs, enc, noise, out[area] if direct else None)
             if gain != 1.0:
-                cv2.convertScaleAbs(patch, dst=_view(out, paste), alpha=gain)
+                cv2.convertScaleAbs(_view(patch, paste, enc[:2]), dst=out[area], alpha=gain)
             elif not direct:
-                _view(out, paste)[...] = patch
+                out[area] = _view(patch, paste, enc[:2])
             if dirty is not None:
-                dirty.append((slice(paste[1], paste[3]), slice(paste[0], paste[2])))
+                dirty.append(area)
         return out
 
     def render_reference(self, poses: Poses, t: float) -> Frame:
