@@ -172,7 +172,10 @@ def nearest(b: Blobs, targets: Points, max_dist: float, area_lo: NDArray,
         return chosen
     order = ok[np.lexsort((d[ok], p[ok]))]
     po = p[order]
-    first = order[np.concatenate([[True], po[1:] != po[:-1]])]
+    starts = np.empty(len(po), bool)            # where each patch's blobs begin in `order`
+    starts[0] = True
+    np.not_equal(po[1:], po[:-1], out=starts[1:])
+    first = order[starts]
     chosen[p[first]] = first
     return chosen
 

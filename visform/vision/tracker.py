@@ -305,7 +305,7 @@ class Tracker:
         if not every:
             area[~have] = extent[~have] = np.nan
         area = area.reshape(m, 2)
-        edge = bool((origins == 0).any() or (origins == np.subtract(self.size, side)).any())
+        edge = bool(np.count_nonzero(origins == 0) or np.count_nonzero(origins == np.subtract(self.size, side)))
         if edge:        # a patch at the frame's edge: bars cut by it
             box = found.box(c) + np.repeat(origins, 2, axis=1)
             cut = (have & ((box[:, 0] <= 0) | (box[:, 2] <= 0) | (box[:, 1] >= self.size[0] - 1)
@@ -368,10 +368,10 @@ class Tracker:
     def _drop_clashes(self, bars: Bars, found: Mask) -> None:
         """Robots with a bar within 2 px of another robot's bar of the same class
         are not found (`found` and `bars` changed in place)."""
-        i, j = self._same
         d = bars.reshape(-1, 2)[self._same_pairs]       # (2, k, 2): the two bars of each pair
         hit = np.hypot(*(d[0] - d[1]).T) < 2.0
         if np.count_nonzero(hit):                       # (the usual frame: no clash)
+            i, j = self._same
             clash = np.zeros(self.n, bool)
             clash[i[hit] // 2] = True
             clash[j[hit] // 2] = True
@@ -530,7 +530,8 @@ class Tracker:
         self.tracked = found.copy()
         if np.count_nonzero(cont) == self.n:        # the usual frame: every robot seen in both frames
             self.rate, self.travel, self.pose = step, travel, pose
-            if known and np.isfinite(meas).all():   # ... its geometry learned before and measured whole
+            # ... with its geometry learned before and measured whole
+            if known and np.count_nonzero(np.isfinite(meas)) == meas.size:
                 self.geom = (1 - a) * self.geom + a * meas
                 return
         else:
