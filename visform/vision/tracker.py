@@ -179,8 +179,7 @@ class Tracker:
         # bar slots (2 robot + bar) of one class on different robots: they may claim one blob
         flat = self.cls.ravel()
         slot = np.arange(2 * n)
-        self._same = np.nonzero((flat[:, None] == flat[None]) & (slot[:, None] // 2 < slot[None] // 2))
-        self._same_pairs = np.stack(self._same)
+        self._same = np.stack(np.nonzero((flat[:, None] == flat[None]) & (slot[:, None] // 2 < slot[None] // 2)))
         self.tracked = np.zeros(n, bool)
         self.pose = np.full((n, 3), np.nan)      # last u, v, heading
         self.rate = np.zeros((n, 3))             # change per frame, while tracked
@@ -230,7 +229,7 @@ class Tracker:
                 found, bars, meas = ok, b, mm
             else:
                 found[idx], bars[idx], meas[idx] = ok, b, mm
-            if len(self._same[0]):
+            if self._same.shape[1]:
                 self._drop_clashes(bars, found)
 
         if np.count_nonzero(found) < self.n:
@@ -368,7 +367,7 @@ class Tracker:
     def _drop_clashes(self, bars: Bars, found: Mask) -> None:
         """Robots with a bar within 2 px of another robot's bar of the same class
         are not found (`found` and `bars` changed in place)."""
-        d = bars.reshape(-1, 2)[self._same_pairs]       # (2, k, 2): the two bars of each pair
+        d = bars.reshape(-1, 2)[self._same]             # (2, k, 2): the two bars of each pair
         hit = np.hypot(*(d[0] - d[1]).T) < 2.0
         if np.count_nonzero(hit):                       # (the usual frame: no clash)
             i, j = self._same

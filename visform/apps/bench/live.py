@@ -8,8 +8,9 @@
   skipped (the loop fell behind the camera); --quick runs 5 s, full 60 s.
 - ``live.soak`` (full runs only; ``visform bench --only live.soak``): 10 minutes
   of rig + live; the live process's resident memory growth from minute 1 to
-  the end of its control loop (target <= 5 %; the figures drawn after it are left out) and the latency drift, the last minute's median over
-  the first minute's (target <= 1.2).
+  the end of its control loop (target <= 5 %; the figures drawn after it are
+  left out) and the latency drift, the last minute's median over the first
+  minute's (target <= 1.2).
 """
 
 from __future__ import annotations
