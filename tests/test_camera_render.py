@@ -170,6 +170,25 @@ def test_frames_redrawn_in_the_renderers_own_buffers_leave_no_trace(effects):
         assert d.max() <= 1 and np.count_nonzero(d) < 20
 
 
+@pytest.mark.parametrize("effects", [EffectsSpec(noise_sigma=2.0, blur_sigma=0.6),
+                                     EffectsSpec(noise_sigma=2.0, jpeg_quality=85)], ids=["noise-blur", "noise-jpeg"])
+def test_own_buffers_restored_around_the_new_rectangles_equal_a_fresh_frame(effects):
+    """The renderer restores in its buffers only the part of an earlier frame's
+    rectangle that this frame's rectangle at its place does not rewrite: robots
+    creeping a few pixels a frame (rectangles overlapping their old ones), one
+    dropping out now and then (rectangles paired with another robot's), must
+    give exactly the frames drawn over a fresh copy of the base."""
+    held = _renderer(effects, seed=5)
+    fresh = _renderer(effects, seed=5)
+    out = np.empty((480, 640, 3), np.uint8)
+    rng = np.random.default_rng(11)
+    poses = POSES.copy()
+    for k in range(48):
+        poses += np.column_stack([rng.uniform(-0.01, 0.01, (3, 2)), rng.uniform(-0.1, 0.1, 3)])
+        seen = poses[1:] if k % 5 == 4 else poses
+        np.testing.assert_array_equal(held.render(seen, k / 30), fresh.render(seen, k / 30, out=out))
+
+
 def test_noise_has_the_configured_sigma():
     clean = _renderer().render(POSES, 0.0).astype(float)
     noisy = _renderer(EffectsSpec(noise_sigma=4.0)).render(POSES, 0.0).astype(float)

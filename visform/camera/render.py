@@ -358,20 +358,6 @@ class Renderer:
         overwrites: copy it to keep it."""
         k, offset, base = self._pick()
         gain = self._gain_at(t)
-        dirty: list[Rect] | None = None
-        if out is None and gain != 1.0:
-            out = self._out
-        if out is not None and gain != 1.0:
-            cv2.convertScaleAbs(base, dst=out, alpha=gain)
-        elif out is not None:
-            np.copyto(out, base)
-        else:   # one buffer per base: restore only what the last frame drawn on it changed
-            if k not in self._held:
-                self._held[k] = (base.copy(), [])
-            out, dirty = self._held[k]
-            for area in dirty:
-                out[area] = base[area]
-            dirty.clear()
         sprites = self._robot_sprites(np.asarray(poses, float)) + self._occluder_sprites(t)
         jpeg = bool(self.effects.jpeg_quality)
         rects = []
@@ -384,14 +370,27 @@ class Renderer:
             else:
                 enc = paste
             rects.append((paste, enc))
+        dirty: list[Rect] | None = None
+        if out is None and gain != 1.0:
+            out = self._out
+        if out is not None and gain != 1.0:
+            cv2.convertScaleAbs(base, dst=out, alpha=gain)
+        elif out is not None:
+            np.copyto(out, base)
+        else:   # one buffer per base: restore only what the last frame drawn on it changed
+            if k not in self._held:
+                self._held[k] = (base.copy(), [])
+            out, dirty = self._held[k]
+            _restore(out, base, dirty, [paste for paste, _ in rects])
+            dirty.clear()
         sources = self._sources([enc for _, enc in rects])
         noise = self._noise_at(offset)
         drawn = [s.rect for s in sprites]
         direct = self.lens is None and not jpeg      # rounded straight into the frame
         for (paste, enc), rs in zip(rects, sources):
             # only the sprites that reach this rectangle (a plain test: n x n of them)
-            here = [s for s, d in zip(sprites, drawn)
-                    if d[0] < rs[2] and rs[0] < d[2] and d[1] < rs[3] and rs[1] < d[3]]
+            x0, y0, x1, y1 = rs
+            here = [s for s, (a, b, c, d) in zip(sprites, drawn) if a < x1 and x0 < c and b < y1 and y0 < d]
             area = slice(paste[1], paste[3]), slice(paste[0], paste[2])
             # direct: straight into the frame (paste == enc, the developed rectangle)
             patch = self._finish(here, rs, enc, noise, out[area] if direct else None)
@@ -400,7 +399,7 @@ class Renderer:
             elif not direct:
                 out[area] = _view(patch, paste, enc[:2])
             if dirty is not None:
-                dirty.append(area)
+                dirty.append(paste)
         return out
 
     def render_reference(self, poses: Poses, t: float) -> Frame:
@@ -458,6 +457,32 @@ class Renderer:
             return np.ones(len(ideal), bool)
         c = ideal - np.array(self._origin, float)
         return (c[:, 0] >= 0) & (c[:, 0] <= self._csize[0] - 1) & (c[:, 1] >= 0) & (c[:, 1] <= self._csize[1] - 1)
+
+
+def _restore(out: Frame, base: Frame, before: list[Rect], now: list[Rect]) -> None:
+    """`base` over the rectangles `before` in `out`, less the part of each that the
+    rectangle at its place in `now` covers: this frame writes all of those anew
+    (in the usual frame each is the same robot's, a few pixels on)."""
+    for j, r in enumerate(before):
+        for x0, y0, x1, y1 in _minus(r, now[j]) if j < len(now) else (r,):
+            out[y0:y1, x0:x1] = base[y0:y1, x0:x1]
+
+
+def _minus(a: Rect, b: Rect) -> list[Rect]:
+    """Rectangle `a` less rectangle `b`: up to four rectangles (`a` when they do not meet)."""
+    ax0, ay0, ax1, ay1 = a
+    bx0, by0, bx1, by1 = b
+    if bx0 >= ax1 or ax0 >= bx1 or by0 >= ay1 or ay0 >= by1:
+        return [a]
+    rows = max(ay0, by0), min(ay1, by1)
+    parts = [(ax0, ay0, ax1, by0)] if by0 > ay0 else []
+    if by1 < ay1:
+        parts.append((ax0, by1, ax1, ay1))
+    if bx0 > ax0:
+        parts.append((ax0, rows[0], bx0, rows[1]))
+    if bx1 < ax1:
+        parts.append((bx1, rows[0], ax1, rows[1]))
+    return parts
 
 
 _EDGE = np.linspace(0.0, 1.0, 9)     # samples along each rectangle edge for `_edge_bounds`
