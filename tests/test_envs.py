@@ -8,6 +8,7 @@ come out bit-identical). Durations are short to keep CI time small."""
 
 from __future__ import annotations
 
+import copy
 import subprocess
 import sys
 import warnings
@@ -117,6 +118,23 @@ def test_world_faults_are_the_loops_push_included(tmp_path):
     assert [f["kind"] for f in info["report"]["faults"]] == ["push"]
 
 
+def test_the_report_is_the_same_without_a_log_directory(tmp_path):
+    # Without log_dir the episode's log writes no file; what the report reads
+    # from it (fault recovery from its history, coasting and stopped frames,
+    # path length, final slot error) is that of an episode logged to log.csv.
+    s = scenario.load("paper-sim1").with_overrides(duration=1.5)
+    table = Table({"push": [{"robot": 2, "t": 0.4, "impulse": [0.05, 0.0], "frame": "robot"}]}, "sim1: faults")
+    pushed = replace(s, faults=FaultsSpec.from_table(table, "world", [r.id for r in s.robots], s.controller.u_max))
+    reports = []
+    for log_dir in (tmp_path / "logged", None):
+        env = FormationEnv(pushed, log_dir=log_dir)
+        reports.append(_drive(env, SeedPolicy(env), seed=s.seed)[2]["report"])
+        env.close()
+    assert reports[0]["faults"][0]["kind"] == "push" and reports[0]["path_length_m"] > 0
+    assert reports[1] == reports[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["logged"]
+
+
 def test_camera_env_is_visform_runs_camera_loop(tmp_path):
     # The camera env's measurements come from the tracker and filters on the
     # rendered frames: the same numbers as visform run's camera loop, same seed.
@@ -144,6 +162,68 @@ def test_seed_controller_converges_in_the_camera_env():
     assert term and not trunc
     assert info["error_norm"] < 2.6 and 21.0 < info["t"] < 26.0
     env.close()
+
+
+def _arrays(tree):
+    """Every numpy array in an observation or info (nested dicts and tuples)."""
+    if isinstance(tree, np.ndarray):
+        yield tree
+    elif isinstance(tree, dict):
+        for v in tree.values():
+            yield from _arrays(v)
+    elif isinstance(tree, tuple):
+        for v in tree:
+            yield from _arrays(v)
+
+
+def _spoil(arr):
+    """Overwrite an array in place with values it cannot have held."""
+    if arr.dtype == bool:
+        np.logical_not(arr, out=arr)
+    elif arr.dtype.kind == "f":
+        arr[...] = np.nan
+    else:
+        arr[...] = 1 - arr if arr.dtype.kind == "i" else 255 - arr
+
+
+@pytest.mark.parametrize("name", ["paper-sim1", "paper-experiment"])
+def test_what_a_step_returns_is_the_callers_own(name, tmp_path):
+    # A step's observation and info stay as returned while later steps run
+    # (the measurement's arrays include the camera filters' and the Jacobian
+    # estimator's own state; the caller here passes its actions in one reused
+    # buffer), and a caller writing into them, or into the action it passed,
+    # does not reach the env: with every returned array overwritten before the
+    # next step and every action after its step, the episode's log.csv is the
+    # untouched one's byte for byte, and so is its report.
+    s = scenario.load(name).with_overrides(duration=0.4)
+
+    def episode(out, spoil):
+        env = FormationEnv(s, log_dir=out, observe_frame=s.plane == "image")
+        policy = SeedPolicy(env)
+        obs, info = env.reset(seed=s.seed)
+        kept, action, done = [], np.empty((s.n, 2)), False
+        while not done:
+            snapshot = copy.deepcopy((obs, info))
+            action[...] = policy(*snapshot)     # the policy reads its own copy (its controller keeps state)
+            kept.append(((obs, info), copy.deepcopy(snapshot)))
+            if spoil:
+                for arr in _arrays((obs, info)):
+                    _spoil(arr)
+            obs, _, term, trunc, info = env.step(action)
+            done = term or trunc
+            if spoil:
+                _spoil(action)
+        env.close()
+        return kept, info["report"], (out / "episode-0001" / "log.csv").read_bytes()
+
+    kept, report, log = episode(tmp_path / "untouched", spoil=False)
+    assert len(kept) == (20 if s.plane == "world" else 12)
+    for returned, snapshot in kept:                 # unchanged by all the steps after it
+        for a, b in zip(_arrays(returned), _arrays(snapshot), strict=True):
+            assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    _, spoiled_report, spoiled_log = episode(tmp_path / "spoiled", spoil=True)
+    assert spoiled_log == log
+    assert spoiled_report == report
 
 
 # -- random policies, seeding, closing ----------------------------------------------------------

@@ -118,6 +118,26 @@ def test_running_summary_equals_the_batch_definitions(tmp_path, seed):
     assert log.norm_initial == norms[0] and log.norm_final == norms[-1]      # bit for bit
 
 
+def test_without_a_file_the_running_values_and_history_are_a_files_logs(tmp_path):
+    # path None (an environment's episodes without a log directory): nothing
+    # is written, and the summary's running values and the history are those
+    # of the same steps logged to log.csv, bit for bit.
+    n, rows = 3, list(_steps(3, 60, seed=4))
+    logs = {"csv": RunLog(tmp_path / "log.csv", n, keep_all=True), "none": RunLog(None, n, keep_all=True)}
+    for log in logs.values():
+        for k, (t, truth, measured, u, e) in enumerate(rows):
+            log.write(t, truth, measured, u, e, coasting=np.arange(n) == k % n, stale=np.zeros(n, bool))
+        log.close()
+    a, b = logs["csv"], logs["none"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv"]
+    for key in ("steps", "norm_initial", "norm_final", "norm_peak", "max_abs_voltage", "path_length", "t_last",
+                "settle_time"):
+        assert getattr(a, key) == getattr(b, key), key
+    assert np.array_equal(a.coasting, b.coasting) and np.array_equal(a.measured_last, b.measured_last, equal_nan=True)
+    for key, arr in a.arrays().items():
+        assert np.array_equal(arr, b.arrays()[key], equal_nan=True), key
+
+
 def _add_steps(h, k0, m):
     z = np.zeros((m, h.n, 3))
     h.add(k0, t=np.arange(k0, k0 + m, dtype=float), truth=z, measured=z, errors=np.zeros((m, 2 * h.n)),

@@ -42,7 +42,6 @@ step, ``report``: the run's summary extras (faults and their recovery, guard cou
 from __future__ import annotations
 
 import math
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -145,13 +144,13 @@ class FormationEnv(gym.Env):
             w, h = s.camera.size
             obs["frame"] = spaces.Box(0, 255, (h, w, 3), np.uint8)
         self.observation_space = spaces.Dict(obs)
+        self._all_known = np.ones(n, np.int8)
         self._loop: ClosedLoop | None = None
         self._last: Observed | None = None      # the latest observation (render draws it)
         self._frames: LastFrame | None = None
         self._top_view: Renderer | None = None
         self._closed = False
         self._episodes = 0
-        self._tmp = None
 
     # -- the episode ---------------------------------------------------------------------
 
@@ -165,16 +164,14 @@ class FormationEnv(gym.Env):
         self._end_episode()
         s = self.scenario.with_overrides(seed=run_seed)
         self._episodes += 1
+        out = None      # without a log directory the log writes no file (its running values and history stay)
         if self.log_dir is not None:
             out = self.log_dir / f"episode-{self._episodes:04d}"
             out.mkdir(parents=True, exist_ok=True)
-        else:   # the log goes to a directory of the env's own, removed on close
-            self._tmp = self._tmp or tempfile.TemporaryDirectory(prefix="visform-env-")
-            out = Path(self._tmp.name)
         controller = None
         if self.reference_filter is not None:
             controller = SeedController.from_scenario(s, reference_filter=self.reference_filter)
-        parts = build_parts(s, out, video=False, controller=controller)
+        parts = build_parts(s, out, video=False, controller=controller, log_format=None if out is None else "csv")
         if self.action_mode == "reference":
             self._count_filter(parts.controller)
         if s.plane == "image":
@@ -199,7 +196,7 @@ class FormationEnv(gym.Env):
             raise ResetNeeded("FormationEnv.step: call reset() first (the episode has ended)")
         loop, r = self._loop, self.reward_spec
         o = loop.observe()
-        a = np.asarray(action, dtype=np.float64)
+        a = np.array(action, dtype=np.float64)      # its own: a caller may reuse its action array
         if a.shape != self.action_space.shape:
             raise ValueError(f"FormationEnv.step: action of shape {a.shape}, expected {self.action_space.shape}")
         if self.action_mode == "reference":
@@ -243,8 +240,6 @@ class FormationEnv(gym.Env):
         """End the episode and release the parts; `reset` afterwards raises."""
         if not self._closed:
             self._end_episode()
-            if self._tmp is not None:
-                self._tmp.cleanup()
             self._closed = True
 
     # -- pieces ----------------------------------------------------------------------------
@@ -278,29 +273,35 @@ class FormationEnv(gym.Env):
         return self._last_norm
 
     def _observation(self, o: Observed) -> dict:
-        m = o.measurement
-        pose = np.array(m.pose, dtype=np.float64)
-        rates = np.empty((len(pose), 2))
+        """The observation's arrays, views of one block of their own made for
+        this step (what a step returned never changes afterwards; a user's
+        changes to it never reach the loop): one copy a step, one finiteness
+        test over pose, rates and error."""
+        m, n = o.measurement, self.scenario.n
+        block = np.empty(11 * n)
+        measured = block[:7 * n]                       # pose, rates, error
+        pose, rates, error = block[:3 * n].reshape(n, 3), block[3 * n:5 * n].reshape(n, 2), block[5 * n:7 * n]
+        desired = block[7 * n:].reshape(2, n, 2)       # xi_d, xi_d'
+        pose[...] = m.pose
         rates[:, 0], rates[:, 1] = m.speed, m.turn_rate
-        error = np.array(o.error, dtype=np.float64)
-        if math.isfinite(pose.sum() + rates.sum() + error.sum()):
-            known = np.ones(len(pose), np.int8)
+        error[...] = o.error
+        desired[0], desired[1] = o.desired
+        if math.isfinite(measured.dot(measured)):
+            known = self._all_known.copy()
         else:
             known = np.isfinite(pose).all(axis=1).astype(np.int8)
-            for a in (pose, rates, error):      # unknown: 0, with its `known` flag 0
-                a[~np.isfinite(a)] = 0.0
-        obs = {"pose": pose, "rates": rates, "known": known,
-               "desired": np.array(o.desired[0], dtype=np.float64),
-               "desired_velocity": np.array(o.desired[1], dtype=np.float64),
-               "error": error}
+            measured[~np.isfinite(measured)] = 0.0     # unknown: 0, with its `known` flag 0
+        obs = {"pose": pose, "rates": rates, "known": known, "desired": desired[0],
+               "desired_velocity": desired[1], "error": error}
         if self.observe_frame:
             obs["frame"] = np.ascontiguousarray(self._frame(o)[..., ::-1])
         return obs
 
     def _info(self, o: Observed, norm: float) -> dict:
-        # copies as plain arrays: infos are kept, compared and stored by their users
+        # copies as plain arrays: infos are kept, compared and stored by their users, and
+        # some of the measurement's arrays are the sensing's own state (filters, Jacobians)
         m = {k: None if v is None else np.array(v) for k, v in vars(o.measurement).items()}
-        desired = (np.array(o.desired[0]), np.array(o.desired[1]))
+        desired = (o.desired[0].copy(), o.desired[1].copy())
         return {"t": o.t, "measurement": m, "desired": desired, "error_norm": norm,
                 "seed": self.run_scenario.seed}
 

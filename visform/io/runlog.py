@@ -174,8 +174,8 @@ def history_capacity(n: int) -> int:
 
 
 class RunLog:
-    """Writes the log (`path` ending in .csv or .npz) a block at a time, keeps
-    the summary's running values and the bounded :class:`History`.
+    """Writes the log (`path` ending in .csv or .npz; None: no file) a block
+    at a time, keeps the summary's running values and the bounded :class:`History`.
 
     ``write`` copies one control step into the block (a few array copies)
     and writes its CSV row; the block's rows are summarised, added to the
@@ -183,14 +183,14 @@ class RunLog:
     and at the end. `every` writes every k-th step to the file (the summary and
     the history see all); `keep_all` keeps every step's history (fault reports)."""
 
-    def __init__(self, path: Path, n: int, extra: Sequence[str] = (), every: int = 1,
+    def __init__(self, path: Path | None, n: int, extra: Sequence[str] = (), every: int = 1,
                  keep_all: bool = False, planned_steps: int | None = None):
         """`extra`: columns after the spec's (live runs: TIMING_COLUMNS);
         `planned_steps`: the control steps the run plans (sizes log.npz; any
         other count works, at the cost of moving its columns)."""
-        path = Path(path)
-        fmt = path.suffix[1:]
-        if fmt not in LOG_FORMATS:
+        path = None if path is None else Path(path)
+        fmt = None if path is None else path.suffix[1:]
+        if path is not None and fmt not in LOG_FORMATS:
             raise ValueError(f"RunLog: {path}: the log is .csv or .npz")
         if not (isinstance(every, int) and every >= 1):
             raise ValueError(f"RunLog: every must be a whole number >= 1, got {every!r}")
@@ -198,8 +198,10 @@ class RunLog:
         self.extra = tuple(extra)
         columns = log_header(n) + list(self.extra)
         rows = max(1, BLOCK_BYTES // (8 * len(columns)))
-        if fmt == "csv":
-            self._sink: CsvSink | NpzSink = CsvSink(path, columns)
+        if path is None:
+            self._sink: CsvSink | NpzSink | None = None
+        elif fmt == "csv":
+            self._sink = CsvSink(path, columns)
         else:
             planned = rows if planned_steps is None else -(-planned_steps // every)
             self._sink = NpzSink(path, columns, rows, planned)
@@ -267,7 +269,7 @@ class RunLog:
             self._summarise(block[:, 0], robot[..., 6:8], errors, self._coast[:m], self._stale[:m])
             self.history.add(self.steps, t=block[:, 0], truth=robot[..., 0:3], measured=robot[..., 3:6],
                              errors=errors, coasting=self._coast[:m], stale=self._stale[:m])
-            if not self._per_row:
+            if self._sink is not None and not self._per_row:
                 first = (-self.steps) % self.every
                 self._sink.write(block[first::self.every] if self.every > 1 else block)
             self.steps += m
@@ -306,7 +308,8 @@ class RunLog:
     def close(self) -> None:
         if not self._closed:
             self.flush()
-            self._sink.close()
+            if self._sink is not None:
+                self._sink.close()
             self._closed = True
 
     def arrays(self) -> dict[str, np.ndarray]:

@@ -60,15 +60,18 @@ class Parts:
     safety: SafetyFilter | None = None   # the barrier filter inside the seed controller, if on
 
 
-def build_parts(s: Scenario, out: Path, video: bool = True, record: str | None = None,
+def build_parts(s: Scenario, out: Path | None, video: bool = True, record: str | None = None,
                 calibration=None, controller: Controller | None = None,
                 sensing: Callable[[Scenario, World], Sensing] | None = None,
-                log_format: str = "csv", log_every: int = 1) -> Parts:
+                log_format: str | None = "csv", log_every: int = 1) -> Parts:
     """The default parts for scenario `s`: its world, ideal or camera sensing,
     the seed's controller (or `controller`), the voltage guard and the world's
     motors wrapped in the scenario's world faults, and the log `out`/log.csv.
-    `sensing`, if given, builds the sensing from the scenario and the world instead."""
-    if log_format not in LOG_FORMATS:
+    `sensing`, if given, builds the sensing from the scenario and the world instead.
+    `log_format` None: no log file (the log's running values and history, the
+    summary's and the fault report's, are kept); `out` may then be None if
+    nothing else is written (no video, no recording)."""
+    if log_format is not None and log_format not in LOG_FORMATS:
         raise InputError(f"--log-format {log_format}: expected one of {', '.join(LOG_FORMATS)}")
     if not (isinstance(log_every, int) and log_every >= 1):
         raise InputError(f"--log-every {log_every}: expected a whole number of control steps >= 1")
@@ -94,7 +97,7 @@ def build_parts(s: Scenario, out: Path, video: bool = True, record: str | None =
     if s.faults.of("push", "motor", "collision"):
         actuation = FaultyActuation(actuation, s.faults, s.robots)
     # fault recovery and the safety report read every step: those runs keep their whole history
-    log = RunLog(out / f"log.{log_format}", s.n, every=log_every,
+    log = RunLog(None if log_format is None else out / f"log.{log_format}", s.n, every=log_every,
                  keep_all=bool(s.faults.faults) or safety is not None, planned_steps=planned_steps(s))
     return Parts(world, sense, controller, actuation, VoltageGuard(s.controller.u_max), log, dropped, safety)
 
