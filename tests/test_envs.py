@@ -9,6 +9,7 @@ come out bit-identical). Durations are short to keep CI time small."""
 from __future__ import annotations
 
 import copy
+import math
 import subprocess
 import sys
 import warnings
@@ -29,6 +30,7 @@ import visform.envs  # noqa: E402,F401  (registers the ids)
 from visform.common.errors import InputError  # noqa: E402
 from visform.common.tables import Table  # noqa: E402
 from visform.envs import FormationEnv, FormationParallelEnv, SeedPolicy, record_episode  # noqa: E402
+from visform.io import runlog  # noqa: E402
 from visform.sim import scenario  # noqa: E402
 from visform.sim.faults.spec import FaultsSpec  # noqa: E402
 from visform.sim.loop import run  # noqa: E402
@@ -118,11 +120,12 @@ def test_world_faults_are_the_loops_push_included(tmp_path):
     assert [f["kind"] for f in info["report"]["faults"]] == ["push"]
 
 
-def test_the_report_is_the_same_without_a_log_directory(tmp_path):
+def test_the_report_is_the_same_without_a_log_directory(tmp_path, monkeypatch):
     # Without log_dir the episode's log writes no file; what the report reads
     # from it (fault recovery from its history, coasting and stopped frames,
     # path length, final slot error) is that of an episode logged to log.csv.
     s = scenario.load("paper-sim1").with_overrides(duration=1.5)
+    monkeypatch.setattr(runlog, "FLUSH_S", math.inf)   # blocks by step count: path_length summed alike
     table = Table({"push": [{"robot": 2, "t": 0.4, "impulse": [0.05, 0.0], "frame": "robot"}]}, "sim1: faults")
     pushed = replace(s, faults=FaultsSpec.from_table(table, "world", [r.id for r in s.robots], s.controller.u_max))
     reports = []
@@ -186,33 +189,36 @@ def _spoil(arr):
         arr[...] = 1 - arr if arr.dtype.kind == "i" else 255 - arr
 
 
-@pytest.mark.parametrize("name", ["paper-sim1", "paper-experiment"])
-def test_what_a_step_returns_is_the_callers_own(name, tmp_path):
+@pytest.mark.parametrize("name, action", [("paper-sim1", "voltages"), ("paper-experiment", "voltages"),
+                                          ("paper-experiment", "reference")])
+def test_what_a_step_returns_is_the_callers_own(name, action, tmp_path, monkeypatch):
     # A step's observation and info stay as returned while later steps run
     # (the measurement's arrays include the camera filters' and the Jacobian
     # estimator's own state; the caller here passes its actions in one reused
     # buffer), and a caller writing into them, or into the action it passed,
     # does not reach the env: with every returned array overwritten before the
     # next step and every action after its step, the episode's log.csv is the
-    # untouched one's byte for byte, and so is its report.
+    # untouched one's byte for byte, and so is its report. (Reference actions
+    # go through the robot laws on the env's measurement: rates and Jacobians.)
     s = scenario.load(name).with_overrides(duration=0.4)
+    monkeypatch.setattr(runlog, "FLUSH_S", math.inf)   # blocks by step count: path_length summed alike
 
     def episode(out, spoil):
-        env = FormationEnv(s, log_dir=out, observe_frame=s.plane == "image")
+        env = FormationEnv(s, action=action, log_dir=out, observe_frame=s.plane == "image")
         policy = SeedPolicy(env)
         obs, info = env.reset(seed=s.seed)
-        kept, action, done = [], np.empty((s.n, 2)), False
+        kept, buffer, done = [], np.empty((s.n, 2)), False
         while not done:
             snapshot = copy.deepcopy((obs, info))
-            action[...] = policy(*snapshot)     # the policy reads its own copy (its controller keeps state)
+            buffer[...] = policy(*snapshot)     # the policy reads its own copy (its controller keeps state)
             kept.append(((obs, info), copy.deepcopy(snapshot)))
             if spoil:
                 for arr in _arrays((obs, info)):
                     _spoil(arr)
-            obs, _, term, trunc, info = env.step(action)
+            obs, _, term, trunc, info = env.step(buffer)
             done = term or trunc
             if spoil:
-                _spoil(action)
+                _spoil(buffer)
         env.close()
         return kept, info["report"], (out / "episode-0001" / "log.csv").read_bytes()
 
@@ -393,6 +399,10 @@ def test_bench_case_is_loaded_through_its_entry_point():
     assert out["envs.paper_sim1.env.baseline"] == "envs.paper_sim1.loop"
     assert out["envs.paper_sim1.env_vs_loop.target"].startswith(">= 1")
     assert out["envs.paper_sim1.env.median_steps/s"] > 0 and out["envs.paper_sim1.loop.median_steps/s"] > 0
+    # like for like beside it: the env writing log.csv as the loop does (no target)
+    assert out["envs.paper_sim1.env_logged.baseline"] == "envs.paper_sim1.loop"
+    assert out["envs.paper_sim1.env_logged_vs_loop.target"] is None
+    assert out["envs.paper_sim1.env_logged_vs_loop.median_x"] > 0
 
 
 @pytest.mark.slow

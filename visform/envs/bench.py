@@ -2,8 +2,16 @@
 ``visform.bench`` entry point): control steps per second of an episode of
 :class:`FormationEnv` driven by the seed's controller as a policy, beside
 ``visform.sim.loop.run`` on the same scenario (no video, no figures), in one
-run, the two taking turns. Both by CPU time, set-up included (building the
-parts, the reset); the target is an env no slower per step than the loop."""
+run, taking turns. All by CPU time, set-up included (building the parts, the
+reset); the target is an env no slower per step than the loop.
+
+What each side does beyond the common loop (sensing, the seed's laws, the
+voltage guard, physics, the log's running values and history): the loop,
+as ``visform run``, writes log.csv (a formatted row a step) and summary.json;
+the env, as made by default (no ``log_dir``), writes no file but builds each
+step's observation and info (fresh copies). ``env_logged`` is the env with a
+``log_dir``, writing each episode's log.csv as the loop does: like for like,
+its gap to the loop is what the observation, the info and the policy call cost."""
 
 from __future__ import annotations
 
@@ -33,30 +41,40 @@ def _env_case(name: str, scenario_name: str):
         s = scenarios.load(scenario_name)
         if b.loop_duration is not None:
             s = s.with_overrides(duration=min(b.loop_duration, s.timing.duration))
-        env = FormationEnv(s, tolerance=0.0)          # never terminates early: the whole duration
-        policy = SeedPolicy(env)
-        loop_rate, env_rate = [], []
+        loop_rate, env_rate, logged_rate = [], [], []
         with tempfile.TemporaryDirectory() as d:
+            env = FormationEnv(s, tolerance=0.0)          # never terminates early: the whole duration
+            logged = FormationEnv(s, tolerance=0.0, log_dir=Path(d) / "env")
+            policies = {env: SeedPolicy(env), logged: SeedPolicy(logged)}
             loop.run(s.with_overrides(duration=0.5), Path(d) / "warmup", video=False, progress=False,
                      figures=False)
-            _episode(env, policy, s.seed)
+            for e in (env, logged):
+                _episode(e, policies[e], s.seed)
             for k in range(b.loop_repeats):
                 c0 = time.process_time()
                 steps = loop.run(s, Path(d) / f"r{k}", video=False, progress=False, figures=False).summary["steps"]
                 loop_rate.append(steps / (time.process_time() - c0))
-                c0 = time.process_time()
-                steps = _episode(env, policy, s.seed)
-                env_rate.append(steps / (time.process_time() - c0))
-        env.close()
+                for e, rates in ((env, env_rate), (logged, logged_rate)):
+                    c0 = time.process_time()
+                    steps = _episode(e, policies[e], s.seed)
+                    rates.append(steps / (time.process_time() - c0))
+            env.close()
+            logged.close()
         note = f"{s.timing.duration:g} s simulated, n={s.n}, {s.plane} plane, set-up included"
         base = f"{name}.loop"
         return [
-            Figure(base, "steps/s", tuple(loop_rate), lower_is_better=False, note="visform.sim.loop.run, " + note),
+            Figure(base, "steps/s", tuple(loop_rate), lower_is_better=False,
+                   note="visform.sim.loop.run (log.csv, summary.json), " + note),
             Figure(f"{name}.env", "steps/s", tuple(env_rate), lower_is_better=False, baseline=base,
-                   note="FormationEnv + SeedPolicy, " + note),
+                   note="FormationEnv + SeedPolicy (no log_dir: no file), " + note),
             Figure(f"{name}.env_vs_loop", "x", tuple(e / lp for e, lp in zip(env_rate, loop_rate)),
                    lower_is_better=False, target=Target(">=", 1.0),
                    note="env steps/s over loop steps/s, repeat by repeat"),
+            Figure(f"{name}.env_logged", "steps/s", tuple(logged_rate), lower_is_better=False, baseline=base,
+                   note="FormationEnv(log_dir=...) + SeedPolicy, each episode's log.csv written, " + note),
+            Figure(f"{name}.env_logged_vs_loop", "x", tuple(e / lp for e, lp in zip(logged_rate, loop_rate)),
+                   lower_is_better=False,
+                   note="like for like (both write log.csv): the observation, info and policy call's cost"),
         ]
 
 

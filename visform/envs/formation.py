@@ -37,6 +37,11 @@ scenario's duration. ``info`` holds what the seed's controller needs
 (``measurement``: the fields of :class:`visform.sim.sensing.Measurement` as
 arrays, ``desired``: (xi_d, xi_d'), ``t``: see :class:`SeedPolicy`), and, on the last
 step, ``report``: the run's summary extras (faults and their recovery, guard counts).
+Every array of an observation or an info is the caller's own, fresh each step:
+later steps never change it, and writing into it (or into the action passed)
+never reaches the loop. With ``log_dir`` each episode writes ``visform run``'s
+``log.csv`` into ``log_dir/episode-NNNN``; without, no file is written (the log
+keeps the running values and history the report reads).
 """
 
 from __future__ import annotations
