@@ -157,3 +157,50 @@ def test_unwritable_output_directory_is_reported_before_the_run(tmp_path):
     assert proc.stderr.startswith("visform: error: --out ") and proc.stderr.count("\n") == 1
     assert "cannot write" in proc.stderr and "Traceback" not in proc.stderr
     assert proc.stdout == ""                                          # nothing ran
+
+
+@pytest.fixture(scope="module")
+def long_video(long_folder, tmp_path_factory):
+    """A 1280x720 mp4v file of 3000 frames (long_folder's 4 frames, scaled up, in turn)."""
+    frames, markers = long_folder
+    src = [cv2.resize(cv2.imread(str(frames / f"img_{k:05d}.png")), (1280, 720), interpolation=cv2.INTER_NEAREST)
+           for k in range(4)]
+    path = tmp_path_factory.mktemp("video") / "long.mp4"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (1280, 720))
+    for i in range(3000):
+        w.write(src[i % 4])
+    w.release()
+    return path, markers
+
+
+@pytest.mark.slow
+def test_ctrl_c_to_the_group_ends_track_and_its_decoding_process(tmp_path, long_video):
+    """Ctrl-C at a terminal signals the whole process group: `visform track`
+    and its decoding process. The command keeps whole frames and exits 130;
+    the decoder, which leaves the interrupt to it, is gone with it."""
+    path, markers = long_video
+    out = tmp_path / "out"
+
+    def own_group():
+        os.setsid()
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+    proc = subprocess.Popen([sys.executable, "-m", "visform.apps.cli", "track", str(path), "--markers",
+                             str(markers), "--out", str(out), "--decoder", "process"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=own_group)
+    _wait_for_lines(proc, out / "poses.csv", 60)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=WAIT_S)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr and "interrupted" in stderr
+    rows = _complete_csv(out / "poses.csv", list(POSES_HEADER))
+    assert len(rows) % 2 == 0 and len(rows) < 6000                   # whole frames, interrupted early
+    assert [int(r[0]) for r in rows] == [k // 2 for k in range(len(rows))]
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(proc.pid, 0)                                   # anyone left in the group?
+        except ProcessLookupError:
+            break
+        time.sleep(0.02)
+    else:
+        pytest.fail("the decoding process outlived visform track")
