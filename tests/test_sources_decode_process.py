@@ -145,6 +145,10 @@ def test_which_sources_decode_in_a_process(video, tmp_path):
     assert use_process(images, "auto") is False
     with pytest.raises(InputError, match="not a video file"):
         use_process(images, "process")
+    from tqdm import tqdm
+    bar = tqdm(range(3), disable=True)     # starts tqdm's monitor thread, idle: a fork is still safe
+    assert use_process(video, "auto") is (cores() >= 2)
+    bar.close()
     stop = threading.Event()
     other = threading.Thread(target=stop.wait, daemon=True)
     other.start()

@@ -9,7 +9,7 @@ nothing with the consumer but the memory the frames are written into.
 
 The child is forked (a spawned interpreter would spend longer importing
 NumPy and OpenCV than decoding a short recording takes) while no other Python
-thread runs, and inherits the ring: anonymous shared memory, so nothing is
+thread runs but idle ones, and inherits the ring: anonymous shared memory, so nothing is
 left behind whatever ends the run. Two pipes connect them. Down one the consumer sends a byte for each place of the
 ring the child may write (all of them at first, then the place of the frame
 it held whenever it takes the next); up the other the child sends a record
@@ -28,11 +28,11 @@ interrupted or dies.
 from __future__ import annotations
 
 import mmap
-import multiprocessing
 import os
 import signal
 import struct
 import threading
+import time
 from typing import Iterator
 
 import numpy as np
@@ -64,10 +64,15 @@ def _read_exactly(fd: int, n: int) -> bytes:
 _OPEN: set[int] = set()         # the consumers' pipe ends of the decoders open now (a forked child closes them)
 
 
+_IDLE_THREADS = ("tqdm_monitor",)   # daemons that sleep, and lock nothing the child takes
+
+
 def can_fork() -> bool:
-    """Whether this process can start a decoder: fork exists, and no other
-    Python thread runs (one could hold a lock the child would inherit held)."""
-    return hasattr(os, "fork") and threading.active_count() == 1
+    """Whether this process can fork a decoder: fork exists, and no other
+    Python thread runs (one could hold a lock the child would inherit held)
+    but idle ones (tqdm's monitor)."""
+    me = threading.current_thread()
+    return hasattr(os, "fork") and all(t is me or t.name in _IDLE_THREADS for t in threading.enumerate())
 
 
 class ProcessDecoder:
@@ -80,7 +85,7 @@ class ProcessDecoder:
         if depth < 1:
             raise ValueError(f"ProcessDecoder: depth must be >= 1, got {depth!r}")
         if not can_fork():
-            raise RuntimeError("ProcessDecoder: needs fork, and no other thread running")
+            raise RuntimeError("ProcessDecoder: needs fork, and no other thread running but idle ones")
         w, h = video.size
         self.video, self.places = video, depth + 1
         self.exitcode: int | None = None        # the child's, once it has ended and been reaped
@@ -88,18 +93,20 @@ class ProcessDecoder:
         tokens_r, self._tokens = os.pipe()
         self._records, records_w = os.pipe()
         _OPEN.update((self._tokens, self._records))
-        ctx = multiprocessing.get_context("fork")
-        self._proc = ctx.Process(target=_child, name="visform-decoder", daemon=True,
-                                 args=(video, self._ring, tokens_r, records_w, tuple(_OPEN)))
+        others = tuple(_OPEN)
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})   # none before the child ignores it
         try:
-            self._proc.start()
-        except BaseException:
+            self.pid = os.fork()
+            if self.pid == 0:
+                _child(video, self._ring, tokens_r, records_w, others)   # never returns
+        except OSError as exc:
+            self.pid = None
             self.close()
-            raise
+            raise InputError(f"cannot start the decoding process: {exc}") from None
         finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
             os.close(tokens_r)
             os.close(records_w)
-        self.pid = self._proc.pid
         os.write(self._tokens, bytes(self.places))     # every place may be written
         self._iterating = False
 
@@ -145,29 +152,45 @@ class ProcessDecoder:
                 os.close(fd)            # the child's next read or write ends it
                 _OPEN.discard(fd)
                 setattr(self, name, None)
-        proc, self._proc = getattr(self, "_proc", None), None
-        if proc is not None:
-            if proc.pid is not None:    # started
-                proc.join(5.0)
-                if proc.exitcode is None:
-                    proc.kill()
-                    proc.join()
-                self.exitcode = proc.exitcode
-            proc.close()
+        pid, self.pid = getattr(self, "pid", None), None
+        if pid:
+            self.exitcode = _reap(pid)
+
+
+def _reap(pid: int, patience_s: float = 5.0) -> int:
+    """The exit code of child `pid` (-N: killed by signal N), once it has
+    ended; killed if it has not within `patience_s`."""
+    deadline = time.monotonic() + patience_s
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return os.waitstatus_to_exitcode(status)
+        if time.monotonic() > deadline:
+            os.kill(pid, signal.SIGKILL)
+            return os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1])
+        time.sleep(0.001)
 
 
 def _child(video: VideoFile, ring: np.ndarray, tokens: int, records: int, others: tuple[int, ...]) -> None:
-    """The forked child: close the consumers' pipe ends it inherited, then decode."""
-    for fd in others:
-        os.close(fd)
-    decode(video, ring, tokens, records)
+    """The forked child: ignore Ctrl-C, close the other decoders' pipe ends it
+    inherited, decode, and leave at once (no exit handler or buffer of the
+    parent's runs twice)."""
+    code = 1
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the consumer's to handle
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)     # not the consumer's handler, inherited
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        for fd in others:
+            os.close(fd)
+        decode(video, ring, tokens, records)
+        code = 0
+    finally:
+        os._exit(code)
 
 
 def decode(video: VideoFile, ring: np.ndarray, tokens: int, records: int) -> None:
     """Decode `video` into the frames of `ring` in turn, a frame for each byte
     read from `tokens`, a record for each written to `records`."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the consumer's to handle
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)     # not the consumer's handler, inherited
     error = ""
     try:
         decoded = video.decoded(into=list(ring))
