@@ -8,17 +8,17 @@ and waits for it while the consumer runs Python. A child process shares
 nothing with the consumer but the memory the frames are written into.
 
 The child is forked (a spawned interpreter would spend longer importing
-NumPy and OpenCV than decoding a short recording takes) while no other Python
-thread runs but idle ones, and inherits the ring: anonymous shared memory, so nothing is
-left behind whatever ends the run. Two pipes connect them. Down one the consumer sends a byte for each place of the
-ring the child may write (all of them at first, then the place of the frame
-it held whenever it takes the next); up the other the child sends a record
-(index, t) for each frame it wrote, place k % places for frame k. A frame
-thus stays valid until the consumer takes the next one, no later. The last
-record is an end mark with the error that ended decoding, if any (a
-truncated file's InputError): the consumer raises it after every frame
-decoded before it, as read_ahead does. A child that dies is an InputError
-naming its exit code.
+NumPy and OpenCV than decoding a short recording takes) while no Python
+thread but idle ones runs, and inherits the ring: anonymous shared memory,
+so nothing is left behind whatever ends the run. Two pipes connect them.
+Down one the consumer sends a byte for each place of the ring the child may
+write (all of them at first, then the place of the frame it held whenever
+it takes the next); up the other the child sends a record (index, t) for
+each frame it wrote, place k % places for frame k. A frame thus stays valid
+until the consumer takes the next one, no later. The last record is an end
+mark with the error that ended decoding, if any (a truncated file's
+InputError): the consumer raises it after every frame decoded before it, as
+read_ahead does. A child that dies is an InputError naming its exit code.
 
 The child ignores SIGINT (Ctrl-C reaches the whole process group), dies of
 SIGTERM, and ends when its pipe closes: when the consumer stops, is
@@ -40,8 +40,10 @@ import numpy as np
 from visform.common.errors import InputError
 from visform.io.sources import Item, VideoFile
 
-DEPTH = 6                        # frames decoded ahead at most (7 places of 1280x720 BGR: 19 MB)
-_RECORD = struct.Struct("<qdI")  # frame index (-1: the end), t s, bytes of the error text that follows
+DEPTH = 6                           # frames decoded ahead at most (7 places of 1280x720 BGR: 19 MB)
+_RECORD = struct.Struct("<qdI")     # frame index (-1: the end), t s, bytes of the error text that follows
+_IDLE_THREADS = ("tqdm_monitor",)   # daemons that sleep, and lock nothing the child takes
+_OPEN: set[int] = set()             # the consumers' ends of the open decoders' pipes (a forked child closes them)
 
 
 def _frames(buf, places: int, size: tuple[int, int]) -> np.ndarray:
@@ -59,12 +61,6 @@ def _read_exactly(fd: int, n: int) -> bytes:
             break
         data += chunk
     return data
-
-
-_OPEN: set[int] = set()         # the consumers' pipe ends of the decoders open now (a forked child closes them)
-
-
-_IDLE_THREADS = ("tqdm_monitor",)   # daemons that sleep, and lock nothing the child takes
 
 
 def can_fork() -> bool:
