@@ -217,6 +217,27 @@ def test_noise_bank_drawn_in_blocks_is_the_one_draw_bank(monkeypatch):
             assert np.abs(n).max() == 255
         if sigma == 35.0:
             assert np.abs(n[:2000]).max() <= 127 < np.abs(n[2000:3000]).max()
+        assert (bank.low, bank.high) == (n.min(), n.max())
+
+
+def test_noise_goes_in_by_a_plain_add_only_where_no_pixel_can_saturate(monkeypatch):
+    """Where the scene's levels and the noise's range keep every sum inside
+    0..255, the noise is added by a plain uint8 add: the frames equal those of
+    the saturating add bit for bit (sprites overlapping, an occluder, the edge).
+    A colour near white, or a wide noise bank, keeps the saturating add."""
+    effects = EffectsSpec(noise_sigma=2.0, blur_sigma=0.6, occluders=ALL.occluders)
+    H = CameraSpec().homography()
+    poses = np.column_stack([hg.unproject(H, np.array([[3.0, 470.0], [150.0, 300.0], [172.0, 306.0]])),
+                             [0.5, 1.0, 1.1]])
+    plain, saturating = _renderer(effects, seed=4), _renderer(effects, seed=4)
+    assert plain._in_range(3) and not _renderer(effects, colours=[((250, 40, 40), YELLOW)] * 3)._in_range(1)
+    assert not _renderer(EffectsSpec(noise_sigma=60.0))._in_range(1)
+    monkeypatch.setattr(saturating, "_in_range", lambda sprites: False)
+    for k in range(12):
+        np.testing.assert_array_equal(plain.render(poses + k * 0.002, k / 30), saturating.render(poses + k * 0.002, k / 30))
+    img = np.arange(30, 226, dtype=np.uint8).reshape(14, 14, 1).repeat(3, axis=2)
+    noise = np.random.default_rng(2).integers(-30, 31, img.shape).astype(np.int8)
+    np.testing.assert_array_equal(fx.add_noise(img.copy(), noise, in_range=True), fx.add_noise(img.copy(), noise))
 
 
 def test_noise_is_added_with_saturation_as_two_saturating_parts():

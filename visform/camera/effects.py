@@ -55,10 +55,12 @@ class NoiseBank:
         self.offsets = self.size + 1          # offsets 0 .. size: a bank two frames long
         total = 2 * self.size
         self._bank = np.empty(total, np.int8)
+        self.low = self.high = 0                  # the bank's lowest and highest levels
         for a in range(0, total, self.BLOCK):     # in blocks: no float temporaries of the bank's size
             n = rng.normal(0.0, sigma, min(self.BLOCK, total - a))
             np.clip(np.rint(n, out=n), -255, 255, out=n)      # whole numbers: exact in the integers below
-            if self._bank.dtype == np.int8 and not -128 <= n.min() <= n.max() <= 127:
+            self.low, self.high = min(self.low, int(n.min())), max(self.high, int(n.max()))
+            if self._bank.dtype == np.int8 and not -128 <= self.low <= self.high <= 127:
                 self._bank = self._bank.astype(np.int16)      # the part drawn so far, widened
             self._bank[a:a + len(n)] = n
 
@@ -67,8 +69,13 @@ class NoiseBank:
         return self._bank[offset:offset + self.size].reshape(self.shape)
 
 
-def add_noise(img: Image, noise: NDArray, dst: Image | None = None) -> Image:
-    """img + signed noise, saturated to 0..255, into dst (may be img)."""
+def add_noise(img: Image, noise: NDArray, dst: Image | None = None, in_range: bool = False) -> Image:
+    """img + signed noise, saturated to 0..255, into dst (may be img). `in_range`:
+    the caller knows that no sum leaves 0..255; then int8 noise goes in by a plain
+    uint8 add (two's complement: the same sums, none of them wrapping), about 3x
+    faster than OpenCV's saturating add of mixed types."""
+    if in_range and noise.dtype == np.int8:
+        return np.add(img, noise.view(np.uint8), out=img if dst is None else dst)
     return cv2.add(img, noise, dst=dst, dtype=cv2.CV_8U)
 
 

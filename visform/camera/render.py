@@ -165,6 +165,7 @@ class Renderer:
         self._phase = float(phase_rng.uniform(0, 2 * np.pi))        # of the brightness wave
         self._noise = fx.NoiseBank((h, w, 3), effects.noise_sigma, noise_rng) \
             if effects.noise_sigma > 0 else None
+        self._levels = self._level_range()
         self._bases: list[tuple[int, Frame]] = []
         if effects.jpeg_quality or self._noise is not None:
             count = (JPEG_BANK if effects.jpeg_quality else NOISE_BANK) if self._noise is not None else 1
@@ -250,18 +251,41 @@ class Renderer:
         if self._radius:
             cv2.sepFilter2D(img, -1, self._kernel, self._kernel, dst=img)
 
+    def _level_range(self) -> tuple[float, float] | None:
+        """The lowest and highest level of the scene (the lit floor and every colour
+        drawn over it): the blur averages them and rounding keeps whole levels, so
+        every developed pixel lies in between, give or take the sprites' rounding
+        (`_in_range`). None under a lighting gain (the colours are lit as well)."""
+        if self._gain is not None:
+            return None
+        levels = [c for pair in self._colours for colour in pair for c in colour] + list(self._body)
+        levels += [c for o in self.occluders for c in bgr(o.colour)]
+        return min(float(self._floor.min()), *levels), max(float(self._floor.max()), *levels)
+
+    def _in_range(self, sprites: int) -> bool:
+        """Whether the noise added to a rectangle `sprites` sprites reach can
+        saturate no pixel: the scene's levels, widened by 2 levels a sprite for the
+        rounding of its premultiplied colour and 2 for the blur (0 measured over
+        600 random crowded frames), plus the noise's own range, inside 0..255."""
+        if self._levels is None or self._noise is None:
+            return False
+        margin = 2 * sprites + 2
+        return (self._levels[0] - margin + self._noise.low >= 0
+                and self._levels[1] + margin + self._noise.high <= 255)
+
     def _noise_at(self, offset: int | None) -> NDArray | None:
         """The noise bank's signed frame at `offset`; None without noise."""
         return None if self._noise is None or offset is None else self._noise.frame(offset)
 
     @staticmethod
-    def _add_noise(img: Frame, noise: NDArray | None, r: Rect | None = None) -> Frame:
-        """img plus the frame rectangle `r` (default: all) of `noise` (None: none)."""
+    def _add_noise(img: Frame, noise: NDArray | None, r: Rect | None = None, in_range: bool = False) -> Frame:
+        """img plus the frame rectangle `r` (default: all) of `noise` (None: none);
+        `in_range`: no sum can saturate (`fx.add_noise`)."""
         if noise is None:
             return img
         if r is not None:
             noise = _view(noise, r)
-        return fx.add_noise(img, noise, dst=img)
+        return fx.add_noise(img, noise, dst=img, in_range=in_range)
 
     def _pick(self) -> tuple[int, int | None, Frame]:
         """This frame's base: its index (-1: the clean floor), its noise offset
@@ -339,7 +363,7 @@ class Renderer:
         (remapped through the lens), rounded, noisy, compressed (without a
         lens or JPEG: into `dst` when given)."""
         patch = self._develop(self._scene(sprites, rs), rs, re, dst)
-        self._add_noise(patch, noise, re)
+        self._add_noise(patch, noise, re, self._in_range(len(sprites)))
         if self.effects.jpeg_quality:
             patch = fx.jpeg(patch, self.effects.jpeg_quality)
         return patch
