@@ -2,10 +2,10 @@
 see what limits a figure: ``python benchmarks/profile_case.py NAME [--full] [--top N]``.
 
 The profiler runs only inside the measured calls (the suite's timing loops,
-closed-loop runs and offline decode/track passes), not during set-up, with the
-quick budget unless --full. It prints the functions with the most time of
-their own, then the most cumulative time. cProfile slows small Python calls:
-read shares, not absolute times.
+closed-loop runs, the environments' episodes and offline decode/track passes),
+not during set-up, with the quick budget unless --full. It prints the
+functions with the most time of their own, then the most cumulative time.
+cProfile slows small Python calls: read shares, not absolute times.
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ from visform.apps.bench import THREAD_ENV
 
 # (module, attribute): the calls inside which the suite measures
 MEASURED = (("visform.apps.bench.harness", "per_call_many"), ("visform.sim.loop", "run"),
-            ("visform.apps.bench.offline", "decode_seconds"), ("visform.apps.bench.offline", "visform_track_seconds"))
+            ("visform.apps.bench.offline", "decode_seconds"), ("visform.apps.bench.offline", "visform_track_seconds"),
+            ("visform.envs.bench", "_episode"))
 
 
 def main() -> None:
