@@ -9,7 +9,7 @@ import pytest
 from visform.camera import effects as fx
 from visform.camera import homography as hg
 from visform.camera.raster import robot_quads
-from visform.camera.render import Renderer
+from visform.camera.render import _SPLIT_AREA, Renderer
 from visform.camera.scene import BODY_BGR
 from visform.camera.spec import CameraSpec, EffectsSpec, Occluder
 from visform.common.errors import InputError
@@ -178,9 +178,11 @@ def test_own_buffers_restored_around_the_new_rectangles_equal_a_fresh_frame(effe
     creeping a few pixels a frame (rectangles overlapping their old ones), one
     dropping out now and then (rectangles paired with another robot's), must
     give exactly the frames drawn over a fresh copy of the base."""
-    held = _renderer(effects, seed=5)
-    fresh = _renderer(effects, seed=5)
-    out = np.empty((480, 640, 3), np.uint8)
+    big = CameraSpec(width=1280, height_px=960, focal_px=1200.0)      # rectangles large enough to split
+    held = _renderer(effects, camera=big, seed=5)
+    fresh = _renderer(effects, camera=big, seed=5)
+    assert min((r[2] - r[0]) * (r[3] - r[1]) for _, r, _ in held._robot_shapes(POSES)) >= _SPLIT_AREA
+    out = np.empty((960, 1280, 3), np.uint8)
     rng = np.random.default_rng(11)
     poses = POSES.copy()
     for k in range(48):
@@ -230,9 +232,9 @@ def test_noise_goes_in_by_a_plain_add_only_where_no_pixel_can_saturate(monkeypat
     poses = np.column_stack([hg.unproject(H, np.array([[3.0, 470.0], [150.0, 300.0], [172.0, 306.0]])),
                              [0.5, 1.0, 1.1]])
     plain, saturating = _renderer(effects, seed=4), _renderer(effects, seed=4)
-    assert plain._in_range(3) and not _renderer(effects, colours=[((250, 40, 40), YELLOW)] * 3)._in_range(1)
-    assert not _renderer(EffectsSpec(noise_sigma=60.0))._in_range(1)
-    monkeypatch.setattr(saturating, "_in_range", lambda sprites: False)
+    assert plain._room >= 3 and _renderer(effects, colours=[((250, 40, 40), YELLOW)] * 3)._room < 1
+    assert _renderer(EffectsSpec(noise_sigma=60.0))._room < 1
+    monkeypatch.setattr(saturating, "_room", -1)
     for k in range(12):
         np.testing.assert_array_equal(plain.render(poses + k * 0.002, k / 30), saturating.render(poses + k * 0.002, k / 30))
     img = np.arange(30, 226, dtype=np.uint8).reshape(14, 14, 1).repeat(3, axis=2)

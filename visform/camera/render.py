@@ -166,6 +166,7 @@ class Renderer:
         self._noise = fx.NoiseBank((h, w, 3), effects.noise_sigma, noise_rng) \
             if effects.noise_sigma > 0 else None
         self._levels = self._level_range()
+        self._room = self._noise_room()
         self._bases: list[tuple[int, Frame]] = []
         if effects.jpeg_quality or self._noise is not None:
             count = (JPEG_BANK if effects.jpeg_quality else NOISE_BANK) if self._noise is not None else 1
@@ -175,7 +176,7 @@ class Renderer:
                     base = fx.jpeg(base, effects.jpeg_quality)
                 self._bases.append((int(offset), base))
         self._out = np.empty((h, w, 3), np.uint8)      # frames under a brightness change
-        self._held: dict[int, tuple[Frame, list[tuple[slice, slice]]]] = {}   # base -> its frame, areas drawn
+        self._held: dict[int, tuple[Frame, list[tuple[Rect, tuple[slice, slice]]]]] = {}   # base -> its frame, areas drawn
         self._picks: list[int] = []                    # the next frames' bases, last first
 
     def _paint_field(self, floor: NDArray[np.float32], effects: EffectsSpec, rng: np.random.Generator) -> None:
@@ -255,23 +256,22 @@ class Renderer:
         """The lowest and highest level of the scene (the lit floor and every colour
         drawn over it): the blur averages them and rounding keeps whole levels, so
         every developed pixel lies in between, give or take the sprites' rounding
-        (`_in_range`). None under a lighting gain (the colours are lit as well)."""
+        (`_noise_room`). None under a lighting gain (the colours are lit as well)."""
         if self._gain is not None:
             return None
         levels = [c for pair in self._colours for colour in pair for c in colour] + list(self._body)
         levels += [c for o in self.occluders for c in bgr(o.colour)]
         return min(float(self._floor.min()), *levels), max(float(self._floor.max()), *levels)
 
-    def _in_range(self, sprites: int) -> bool:
-        """Whether the noise added to a rectangle `sprites` sprites reach can
-        saturate no pixel: the scene's levels, widened by 2 levels a sprite for the
+    def _noise_room(self) -> int:
+        """The most sprites a rectangle may have for its noise to saturate no
+        pixel (-1: none): the scene's levels, widened by 2 levels a sprite for the
         rounding of its premultiplied colour and 2 for the blur (0 measured over
         600 random crowded frames), plus the noise's own range, inside 0..255."""
         if self._levels is None or self._noise is None:
-            return False
-        margin = 2 * sprites + 2
-        return (self._levels[0] - margin + self._noise.low >= 0
-                and self._levels[1] + margin + self._noise.high <= 255)
+            return -1
+        room = min(self._levels[0] + self._noise.low, 255 - self._levels[1] - self._noise.high)
+        return int(np.floor((room - 2) / 2))
 
     def _noise_at(self, offset: int | None) -> NDArray | None:
         """The noise bank's signed frame at `offset`; None without noise."""
@@ -363,7 +363,7 @@ class Renderer:
         (remapped through the lens), rounded, noisy, compressed (without a
         lens or JPEG: into `dst` when given)."""
         patch = self._develop(self._scene(sprites, rs), rs, re, dst)
-        self._add_noise(patch, noise, re, self._in_range(len(sprites)))
+        self._add_noise(patch, noise, re, len(sprites) <= self._room)
         if self.effects.jpeg_quality:
             patch = fx.jpeg(patch, self.effects.jpeg_quality)
         return patch
@@ -394,7 +394,7 @@ class Renderer:
             else:
                 enc = paste
             rects.append((paste, enc))
-        dirty: list[Rect] | None = None
+        dirty: list[tuple[Rect, tuple[slice, slice]]] | None = None
         if out is None and gain != 1.0:
             out = self._out
         if out is not None and gain != 1.0:
@@ -423,7 +423,7 @@ class Renderer:
             elif not direct:
                 out[area] = _view(patch, paste, enc[:2])
             if dirty is not None:
-                dirty.append(paste)
+                dirty.append((paste, area))
         return out
 
     def render_reference(self, poses: Poses, t: float) -> Frame:
@@ -483,13 +483,21 @@ class Renderer:
         return (c[:, 0] >= 0) & (c[:, 0] <= self._csize[0] - 1) & (c[:, 1] >= 0) & (c[:, 1] <= self._csize[1] - 1)
 
 
-def _restore(out: Frame, base: Frame, before: list[Rect], now: list[Rect]) -> None:
-    """`base` over the rectangles `before` in `out`, less the part of each that the
-    rectangle at its place in `now` covers: this frame writes all of those anew
-    (in the usual frame each is the same robot's, a few pixels on)."""
-    for j, r in enumerate(before):
-        for x0, y0, x1, y1 in _minus(r, now[j]) if j < len(now) else (r,):
-            out[y0:y1, x0:x1] = base[y0:y1, x0:x1]
+_SPLIT_AREA = 2048      # px: a smaller rectangle is restored whole (one copy, its pixels likely cached)
+
+
+def _restore(out: Frame, base: Frame, before: list[tuple[Rect, tuple[slice, slice]]], now: list[Rect]) -> None:
+    """`base` over the rectangles `before` (each with its slices) in `out`, less
+    the part of each (of at least _SPLIT_AREA px) that the rectangle at its place
+    in `now` covers: this frame writes all of those anew (in the usual frame each
+    is the same robot's, a few pixels on), so the cold base is read over thin
+    strips only."""
+    for j, (r, area) in enumerate(before):
+        if j < len(now) and (r[2] - r[0]) * (r[3] - r[1]) >= _SPLIT_AREA:
+            for x0, y0, x1, y1 in _minus(r, now[j]):
+                out[y0:y1, x0:x1] = base[y0:y1, x0:x1]
+        else:
+            out[area] = base[area]
 
 
 def _minus(a: Rect, b: Rect) -> list[Rect]:
