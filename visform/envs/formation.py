@@ -226,8 +226,7 @@ class FormationEnv(gym.Env):
             self._held_since = None
         terminated = self._held_since is not None and nxt.t - self._held_since >= self.hold - 1e-9
         truncated = loop.k >= self.steps and not terminated
-        info = self._info(nxt, norm)
-        info.update(voltages=rec.voltages, interventions=interventions)
+        info = self._info(nxt, norm, voltages=rec.voltages, interventions=interventions)
         if terminated or truncated:
             self._done = True
             info["report"] = self._end_episode()
@@ -302,13 +301,13 @@ class FormationEnv(gym.Env):
             obs["frame"] = np.ascontiguousarray(self._frame(o)[..., ::-1])
         return obs
 
-    def _info(self, o: Observed, norm: float) -> dict:
-        # copies as plain arrays: infos are kept, compared and stored by their users, and
-        # some of the measurement's arrays are the sensing's own state (filters, Jacobians)
-        m = {k: None if v is None else np.array(v) for k, v in vars(o.measurement).items()}
-        desired = (o.desired[0].copy(), o.desired[1].copy())
-        return {"t": o.t, "measurement": m, "desired": desired, "error_norm": norm,
-                "seed": self.run_scenario.seed}
+    def _info(self, o: Observed, norm: float, **step) -> dict:
+        # copies: infos are kept, compared and stored by their users, and some of the
+        # measurement's arrays are the sensing's own state (filters, Jacobians)
+        m = {k: None if v is None else v.copy() for k, v in vars(o.measurement).items()}
+        xi_d, xi_d_dot = o.desired
+        return {"t": o.t, "measurement": m, "desired": (xi_d.copy(), xi_d_dot.copy()), "error_norm": norm,
+                "seed": self.run_scenario.seed, **step}
 
     def _frame(self, o: Observed) -> np.ndarray:
         """BGR: the frame the tracker saw last, or the top-down view of the measured poses."""
