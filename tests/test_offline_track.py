@@ -93,10 +93,10 @@ def calibration(tmp_path):
 
 
 @pytest.mark.parametrize("fourcc,ext", [("FFV1", ".mkv"), ("mp4v", ".mp4")])
-def test_decoding_ahead_gives_the_bytes_of_the_sequential_path(tmp_path, capsys, monkeypatch, fourcc, ext):
-    """poses.csv of `visform track` (frames decoded ahead, into reused arrays:
-    in a process of its own or in a thread; on OpenCV's default FFmpeg threads
-    and on one) byte for byte as when the frames are decoded one by one in the loop."""
+def test_read_ahead_gives_the_bytes_of_the_sequential_path(tmp_path, capsys, monkeypatch, fourcc, ext):
+    """poses.csv of `visform track` (frames decoded ahead, into reused arrays;
+    on OpenCV's default FFmpeg threads and on one) byte for byte as when the
+    frames are decoded one by one in the loop."""
     path = tmp_path / f"run{ext}"
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), FPS, SIZE)
     for k in range(N):
@@ -104,32 +104,20 @@ def test_decoding_ahead_gives_the_bytes_of_the_sequential_path(tmp_path, capsys,
     w.release()
     markers = tmp_path / "markers.json"
     markers.write_text(json.dumps(MARKERS))
-    runs = {"process": ["--decoder", "process"], "process1": ["--decoder", "process", "--decode-threads", "1"],
-            "thread": ["--decoder", "thread"], "thread1": ["--decoder", "thread", "--decode-threads", "1"]}
-    for name, extra in runs.items():
-        code, cap = track([path, "--markers", markers, "--out", tmp_path / name, *extra], capsys)
-        assert code == 0, cap.err
+    code, cap = track([path, "--markers", markers, "--out", tmp_path / "ahead"], capsys)
+    assert code == 0, cap.err
+    code, cap = track([path, "--markers", markers, "--out", tmp_path / "one", "--decode-threads", "1"], capsys)
+    assert code == 0, cap.err
 
     def sequential(source, **_):
         yield from source
     monkeypatch.setattr("visform.apps.track.read_ahead", sequential)
-    code, cap = track([path, "--markers", markers, "--out", tmp_path / "seq", "--decoder", "thread"], capsys)
+    code, cap = track([path, "--markers", markers, "--out", tmp_path / "seq"], capsys)
     assert code == 0, cap.err
-    seq = (tmp_path / "seq" / "poses.csv").read_bytes()
-    assert len(rows_of(tmp_path / "seq" / "poses.csv")) == 1 + N * len(IDS)
-    for name in runs:
-        assert (tmp_path / name / "poses.csv").read_bytes() == seq, name
-
-
-def test_decoder_process_needs_a_video_file(tmp_path, capsys):
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    cv2.imwrite(str(folder / "a.png"), frame_at(0))
-    markers = tmp_path / "markers.json"
-    markers.write_text(json.dumps(MARKERS))
-    code, cap = track([folder, "--markers", markers, "--out", tmp_path / "o", "--decoder", "process"], capsys)
-    assert code == 2 and "--decoder process" in cap.err and "not a video file" in cap.err
-    assert cap.err.count("\n") == 1
+    ahead, one, seq = (tmp_path / d / "poses.csv" for d in ("ahead", "one", "seq"))
+    assert len(rows_of(seq)) == 1 + N * len(IDS)
+    assert ahead.read_bytes() == seq.read_bytes()
+    assert one.read_bytes() == seq.read_bytes()
 
 
 def test_negative_decode_threads_exit_2(video, tmp_path, capsys):

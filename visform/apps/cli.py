@@ -114,9 +114,6 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument("--roi", metavar="CSV", help="region of interest: clicked polygon points (u,v per line)")
     track.add_argument("--decode-threads", type=int, metavar="N",
                        help="FFmpeg threads decoding a video file (default 0: OpenCV's, one per CPU)")
-    track.add_argument("--decoder", choices=("auto", "process", "thread"), default="auto",
-                       help="where a video file is decoded ahead of the tracker: a process of its own, or a "
-                            "thread (default auto: a process on two or more cores)")
     track.set_defaults(handler="visform.apps.track:track_command")
 
     ev = sub.add_parser("eval", help="score the tracker on a labelled-frames dataset")

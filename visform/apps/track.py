@@ -22,12 +22,10 @@ before it:
   robot's slot of the formation's plan, assigned as its ``assignment`` says),
   ``OUT/errors.png`` and ``OUT/trajectories.png``, as the seed's Figs. 10-11.
 
-Frames are decoded ahead of the tracker, in order, so decoding overlaps
-tracking: a video file's in a process of its own on two or more cores
-(visform.io.decode_process: its own core and GIL; ``--decoder process``), other
-sources' (and with ``--decoder thread`` a video file's) in a reader thread
-(visform.io.read_ahead). A video file's frames are decoded into reused arrays,
-each used only until the next frame is taken.
+Frames are decoded in a reader thread running ahead of the tracker
+(visform.io.read_ahead), in order, so decoding overlaps tracking; a video
+file's frames are decoded into reused arrays (each is used only until the
+next frame is taken).
 The filter steps at the nominal frame period; when a frame's time says frames
 were dropped, it coasts over the missing periods first, so its rates stay true.
 Exit status: a truncated or corrupt file is an InputError (2) raised after the
@@ -52,7 +50,6 @@ from numpy.typing import NDArray
 from visform.common.errors import InputError
 from visform.common.tables import Table, load_csv_rows, load_toml
 from visform.io.markers import calibration_marker, calibration_roi, read_markers, read_roi
-from visform.io.decode_process import ProcessDecoder, use_process
 from visform.io.read_ahead import read_ahead
 from visform.io.sources import Source, VideoFile, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
 from visform.vision.colours import ColourClasses
@@ -260,14 +257,12 @@ def track_command(args: argparse.Namespace) -> int:
     frames = seen = 0
     fault: InputError | None = None
     interrupted = False
-    # the next frames decode while this one is tracked
-    decoded = (ProcessDecoder(source) if use_process(source, getattr(args, "decoder", "auto"))
-               else read_ahead(source, reuse=True))
-    bar = (tqdm(decoded, total=source.frames, unit="frame", desc="track", leave=False)
-           if sys.stderr.isatty() else None)    # no tqdm at all off a terminal: its monitor is a thread
+    decoded = read_ahead(source, reuse=True)    # the next frames decode while this one is tracked
+    bar = tqdm(decoded, total=source.frames, disable=not sys.stderr.isatty(), unit="frame", desc="track",
+               leave=False)
     try:
         t_prev = None
-        for k, t, frame in decoded if bar is None else bar:
+        for k, t, frame in bar:
             missing = 0 if t_prev is None else int(round((t - t_prev) / dt)) - 1   # frames dropped
             t_prev = t
             est = perception.update(frame, missing)
@@ -294,8 +289,7 @@ def track_command(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
         decoded.close()
         writer.close()
         if errors is not None:

@@ -34,7 +34,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Protocol
 
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")   # AV_LOG_QUIET
 
@@ -336,18 +336,16 @@ class VideoFile:
     def __iter__(self) -> Iterator[Item]:
         return self.decoded()
 
-    def decoded(self, ring: int = 0, into: Sequence[Frame] = ()) -> Iterator[Item]:
+    def decoded(self, ring: int = 0) -> Iterator[Item]:
         """The frames in order, each a fresh array; with `ring` >= 1, decoded
         into `ring` arrays taken in turn (OpenCV writes into them: no
         allocation per frame), so that a frame is overwritten `ring` frames
-        later; with `into`, into those (H, W, 3) uint8 arrays in turn (shared
-        memory, say), each frame written there."""
+        later."""
         cap = _capture(self.path, self.threads)
         if not cap.isOpened():
             raise _open_failure(self.path)
         w, h = self.size
-        buffers = list(into) or [np.empty((h, w, 3), np.uint8) for _ in range(ring)]
-        ring = len(buffers)
+        buffers = [np.empty((h, w, 3), np.uint8) for _ in range(ring)]
         dt = 1.0 / self.fps
         t: float | None = None
         k = 0
@@ -359,9 +357,6 @@ class VideoFile:
                 if frame.ndim != 3 or (frame.shape[1], frame.shape[0]) != self.size:
                     raise InputError(f"{self.path}: frame {k} is {frame.shape[1]}x{frame.shape[0]}, "
                                      f"the stream started at {self.size[0]}x{self.size[1]}")
-                if ring and frame is not buffers[k % ring]:     # OpenCV could not write in place
-                    np.copyto(buffers[k % ring], frame)
-                    frame = buffers[k % ring]
                 t = next_time(t, cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0, dt)
                 yield k, t, frame
                 k += 1

@@ -31,15 +31,13 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
   less that of set-up, and by the loop's own ``wall_time_s``; plus the time
   of each stage inside the loop.
 - ``offline_tracking.FMT``: `visform track` of a 1280x720 file (decoding in a
-  process of its own ahead of the tracker) against decoding it alone, by the
-  wall clock (the ratio's target) and by CPU time (the child's included), and
-  the floor of the wall ratio that the CPU time of `visform track` sets on
-  this machine's cores; for mp4v also decoding alone and `visform track
-  --decode-threads 1` on one FFmpeg thread (the baseline stays OpenCV's
-  default of one thread per CPU), `visform track --decoder thread` (decoding
-  in a reader thread instead), and decoding on one thread while another
-  process tracks on the other core: the contention floor, what sharing the
-  machine alone costs the decoder.
+  reader thread ahead of the tracker) against decoding it alone, by the wall
+  clock (the ratio's target) and by CPU time, and the floor of the wall
+  ratio that the CPU time of `visform track` sets on this machine's cores;
+  for mp4v also decoding alone and `visform track --decode-threads 1` on one
+  FFmpeg thread (the baseline stays OpenCV's default of one thread per CPU),
+  and decoding on one thread while another process tracks on the other core:
+  the contention floor, what sharing the machine alone costs the decoder.
 - ``sweep.*``: runs per second of a sweep on a Dask LocalCluster of one and of
   two worker processes (wall clock), the scheduler's overhead per task and
   the projected speed-up of larger clusters (``visform.apps.bench.sweep``).
@@ -909,9 +907,7 @@ def _offline_case(label: str, suffix: str, fourcc: str):
 
     @case(name)
     def run(b: Budget) -> list[Figure]:
-        from visform.apps.bench.offline import (cpu_seconds, decode_beside_tracking, decode_seconds,
-                                                visform_track_seconds)
-        from visform.io.decode_process import use_process
+        from visform.apps.bench.offline import decode_beside_tracking, decode_seconds, visform_track_seconds
         from visform.io.sources import VideoFile
         if label == "ffv1" and b is QUICK:
             return [Skipped(name, "--quick: run in the full suite only")]
@@ -926,19 +922,17 @@ def _offline_case(label: str, suffix: str, fourcc: str):
             out = Path(d) / "out"
             passes = {"decode": lambda: decode_seconds(video),
                       "track": lambda: visform_track_seconds(path, mfile, out)}
-            decoder = "a decoding process" if use_process(video, "auto") else "a reader thread"
             if label in OFFLINE_ONE_THREAD:
                 passes["decode1"] = lambda: decode_seconds(replace(video, threads=1))
                 passes["track1"] = lambda: visform_track_seconds(path, mfile, out, decode_threads=1)
-                passes["thread"] = lambda: visform_track_seconds(path, mfile, out, decoder="thread")
             for run_pass in passes.values():      # warm-up
                 run_pass()
             got = {k: ([], []) for k in passes}   # (cpu, wall) seconds per frame
             for _ in range(max(3, b.loop_repeats)):   # the passes take turns
                 for key, run_pass in passes.items():
-                    c0 = cpu_seconds()
+                    c0 = time.process_time()
                     count, sec = run_pass()
-                    got[key][0].append((cpu_seconds() - c0) / count)   # all threads, the decoding process's too
+                    got[key][0].append((time.process_time() - c0) / count)   # all threads: decoder's too
                     got[key][1].append(sec / count)
             if label in OFFLINE_ONE_THREAD:
                 got["beside"] = tuple(map(list, zip(*decode_beside_tracking(
@@ -949,12 +943,11 @@ def _offline_case(label: str, suffix: str, fourcc: str):
         scene = f"{len(frames) * OFFLINE_PERIODS} frames, {w}x{h}, {n} robots, {fourcc} {suffix}"
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
         figures = [times_ms(name, trk_t, baseline=base,
-                            note=f"`visform track FILE --markers M`: decoding ahead in {decoder}, tracker, filter, "
-                                 "poses.csv"),
+                            note="`visform track FILE --markers M`: read-ahead decoding, tracker, filter, poses.csv"),
                    times_ms(base, dec_t, note=f"{scene}, decoding alone (FFmpeg's threads: OpenCV's default)"),
                    Figure(f"{name}.wall_ratio", "x", tuple(a / b for a, b in zip(trk_t.wall, dec_t.wall)),
                           target=Target("<=", 1.15),
-                          note="wall time of visform track / wall time of decoding alone"),
+                          note="wall time of visform track / wall time of decoding alone (2 threads overlap)"),
                    Figure(f"{name}.wall_ratio_floor", "x", tuple(a / cores / b for a, b in zip(trk_t.cpu, dec_t.wall)),
                           note=f"CPU time of visform track spread over {cores} cores / wall time of decoding alone: "
                                "no overlap does better at today's costs"),
@@ -969,12 +962,6 @@ def _offline_case(label: str, suffix: str, fourcc: str):
                                tuple(a / b for a, b in zip(t["track1"].wall, dec_t.wall)),
                                note="wall time of visform track --decode-threads 1 / wall time of decoding alone "
                                     "(OpenCV's default threads)"),
-                        times_ms(f"{name}.thread", t["thread"], baseline=name,
-                                 note="`visform track ... --decoder thread`: decoding in a reader thread of the "
-                                      "tracker's process"),
-                        Figure(f"{name}.thread.wall_ratio", "x",
-                               tuple(a / b for a, b in zip(t["thread"].wall, dec_t.wall)),
-                               note="wall time of visform track --decoder thread / wall time of decoding alone"),
                         times_ms(f"{base}.beside_tracking", t["beside"], baseline=f"{base}.one_thread",
                                  note="decoding alone on one FFmpeg thread while another process tracks "
                                       "the scene on the other core (no GIL or queue shared)"),

@@ -7,18 +7,11 @@ from __future__ import annotations
 
 import itertools
 import multiprocessing
-import resource
 import time
 from pathlib import Path
 
 from visform.io.sources import VideoFile
 from visform.sim.perception import Perception
-
-
-def cpu_seconds() -> float:
-    """CPU seconds of this process's threads and of its children that have ended."""
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return time.process_time() + children.ru_utime + children.ru_stime
 
 
 def decode_seconds(video: VideoFile) -> tuple[int, float]:
@@ -29,18 +22,17 @@ def decode_seconds(video: VideoFile) -> tuple[int, float]:
     return frames, time.perf_counter() - t0
 
 
-def visform_track_seconds(path: Path, markers: Path, out: Path, decode_threads: int | None = None,
-                          decoder: str = "auto") -> tuple[int, float]:
+def visform_track_seconds(path: Path, markers: Path, out: Path,
+                          decode_threads: int | None = None) -> tuple[int, float]:
     """(frames, wall seconds) of one `visform track FILE --markers M --out OUT
-    [--decode-threads N] [--decoder D]` (the command itself: decoding ahead, tracker, filter, poses.csv)."""
+    [--decode-threads N]` (the command itself: reader thread, tracker, filter, poses.csv)."""
     import argparse
     import contextlib
     import io
 
     from visform.apps.track import track_command
     args = argparse.Namespace(source=str(path), markers=str(markers), calibration=None, formation=None,
-                              out=str(out), video=False, decode_threads=decode_threads,
-                              decoder=decoder)
+                              out=str(out), video=False, decode_threads=decode_threads)
     printed = io.StringIO()
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(printed):
