@@ -9,7 +9,6 @@ come out bit-identical). Durations are short to keep CI time small."""
 from __future__ import annotations
 
 import copy
-import math
 import subprocess
 import sys
 import warnings
@@ -30,7 +29,6 @@ import visform.envs  # noqa: E402,F401  (registers the ids)
 from visform.common.errors import InputError  # noqa: E402
 from visform.common.tables import Table  # noqa: E402
 from visform.envs import FormationEnv, FormationParallelEnv, SeedPolicy, record_episode  # noqa: E402
-from visform.io import runlog  # noqa: E402
 from visform.sim import scenario  # noqa: E402
 from visform.sim.faults.spec import FaultsSpec  # noqa: E402
 from visform.sim.loop import run  # noqa: E402
@@ -120,12 +118,11 @@ def test_world_faults_are_the_loops_push_included(tmp_path):
     assert [f["kind"] for f in info["report"]["faults"]] == ["push"]
 
 
-def test_the_report_is_the_same_without_a_log_directory(tmp_path, monkeypatch):
+def test_the_report_is_the_same_without_a_log_directory(tmp_path):
     # Without log_dir the episode's log writes no file; what the report reads
     # from it (fault recovery from its history, coasting and stopped frames,
     # path length, final slot error) is that of an episode logged to log.csv.
     s = scenario.load("paper-sim1").with_overrides(duration=1.5)
-    monkeypatch.setattr(runlog, "FLUSH_S", math.inf)   # blocks by step count: path_length summed alike
     table = Table({"push": [{"robot": 2, "t": 0.4, "impulse": [0.05, 0.0], "frame": "robot"}]}, "sim1: faults")
     pushed = replace(s, faults=FaultsSpec.from_table(table, "world", [r.id for r in s.robots], s.controller.u_max))
     reports = []
@@ -191,7 +188,7 @@ def _spoil(arr):
 
 @pytest.mark.parametrize("name, action", [("paper-sim1", "voltages"), ("paper-experiment", "voltages"),
                                           ("paper-experiment", "reference")])
-def test_what_a_step_returns_is_the_callers_own(name, action, tmp_path, monkeypatch):
+def test_what_a_step_returns_is_the_callers_own(name, action, tmp_path):
     # A step's observation and info stay as returned while later steps run
     # (the measurement's arrays include the camera filters' and the Jacobian
     # estimator's own state; the caller here passes its actions in one reused
@@ -201,7 +198,6 @@ def test_what_a_step_returns_is_the_callers_own(name, action, tmp_path, monkeypa
     # untouched one's byte for byte, and so is its report. (Reference actions
     # go through the robot laws on the env's measurement: rates and Jacobians.)
     s = scenario.load(name).with_overrides(duration=0.4)
-    monkeypatch.setattr(runlog, "FLUSH_S", math.inf)   # blocks by step count: path_length summed alike
 
     def episode(out, spoil):
         env = FormationEnv(s, action=action, log_dir=out, observe_frame=s.plane == "image")

@@ -118,6 +118,26 @@ def test_running_summary_equals_the_batch_definitions(tmp_path, seed):
     assert log.norm_initial == norms[0] and log.norm_final == norms[-1]      # bit for bit
 
 
+@pytest.mark.parametrize("cuts", [[], [1], [7, 8, 30], list(range(1, 60))])
+def test_path_length_is_the_same_however_the_run_is_cut_into_blocks(tmp_path, cuts):
+    # The wall clock decides where a block ends (FLUSH_S); the path length is
+    # still the steps' norms added one by one in step order, bit for bit
+    # (reference: Python's own left-to-right float sum of the same norms).
+    n, rows = 3, list(_steps(3, 60, seed=6))
+    log = RunLog(None, n)
+    for k, (t, truth, measured, u, e) in enumerate(rows):
+        if k in cuts:
+            log.flush()
+        log.write(t, truth, measured, u, e)
+    log.close()
+    xy = np.array([truth[:, :2] for _, truth, *_ in rows])
+    total = 0.0
+    for step in np.diff(xy, axis=0):
+        for dx, dy in step:
+            total += math.sqrt(dx * dx + dy * dy)
+    assert log.path_length == total
+
+
 def test_without_a_file_the_running_values_and_history_are_a_files_logs(tmp_path):
     # path None (an environment's episodes without a log directory): nothing
     # is written, and the summary's running values and the history are those

@@ -263,7 +263,10 @@ class RunLog:
                 xy = np.concatenate([self._xy_last[None], xy])
             d = np.diff(xy, axis=0)
             dx, dy = d[..., 0], d[..., 1]
-            self.path_length += float(np.sum(np.sqrt(dx * dx + dy * dy)))    # the steps' norms, summed
+            # the steps' norms added one by one in step order (a sequential accumulate, not numpy's
+            # pairwise sum): the same total however the wall clock cut the run into blocks
+            norms = np.sqrt(dx * dx + dy * dy).ravel()
+            self.path_length = float(np.add.accumulate(np.concatenate(([self.path_length], norms)))[-1])
             self._xy_last = robot[-1, :, 0:2].copy()
             self.t_last, self.measured_last = float(block[-1, 0]), robot[-1, :, 3:6].copy()
             self._summarise(block[:, 0], robot[..., 6:8], errors, self._coast[:m], self._stale[:m])

@@ -25,8 +25,7 @@ from typing import Any
 CORE = ("settle_time", "error_norm_initial", "error_norm_final", "error_norm_peak",
         "max_abs_voltage", "steps", "duration")
 TIMING = ("wall_time_s",)                     # measured, differs between repeats of a run
-# tabulated when the summary has them (not path_length_m: the loop sums it per log
-# flush, whose blocks follow the wall clock, so its last bits vary between repeats)
+# tabulated when the summary has them
 SCALARS = ("slot_error_final_max",)
 NESTED = ("safety", "contacts")               # tables whose numbers are tabulated as they are
 
