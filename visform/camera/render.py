@@ -176,7 +176,7 @@ class Renderer:
                     base = fx.jpeg(base, effects.jpeg_quality)
                 self._bases.append((int(offset), base))
         self._out = np.empty((h, w, 3), np.uint8)      # frames under a brightness change
-        self._held: dict[int, tuple[Frame, list[tuple[Rect, tuple[slice, slice]]]]] = {}   # base -> its frame, areas drawn
+        self._held: dict[int, tuple[Frame, list[Rect]]] = {}     # base -> its frame, rectangles drawn
         self._picks: list[int] = []                    # the next frames' bases, last first
 
     def _paint_field(self, floor: NDArray[np.float32], effects: EffectsSpec, rng: np.random.Generator) -> None:
@@ -394,7 +394,7 @@ class Renderer:
             else:
                 enc = paste
             rects.append((paste, enc))
-        dirty: list[tuple[Rect, tuple[slice, slice]]] | None = None
+        dirty: list[Rect] | None = None
         if out is None and gain != 1.0:
             out = self._out
         if out is not None and gain != 1.0:
@@ -423,7 +423,7 @@ class Renderer:
             elif not direct:
                 out[area] = _view(patch, paste, enc[:2])
             if dirty is not None:
-                dirty.append((paste, area))
+                dirty.append(paste)
         return out
 
     def render_reference(self, poses: Poses, t: float) -> Frame:
@@ -486,18 +486,15 @@ class Renderer:
 _SPLIT_AREA = 2048      # px: a smaller rectangle is restored whole (one copy, its pixels likely cached)
 
 
-def _restore(out: Frame, base: Frame, before: list[tuple[Rect, tuple[slice, slice]]], now: list[Rect]) -> None:
-    """`base` over the rectangles `before` (each with its slices) in `out`, less
-    the part of each (of at least _SPLIT_AREA px) that the rectangle at its place
-    in `now` covers: this frame writes all of those anew (in the usual frame each
-    is the same robot's, a few pixels on), so the cold base is read over thin
-    strips only."""
-    for j, (r, area) in enumerate(before):
-        if j < len(now) and (r[2] - r[0]) * (r[3] - r[1]) >= _SPLIT_AREA:
-            for x0, y0, x1, y1 in _minus(r, now[j]):
-                out[y0:y1, x0:x1] = base[y0:y1, x0:x1]
-        else:
-            out[area] = base[area]
+def _restore(out: Frame, base: Frame, before: list[Rect], now: list[Rect]) -> None:
+    """`base` over the rectangles `before` in `out`, less the part of each (of at
+    least _SPLIT_AREA px) that the rectangle at its place in `now` covers: this
+    frame writes all of those anew (in the usual frame each is the same robot's,
+    a few pixels on), so the cold base is read over thin strips only."""
+    for j, r in enumerate(before):
+        split = j < len(now) and (r[2] - r[0]) * (r[3] - r[1]) >= _SPLIT_AREA
+        for x0, y0, x1, y1 in _minus(r, now[j]) if split else (r,):
+            out[y0:y1, x0:x1] = base[y0:y1, x0:x1]
 
 
 def _minus(a: Rect, b: Rect) -> list[Rect]:
