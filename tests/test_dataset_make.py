@@ -11,20 +11,25 @@ import pytest
 from visform.apps.cli import main
 from visform.apps.dataset_make import Wander
 from visform.camera import homography as hg
-from visform.camera.effects import occluder_box
+from visform.camera.effects import occluder_box, occluder_centre
+from visform.camera.poles import pushing_poles
 from visform.io.dataset import read_dataset
 from visform.sim import scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = ROOT / "datasets" / "specs"
 SHIPPED = ["clean", "noisy", "shared-front", "occlusion", "distractors", "hd", "vss-dots", "vss-halves",
-           "dots-apart"]
+           "dots-apart", "vss-dots-video", "halves-poles"]
+POLES = {"halves-poles": 10}       # `--poles N` of the set's command line (datasets/README.md)
+# the colour's displacement by a 4:2:0 round trip decoded by OpenCV, px: a chroma
+# sample sited on the even column shows over columns 2k and 2k+1 (+0.5 px)
+CHROMA_SHIFT = {"left": (0.5, 0.0), "center": (0.0, 0.0), "topleft": (0.5, 0.5)}
 
 
 _CHROMA = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, -2.0]]) / np.array([[np.sqrt(2)], [np.sqrt(6)]])
 
 
-def bar_measurement(frame, uv, heading, scale, front_rgb, back_rgb):
+def bar_measurement(frame, uv, heading, scale, front_rgb, back_rgb, window=None, body_rgb=None):
     """Centre and heading of a robot measured from its two colour bars alone.
     Window: the inside of the robot's dark body (75 x 65 mm box inset by 1 mm),
     placed by the label and split across its heading into a front and a back
@@ -32,9 +37,14 @@ def bar_measurement(frame, uv, heading, scale, front_rgb, back_rgb):
     grey, a 2-vector) projected on that colour's: linear in the bar coverage,
     zero on the grey body, scaled but not turned by lighting gain, vignetting
     and brightness.  The amounts' centroids give the bar centres; their
-    midpoint the centre, back to front the heading."""
+    midpoint the centre, back to front the heading.  `window`: other half
+    sizes (along, across) of the window, px.  With `body_rgb`, the amounts are
+    unmixed instead: each pixel's chroma less the body's, solved for the
+    front's and back's (a 2 x 2 system) over the whole window -- for marks
+    whose chroma is not far from opposite (pale colours, where the
+    projections would count one mark in the other)."""
     c, s = np.cos(heading), np.sin(heading)
-    half_along, half_across = 0.0365 * scale, 0.0315 * scale
+    half_along, half_across = window or (0.0365 * scale, 0.0315 * scale)
     r = int(np.ceil(np.hypot(half_along, half_across))) + 1
     u0, v0 = int(round(uv[0])), int(round(uv[1]))
     h, w = frame.shape[:2]
@@ -43,10 +53,16 @@ def bar_measurement(frame, uv, heading, scale, front_rgb, back_rgb):
     along = (u - uv[0]) * c + (v - uv[1]) * s
     inside = (np.abs(along) <= half_along) & (np.abs(-(u - uv[0]) * s + (v - uv[1]) * c) <= half_across)
     chroma = frame[y0:y1, x0:x1, ::-1].astype(float) @ _CHROMA.T              # (h, w, 2)
+    if body_rgb is not None:
+        basis = np.column_stack([_CHROMA @ (np.array(c, float) - body_rgb) for c in (front_rgb, back_rgb)])
+        mix = (chroma - _CHROMA @ np.array(body_rgb, float)) @ np.linalg.inv(basis).T      # (h, w, 2)
     centres = []
-    for rgb, half in ((front_rgb, along > 0), (back_rgb, along < 0)):
-        d = _CHROMA @ np.array(rgb, float)
-        a = np.clip(chroma @ d / (d @ d), 0.0, None) * (inside & half)
+    for k, (rgb, half) in enumerate(((front_rgb, along > 0), (back_rgb, along < 0))):
+        if body_rgb is not None:
+            a = np.clip(mix[..., k], 0.0, None) * inside
+        else:
+            d = _CHROMA @ np.array(rgb, float)
+            a = np.clip(chroma @ d / (d @ d), 0.0, None) * (inside & half)
         a = np.where(a > 0.2 * a.max(), a, 0.0)          # drop the noise floor of the dark body
         if a.sum() <= 0:
             return None
@@ -55,10 +71,44 @@ def bar_measurement(frame, uv, heading, scale, front_rgb, back_rgb):
     return (f + b) / 2, np.arctan2(f[1] - b[1], f[0] - b[0])
 
 
-def label_errors(ds, frames, occluders=()):
+def _near_turned(o, t, uv, reach):
+    """Whether the turned occluder (a pole) `o` comes within `reach` px of uv at time t."""
+    c = occluder_centre(o, t)
+    if c is None:
+        return False
+    a = np.radians(o.angle)
+    d = np.subtract(uv, c)
+    along, across = d[0] * np.cos(a) + d[1] * np.sin(a), -d[0] * np.sin(a) + d[1] * np.cos(a)
+    return np.hypot(max(abs(along) - o.size[0] / 2, 0.0), max(abs(across) - o.size[1] / 2, 0.0)) < reach
+
+
+def colour_beside(frame, uv, heading, half, ring=(1.5, 5.0), chroma=40.0):
+    """Whether a strongly coloured pixel (chroma above `chroma` levels) lies in
+    the ring `ring` px beyond the square of half sizes `half` (px) around uv:
+    another tag, a rail or the ball, whose colour blur and 4:2:0 bleed into the window."""
+    c, s = np.cos(heading), np.sin(heading)
+    r = int(np.ceil(np.hypot(*half) + ring[1])) + 1
+    u0, v0 = int(round(uv[0])), int(round(uv[1]))
+    h, w = frame.shape[:2]
+    x0, y0, x1, y1 = max(u0 - r, 0), max(v0 - r, 0), min(u0 + r + 1, w), min(v0 + r + 1, h)
+    v, u = np.mgrid[y0:y1, x0:x1].astype(float)
+    a = np.abs((u - uv[0]) * c + (v - uv[1]) * s) - half[0]
+    b = np.abs(-(u - uv[0]) * s + (v - uv[1]) * c) - half[1]
+    out = np.maximum(a, b)
+    band = (out > ring[0]) & (out <= ring[1])
+    amount = np.linalg.norm(frame[y0:y1, x0:x1, ::-1].astype(float) @ _CHROMA.T, axis=-1)
+    return bool(np.any(amount[band] > chroma))
+
+
+def label_errors(ds, frames, occluders=(), chroma_shift=(0.0, 0.0), window_m=None, body_rgb=None):
     """Centre (px) and heading (deg) errors of the labels against bar_measurement,
     for every visible robot whose body lies wholly in the frame and clear of the
-    occluders (a partly hidden bar moves its centroid)."""
+    occluders (a partly hidden bar moves its centroid), poles included. The
+    measured centre is first moved back by `chroma_shift` (px), where a 4:2:0
+    codec displaced the colour. `window_m`: the window's half sizes (along,
+    across) in metres, each grown by 1.5 px (default bar_measurement's), and
+    then robots with colour beside that window are left out too;
+    `body_rgb`: unmix the marks' colours (see bar_measurement)."""
     H = np.array(ds.meta["homography"])
     colours = {r.id: (r.front, r.back) for r in ds.robots}
     L = ds.labels
@@ -66,7 +116,8 @@ def label_errors(ds, frames, occluders=()):
     for i in frames:
         img = ds.frame(i)
         t = i / ds.fps
-        boxes = [b for b in (occluder_box(o, t) for o in occluders) if b is not None]
+        boxes = [b for b in (occluder_box(o, t) for o in occluders if not o.angle) if b is not None]
+        poles = [o for o in occluders if o.angle]
         for k in range(L.rows(i).start, L.rows(i).stop):
             xy = np.array([[L.x[k], L.y[k]]])
             scale = hg.local_scale(H, xy, np.array([L.theta[k]]))[0]
@@ -76,9 +127,14 @@ def label_errors(ds, frames, occluders=()):
                 continue
             if any(b[0] - reach < u < b[2] + reach and b[1] - reach < v < b[3] + reach for b in boxes):
                 continue
-            got = bar_measurement(img, (u, v), L.heading[k], scale, *colours[int(L.robot[k])])
+            if any(_near_turned(o, t, (u, v), reach) for o in poles):
+                continue
+            window = None if window_m is None else (window_m[0] * scale + 1.5, window_m[1] * scale + 1.5)
+            if window is not None and colour_beside(img, (u, v), L.heading[k], window):
+                continue
+            got = bar_measurement(img, (u, v), L.heading[k], scale, *colours[int(L.robot[k])], window, body_rgb)
             assert got is not None, f"frame {i} robot {L.robot[k]}: bars not found"
-            centre_err.append(np.hypot(got[0][0] - u, got[0][1] - v))
+            centre_err.append(np.hypot(got[0][0] - chroma_shift[0] - u, got[0][1] - chroma_shift[1] - v))
             heading_err.append(abs(np.degrees(np.angle(np.exp(1j * (got[1] - L.heading[k]))))))
     return np.array(centre_err), np.array(heading_err)
 
@@ -186,10 +242,11 @@ def test_floor_image_relative_to_the_scenario_file(tmp_path):
 
 # -- the shipped datasets --------------------------------------------------------
 
-def test_shipped_datasets_fit_in_20_mb():
+def test_shipped_datasets_fit_in_28_mb():
+    """19.4 MB for the nine sets without video, 7.6 MB for the two through a codec."""
     total = sum(p.stat().st_size for name in SHIPPED for p in (ROOT / "datasets" / name).rglob("*")
                 if p.is_file())
-    assert total <= 20e6
+    assert total <= 28e6
 
 
 # Tolerances: the independent measurement's own errors over every frame of each
@@ -203,17 +260,43 @@ def test_shipped_datasets_fit_in_20_mb():
     # frame: vss-dots 0.12 px 0.46 deg, vss-halves 0.06 px 0.66 deg, dots-apart's 7-px dots
     # under noise and JPEG 0.43 px 2.5 deg)
     ("vss-dots", 0.25, 1.0, 3), ("vss-halves", 0.15, 1.2, 3), ("dots-apart", 0.7, 4.0, 4),
+    # through H.264 4:2:0, measured after taking off the closed-form chroma shift (+0.5 px in u;
+    # without it the medians are 0.46 and 0.50 px); their own errors over every frame:
+    # vss-dots-video 0.19 px 1.2 deg; halves-poles (unmixed, 20-px tags, an isoluminant magenta
+    # half and pale ones whose chroma the codec quantises) 0.48 px 6.4 deg, medians 0.15 px 1.2 deg
+    ("vss-dots-video", 0.3, 2.0, 3), ("halves-poles", 0.7, 8.0, 3),
 ])
 def test_shipped_dataset_labels_agree_with_frames(name, tol_px, tol_deg, robots):
     ds = read_dataset(ROOT / "datasets" / name)
     assert 30 <= ds.n_frames <= 60 and len(ds.robots) == robots
     assert len(ds.labels) == ds.n_frames * robots
-    occluders = scenario.load(str(SPECS / f"{name}.toml")).effects.occluders
+    s = scenario.load(str(SPECS / f"{name}.toml"))
+    occluders = s.effects.occluders + _poles(ds, s, POLES.get(name, 0))
+    shift = CHROMA_SHIFT[s.effects.chroma_location] if s.effects.codec in ("h264", "hevc") else (0.0, 0.0)
     sample = [0, ds.n_frames // 3, 2 * ds.n_frames // 3, ds.n_frames - 1]
-    centre, heading = label_errors(ds, sample, occluders)
+    centre, heading = label_errors(ds, sample, occluders, shift, **_measure(name, s.markers))
     assert len(centre) >= robots
     assert centre.max() < tol_px and heading.max() < tol_deg
     assert np.median(centre) < 0.4 * tol_px and np.median(heading) < 0.5 * tol_deg
+
+
+def _measure(name, m):
+    """label_errors' window and unmixing for a set: the tag of `halves-poles` fills
+    the body (the window is the body, grown) and its pale halves' chroma is near
+    the cyan's opposite (unmixed)."""
+    if name != "halves-poles":
+        return {}
+    return {"window_m": (m.body_length / 2, m.body_width / 2), "body_rgb": m.body_colour}
+
+
+def _poles(ds, s, count):
+    """The set's poles, made again as `dataset make --poles` made them, from the labels' world poses."""
+    if not count:
+        return ()
+    L = ds.labels
+    poses = np.column_stack([L.x, L.y, L.theta]).reshape(ds.n_frames, -1, 3)
+    return pushing_poles(np.array(ds.meta["homography"]), s.markers, poses, np.arange(ds.n_frames) / ds.fps,
+                         count, (ds.width, ds.height), np.random.default_rng([s.seed, 4]))
 
 
 def test_shipped_sets_have_what_their_names_say():

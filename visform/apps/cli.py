@@ -176,6 +176,16 @@ def build_parser() -> argparse.ArgumentParser:
     fx.add_argument("--occluders", type=_nonnegative_int, metavar="N",
                     help="N random rectangles crossing the view (replace the scenario's)")
     fx.add_argument("--floor", metavar="KIND", help="plain, texture, or an image file")
+    fx.add_argument("--tint", type=float, metavar="F",
+                    help="colour-temperature ramp across the frame (red and blue gains 1 -/+ F/2)")
+    fx.add_argument("--veil", type=float, metavar="F", help="whitish veil growing to the corners, fraction of white")
+    fx.add_argument("--poles", type=_nonnegative_int, metavar="N",
+                    help="N poles that follow robots touching their marks (added to the scenario's occluders)")
+    fx.add_argument("--codec", choices=("none", "h264", "hevc", "mp4v"),
+                    help="pass the whole frames through a real 4:2:0 codec (h264, hevc: PyAV; mp4v: OpenCV)")
+    fx.add_argument("--crf", type=_nonnegative_int, metavar="N", help="the codec's constant rate factor 0-51")
+    fx.add_argument("--chroma-location", choices=("left", "center", "topleft"),
+                    help="chroma siting of the h264/hevc encoding (default left)")
     mk.add_argument("--board-views", type=_nonnegative_int, default=0, metavar="N",
                     help="also write DIR/board-views/: N views of the scenario's [board] held at random "
                          "tilts, and the board on the floor (board-floor.png), for calibrate camera --board")

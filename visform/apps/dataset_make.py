@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -14,7 +15,9 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from visform.camera import codec
 from visform.camera.effects import random_occluders
+from visform.camera.poles import pushing_poles
 from visform.camera.render import Renderer
 from visform.camera.spec import EffectsSpec
 from visform.common.specs import MarkerGeometry
@@ -92,9 +95,14 @@ def _lens_keys(camera) -> dict:
 
 
 def make_dataset(s: scenarios.Scenario, out: str | Path, frames: int, effects: EffectsSpec,
-                 seed: int) -> int:
-    """Render `frames` frames of scenario `s` with `effects` into dataset `out`."""
+                 seed: int, poles: int = 0) -> int:
+    """Render `frames` frames of scenario `s` with `effects` (and `poles`
+    pushing robots) into dataset `out`."""
     times, poses = simulate(s, frames, seed)
+    if poles:
+        pushing = pushing_poles(s.camera.homography(), s.markers, poses, times, poles, s.camera.size,
+                                np.random.default_rng([seed, 4]))
+        effects = replace(effects, occluders=effects.occluders + pushing)
     colours = [(r.front, r.back) for r in s.robots]
     renderer = Renderer(s.camera, s.markers, colours, effects, seed, arena=s.arena, board=s.board)
     ids = [r.id for r in s.robots]
@@ -114,16 +122,26 @@ def make_dataset(s: scenarios.Scenario, out: str | Path, frames: int, effects: E
             for p, t in zip(poses, times):
                 yield renderer.render(p, t)
                 bar.update()
-        return write_dataset(out, meta, rendered(), labels)
+        if effects.codec == "none":
+            return write_dataset(out, meta, rendered(), labels)
+        with tempfile.TemporaryDirectory(prefix="visform-dataset-") as tmp:
+            video = Path(tmp) / "frames.mp4"     # the whole frames through a real 4:2:0 codec
+            codec.write_video(rendered(), video, fps=s.camera.fps, **effects.codec_options())
+            return write_dataset(out, meta, codec.read_video(video), labels)
 
 
-_SCENE_KEYS = ("field", "opponents")   # described only when used (older sets' meta.json stay as they were)
+# described only when used (older sets' meta.json stay as they were)
+_SCENE_KEYS = ("field", "opponents", "tint", "veil", "codec", "codec_crf", "chroma_location")
 
 
 def _describe(e: EffectsSpec) -> dict:
     d = {k: getattr(e, k) for k in e.__dataclass_fields__ if k not in ("occluders",) + _SCENE_KEYS}
     d["occluders"] = len(e.occluders)
     d.update({k: getattr(e, k) for k in _SCENE_KEYS if getattr(e, k) != getattr(EffectsSpec(), k)})
+    if e.codec in ("h264", "hevc"):
+        d["chroma_location"] = e.chroma_location          # the siting used, even the default
+    if any(o.angle for o in e.occluders):
+        d["poles"] = sum(1 for o in e.occluders if o.angle)
     return d
 
 
@@ -138,6 +156,9 @@ EFFECT_OPTIONS = {
     "brightness": ("brightness_amplitude", 0.0, 0.9),
     "jpeg": ("jpeg_quality", 0, 100),
     "distractors": ("distractors", 0, 1000),
+    "tint": ("tint", -0.9, 0.9),
+    "veil": ("veil", 0.0, 0.9),
+    "crf": ("codec_crf", 0, 51),
 }
 
 
@@ -156,6 +177,15 @@ def effects_from_args(s: scenarios.Scenario, args: argparse.Namespace, seed: int
             changes["floor"] = str(Path(s.source).parent / path)
     elif floor is not None:
         changes["floor"] = floor
+    if getattr(args, "codec", None) is not None:
+        changes["codec"] = args.codec
+    if getattr(args, "chroma_location", None) is not None:
+        changes["chroma_location"] = args.chroma_location
+    codec_name = changes.get("codec", e.codec)
+    if codec_name == "mp4v" and ("codec_crf" in changes or "chroma_location" in changes):
+        raise InputError("--codec mp4v goes through OpenCV's VideoWriter: give no --crf or --chroma-location")
+    if codec_name == "none" and ("codec_crf" in changes or "chroma_location" in changes):
+        raise InputError("--crf and --chroma-location need a codec (--codec h264 or hevc)")
     if getattr(args, "occluders", None) is not None:
         w, h = s.camera.size
         changes["occluders"] = random_occluders(args.occluders, w, h, args.frames / s.camera.fps,
@@ -200,7 +230,7 @@ def make_command(args: argparse.Namespace) -> int:
     s = scenarios.load(args.scenario)
     seed = s.seed if args.seed is None else args.seed
     effects = effects_from_args(s, args, seed)
-    count = make_dataset(s, args.out, args.frames, effects, seed)
+    count = make_dataset(s, args.out, args.frames, effects, seed, poles=args.poles or 0)
     if args.board_views:
         write_board_views(s, Path(args.out), args.board_views, seed)
     size = sum(p.stat().st_size for p in Path(args.out).rglob("*") if p.is_file())

@@ -36,6 +36,33 @@ def lighting(width: int, height: int, gradient: float, vignette: float,
     return (ramp * (1.0 - vignette * r2)).astype(np.float32)[..., None]
 
 
+def _ramp(width: int, height: int, angle: float) -> NDArray[np.float64]:
+    """(H, W) position along `angle` (image radians), -1/2 at one side of the frame, +1/2 at the other."""
+    u = np.arange(width, dtype=np.float64) - (width - 1) / 2
+    v = np.arange(height, dtype=np.float64) - (height - 1) / 2
+    c, s = np.cos(angle), np.sin(angle)
+    return (c * u[None, :] + s * v[:, None]) / (abs(c) * (width - 1) + abs(s) * (height - 1))
+
+
+def tint_gains(width: int, height: int, tint: float, angle: float) -> NDArray[np.float32]:
+    """Per-channel gains (H, W, 3) of a colour-temperature ramp along `angle`:
+    red 1 + tint * s, blue 1 - tint * s, green 1, s from -1/2 to +1/2 across the
+    frame (tint > 0: warm light at the ramp's bright end, cool at the other)."""
+    s = _ramp(width, height, angle)
+    return np.stack([1.0 - tint * s, np.ones_like(s), 1.0 + tint * s], axis=-1).astype(np.float32)
+
+
+def veil_levels(width: int, height: int, veil: float) -> NDArray[np.float32]:
+    """The additive white veil (H, W, 3) in grey levels: 255 * veil * e, e = the
+    mean of (2u / width)^2 and (2v / height)^2 from the centre: nothing there, half
+    of it at the middle of every edge, all of it at the corners (glare and
+    ambient light that wash out the edges)."""
+    u = (np.arange(width, dtype=np.float64) - (width - 1) / 2) / ((width - 1) / 2)
+    v = (np.arange(height, dtype=np.float64) - (height - 1) / 2) / ((height - 1) / 2)
+    r2 = (u[None, :] ** 2 + v[:, None] ** 2) / 2
+    return np.repeat((255.0 * veil * r2).astype(np.float32)[..., None], 3, axis=2)
+
+
 def brightness(t: float, amplitude: float, period: float, phase: float) -> float:
     """Global brightness factor at time t: 1 + amplitude * sin(2 pi t / period + phase)."""
     return 1.0 + amplitude * np.sin(2 * np.pi * t / period + phase)
@@ -95,6 +122,32 @@ def occluder_box(o: Occluder, t: float) -> tuple[float, float, float, float] | N
     cx = o.start[0] + o.velocity[0] * (t - o.t_on)
     cy = o.start[1] + o.velocity[1] * (t - o.t_on)
     return cx - o.size[0] / 2, cy - o.size[1] / 2, cx + o.size[0] / 2, cy + o.size[1] / 2
+
+
+def occluder_centre(o: Occluder, t: float) -> tuple[float, float] | None:
+    """The occluder's centre (pixels) at time t, or None when it is not on."""
+    if not o.t_on <= t < o.t_off:
+        return None
+    return o.start[0] + o.velocity[0] * (t - o.t_on), o.start[1] + o.velocity[1] * (t - o.t_on)
+
+
+def occluder_covers(o: Occluder, t: float, uv: NDArray) -> NDArray[np.bool_]:
+    """(k,) True for the points uv (k, 2) strictly inside occluder `o` at time t
+    (turned by its angle; an axis-aligned one is `occluder_box`'s open box)."""
+    if not o.angle:
+        box = occluder_box(o, t)
+        if box is None:
+            return np.zeros(len(uv), bool)
+        x0, y0, x1, y1 = box
+        return (uv[:, 0] > x0) & (uv[:, 0] < x1) & (uv[:, 1] > y0) & (uv[:, 1] < y1)
+    c = occluder_centre(o, t)
+    if c is None:
+        return np.zeros(len(uv), bool)
+    a = np.radians(o.angle)
+    d = uv - np.asarray(c)
+    along = d[:, 0] * np.cos(a) + d[:, 1] * np.sin(a)
+    across = -d[:, 0] * np.sin(a) + d[:, 1] * np.cos(a)
+    return (np.abs(along) < o.size[0] / 2) & (np.abs(across) < o.size[1] / 2)
 
 
 def random_occluders(count: int, width: int, height: int, duration: float,

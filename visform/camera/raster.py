@@ -162,6 +162,22 @@ def box_coverage(x0: float, y0: float, x1: float, y1: float, rect: Rect) -> NDAr
     return (cy[:, None] * cx[None, :]).astype(np.float32)
 
 
+def band_coverage(centre: tuple[float, float], angle: float, length: float, width: float,
+                  rect: Rect) -> NDArray[np.float32]:
+    """Area coverage (h, w) of the pixels of `rect` by a rectangle `length` x
+    `width` centred at `centre`, its length along `angle` (radians from +u
+    towards +v): the product of the two box-filtered edge distances
+    clip(half + 1/2 - |d|, 0, 1) -- exact for axis-aligned edges, within a few
+    hundredths of a pixel's area for turned ones."""
+    rx0, ry0, rx1, ry1 = rect
+    u = np.arange(rx0, rx1, dtype=np.float32)[None, :] - np.float32(centre[0])
+    v = np.arange(ry0, ry1, dtype=np.float32)[:, None] - np.float32(centre[1])
+    c, s = np.float32(np.cos(angle)), np.float32(np.sin(angle))
+    along = np.clip(np.float32(length / 2 + 0.5) - np.abs(u * c + v * s), 0.0, 1.0)
+    across = np.clip(np.float32(width / 2 + 0.5) - np.abs(v * c - u * s), 0.0, 1.0)
+    return along * across
+
+
 @dataclass(slots=True)
 class Sprite:
     """A layer over a pixel rectangle, composited as dst * keep + add (in float32)."""

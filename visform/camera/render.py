@@ -38,6 +38,7 @@ from visform.camera.raster import (
     AA_GROWTH,
     Rect,
     Sprite,
+    band_coverage,
     bounding_rects,
     box_coverage,
     draw_patch,
@@ -125,6 +126,7 @@ class Renderer:
         streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6)]
         floor_rng, distractor_rng, light_rng, noise_rng, self._rng, phase_rng = streams
         self.occluders = effects.occluders
+        self._turned = [o for o in effects.occluders if o.angle]      # poles: tested turned
         self._colours = [(bgr(f), bgr(b)) for f, b in colours]
         self._sign = front_sign(self._Hc, self._csize)
         cw, ch = self._csize
@@ -155,11 +157,17 @@ class Renderer:
                               self.arena, distractor_rng)
         if effects.field != "none" or effects.opponents:
             self._paint_field(floor, effects, np.random.default_rng([seed, 3]))
-        self._gain = None
-        if effects.gradient or effects.vignette:
-            gain = fx.lighting(cw, ch, effects.gradient, effects.vignette, light_rng.uniform(-np.pi, np.pi))
+        self._gain = self._veil = None
+        if effects.gradient or effects.vignette or effects.tint:
+            angle = light_rng.uniform(-np.pi, np.pi)
+            gain = fx.lighting(cw, ch, effects.gradient, effects.vignette, angle)
             self._gain = np.repeat(gain, 3, axis=2)           # (H, W, 3): no broadcasting per frame
+            if effects.tint:
+                self._gain *= fx.tint_gains(cw, ch, effects.tint, angle)
             floor *= self._gain
+        if effects.veil:
+            self._veil = fx.veil_levels(cw, ch, effects.veil)
+            floor += self._veil
         self._floor = floor                                   # lit, sharp, float32 (canvas)
         self._floor_u8 = self._develop(self._scene([], (0, 0, cw, ch)), (0, 0, cw, ch), (0, 0, w, h))
         self._phase = float(phase_rng.uniform(0, 2 * np.pi))        # of the brightness wave
@@ -257,7 +265,7 @@ class Renderer:
         drawn over it): the blur averages them and rounding keeps whole levels, so
         every developed pixel lies in between, give or take the sprites' rounding
         (`_noise_room`). None under a lighting gain (the colours are lit as well)."""
-        if self._gain is not None:
+        if self._gain is not None or self._veil is not None:
             return None
         levels = [c for pair in self._colours for colour in pair for c in colour] + list(self._body)
         levels += [c for o in self.occluders for c in bgr(o.colour)]
@@ -326,12 +334,13 @@ class Renderer:
         return sprites
 
     def _occluder_boxes(self, t: float) -> list[tuple[float, float, float, float]]:
-        return [b for b in (fx.occluder_box(o, t) for o in self.occluders) if b is not None]
+        """The axis-aligned occluders' boxes at time t (ideal pixels)."""
+        return [b for b in (fx.occluder_box(o, t) for o in self.occluders if not o.angle) if b is not None]
 
     def _occluder_sprites(self, t: float) -> list[Sprite]:
         sprites = []
         for o in self.occluders:
-            box = fx.occluder_box(o, t)
+            box = fx.occluder_box(o, t) if not o.angle else _turned_box(o, t)
             if box is None:
                 continue
             if self.lens is not None:       # ideal pixels -> canvas pixels
@@ -341,20 +350,35 @@ class Renderer:
                        int(np.floor(box[2] + 0.5)) + 1, int(np.floor(box[3] + 0.5)) + 1), 0, self._csize)
             if r[0] >= r[2] or r[1] >= r[3]:
                 continue
-            cov = np.repeat(box_coverage(*box, r)[..., None], 3, axis=2)
-            sprites.append(Sprite(r, 1.0 - cov, self._lit(r, cov * np.array(bgr(o.colour), np.float32))))
+            cov = np.repeat(self._coverage(o, box, r)[..., None], 3, axis=2)
+            keep = 1.0 - cov
+            sprites.append(Sprite(r, keep, self._lit(r, cov * np.array(bgr(o.colour), np.float32), keep)))
         return sprites
+
+    @staticmethod
+    def _coverage(o, box: tuple[float, float, float, float], r: Rect) -> NDArray[np.float32]:
+        """Occluder `o`'s coverage of canvas rectangle `r`; `box` its bounds there."""
+        if not o.angle:
+            return box_coverage(*box, r)
+        centre = ((box[0] + box[2]) / 2, (box[1] + box[3]) / 2)
+        return band_coverage(centre, np.radians(o.angle), o.size[0], o.size[1], r)
 
     def _sprite(self, r: Rect, patch: NDArray[np.uint8]) -> Sprite:
         """A sprite from a premultiplied BGRA patch: 1 - alpha / 255 by a lookup
         table on the alpha channel, repeated over B, G, R; the colour stays in
         whole levels (uint8) unless the light scales it."""
         keep = cv2.cvtColor(cv2.LUT(cv2.extractChannel(patch, 3), _KEEP), cv2.COLOR_GRAY2BGR)
-        return Sprite(r, keep, self._lit(r, cv2.cvtColor(patch, cv2.COLOR_BGRA2BGR)))
+        return Sprite(r, keep, self._lit(r, cv2.cvtColor(patch, cv2.COLOR_BGRA2BGR), keep))
 
-    def _lit(self, r: Rect, colour: NDArray) -> NDArray:
-        """`colour` (whole levels, uint8, or float32) under the lighting gain of canvas rectangle `r`."""
-        return colour if self._gain is None else colour * _view(self._gain, r)
+    def _lit(self, r: Rect, colour: NDArray, keep: NDArray) -> NDArray:
+        """Premultiplied `colour` (whole levels, uint8, or float32) of coverage
+        1 - `keep` under the light of canvas rectangle `r`: the gain, plus the
+        veil over the part it covers."""
+        if self._gain is not None:
+            colour = colour * _view(self._gain, r)
+        if self._veil is not None:
+            colour = colour + (1.0 - keep) * _view(self._veil, r)
+        return colour
 
     def _finish(self, sprites: list[Sprite], rs: Rect, re: Rect, noise: NDArray | None,
                 dst: Frame | None = None) -> Frame:
@@ -462,6 +486,8 @@ class Renderer:
         in_ideal = self._in_canvas(puv)
         for x0, y0, x1, y1 in self._occluder_boxes(t):
             ahead &= ~((puv[:, 0] > x0) & (puv[:, 0] < x1) & (puv[:, 1] > y0) & (puv[:, 1] < y1))
+        for o in self._turned:
+            ahead &= ~fx.occluder_covers(o, t, puv)
         if self.lens is not None:
             with np.errstate(all="ignore"):
                 raw = self.lens.distort_poses(np.column_stack([uv, heading]))
@@ -531,6 +557,17 @@ def _edge_bounds(m: NDArray, rects: list[Rect]) -> tuple[NDArray, NDArray]:
     Y = np.concatenate([y0 * ones, y1 * ones, ys, ys], axis=1)
     v = m[Y, X]
     return v.min(axis=1), v.max(axis=1)
+
+
+def _turned_box(o, t: float) -> tuple[float, float, float, float] | None:
+    """The bounding box (ideal pixels) of a turned occluder at time t, or None when it is not on."""
+    c = fx.occluder_centre(o, t)
+    if c is None:
+        return None
+    a = np.radians(o.angle)
+    hx = abs(np.cos(a)) * o.size[0] / 2 + abs(np.sin(a)) * o.size[1] / 2
+    hy = abs(np.sin(a)) * o.size[0] / 2 + abs(np.cos(a)) * o.size[1] / 2
+    return c[0] - hx, c[1] - hy, c[0] + hx, c[1] + hy
 
 
 def _in_frame(uv: NDArray, size: tuple[int, int]) -> NDArray[np.bool_]:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from visform.camera.codec import CHROMA_LOCATIONS, CODECS
 from visform.camera.lens import Lens, intrinsics, lens_from_values
 from visform.common.errors import InputError
 from visform.common.tables import Table, check_rgb
@@ -108,7 +109,10 @@ class CameraSpec:
 @dataclass(frozen=True)
 class Occluder:
     """A rectangle (pixels) that moves over the scene from `start` (its centre
-    at t_on) at `velocity` (px/s), visible during [t_on, t_off)."""
+    at t_on) at `velocity` (px/s), visible during [t_on, t_off). `size` is
+    (along, across) its long axis, turned `angle` degrees from the image's +u
+    towards +v: 0 keeps it axis-aligned (size = width, height); a long thin
+    one at any angle is a pole."""
 
     size: tuple[float, float]
     start: tuple[float, float]
@@ -116,6 +120,7 @@ class Occluder:
     t_on: float = 0.0
     t_off: float = float("inf")
     colour: tuple[int, int, int] = (90, 80, 70)
+    angle: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -135,6 +140,11 @@ class EffectsSpec:
     occluders: tuple[Occluder, ...] = ()
     field: str = "none"                # "vss": a robot-soccer field in the arena (lines, rails, a ball)
     opponents: int = 0                 # static robots of another team, multi-colour square tags
+    tint: float = 0.0                  # colour-temperature ramp across the frame: red and blue gains 1 -/+ tint/2
+    veil: float = 0.0                  # whitish veil (glare) growing to the corners, fraction of white there
+    codec: str = "none"                # 4:2:0 round trip of whole frames (dataset make): h264, hevc, mp4v
+    codec_crf: int = -1                # its constant rate factor 0-51 (-1: the encoder's default)
+    chroma_location: str = "left"      # its chroma siting (h264, hevc): left, center, topleft
 
     @classmethod
     def from_table(cls, t: Table) -> "EffectsSpec":
@@ -148,6 +158,7 @@ class EffectsSpec:
                     t_on=o.float("t_on", 0.0, nonnegative=True),
                     t_off=o.float("t_off", 1e9, nonnegative=True),
                     colour=check_rgb(o.raw("colour", [90, 80, 70]), f"{o.where}.colour"),
+                    angle=o.float("angle", 0.0, low=-360.0, high=360.0),
                 ))
                 o.done()
         spec = cls(
@@ -164,6 +175,21 @@ class EffectsSpec:
             occluders=tuple(occluders),
             field=t.str("field", "none", choices=("none", "vss")),
             opponents=t.int("opponents", 0, low=0, high=100),
+            tint=t.float("tint", 0.0, low=-0.9, high=0.9),
+            veil=t.float("veil", 0.0, nonnegative=True, high=0.9),
+            codec=t.str("codec", "none", choices=("none",) + CODECS),
+            codec_crf=t.int("codec_crf", -1, low=-1, high=51),
+            chroma_location=t.str("chroma_location", "left", choices=CHROMA_LOCATIONS),
         )
         t.done()
+        if spec.codec == "mp4v" and (spec.codec_crf != -1 or t.has("chroma_location")):
+            raise InputError(f"{t._name('codec')}: mp4v goes through OpenCV's VideoWriter: "
+                             "give no codec_crf or chroma_location")
         return spec
+
+    def codec_options(self) -> dict:
+        """Keyword arguments of `visform.camera.codec.round_trip` / `write_video`."""
+        if self.codec == "mp4v":
+            return {"codec": "mp4v"}
+        return {"codec": self.codec, "crf": None if self.codec_crf < 0 else self.codec_crf,
+                "chroma_location": self.chroma_location}
