@@ -214,11 +214,50 @@ def test_effect_options_override_the_scenario(tmp_path):
     (["--gradient", "2"], "--gradient: must be <= 0.9"),
     (["--noise", "-1"], "--noise: must be >= 0"),
     (["--floor", "nowhere.png"], "nowhere.png: no such image file"),
-], ids=["gradient", "noise", "floor"])
+    (["--crf", "20"], "--crf and --chroma-location need a codec"),
+    (["--codec", "mp4v", "--crf", "20"], "--codec mp4v goes through OpenCV's VideoWriter"),
+    (["--codec", "h264", "--crf", "60"], "--crf: must be <= 51"),
+    (["--veil", "1.2"], "--veil: must be <= 0.9"),
+], ids=["gradient", "noise", "floor", "crf-alone", "mp4v-crf", "crf-range", "veil"])
 def test_bad_options_exit_2(tmp_path, capsys, extra, message):
     code = main(["dataset", "make", str(SPECS / "clean.toml"), "--out", str(tmp_path / "x"),
                  "--frames", "2"] + extra)
     assert code == 2 and message in capsys.readouterr().err
+
+
+def test_codec_passes_whole_frames_through_4_2_0_and_keeps_the_labels(small, tmp_path):
+    """--codec h264 --crf 18: the same labels byte for byte; each frame the clean
+    render within a few levels (measured mean 1.05-1.07) but not identical; the
+    colour of every visible robot's bars moved by the siting's closed form
+    (+0.5 px in u, see test_camera_codec), its luma not."""
+    pytest.importorskip("av")
+    out = tmp_path / "video"
+    assert main(["dataset", "make", str(SPECS / "clean.toml"), "--out", str(out), "--frames", "12",
+                 "--codec", "h264", "--crf", "18"]) == 0
+    assert (out / "labels.csv").read_bytes() == (small / "labels.csv").read_bytes()
+    fx = json.loads((out / "meta.json").read_text())["generator"]["effects"]
+    assert (fx["codec"], fx["codec_crf"], fx["chroma_location"]) == ("h264", 18, "left")
+    video, clean = read_dataset(out), read_dataset(small)
+    for i in (0, 6, 11):
+        d = np.abs(video.frame(i).astype(int) - clean.frame(i))
+        assert 0 < d.mean() < 2.0
+    shifted, _ = label_errors(video, range(12), chroma_shift=(0.5, 0.0))
+    unshifted, _ = label_errors(video, range(12))
+    assert np.median(shifted) < 0.15 < 0.35 < np.median(unshifted)      # measured 0.08 and 0.46 px
+
+
+def test_poles_and_light_options_reach_the_renderer(tmp_path):
+    out = tmp_path / "poles"
+    assert main(["dataset", "make", str(SPECS / "clean.toml"), "--out", str(out), "--frames", "20",
+                 "--poles", "3", "--tint", "0.3", "--veil", "0.2"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    fx = meta["generator"]["effects"]
+    assert (fx["tint"], fx["veil"]) == (0.3, 0.2) and fx["poles"] >= 3 * 8 - 4 and fx["occluders"] == fx["poles"]
+    ds = read_dataset(out)
+    # poles never cover marks: every robot whose centre is in view is visible
+    L = ds.labels
+    inside = (L.u > 25) & (L.u < ds.width - 25) & (L.v > 25) & (L.v < ds.height - 25)
+    assert L.visible[inside].all()
 
 
 def test_unknown_scenario_exits_2(tmp_path, capsys):
