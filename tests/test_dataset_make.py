@@ -260,6 +260,12 @@ def test_poles_and_light_options_reach_the_renderer(tmp_path):
     assert L.visible[inside].all()
 
 
+def test_the_closed_loop_refuses_a_codec_it_would_not_apply(tmp_path, capsys):
+    code = main(["run", str(SPECS / "vss-dots-video.toml"), "--duration", "0.2", "--no-video",
+                 "--out", str(tmp_path / "run")])
+    assert code == 2 and "effects.codec 'h264'" in capsys.readouterr().err
+
+
 def test_unknown_scenario_exits_2(tmp_path, capsys):
     assert main(["dataset", "make", "no-such", "--out", str(tmp_path / "x")]) == 2
     assert "neither a built-in" in capsys.readouterr().err

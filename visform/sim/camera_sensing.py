@@ -185,6 +185,9 @@ def simulated_camera(s: Scenario, world, record: str | None = None) -> tuple[Fra
     """The simulated camera's chain of frame sources for scenario `s` watching
     `world`, and its delivery-fault wrapper's drop counts (by fault index)."""
     cam = s.camera
+    if s.effects.codec != "none":
+        raise InputError(f"{s.name}: effects.codec {s.effects.codec!r}: a codec round trip is made by "
+                         "`visform dataset make` only (the closed loop's camera renders frames without it)")
     colours = [(r.front, r.back) for r in s.robots]
     renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena, board=s.board)
     drop_ss, noise_ss = np.random.SeedSequence([s.seed, _STREAMS]).spawn(2)
