@@ -1,5 +1,6 @@
 """Renderer: sub-pixel bars, labels, effects, determinism (camera/render.py)."""
 
+import os
 from dataclasses import replace
 
 import cv2
@@ -264,10 +265,14 @@ def test_blur_matches_opencv_gaussian_of_the_sharp_frame():
     assert np.abs(blurred.astype(float) - sharp).max() > 30   # and it did blur the edges
 
 
-def test_separable_filter_with_the_kernel_is_gaussian_blur_bit_for_bit():
+def test_separable_filter_with_the_kernel_is_gaussian_blur():
     """The renderer blurs with sepFilter2D and GaussianBlur's kernel, in place:
-    the same float32 values as GaussianBlur (sigmas of the bench, the tests
-    and the hash checks; odd widths, so the SIMD tails are covered)."""
+    GaussianBlur's float32 values (sigmas of the bench and the tests; odd
+    widths, so the SIMD tails are covered). Here they are the same bits, but
+    an OpenCV build may route GaussianBlur through IPP or a HAL of its own on
+    some CPUs, so the suite allows float32 round-off of sums of 255-level
+    values (1e-3 levels, 60 ulps at 255); VISFORM_BITEXACT (opt-in, see
+    tests/test_reference_logs.py) asks for the same bits."""
     rng = np.random.default_rng(3)
     for sigma in (0.3, 0.6, 0.8, 1.5):
         k = 2 * int(np.ceil(3 * sigma)) + 1
@@ -276,7 +281,10 @@ def test_separable_filter_with_the_kernel_is_gaussian_blur_bit_for_bit():
             img = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
             ref = cv2.GaussianBlur(img, (k, k), sigma)
             cv2.sepFilter2D(img, -1, kernel, kernel, dst=img)
-            assert np.array_equal(img, ref)
+            if os.environ.get("VISFORM_BITEXACT"):
+                np.testing.assert_array_equal(img, ref)
+            else:
+                np.testing.assert_allclose(img, ref, rtol=0, atol=1e-3)
 
 
 def test_batched_base_picks_are_the_one_a_frame_draws():

@@ -91,3 +91,23 @@ def test_low_layers_load_without_opencv(stage):
 
     code = f"import sys, visform.{stage}; assert 'cv2' not in sys.modules, sorted(m for m in sys.modules if 'visform' in m)"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+HEAVY = ("scipy", "matplotlib", "osqp", "dask", "distributed", "cv2", "gymnasium", "av")
+
+
+@pytest.mark.parametrize("code", [
+    "import visform.sim.loop",                                    # the loop: numpy and pymunk only
+    "import visform.apps.cli as c; c.build_parser()",             # visform --help
+    "import visform.apps.cli as c, io, contextlib\n"              # visform scenarios
+    "with contextlib.redirect_stdout(io.StringIO()): c.main(['scenarios'])",
+])
+def test_start_up_loads_no_heavy_library(code):
+    """Start-up stays short: the libraries that take longer to load than numpy
+    (scipy, matplotlib, OSQP, Dask, OpenCV, ...) load where they are used, not
+    on the way to the loop or the CLI (a subprocess: a clean sys.modules)."""
+    import subprocess
+    import sys
+
+    check = f"{code}\nimport sys; bad = sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r})); assert not bad, bad"
+    subprocess.run([sys.executable, "-c", check], check=True)

@@ -40,3 +40,15 @@ def test_bad_scenarios_name_the_field(tmp_path, old, new, field):
 def test_unknown_scenario_name():
     with pytest.raises(InputError, match="neither a built-in"):
         scenario.load("no-such-scenario")
+
+
+def test_the_listing_reads_what_load_validates():
+    """`visform scenarios` reads each built-in's top-level keys and counts its
+    [[robots]] tables without loading it: the same plane, robots and description."""
+    from visform.apps.cli import builtin_listing
+
+    rows = builtin_listing()
+    assert [r[0] for r in rows] == scenario.builtin_names()
+    for name, plane, n, description in rows:
+        s = scenario.load(name)
+        assert (plane, n, description) == (s.plane, s.n, s.description), name

@@ -230,12 +230,31 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def scenarios_command(args: argparse.Namespace) -> int:
-    from visform.sim import scenario
-
-    for name in scenario.builtin_names():
-        s = scenario.load(name)
-        print(f"{name:<20} {s.plane:<6} n={s.n:<3} {s.description}")
+    for name, plane, n, description in builtin_listing():
+        print(f"{name:<20} {plane:<6} n={n:<3} {description}")
     return 0
+
+
+def builtin_listing() -> list[tuple[str, str, int, str]]:
+    """(name, plane, robots, description) of each built-in scenario, read
+    from its file's top-level keys and its count of ``[[robots]]`` tables
+    without parsing (or validating) the rest: listing them costs no numpy
+    and no validation of 14 files (tests/test_scenario.py checks the listing
+    against ``scenario.load``)."""
+    import re
+    import tomllib
+    from importlib import resources
+
+    rows = []
+    for entry in sorted(resources.files("visform.scenarios").iterdir(), key=lambda e: e.name):
+        if not entry.name.endswith(".toml"):
+            continue
+        text = entry.read_text(encoding="utf-8")
+        first_table = re.search(r"^\[", text, re.MULTILINE)     # top-level keys come before any table
+        top = tomllib.loads(text[:first_table.start() if first_table else len(text)])
+        robots = len(re.findall(r"^\[\[robots\]\]", text, re.MULTILINE))
+        rows.append((entry.name[:-5], top["plane"], robots, top.get("description", "")))
+    return rows
 
 
 def _terminate(signum, frame):  # noqa: ARG001

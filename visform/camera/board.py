@@ -27,7 +27,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -116,6 +115,8 @@ def board_layer(spec: BoardSpec, H: Matrix3, size: tuple[int, int],
     frame of `size` (width, height): its grey level (height, width) and its
     coverage alpha (height, width, 1), anti-aliased by rendering `supersample`
     times larger and area-averaging. Composite as ``bg (1 - alpha) + grey alpha``."""
+    import cv2      # here: scenarios read BoardSpec, and most never draw a board
+
     width, height = size
     tex, tex_to_world = texture(spec, px_per_square=max(16, int(2 * supersample * _px_per_square(spec, H))))
     k = supersample
@@ -153,6 +154,8 @@ def render_board_view(spec: BoardSpec, K: Matrix3, rvec, tvec, size: tuple[int, 
     ignored) to the camera by the rotation vector `rvec` and translation
     `tvec` (m). With `lens` (visform.camera.lens.Lens), the board is drawn on
     the ideal canvas and warped into the raw (distorted) frame."""
+    import cv2
+
     from visform.camera.lens import ideal_canvas, warp_to_raw
 
     R = cv2.Rodrigues(np.asarray(rvec, float))[0]

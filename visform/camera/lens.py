@@ -14,13 +14,15 @@ the image-plane controller live. Without distortion ideal = raw pixels.
 Points are (N, 2) arrays; poses are (n, 3) ``[u, v, heading]`` (image heading
 in (-pi, pi], spec conventions). Headings map through the local Jacobian of
 the distortion, so a direction stays tangent to the image of the same line.
+
+OpenCV is imported by the functions that call it: a camera without a lens
+model (every scenario's spec reads this module) never loads it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -33,8 +35,8 @@ Matrix3 = NDArray[np.float64]   # (3, 3)
 MODELS = {"standard": 5, "fisheye": 4}      # model -> number of coefficients
 # Iterate the undistortion to convergence (OpenCV's default is 5 fixed steps,
 # 0.13 px off at the corners of a k1 = -0.3 lens); eps is in pixels (standard)
-# or radians of the incidence angle (fisheye).
-_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
+# or radians of the incidence angle (fisheye). 3: cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS.
+_CRITERIA = (3, 100, 1e-10)
 _STEP = 0.5          # px: half the baseline of the finite differences for headings
 _SIDES = np.array([0.0, -1.0, 1.0])[:, None, None]     # a pose's centre, and -+ _STEP along its heading
 _ZERO3 = np.zeros(3)
@@ -51,6 +53,8 @@ def _normalised(K: Matrix3, px: Points) -> Points:
 
 def distort_points(K: Matrix3, D: NDArray, model: str, ideal: Points) -> Points:
     """Ideal pixels (N, 2) to raw (distorted) pixels (N, 2)."""
+    import cv2
+
     x = _normalised(K, ideal)
     if len(x) == 0:
         return np.zeros((0, 2))
@@ -75,6 +79,8 @@ def undistort_points(K: Matrix3, D: NDArray, model: str, raw: Points) -> Points:
 
 def _undistort(K: Matrix3, D: NDArray, model: str, raw: Points) -> Points:
     """`undistort_points` of finite points."""
+    import cv2
+
     undistort = cv2.fisheye.undistortPoints if model == "fisheye" else cv2.undistortPoints
     return undistort(raw.reshape(-1, 1, 2), K, D, P=K, criteria=_CRITERIA).reshape(-1, 2)
 
@@ -133,6 +139,8 @@ def ideal_to_raw_map(K: Matrix3, D: NDArray, model: str, size: tuple[int, int],
     whose top-left pixel is `origin`, its raw position: (height, width, 2)
     float32, cv2.initUndistortRectifyMap's map (remapping a raw frame with it
     undistorts the frame)."""
+    import cv2
+
     P = K.copy()
     P[:2, 2] -= origin
     init = cv2.fisheye.initUndistortRectifyMap if model == "fisheye" else cv2.initUndistortRectifyMap
@@ -164,6 +172,8 @@ def ideal_canvas(lens: "Lens", size: tuple[int, int], margin: int = 0) -> tuple[
 def warp_to_raw(canvas: NDArray, lens: "Lens", size: tuple[int, int], origin: tuple[int, int]) -> NDArray:
     """A raw frame of `size` from an ideal-image `canvas` whose top-left pixel
     is `origin` (one full-frame remap; the renderer keeps its maps instead)."""
+    import cv2
+
     m = raw_to_ideal_map(lens.K, lens.D, lens.model, size, origin)
     return cv2.remap(canvas, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 

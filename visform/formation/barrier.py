@@ -59,10 +59,9 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
+from visform.common.neighbours import pairs_within
 from visform.common.types import Positions
 
 OCTAGON = np.cos(np.pi / 8)   # inradius of the regular octagon inscribed in the unit disc
@@ -112,8 +111,8 @@ def obstacle_distances(p: Positions, obstacles: Obstacles) -> tuple[NDArray, NDA
 
 
 def near_pairs(p: Positions, radius: float) -> NDArray[np.int64]:
-    """Pairs (m, 2), i < j, of points closer than radius (KD-tree)."""
-    pairs = cKDTree(p).query_pairs(radius, output_type="ndarray").astype(np.int64).reshape(-1, 2)
+    """Pairs (m, 2), i < j, of points closer than radius."""
+    pairs = pairs_within(p, radius).astype(np.int64)
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]   # a stable order: same pairs, same rows
 
 
@@ -275,8 +274,10 @@ class RowsPattern:
         self._w[:-1] = w
         return np.einsum("ij,ij->i", self.vals, self._w[self.cols])
 
-    def matrix(self) -> sp.csc_matrix:
-        """A with the current coefficients, for OSQP."""
+    def matrix(self):
+        """A with the current coefficients (scipy.sparse.csc_matrix), for OSQP."""
+        import scipy.sparse as sp      # with OSQP (which needs it): only a run with a safety filter loads it
+
         return sp.csc_matrix((self.vals.ravel()[self.csc_order], self.indices, self.indptr),
                              shape=(len(self.lower), len(self.indptr) - 1))
 
@@ -368,6 +369,7 @@ class BarrierFilter:
             import osqp
         except ImportError:
             raise ImportError("the safety filter needs OSQP: pip install 'visform[safety]'") from None
+        import scipy.sparse as sp
         if not (distance > 0 and gamma > 0):
             raise ValueError(f"need distance > 0 and gamma > 0, got {distance}, {gamma}")
         self._osqp = osqp

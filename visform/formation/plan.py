@@ -24,8 +24,6 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial.distance import cdist
 
 from visform.common.errors import InputError
 from visform.common.tables import Table, check_number, check_vector, load_csv_rows
@@ -236,6 +234,9 @@ def _path(t: Table, centre: Vector) -> CentroidPath:
 def optimal_assignment(xi: ArrayLike, slots: ArrayLike) -> np.ndarray:
     """slot_of_robot (n,) minimising the total squared distance from positions
     xi (n, 2) to their slots (n, 2)."""
+    from scipy.optimize import linear_sum_assignment   # here: scipy.optimize takes longer to load than a short run
+    from scipy.spatial.distance import cdist
+
     rows, cols = linear_sum_assignment(cdist(xi, slots, "sqeuclidean"))
     slot_of = np.empty(len(rows), dtype=int)
     slot_of[rows] = cols

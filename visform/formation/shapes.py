@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.spatial import cKDTree
 
 from visform.common.types import Positions
 
@@ -100,6 +99,8 @@ def shape_offsets(name: str, n: int, size: float, rotation: float = 0.0, *, side
 
 def min_spacing(xy: ArrayLike) -> float:
     """Smallest distance between two of the points (N, 2) (inf for one point)."""
+    from scipy.spatial import cKDTree     # here: scipy.spatial is slow to load, and few callers need it
+
     xy = np.asarray(xy, dtype=float)
     if len(xy) < 2:
         return float("inf")

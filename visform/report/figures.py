@@ -9,12 +9,14 @@ from pathlib import Path
 from typing import Callable
 
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-ROBOT_COLOURS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+ROBOT_COLOURS = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
+# Fixed margins (figure fractions) that hold the labels of both planes' axes (px and m ticks)
+# at the figures' sizes: what tight_layout found, without its extra layout pass (a third of the drawing).
+TRAJECTORY_MARGINS = dict(left=0.13, right=0.97, bottom=0.09, top=0.94)
+ERROR_MARGINS = dict(left=0.13, right=0.97, bottom=0.125, top=0.915)
 
 
 def trajectories_figure(path: Path, t: np.ndarray, poses: np.ndarray,
@@ -26,7 +28,8 @@ def trajectories_figure(path: Path, t: np.ndarray, poses: np.ndarray,
     per robot. `links`: (t_k, slots (n, 2)) of each robot-to-slot assignment,
     drawn as dashed lines from where each robot was at t_k to its slot there.
     `obstacles`: outlines (k, 2) in the same units, drawn filled grey."""
-    fig, ax = plt.subplots(figsize=(6.4, 5.6), dpi=110)
+    fig = Figure(figsize=(6.4, 5.6), dpi=110)      # no pyplot: no GUI backend, nothing to close
+    ax = fig.add_subplot()
     n = poses.shape[1]
     span = np.nanmax(np.nanmax(poses[:, :, :2], axis=(0, 1)) - np.nanmin(poses[:, :, :2], axis=(0, 1)))
     arrow = 0.06 * (span if np.isfinite(span) and span > 0 else 1.0)
@@ -69,15 +72,15 @@ def trajectories_figure(path: Path, t: np.ndarray, poses: np.ndarray,
     ax.set_title(title)
     if n <= 10:
         ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
+    fig.subplots_adjust(**TRAJECTORY_MARGINS)
     fig.savefig(path)
-    plt.close(fig)
 
 
 def errors_figure(path: Path, t: np.ndarray, errors: np.ndarray, units: str, title: str) -> None:
     """errors (T, 2n) in the order of seed eq. (2): relative components solid,
     the two centroid components dash-dot."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
+    fig = Figure(figsize=(6.4, 4.2), dpi=110)
+    ax = fig.add_subplot()
     m = errors.shape[1]
     n = m // 2
     for k in range(m - 2):
@@ -93,6 +96,5 @@ def errors_figure(path: Path, t: np.ndarray, errors: np.ndarray, units: str, tit
     ax.set_title(title)
     if n <= 6:
         ax.legend(fontsize=8, ncol=2, loc="best")
-    fig.tight_layout()
+    fig.subplots_adjust(**ERROR_MARGINS)
     fig.savefig(path)
-    plt.close(fig)

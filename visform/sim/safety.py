@@ -37,11 +37,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from visform.camera.homography import jacobian as homography_jacobian
 from visform.camera.homography import project
 from visform.common.errors import InputError
+from visform.common.neighbours import pairs_within
 from visform.common.types import Mask, Voltages
 from visform.formation.barrier import BarrierFilter, Obstacles, obstacle_distances
 from visform.sim.scenario import Scenario
@@ -203,7 +203,7 @@ def check_start_and_slots(s: Scenario, obstacles: Obstacles, where: str, start_k
         unit = "m"
         if s.plane == "image":
             start, unit = project(s.camera.homography(), start), "px"
-        pairs = cKDTree(start).query_pairs(D, output_type="ndarray")
+        pairs = pairs_within(start, D)
         if len(pairs):
             i, j = pairs[0]
             d = np.linalg.norm(start[i] - start[j])
@@ -274,6 +274,8 @@ def _min_pair_distance(points: np.ndarray) -> float:
     if n < 2:
         return np.inf
     if n > 64:
+        from scipy.spatial import cKDTree     # here: scipy.spatial is slow to load, and few runs have so many robots
+
         return min(float(cKDTree(p).query(p, k=2)[0][:, 1].min()) for p in points)
     i, j = np.triu_indices(n, 1)
     block = max(1, 1_000_000 // len(i))

@@ -12,10 +12,10 @@ import numpy as np
 import pymunk
 from numpy.typing import NDArray
 from pymunk import batch
-from scipy.spatial import cKDTree
 
 from visform.common.angles import wrap_angle
 from visform.common.errors import InputError
+from visform.common.neighbours import pairs_within
 from visform.common.specs import MarkerGeometry, MotorModel, ObstacleSpec, RobotSpec
 
 if TYPE_CHECKING:   # the world is built from a scenario but never imports that layer
@@ -429,7 +429,7 @@ class World:
         """Pairs (2, m) of bodies whose bounding circles, each grown by its
         ``travel`` and FLIGHT_MARGIN, might meet; no pair left out could. A
         neighbour list: the pairs within 2 (radius + margin) + FLIGHT_SKIN of each
-        other (KD-tree, O(n log n)) when it was made, kept while no body has
+        other (:func:`pairs_within`) when it was made, kept while no body has
         moved, travel included, half the skin since."""
         reach = 2.0 * (self._radius + FLIGHT_MARGIN)
         if self._listed_at is not None:
@@ -440,9 +440,9 @@ class World:
         top = float(travel.max())
         if top >= FLIGHT_SKIN / 2.0:                  # too fast for a list: the pairs for this stretch only
             self._list_slack = -math.inf
-            return cKDTree(xy).query_pairs(reach + 2.0 * top, output_type="ndarray").T
+            return pairs_within(xy, reach + 2.0 * top).T
         self._listed_at = xy.copy()
-        self._listed = cKDTree(xy).query_pairs(reach + FLIGHT_SKIN, output_type="ndarray").T
+        self._listed = pairs_within(xy, reach + FLIGHT_SKIN).T
         self._list_slack = FLIGHT_SKIN / 2.0 - top
         return self._listed
 

@@ -41,6 +41,10 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
 - ``sweep.*``: runs per second of a sweep on a Dask LocalCluster of one and of
   two worker processes (wall clock), the scheduler's overhead per task and
   the projected speed-up of larger clusters (``visform.apps.bench.sweep``).
+- ``startup.*``: CPU seconds of `visform --help`, `visform scenarios`,
+  importing the loop and a 0.1 s run of paper-sim1, each in a fresh
+  interpreter, against ``python -c "import numpy"`` in turn with them
+  (``visform.apps.bench.startup``).
 - ``memory.closed_loop.*``: peak resident memory of a closed-loop run in a
   fresh process, and its growth over the run.
 """
@@ -873,6 +877,14 @@ def _log_rows_100(b: Budget) -> list[Figure]:
             times_ms(bname, base, note="csv.writer row by row, flushed (the writer before blocks)"),
             times_ms("stage.log.n100.format_only", floor,
                      note="the row's 1001 numbers through one %.9g format call, no file: the floor of text")]
+
+# -- cases: start-up ---------------------------------------------------------------------------
+
+@case("startup")
+def _start_up(b: Budget) -> list[Figure]:
+    from visform.apps.bench.startup import start_up
+    return start_up(b)
+
 
 # -- cases: sweeps on Dask -------------------------------------------------------------------
 

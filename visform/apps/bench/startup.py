@@ -1,0 +1,67 @@
+"""The start-up benchmark: how long a user waits for a command that does
+little, against ``python -c "import numpy"`` (the floor every visform command
+stands on) in the same run.
+
+Each command runs in a fresh interpreter, the commands taking turns (numpy,
+--help, scenarios, the loop's import, a short run; again), so a change of load
+on a shared machine hits them alike. The figure is the child's CPU time (user +
+system: on a quiet machine the wall time, which is kept beside it); the
+baseline is the numpy import, so *vs baseline* says how many numpy imports a
+command costs.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+from visform.apps.bench.harness import Budget, Figure, Target
+
+NUMPY = "startup.import_numpy"
+
+
+def commands(out: str) -> dict[str, tuple[list[str], Target | None, str]]:
+    """figure name -> (command, target, note)."""
+    py = sys.executable
+    return {
+        NUMPY: ([py, "-c", "import numpy"], None, 'python -c "import numpy": the baseline'),
+        "startup.help": ([py, "-m", "visform", "--help"], Target("<=", 0.3), "visform --help"),
+        "startup.scenarios": ([py, "-m", "visform", "scenarios"], Target("<=", 0.3), "visform scenarios"),
+        "startup.import_loop": ([py, "-c", "import visform.sim.loop"], Target("<=", 0.3),
+                                'python -c "import visform.sim.loop"'),
+        "startup.run_paper_sim1_0.1s": ([py, "-m", "visform", "run", "paper-sim1", "--duration", "0.1",
+                                         "--out", out], Target("<=", 1.0),
+                                        "visform run paper-sim1 --duration 0.1 (log, summary, figures)"),
+    }
+
+
+def _timed(cmd: list[str]) -> tuple[float, float]:
+    """(CPU seconds, wall seconds) of one run of `cmd`, which must succeed."""
+    c0, w0 = os.times(), time.perf_counter()
+    done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wall, c1 = time.perf_counter() - w0, os.times()
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)}: exit {done.returncode}: {done.stderr.strip()[-300:]}")
+    return (c1.children_user - c0.children_user) + (c1.children_system - c0.children_system), wall
+
+
+def start_up(b: Budget) -> list[Figure]:
+    rounds = 3 if b.loop_duration is not None else 9
+    with tempfile.TemporaryDirectory() as tmp:
+        cmds = commands(os.path.join(tmp, "run"))
+        cpu: dict[str, list[float]] = {k: [] for k in cmds}
+        wall: dict[str, list[float]] = {k: [] for k in cmds}
+        for name, (cmd, _, _) in cmds.items():      # warm-up: the disk cache, .pyc files
+            _timed(cmd)
+        for _ in range(rounds):
+            for name, (cmd, _, _) in cmds.items():
+                c, w = _timed(cmd)
+                cpu[name].append(c)
+                wall[name].append(w)
+    return [Figure(name, "s", tuple(cpu[name]), target=target, wall=tuple(wall[name]),
+                   baseline=None if name == NUMPY else NUMPY,
+                   note=f"{note}; a fresh interpreter, CPU time, {rounds} turns")
+            for name, (_, target, note) in cmds.items()]
