@@ -18,6 +18,7 @@ import sys
 import tempfile
 import time
 
+import visform
 from visform.apps.bench.harness import Budget, Figure, Target
 
 NUMPY = "startup.import_numpy"
@@ -38,10 +39,26 @@ def commands(out: str) -> dict[str, tuple[list[str], Target | None, str]]:
     }
 
 
-def _timed(cmd: list[str]) -> tuple[float, float]:
-    """(CPU seconds, wall seconds) of one run of `cmd`, which must succeed."""
+def _child_env(tmp: str) -> dict[str, str]:
+    """The environment of the commands: this process's, with the visform it
+    imported first on the path (the commands run in the temporary folder
+    `tmp`, so a checkout's working directory cannot put another one first),
+    and the bytecode of every module cached as an installed package has it:
+    in `tmp` (PYTHONPYCACHEPREFIX; the warm-up writes it), whatever
+    PYTHONDONTWRITEBYTECODE says, so no figure includes compiling."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(visform.__file__)))
+    path = os.environ.get("PYTHONPATH")
+    env = {**os.environ, "PYTHONPATH": root if not path else root + os.pathsep + path,
+           "PYTHONPYCACHEPREFIX": os.path.join(tmp, "pycache")}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
+
+
+def _timed(cmd: list[str], tmp: str) -> tuple[float, float]:
+    """(CPU seconds, wall seconds) of one run of `cmd` in `tmp`, which must succeed."""
     c0, w0 = os.times(), time.perf_counter()
-    done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    done = subprocess.run(cmd, cwd=tmp, env=_child_env(tmp), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                          text=True)
     wall, c1 = time.perf_counter() - w0, os.times()
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)}: exit {done.returncode}: {done.stderr.strip()[-300:]}")
@@ -49,16 +66,16 @@ def _timed(cmd: list[str]) -> tuple[float, float]:
 
 
 def start_up(b: Budget) -> list[Figure]:
-    rounds = 3 if b.loop_duration is not None else 9
+    rounds = 2 if b.loop_duration is not None else 9
     with tempfile.TemporaryDirectory() as tmp:
         cmds = commands(os.path.join(tmp, "run"))
         cpu: dict[str, list[float]] = {k: [] for k in cmds}
         wall: dict[str, list[float]] = {k: [] for k in cmds}
-        for name, (cmd, _, _) in cmds.items():      # warm-up: the disk cache, .pyc files
-            _timed(cmd)
+        for name, (cmd, _, _) in cmds.items():      # warm-up: the disk cache, the bytecode
+            _timed(cmd, tmp)
         for _ in range(rounds):
             for name, (cmd, _, _) in cmds.items():
-                c, w = _timed(cmd)
+                c, w = _timed(cmd, tmp)
                 cpu[name].append(c)
                 wall[name].append(w)
     return [Figure(name, "s", tuple(cpu[name]), target=target, wall=tuple(wall[name]),
