@@ -38,9 +38,12 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
   FFmpeg thread (the baseline stays OpenCV's default of one thread per CPU),
   and decoding on one thread while another process tracks on the other core:
   the contention floor, what sharing the machine alone costs the decoder.
-- ``sweep.*``: runs per second of a sweep on a Dask LocalCluster of one and of
-  two worker processes (wall clock), the scheduler's overhead per task and
-  the projected speed-up of larger clusters (``visform.apps.bench.sweep``).
+- ``sweep.*``: a run inside a Dask worker against the same run alone, the
+  start-up, wind-down and overhead of ``visform sweep`` as a command against
+  ``visform run``, the built-in latency-noise sweep with one and two workers,
+  runs per second of a steady sweep on a LocalCluster of one and of two
+  worker processes (wall clock), the scheduler's overhead per task and the
+  projected speed-up of larger clusters (``visform.apps.bench.sweep``).
 - ``memory.closed_loop.*``: peak resident memory of a closed-loop run in a
   fresh process, and its growth over the run.
 """
@@ -877,9 +880,9 @@ def _log_rows_100(b: Budget) -> list[Figure]:
 # -- cases: sweeps on Dask -------------------------------------------------------------------
 
 @case("sweep")
-def _sweep(b: Budget) -> list[Figure]:
-    from visform.apps.bench.sweep import throughput
-    return throughput(b)
+def _sweep(b: Budget) -> list[Figure | Skipped]:
+    from visform.apps.bench.sweep import all_figures
+    return all_figures(b)
 
 
 # -- cases: offline tracking -----------------------------------------------------------------

@@ -32,6 +32,28 @@ from visform.common.errors import InputError
 INSTALL = "pip install 'visform[sweep]'"
 CONNECT_TIMEOUT_S = 10.0
 
+# A local cluster's Dask settings, for a few long single-threaded CPU-bound
+# tasks rather than Dask's defaults (which serve a live dashboard and
+# memory-hungry dataframes). Everything a worker process does besides the run
+# takes the GIL from the run's thread; with the defaults a run took 1.3x its
+# CPU time alone (bench: sweep.run_in_worker).
+LOCAL_CONFIG = {
+    # a thread sampling the running task's stack every 10 ms, for a dashboard not served here
+    "distributed.worker.profile.enabled": False,
+    # set by the nanny to hand freed memory back to the OS at once; it also fixes glibc's
+    # mmap threshold at 128 kB, so every frame-sized array is mapped and unmapped afresh
+    # (3.5x the page faults of the same run alone)
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    # each server's event-loop health tick (20 ms), resource monitor (500 ms) and memory
+    # monitor (100 ms): the runs' memory is bounded (the peak RSS benchmark), seconds do
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+# imported by each local worker as it starts (dask_setup): the run's modules load
+# before the first task, not inside it
+PRELOAD = "visform.apps.sweep.worker"
+
 
 def distributed():
     """The `distributed` package, or a one-line error saying how to install it."""
@@ -84,10 +106,13 @@ def connect(workers: int | None, scheduler: str | None) -> Iterator[tuple[object
         return
     n = workers or default_workers()
     # no dashboard; the scheduler's own HTTP server on a free loopback port
-    with _sigint_blocked():
+    import dask
+
+    with _sigint_blocked(), dask.config.set(LOCAL_CONFIG):
         cluster = dd.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                   dashboard_address=None, silence_logs=logging.CRITICAL,
-                                  scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+                                  scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                                  preload=[PRELOAD])
     client = dd.Client(cluster)
     try:
         yield client, f"{n} local worker(s)"

@@ -26,14 +26,25 @@ class RunTask:
     keep: str | None      # directory for the run's own outputs (--keep-runs), else none kept
 
 
-def run_task(task: RunTask) -> dict[str, Any]:
-    """Run one scenario; return ``{"status": "ok" | "error", "error": str, **metrics}``."""
+def dask_setup(worker) -> None:  # noqa: ARG001
+    """Dask's preload hook (``dask worker --preload visform.apps.sweep.worker``;
+    local clusters preload it): a worker loads the run's modules as it starts."""
+    _modules()
+
+
+def _modules():
     import cv2
 
     from visform.sim import scenario
     from visform.sim.loop import run
 
     cv2.setNumThreads(1)          # one core per worker: the cluster's parallelism is its workers
+    return scenario, run
+
+
+def run_task(task: RunTask) -> dict[str, Any]:
+    """Run one scenario; return ``{"status": "ok" | "error", "error": str, **metrics}``."""
+    scenario, run = _modules()
     try:
         s = scenario.parse(task.data, task.filename, task.source)
         if task.keep is not None:
