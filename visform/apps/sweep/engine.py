@@ -20,14 +20,13 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
-from tqdm import tqdm
-
-from visform.apps.sweep.spec import Sweep
-from visform.apps.sweep.table import ResultsTable
 from visform.apps.sweep.worker import RunTask, run_task
 from visform.common.errors import InputError
+
+if TYPE_CHECKING:
+    from visform.apps.sweep.spec import Sweep
 
 INSTALL = "pip install 'visform[sweep]'"
 CONNECT_TIMEOUT_S = 10.0
@@ -88,36 +87,67 @@ def _sigint_blocked() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
+class Cluster:
+    """A Dask client and what it runs on. A local cluster of its own starts its
+    workers in the background (`wait` waits for them) and holds LOCAL_CONFIG
+    until `close`, which closes it."""
+
+    def __init__(self, workers: int | None, scheduler: str | None):
+        dd = distributed()
+        self._local = self._settings = None
+        if scheduler is not None:
+            try:
+                self.client = dd.Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise InputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
+            n = len(self.client.scheduler_info(n_workers=-1)["workers"])
+            self.workers, self.description = 0, f"{n} worker(s) at {scheduler}"
+            return
+        import dask
+
+        self.workers = workers or default_workers()
+        self.description = f"{self.workers} local worker(s)"
+        # read by each nanny as the cluster makes it, on its event loop: held until close
+        self._settings = dask.config.set(LOCAL_CONFIG)
+        try:
+            # no dashboard; the scheduler's own HTTP server on a free loopback port
+            with _sigint_blocked():
+                self._local = dd.LocalCluster(n_workers=0, threads_per_worker=1, processes=True,
+                                              host="127.0.0.1", dashboard_address=None,
+                                              silence_logs=logging.CRITICAL, preload=[PRELOAD],
+                                              scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+            self._local.scale(self.workers)          # they boot while this process goes on
+            self.client = dd.Client(self._local)
+        except BaseException:
+            self.close()
+            raise
+
+    def wait(self) -> None:
+        """Until every local worker has started (an external cluster: at once)."""
+        if self._local is not None:
+            self.client.wait_for_workers(self.workers)
+
+    def close(self) -> None:
+        client = getattr(self, "client", None)
+        if client is not None:
+            client.close()
+        if self._local is not None:
+            self._local.close()
+            self._local = None
+        if self._settings is not None:
+            self._settings.__exit__(None, None, None)
+            self._settings = None
+
+
 @contextmanager
 def connect(workers: int | None, scheduler: str | None) -> Iterator[tuple[object, str]]:
-    """A Dask client and a description of its cluster; a LocalCluster of its
-    own is closed on the way out."""
-    dd = distributed()
-    if scheduler is not None:
-        try:
-            client = dd.Client(scheduler, timeout=CONNECT_TIMEOUT_S)
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise InputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
-        try:
-            n = len(client.scheduler_info(n_workers=-1)["workers"])
-            yield client, f"{n} worker(s) at {scheduler}"
-        finally:
-            client.close()
-        return
-    n = workers or default_workers()
-    # no dashboard; the scheduler's own HTTP server on a free loopback port
-    import dask
-
-    with _sigint_blocked(), dask.config.set(LOCAL_CONFIG):
-        cluster = dd.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address=None, silence_logs=logging.CRITICAL,
-                                  scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-                                  preload=[PRELOAD])
-    client = dd.Client(cluster)
+    """A Dask client (its workers started) and a description of its cluster; a
+    LocalCluster of its own is closed on the way out."""
+    cluster = Cluster(workers, scheduler)
     try:
-        yield client, f"{n} local worker(s)"
+        cluster.wait()
+        yield cluster.client, cluster.description
     finally:
-        client.close()
         cluster.close()
 
 
@@ -133,9 +163,16 @@ class Outcome:
 
 
 def execute(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler: str | None = None,
-            keep_runs: bool = False, progress: bool | None = None) -> Outcome:
-    """Run every run of `sweep` not yet in ``out/results.csv``. Ctrl-C (or
-    SIGTERM) cancels what is still running; the table keeps what finished."""
+            cluster: Cluster | None = None, keep_runs: bool = False,
+            progress: bool | None = None) -> Outcome:
+    """Run every run of `sweep` not yet in ``out/results.csv`` on `cluster`
+    (left open), else on a cluster of `workers` or at `scheduler` made and
+    closed here. Ctrl-C (or SIGTERM) cancels what is still running; the table
+    keeps what finished."""
+    from tqdm import tqdm
+
+    from visform.apps.sweep.table import ResultsTable
+
     out.mkdir(parents=True, exist_ok=True)
     table = ResultsTable(out / "results.csv", sweep)
     reused = sum(table.done(r.key) for r in sweep.runs)
@@ -146,10 +183,10 @@ def execute(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler: s
             todo[r.key] = RunTask(r.key, r.data, sweep.base_file, sweep.base_source, keep)
     t0 = time.perf_counter()
     table.write()
-    interrupted, ran, cluster = False, 0, "no runs left"
+    interrupted, ran, where = False, 0, "no runs left"
     if todo:
         dd = distributed()
-        with connect(workers, scheduler) as (client, cluster):
+        with _using(cluster, workers, scheduler) as (client, where):
             show = sys.stderr.isatty() if progress is None else progress
             bar = tqdm(total=len(todo), desc=sweep.name, unit="run", disable=not show)
             # run_task never raises (a failing run is an error row); a task whose worker
@@ -157,15 +194,17 @@ def execute(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler: s
             futures = {client.submit(run_task, task, key=f"visform-run-{key}", pure=False): key
                        for key, task in todo.items()}
             try:
-                for fut in dd.as_completed(futures):
-                    try:
-                        result = fut.result()
-                    except Exception as exc:   # the task never came back (e.g. KilledWorker)
-                        result = {"status": "lost", "error": f"{type(exc).__name__}: {exc}"}
-                    table.record(futures[fut], result)
+                # the runs that finished while the table was last written, together
+                for batch in dd.as_completed(futures).batches():
+                    for fut in batch:
+                        try:
+                            result = fut.result()
+                        except Exception as exc:   # the task never came back (e.g. KilledWorker)
+                            result = {"status": "lost", "error": f"{type(exc).__name__}: {exc}"}
+                        table.record(futures[fut], result)
                     table.write()
-                    ran += 1
-                    bar.update()
+                    ran += len(batch)
+                    bar.update(len(batch))
             except KeyboardInterrupt:
                 interrupted = True
                 client.cancel(list(futures))
@@ -176,4 +215,14 @@ def execute(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler: s
     for row in rows:
         statuses[row["status"]] = statuses.get(row["status"], 0) + 1
     return Outcome(len(sweep.runs), reused, ran, statuses, interrupted,
-                   time.perf_counter() - t0, cluster)
+                   time.perf_counter() - t0, where)
+
+
+@contextmanager
+def _using(cluster: Cluster | None, workers: int | None, scheduler: str | None) -> Iterator[tuple[object, str]]:
+    if cluster is None:
+        with connect(workers, scheduler) as got:
+            yield got
+        return
+    cluster.wait()
+    yield cluster.client, cluster.description

@@ -1,6 +1,8 @@
 """``results.csv``: one row per run, in the sweep's order (points, then seeds),
-rewritten whole (atomically) each time a run finishes, so the file on disk
-always holds every finished run and never half a row.
+rewritten whole (atomically) each time runs finish (those that finished
+while it was last written, together), so the file on disk always holds every
+finished run and never half a row. Each row's text is made once: a rewrite
+joins them (a new column, e.g. a fault's first metric, makes them again).
 
 Columns: the swept key paths (a list value as JSON), ``seed``, ``key`` (the
 hash of the resolved scenario), ``status`` (``ok``; ``error``: the run raised,
@@ -51,6 +53,9 @@ class ResultsTable:
         self.path = path
         self.sweep = sweep
         self.results: dict[str, dict[str, str]] = {}     # key -> {column: text}
+        self._names: set[str] = set()                    # every column of `results`
+        self._lines: dict[str, str] = {}                 # key -> its row's CSV text, for _columns
+        self._columns: list[str] = []
         if path.exists():
             self._load()
 
@@ -68,8 +73,8 @@ class ResultsTable:
             rec = dict(zip(header, row))
             foreign += rec["key"] not in wanted
             if rec["key"] in wanted and rec["status"] in DONE:
-                self.results[rec["key"]] = {k: v for k, v in rec.items()
-                                            if k not in self.sweep.parameters and k != "seed"}
+                self._keep(rec["key"], {k: v for k, v in rec.items()
+                                        if k not in self.sweep.parameters and k != "seed"})
         if foreign:      # another sweep's, or runs whose scenario has changed since: never dropped
             raise InputError(f"{self.path}: {foreign} of its rows are runs this sweep does not have "
                              "(another sweep's table?); choose another --out or move the file")
@@ -78,13 +83,15 @@ class ResultsTable:
         return key in self.results
 
     def record(self, key: str, result: dict[str, Any]) -> None:
-        self.results[key] = {"key": key, **{k: cell(v) for k, v in result.items()}}
+        self._keep(key, {"key": key, **{k: cell(v) for k, v in result.items()}})
+
+    def _keep(self, key: str, rec: dict[str, str]) -> None:
+        self.results[key] = rec
+        self._names.update(rec)
+        self._lines.pop(key, None)
 
     def columns(self) -> list[str]:
-        names: set[str] = set()
-        for rec in self.results.values():
-            names.update(rec)
-        return [*self.sweep.parameters, *FIXED, *metrics_mod.ordered(names - set(FIXED))]
+        return [*self.sweep.parameters, *FIXED, *metrics_mod.ordered(self._names - set(FIXED))]
 
     def rows(self) -> list[dict[str, str]]:
         """The finished runs, in the sweep's order."""
@@ -97,12 +104,25 @@ class ResultsTable:
 
     def write(self) -> None:
         cols = self.columns()
+        if cols != self._columns:
+            self._columns, self._lines = cols, {}
         buf = io.StringIO()
         w = csv.DictWriter(buf, cols, restval="", lineterminator="\n")
         w.writeheader()
-        w.writerows(self.rows())
+        text = [buf.getvalue()]
+        for run in self.sweep.runs:
+            line = self._lines.get(run.key)
+            if line is None:
+                rec = self.results.get(run.key)
+                if rec is None:
+                    continue
+                buf.seek(0)
+                buf.truncate()
+                w.writerow({**_swept(self.sweep, run), "seed": str(run.seed), **rec})
+                line = self._lines[run.key] = buf.getvalue()
+            text.append(line)
         tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text(buf.getvalue(), encoding="utf-8")
+        tmp.write_text("".join(text), encoding="utf-8")
         os.replace(tmp, self.path)
 
 
