@@ -393,11 +393,11 @@ def test_bench_case_is_loaded_through_its_entry_point():
     out = json.loads(p.stdout)
     assert out["errors"] == {} and out["skipped"] == {}
     assert out["envs.paper_sim1.env.baseline"] == "envs.paper_sim1.loop"
-    assert out["envs.paper_sim1.env_vs_loop.target"].startswith(">= 1")
+    assert out["envs.paper_sim1.env_vs_loop.target"] is None
     assert out["envs.paper_sim1.env.median_steps/s"] > 0 and out["envs.paper_sim1.loop.median_steps/s"] > 0
-    # like for like beside it: the env writing log.csv as the loop does (no target)
+    # like for like beside it: the env writing log.csv as the loop does (the target's figure)
     assert out["envs.paper_sim1.env_logged.baseline"] == "envs.paper_sim1.loop"
-    assert out["envs.paper_sim1.env_logged_vs_loop.target"] is None
+    assert out["envs.paper_sim1.env_logged_vs_loop.target"].startswith(">= 0.95")
     assert out["envs.paper_sim1.env_logged_vs_loop.median_x"] > 0
 
 

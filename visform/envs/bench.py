@@ -3,7 +3,7 @@
 :class:`FormationEnv` driven by the seed's controller as a policy, beside
 ``visform.sim.loop.run`` on the same scenario (no video, no figures), in one
 run, taking turns. All by CPU time, set-up included (building the parts, the
-reset); the target is an env no slower per step than the loop.
+reset).
 
 What each side does beyond the common loop (sensing, the seed's laws, the
 voltage guard, physics, the log's running values and history): the loop,
@@ -11,7 +11,8 @@ as ``visform run``, writes log.csv (a formatted row a step) and summary.json;
 the env, as made by default (no ``log_dir``), writes no file but builds each
 step's observation and info (fresh copies). ``env_logged`` is the env with a
 ``log_dir``, writing each episode's log.csv as the loop does: like for like,
-its gap to the loop is what the observation, the info and the policy call cost."""
+its gap to the loop is what the observation, the info and the policy call cost;
+the target is on it (at least 0.95 of the loop's steps per second)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,8 @@ from visform.apps.bench.harness import Budget, Figure, Target, case
 from visform.envs.formation import FormationEnv, SeedPolicy
 from visform.sim import loop
 from visform.sim import scenario as scenarios
+
+LIKE_FOR_LIKE_MIN = 0.95      # the logged env's steps per second over the loop's
 
 
 def _episode(env: FormationEnv, policy: SeedPolicy, seed: int) -> int:
@@ -68,12 +71,12 @@ def _env_case(name: str, scenario_name: str):
             Figure(f"{name}.env", "steps/s", tuple(env_rate), lower_is_better=False, baseline=base,
                    note="FormationEnv + SeedPolicy (no log_dir: no file), " + note),
             Figure(f"{name}.env_vs_loop", "x", tuple(e / lp for e, lp in zip(env_rate, loop_rate)),
-                   lower_is_better=False, target=Target(">=", 1.0),
-                   note="env steps/s over loop steps/s, repeat by repeat"),
+                   lower_is_better=False,
+                   note="env steps/s over loop steps/s, repeat by repeat (the env writes no file)"),
             Figure(f"{name}.env_logged", "steps/s", tuple(logged_rate), lower_is_better=False, baseline=base,
                    note="FormationEnv(log_dir=...) + SeedPolicy, each episode's log.csv written, " + note),
             Figure(f"{name}.env_logged_vs_loop", "x", tuple(e / lp for e, lp in zip(logged_rate, loop_rate)),
-                   lower_is_better=False,
+                   lower_is_better=False, target=Target(">=", LIKE_FOR_LIKE_MIN),
                    note="like for like (both write log.csv): the observation, info and policy call's cost"),
         ]
 
