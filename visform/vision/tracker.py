@@ -69,6 +69,7 @@ from numpy.typing import NDArray
 from visform.common.angles import wrap_angle as wrap
 from visform.common.specs import MarkerGeometry
 from visform.vision import blobs as bl
+from visform.vision.chroma import ChromaShift, LumaPatches
 from visform.vision.colours import CLUTTER, ColourClasses, MarkerColours, classify
 
 Frame = NDArray[np.uint8]       # (H, W, 3) BGR
@@ -191,6 +192,14 @@ class Tracker:
         self._log_tol, self._turn_gate = np.log1p(params.spacing_tol), np.radians(params.turn_gate_deg)
         self._short = max(params.whole_fraction, params.hidden_fraction)   # bar area fractions worth a look
         self._buffers: dict[tuple[int, int], bl.PatchBuffers] = {}           # by patch count and size
+        self.chroma = ChromaShift()              # the video's chroma siting offset (see visform.vision.chroma)
+        self._touching = marker.touching
+
+    @property
+    def chroma_shift(self) -> NDArray[np.float64]:
+        """The chroma siting offset (u, v) px taken off every mark centroid
+        (zero until measured significantly; see `visform.vision.chroma`)."""
+        return self.chroma.shift
 
     # -- per frame --------------------------------------------------------------------------
     def update(self, frame: Frame) -> Detections:
@@ -199,6 +208,7 @@ class Tracker:
             raise ValueError(f"expected a {self.size[0]}x{self.size[1]} BGR uint8 frame, "
                              f"got shape {frame.shape} {frame.dtype}")
         p = self.params
+        self.chroma.next_frame()
         # robots seen last frame, with a learned marker geometry (a marker first seen
         # partly hidden or cut by the edge has none yet: it is searched for again)
         ready = self.tracked & np.isfinite(self.geom).all(axis=1)
@@ -348,12 +358,30 @@ class Tracker:
         spacing = np.hypot(fb[:, 0], fb[:, 1])
         ok &= ((np.abs(np.log(spacing / geom[:, 0])) <= log_tol)
                & (np.abs(wrap(np.arctan2(fb[:, 1], fb[:, 0]) - heading)) <= turn_gate))
+        if self.chroma.sampling:
+            whole = ok if partial is None else ok & ~partial
+            self._chroma_samples(buf, pixels, soft - origins, np.flatnonzero(np.repeat(whole, 2)),
+                                 fb / spacing[:, None], self.rate[robots, :2])
+        if self.chroma.engaged:
+            bars -= self.chroma.shift
         if np.count_nonzero(ok) < m:
             bars[~ok] = np.nan
         geometry = np.concatenate([spacing[:, None], area, extent.reshape(m, 2).max(axis=1)[:, None]], axis=1)
         if partial is not None:
             geometry[partial] = np.nan       # nothing to learn from a partly seen marker
         return ok, bars, geometry
+
+    def _chroma_samples(self, buf: bl.PatchBuffers, pixels: NDArray[np.uint8], soft: Points,
+                        marks: NDArray[np.intp], axis: Points, motion: Points) -> None:
+        """Measure the chroma siting offset on `marks` (indices of the 2m
+        patches `pixels` in `buf`: whole marks of valid pairs), their chroma centroids
+        `soft` (2m, 2) in patch coordinates; `axis` (m, 2) the pairs'
+        back-to-front unit vectors, `motion` (m, 2) px per frame."""
+        if len(marks):
+            marks = marks[self.chroma.pick(len(marks))]
+            r = marks // 2
+            across = np.column_stack([-axis[r, 1], axis[r, 0]]) if self._touching else None
+            self.chroma.observe(soft[marks], LumaPatches(buf, pixels, marks), across, motion[r])
 
     def _patch_buffers(self, count: int, side: int) -> bl.PatchBuffers:
         """The buffers of `count` patches of `side` px (a few sizes kept)."""
