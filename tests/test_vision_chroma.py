@@ -141,10 +141,12 @@ def test_lossless_renders_keep_their_positions():
     assert t.chroma.samples >= 6 * 8 // 2          # it measured, found nothing to correct
 
 
-def _check_bias(name: str, path: str):
+def _check_bias(name: str, path: str, preset: str = "medium"):
+    """`name`'s renders through `path` ("mp4v", or "codec:siting" with the
+    encoder's default quality and `preset`): all found, mean bias within BIAS_PX."""
     model, colours, frames, truth = _scene(name)
     kw = {"codec": "mp4v"} if path == "mp4v" else dict(codec=path.split(":")[0], chroma_location=path.split(":")[1],
-                                                         preset="ultrafast")
+                                                         preset=preset)
     decoded = codec.round_trip(frames, **kw)
     t, found, err = _track(name, decoded, truth)
     assert found.all()
@@ -160,12 +162,12 @@ def _check_bias(name: str, path: str):
 @needs_av
 @pytest.mark.parametrize("name", ["dots", "halves-same-luma"])
 def test_h264_bias_within_bound(name):
-    t, err, _ = _check_bias(name, "h264:left")
+    t, err, _ = _check_bias(name, "h264:left", "ultrafast")
     if name == "halves-same-luma":
         # the robot whose marks differ from the body in colour only: corrected by what the
         # others' marks measured, its bias is what it is with centred chroma (no siting error:
         # the codec's own error on a mark of no luma contrast, about 0.1 px here) within 0.15 px
-        _, err_centred, _ = _check_bias(name, "h264:center")
+        _, err_centred, _ = _check_bias(name, "h264:center", "ultrafast")
         assert np.hypot(*(err[:, 0].mean(axis=0) - err_centred[:, 0].mean(axis=0))) <= BIAS_PX
         assert np.hypot(*err[:, 0].mean(axis=0)) <= 0.2
 

@@ -123,6 +123,7 @@ class TrackerParams:
     mark_area_tol: float = 1.8        # front / back area within the model's ratio x/÷ this
     round_axis: float = 2.5           # a disc's larger second moment at most this multiple of the smaller
     clutter_fraction: float = 0.3     # other coloured pixels around a pair, at most this fraction of its area
+    chroma_siting: bool = True        # measure the video's chroma siting offset and take it off the centroids
 
 
 class Tracker:
@@ -193,6 +194,7 @@ class Tracker:
         self._short = max(params.whole_fraction, params.hidden_fraction)   # bar area fractions worth a look
         self._buffers: dict[tuple[int, int], bl.PatchBuffers] = {}           # by patch count and size
         self.chroma = ChromaShift()              # the video's chroma siting offset (see visform.vision.chroma)
+        self.chroma.sampling = params.chroma_siting
         self._touching = marker.touching
 
     @property
@@ -208,7 +210,8 @@ class Tracker:
             raise ValueError(f"expected a {self.size[0]}x{self.size[1]} BGR uint8 frame, "
                              f"got shape {frame.shape} {frame.dtype}")
         p = self.params
-        self.chroma.next_frame()
+        if p.chroma_siting:
+            self.chroma.next_frame()
         # robots seen last frame, with a learned marker geometry (a marker first seen
         # partly hidden or cut by the edge has none yet: it is searched for again)
         ready = self.tracked & np.isfinite(self.geom).all(axis=1)

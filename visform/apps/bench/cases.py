@@ -450,6 +450,39 @@ _tracker_case(1280, 720, 10, Target(">=", 800))
 _tracker_case(1920, 1080, 30, None)
 
 
+@case("tracker.chroma.1280x720_n10")
+def _chroma_tracker(b: Budget) -> list[Figure]:
+    """The tracked path measuring and cancelling the chroma siting offset (the
+    default) beside the same tracker without it, timed in turns, on the
+    1280x720 sequence of `tracker.1280x720_n10` passed through libx264 with
+    chroma sited left (the H.264 default: the estimate engages, +0.5 px
+    across), or as rendered when PyAV is missing."""
+    from visform.common.errors import InputError
+    from visform.vision.tracker import MarkerColours, Tracker, TrackerParams
+    frames, truth, pairs = _tracker_sequence(1280, 720, 10, b.frames)
+    note = "frames as rendered (no PyAV for the h264 round trip)"
+    try:
+        from visform.camera.codec import round_trip
+        frames = round_trip(frames, "h264", chroma_location="left", preset="ultrafast")
+        note = "frames through h264, chroma sited left"
+    except InputError:
+        pass
+    robots = [MarkerColours(i + 1, f, k) for i, (f, k) in enumerate(pairs)]
+    ours, plain = Tracker(robots, (1280, 720)), Tracker(robots, (1280, 720), params=TrackerParams(chroma_siting=False))
+    for f in frames:
+        ours.update(f)
+        plain.update(f)
+    err = [np.nanmean(ours.update(f).uv - u, axis=0) for f, u in zip(frames, truth)]
+    shift = ours.chroma_shift
+    timings = per_call_many([Cycle(frames, ours.update), Cycle(frames, plain.update)], b)
+    name = "tracker.chroma.1280x720_n10"
+    bias = np.mean(err, axis=0)
+    return [rates(name, timings[0], "fps", target=Target(">=", 800), baseline=f"{name}.baseline_no_chroma",
+                  note=f"{note}; shift taken off ({shift[0]:+.2f}, {shift[1]:+.2f}) px, "
+                       f"mean bias left ({bias[0]:+.2f}, {bias[1]:+.2f}) px"),
+            rates(f"{name}.baseline_no_chroma", timings[1], "fps", note="the same tracker, chroma_siting = False")]
+
+
 # -- cases: marker models and a cluttered field ----------------------------------------------
 
 MODEL_CAMERA = dict(width=1280, height_px=720, focal_px=800.0, height=1.6)   # 500 px/m, as vss-dots
