@@ -141,10 +141,33 @@ def test_lossless_renders_keep_their_positions():
     assert t.chroma.samples >= 6 * 8 // 2          # it measured, found nothing to correct
 
 
-def _check_bias(name: str, path: str, preset: str = "medium"):
+@needs_av
+def test_the_estimate_converges_within_a_few_frames():
+    _, _, frames, truth = _scene("bars", 6)
+    decoded = codec.round_trip(frames, "h264", chroma_location="left", preset="ultrafast")
+    model, colours = MODELS["bars"]
+    t = make_tracker([MarkerColours(i + 1, f, b) for i, (f, b) in enumerate(colours)], CAMERA.size, model,
+                     CAMERA.homography())
+    shifts = []
+    for f in decoded:
+        t.update(f)
+        shifts.append(t.chroma_shift.copy())
+    # engaged from the second frame at the latest, 0.5 px across within 0.1 px (closed form, as below)
+    np.testing.assert_allclose(shifts[1:], [[0.5, 0.0]] * (len(shifts) - 1), atol=0.1)
+
+
+def test_an_implausible_offset_is_not_applied():
+    rng = np.random.default_rng(5)
+    est = ChromaShift()
+    for _ in range(6):
+        _measure(est, (2.5, 0.0), rng, 6)        # 4:2:0 siting is within a pixel: something else
+    assert abs(est.estimate[0] - 2.5) < 0.05 and not est.engaged and not est.shift.any()
+
+
+def _check_bias(name: str, path: str, preset: str = "medium", frames: int = FRAMES):
     """`name`'s renders through `path` ("mp4v", or "codec:siting" with the
     encoder's default quality and `preset`): all found, mean bias within BIAS_PX."""
-    model, colours, frames, truth = _scene(name)
+    model, colours, frames, truth = _scene(name, frames)
     kw = {"codec": "mp4v"} if path == "mp4v" else dict(codec=path.split(":")[0], chroma_location=path.split(":")[1],
                                                          preset=preset)
     decoded = codec.round_trip(frames, **kw)
@@ -155,7 +178,7 @@ def _check_bias(name: str, path: str, preset: str = "medium"):
     if path.endswith(":left"):
         # the closed form: OpenCV's decoder repeats each chroma sample over its 2 x 2 block, so
         # chroma sited on the even column shows 0.5 px right; the estimate is that within 0.15 px
-        assert t.chroma.engaged and abs(t.chroma_shift[0] - 0.5) < 0.15 and abs(t.chroma_shift[1]) < 0.1
+        assert t.chroma.engaged and np.hypot(*(t.chroma_shift - [0.5, 0.0])) <= 0.15
     return t, err, found
 
 
@@ -178,4 +201,4 @@ def test_h264_bias_within_bound(name):
                                   pytest.param("hevc:left", marks=needs_av), "mp4v"])
 @pytest.mark.parametrize("name", list(MODELS))
 def test_every_model_bias_within_bound(name, path):
-    _check_bias(name, path)
+    _check_bias(name, path, frames=30)

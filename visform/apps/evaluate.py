@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.io.markers import make_tracker
+from visform.vision import chroma
 from visform.vision.tracker import Tracker, wrap
 
 MATCH_PX = 3.0
@@ -111,6 +112,9 @@ def evaluate(folder) -> dict:
         heading = wrap(heading - tracker.image_offset)
     out = score(detected, uv, heading, label_uv, label_heading, visible)
     out["fps"] = fps
+    out["chroma_shift_px"] = [float(x) for x in tracker.chroma_shift]     # what was taken off the centroids
+    out["chroma_estimate_px"] = [float(x) for x in tracker.chroma.estimate]   # what was measured
+    out["chroma_note"] = chroma.note(tracker.chroma)
     return out
 
 
@@ -126,4 +130,5 @@ def eval_command(args: argparse.Namespace) -> int:
     print(f"position error px   median {fmt(p['median'])}  p95 {fmt(p['p95'])}  max {fmt(p['max'])}")
     print(f"heading error deg   median {fmt(h['median'])}  p95 {fmt(h['p95'])}  max {fmt(h['max'])}")
     print(f"tracker {m['fps']:.0f} frames/s")
+    print(m["chroma_note"])
     return 0

@@ -52,6 +52,7 @@ from visform.common.tables import Table, load_csv_rows, load_toml
 from visform.io.markers import calibration_marker, calibration_roi, read_markers, read_roi
 from visform.io.read_ahead import read_ahead
 from visform.io.sources import Source, VideoFile, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
+from visform.vision import chroma
 from visform.vision.colours import ColourClasses
 from visform.vision.tracker import Detections
 
@@ -303,6 +304,7 @@ def track_command(args: argparse.Namespace) -> int:
     if fault is not None:
         raise InputError(f"{fault}; {out / 'poses.csv'} keeps the {frames} frames tracked before it")
     print(f"tracked {frames} frames, {len(robots)} robots, {seen} detections -> {out / 'poses.csv'}")
+    print(chroma.note(perception.tracker.chroma))
     stopped = getattr(source, "stop_reason", None)
     if stopped:
         sys.stderr.write(f"visform: note: {stopped}; outputs keep every frame tracked\n")

@@ -42,6 +42,7 @@ Points = NDArray[np.float64]                # (m, 2) u, v px
 MIN_FIT = 0.8            # luma against chroma weight: correlation squared at least this
 MIN_CONTRAST = 20.0      # grey levels of luma between a mark and its surround, at least
 MASS_RATIO = 1.4         # luma mass within this factor of the chroma mass
+MAX_SHIFT = 1.5          # px: a larger estimate is no siting error (4:2:0 sites chroma within a pixel)
 CLIP_FRACTION = 0.5      # clipped pixels weighing less than this fraction of a mark pixel: no luma
 
 
@@ -238,7 +239,18 @@ class ChromaShift:
         # four standard errors: est' cov^-1 est >= 16
         significant = float(est @ np.array([[a[0], a[1]], [a[1], a[2]]]) @ est) / (scale * scale) >= 16.0
         if self.engaged:
-            self.engaged = size >= self.engage / 2 and significant
+            self.engaged = self.engage / 2 <= size <= MAX_SHIFT and significant
         else:
-            self.engaged = size >= self.engage and significant
+            self.engaged = self.engage <= size <= MAX_SHIFT and significant
         self.shift = est.copy() if self.engaged else np.zeros(2)
+
+
+def note(est: ChromaShift) -> str:
+    """One line on the chroma siting offset a tracker measured and took off its positions."""
+    if not est.samples:
+        return "chroma siting offset: not measured (no mark differed from its surround in luma)"
+    if est.engaged:
+        return (f"chroma siting offset taken off positions: ({est.shift[0]:+.2f}, {est.shift[1]:+.2f}) px "
+                f"(+- {max(est.stderr):.2f}, {est.samples} marks)")
+    return (f"chroma siting offset: none taken off (measured ({est.estimate[0]:+.2f}, {est.estimate[1]:+.2f}) px, "
+            f"{est.samples} marks: under {est.engage} px or not significant)")
