@@ -11,6 +11,9 @@ Modules:
   matter), validation of ``robots`` lists;
 - `blobs`: many equal patches labelled by one connected-components call
   (a mosaic), nearest-blob selection, coverage-weighted sub-pixel centroids;
+- `chroma`: the chroma siting offset of 4:2:0 video, measured online from
+  marks with luma contrast (chroma minus luma centroid) and taken off every
+  mark centroid, so positions stay unbiased under compressed video;
 - `tracker`: `Tracker(robots, frame_size, colour_classes=None, marker=None,
   px_per_unit=None, roi=None).update(frame) -> Detections(detected, uv,
   heading)`: mark patches around predicted positions, full-frame search for

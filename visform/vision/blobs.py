@@ -191,7 +191,10 @@ def soft_centroids(b: Blobs, chosen: NDArray[np.intp], pixels: Patches, buffers:
     minus the background's projection `levels` (b,), which is proportional to
     the bar's coverage of an anti-aliased pixel, so edge pixels count by the
     part of them the bar covers. Where `keep` (b, h, w) is False, pixels are
-    left out of the support (those of another class: a touching mark)."""
+    left out of the support (those of another class: a touching mark). A
+    class direction sums to zero over B, G, R, so the weights follow the
+    chroma alone: `visform.vision.chroma` corrects the centroids for video
+    whose chroma is displaced (4:2:0 siting)."""
     # label k + 1 of blob k; -1 (65535 in 16-bit labels, of which there are fewer) matches none
     target = np.where(chosen >= 0, chosen + 1, -1).astype(b.labels.dtype)
     support = buffers.grow(b.labels, target)

@@ -14,19 +14,26 @@ luma is full resolution and in place.
 `ChromaShift` measures the displacement from the tracked frames and the
 tracker subtracts it from every chroma centroid, including those of marks
 that differ from their surround in colour only. Each mark that differs from
-its surround in luma gives one measurement (`luma_centroids`): the centroid
-of its chroma weights minus the centroid of its luma on the same pixels,
-the luma's background and scale fitted on those pixels (luma ~ a + b x
-chroma weight), so no surround level is assumed. Guards: a good linear fit,
-enough luma contrast and a luma mass like the chroma one; marks whose
-partner touches them (touching dots, halves) count across the pair axis
-only (along it, the partner's rim leans on the luma); the component along a
-mark's motion counts less the faster it moves (colour trails luma on
-motion). The recent measurements (a ring buffer) are combined by robust
-(Huber) weighted least squares; the shift is applied once it is significant
-(at least `engage` px and four standard errors; released below half that),
-so frames without a siting error (lossless renders, JPEG, whose chroma is
-centred) keep their positions exactly.
+its surround in luma gives one measurement (`LumaPatches`): the centroid of
+its chroma weights minus the centroid of its luma on the same pixels, the
+surround's luma and the luma's scale fitted on those pixels (luma ~ a + b x
+chroma weight), so no surround level is assumed. The luma is first moved by
+the current estimate (and the measurement repeated until the step is under
+0.02 px): a centroid on a support cut off-centre from its mark is pulled
+towards the support's centre, so the measurement is exact only where luma
+and chroma coincide. Guards: a good linear fit, at least 20 grey levels of
+luma contrast and a luma mass like the chroma one; pixels with a channel
+clipped at 0 or 255 outside the mark's core (chroma bleeding onto a dark
+body) give no luma; marks whose partner touches them (touching dots,
+halves) count across the pair axis only (along it, the partner's rim leans
+on the luma); the component along a mark's motion counts less the faster it
+moves (colour trails luma on motion). The last 240 measurements are
+combined by Huber-weighted least squares; the shift is applied once it is
+at least `engage` (0.1) px, four standard errors and at most 1.5 px
+(released below half of `engage`), so frames without a siting error
+(lossless renders; JPEG, whose chroma is centred) keep their positions
+exactly. Cost: every frame until 60 measurements are held, then one frame
+in 16, at most 12 marks a frame.
 """
 
 from __future__ import annotations
@@ -66,6 +73,8 @@ class LumaPatches:
         side = pixels.shape[1]
         support = buffers.support[rows, :side]
         rr, cc = np.flatnonzero(support.any(axis=(0, 2))), np.flatnonzero(support.any(axis=(0, 1)))
+        if not rr.size:                 # no support at all: one pixel, which measures nothing
+            rr = cc = np.zeros(1, np.intp)
         (r0, r1), (c0, c1) = (rr[0], rr[-1] + 1), (cc[0], cc[-1] + 1)
         k, h, w = len(rows), r1 - r0, c1 - c0
         image = np.ascontiguousarray(pixels[rows, r0:r1, c0:c1]).reshape(k * h, w, 3)

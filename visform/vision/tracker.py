@@ -35,6 +35,11 @@ detections. Per frame:
    (grown by one pixel) by their colour's projection on the class direction,
    i.e. by how much of the pixel the bar covers; the centre is the midpoint of
    the two centroids and the heading the angle of the back-to-front vector.
+   Those weights see only the decoded chroma, which 4:2:0 video (H.264,
+   HEVC, MPEG-4) can carry displaced from luma by a constant siting offset
+   (+0.5 px across for a left-sited H.264 camera); the tracker measures it
+   from the marks with luma contrast and takes it off every centroid
+   (`visform.vision.chroma`; `chroma_shift`, zero until significant).
 4. **Partial markers**: a bar cut by the frame's edge is completed from its
    partner (the partner's weight image, shifted until its visible part has the
    measured centroid); a bar partly hidden by something in the scene (its area
