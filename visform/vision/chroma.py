@@ -21,10 +21,10 @@ chroma weight), so no surround level is assumed. The luma is first moved by
 the current estimate (and the measurement repeated until the step is under
 0.02 px): a centroid on a support cut off-centre from its mark is pulled
 towards the support's centre, so the measurement is exact only where luma
-and chroma coincide. Guards: a good linear fit, at least 20 grey levels of
-luma contrast and a luma mass like the chroma one; pixels with a channel
-clipped at 0 or 255 outside the mark's core (chroma bleeding onto a dark
-body) give no luma; marks whose partner touches them (touching dots,
+and chroma coincide. Guards: a linear fit of some quality (squared
+correlation 0.25: real footage gives 0.3-0.55), at least 20 grey levels of
+luma contrast; pixels with a channel clipped at 0 or 255 outside the mark's
+core (chroma bleeding onto a dark body) give no luma; marks whose partner touches them (touching dots,
 halves) count across the pair axis only (along it, the partner's rim leans
 on the luma); the component along a mark's motion counts less the faster it
 moves (colour trails luma on motion). The last 240 measurements are
@@ -46,9 +46,8 @@ from visform.vision.blobs import PatchBuffers
 
 Points = NDArray[np.float64]                # (m, 2) u, v px
 
-MIN_FIT = 0.8            # luma against chroma weight: correlation squared at least this
+MIN_FIT = 0.25           # luma against chroma weight: correlation^2 at least this (0.3-0.55 on real footage)
 MIN_CONTRAST = 20.0      # grey levels of luma between a mark and its surround, at least
-MASS_RATIO = 1.4         # luma mass within this factor of the chroma mass
 MAX_SHIFT = 1.5          # px: a larger estimate is no siting error (4:2:0 sites chroma within a pixel)
 CLIP_FRACTION = 0.5      # clipped pixels weighing less than this fraction of a mark pixel: no luma
 
@@ -98,9 +97,9 @@ class LumaPatches:
         """Luma centroids (k, 2) in the patches, the luma moved by `shift`
         (u, v) px (bilinear), and which of them are measurements: the mark
         differs from its surround in luma (fit correlation^2 >= MIN_FIT,
-        contrast >= MIN_CONTRAST grey levels, luma mass within MASS_RATIO of
-        the chroma mass). The surround's luma `a` and the luma per unit of
-        chroma weight `b` are fitted on the support (luma ~ a + b weight)."""
+        contrast >= MIN_CONTRAST grey levels). The surround's luma `a` and the
+        luma per unit of chroma weight `b` are fitted on the support (luma ~ a
+        + b weight; so the luma's mass, in chroma-weight units, is the chroma's)."""
         y = self.luma
         if shift.any():
             move = np.array([[1.0, 0.0, shift[0]], [0.0, 1.0, shift[1]]])
@@ -115,13 +114,10 @@ class LumaPatches:
             cww, cyw, cyy = n * self.sww - self.sw ** 2, n * syw - self.sw * sy, n * syy - sy * sy
             b = cyw / cww
             a = (sy - b * self.sw) / n
-            mass = (sy - a * n) / b                       # luma mass in chroma-weight units
-            centre = np.stack([(syu - a * self.su) / b, (syv - a * self.sv) / b], axis=1) / mass[:, None]
+            centre = np.stack([syu - a * self.su, syv - a * self.sv], axis=1) / (sy - a * n)[:, None]
             fit = cyw * cyw / (cww * cyy)
             contrast = np.abs(b) * self.sww / self.sw
-            ratio = mass / self.sw
-        good = ((fit >= MIN_FIT) & (contrast >= MIN_CONTRAST) & (ratio >= 1 / MASS_RATIO)
-                & (ratio <= MASS_RATIO) & np.isfinite(centre).all(axis=1))
+        good = (fit >= MIN_FIT) & (contrast >= MIN_CONTRAST) & np.isfinite(centre).all(axis=1)
         return centre, good
 
 
