@@ -239,7 +239,7 @@ class Tracker:
             turn = np.abs(rate[:, 2])
             margin = p.margin_px + float((np.hypot(rate[:, 0], rate[:, 1]) + half_spacing * turn).max())
             ok, b, mm = self._measure(frame, rows, targets, margin, g, self._log_tol,
-                                      pred[:, 2], self._turn_gate + 2 * turn)
+                                      pred[:, 2], self._turn_gate + 2 * turn, chroma=True)
             if self.roi is not None:
                 ok &= self._in_roi((b[:, 0] + b[:, 1]) / 2)
                 b[~ok] = np.nan
@@ -278,12 +278,14 @@ class Tracker:
     # -- stages -----------------------------------------------------------------------------
     def _measure(self, frame: Frame, robots: NDArray[np.intp] | slice, targets: Bars, margin: float,
                  geom: NDArray, log_tol: float, heading: Vector, turn_gate: float | Vector,
-                 learned: NDArray | None = None) -> tuple[Mask, Bars, NDArray]:
+                 learned: NDArray | None = None, chroma: bool = False) -> tuple[Mask, Bars, NDArray]:
         """Measure `robots` with full-resolution bar patches around `targets`
         (m, 2, 2), given their expected geometry (m, 4) (spacing, bar areas,
         extent), heading and gates: ok (m,), bars (m, 2, 2), geometry (m, 4).
         `learned`: their learned geometry, NaN where there is none, when it is
-        not `geom` (tracking: `geom` is, all of it known)."""
+        not `geom` (tracking: `geom` is, all of it known); `chroma`: measure
+        the chroma siting offset on these marks, if this frame samples it
+        (the tracked path; acquisition keeps its cost)."""
         p = self.params
         m = len(targets)
         side = min(math.ceil(float(geom[:, 3].max()) + 2 * margin) // 2 * 2 + 1, min(self.size) - 1)
@@ -366,7 +368,7 @@ class Tracker:
         spacing = np.hypot(fb[:, 0], fb[:, 1])
         ok &= ((np.abs(np.log(spacing / geom[:, 0])) <= log_tol)
                & (np.abs(wrap(np.arctan2(fb[:, 1], fb[:, 0]) - heading)) <= turn_gate))
-        if self.chroma.sampling:
+        if chroma and self.chroma.sampling:
             whole = ok if partial is None else ok & ~partial
             self._chroma_samples(buf, pixels, soft - origins, np.flatnonzero(np.repeat(whole, 2)),
                                  fb / spacing[:, None], self.rate[robots, :2])
