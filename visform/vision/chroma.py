@@ -33,7 +33,7 @@ at least `engage` (0.1) px, four standard errors and at most 1.5 px
 (released below half of `engage`), so frames without a siting error
 (lossless renders; JPEG, whose chroma is centred) keep their positions
 exactly. Cost: every frame until 60 measurements are held, then one frame
-in 16, at most 12 marks a frame.
+in 32 (about once a second), at most 12 marks a frame, on the tracked path.
 """
 
 from __future__ import annotations
@@ -133,7 +133,7 @@ class ChromaShift:
     in `every`: the siting is a property of the video, not of the frame), and
     `pick` which marks (at most `most` a frame)."""
 
-    def __init__(self, capacity: int = 240, warm: int = 60, every: int = 16, most: int = 12, engage: float = 0.1,
+    def __init__(self, capacity: int = 240, warm: int = 60, every: int = 32, most: int = 12, engage: float = 0.1,
                  motion_px: float = 1.5, huber: float = 1.5):
         self.capacity, self.warm, self.every, self.most = capacity, warm, every, most
         self.engage, self.motion_px, self.huber = engage, motion_px, huber
