@@ -35,6 +35,11 @@ detections. Per frame:
    (grown by one pixel) by their colour's projection on the class direction,
    i.e. by how much of the pixel the bar covers; the centre is the midpoint of
    the two centroids and the heading the angle of the back-to-front vector.
+   Those weights see only the decoded chroma, which 4:2:0 video (H.264,
+   HEVC, MPEG-4) can carry displaced from luma by a constant siting offset
+   (+0.5 px across for a left-sited H.264 camera); the tracker measures it
+   from the marks with luma contrast and takes it off every centroid
+   (`visform.vision.chroma`; `chroma_shift`, zero until significant).
 4. **Partial markers**: a bar cut by the frame's edge is completed from its
    partner (the partner's weight image, shifted until its visible part has the
    measured centroid); a bar partly hidden by something in the scene (its area
@@ -69,6 +74,7 @@ from numpy.typing import NDArray
 from visform.common.angles import wrap_angle as wrap
 from visform.common.specs import MarkerGeometry
 from visform.vision import blobs as bl
+from visform.vision.chroma import ChromaShift, LumaPatches
 from visform.vision.colours import CLUTTER, ColourClasses, MarkerColours, classify
 
 Frame = NDArray[np.uint8]       # (H, W, 3) BGR
@@ -122,6 +128,7 @@ class TrackerParams:
     mark_area_tol: float = 1.8        # front / back area within the model's ratio x/÷ this
     round_axis: float = 2.5           # a disc's larger second moment at most this multiple of the smaller
     clutter_fraction: float = 0.3     # other coloured pixels around a pair, at most this fraction of its area
+    chroma_siting: bool = True        # measure the video's chroma siting offset and take it off the centroids
 
 
 class Tracker:
@@ -191,6 +198,15 @@ class Tracker:
         self._log_tol, self._turn_gate = np.log1p(params.spacing_tol), np.radians(params.turn_gate_deg)
         self._short = max(params.whole_fraction, params.hidden_fraction)   # bar area fractions worth a look
         self._buffers: dict[tuple[int, int], bl.PatchBuffers] = {}           # by patch count and size
+        self.chroma = ChromaShift()              # the video's chroma siting offset (see visform.vision.chroma)
+        self.chroma.sampling = params.chroma_siting
+        self._touching = marker.touching
+
+    @property
+    def chroma_shift(self) -> NDArray[np.float64]:
+        """The chroma siting offset (u, v) px taken off every mark centroid
+        (zero until measured significantly; see `visform.vision.chroma`)."""
+        return self.chroma.shift
 
     # -- per frame --------------------------------------------------------------------------
     def update(self, frame: Frame) -> Detections:
@@ -199,6 +215,8 @@ class Tracker:
             raise ValueError(f"expected a {self.size[0]}x{self.size[1]} BGR uint8 frame, "
                              f"got shape {frame.shape} {frame.dtype}")
         p = self.params
+        if p.chroma_siting:
+            self.chroma.next_frame()
         # robots seen last frame, with a learned marker geometry (a marker first seen
         # partly hidden or cut by the edge has none yet: it is searched for again)
         ready = self.tracked & np.isfinite(self.geom).all(axis=1)
@@ -221,7 +239,7 @@ class Tracker:
             turn = np.abs(rate[:, 2])
             margin = p.margin_px + float((np.hypot(rate[:, 0], rate[:, 1]) + half_spacing * turn).max())
             ok, b, mm = self._measure(frame, rows, targets, margin, g, self._log_tol,
-                                      pred[:, 2], self._turn_gate + 2 * turn)
+                                      pred[:, 2], self._turn_gate + 2 * turn, chroma=True)
             if self.roi is not None:
                 ok &= self._in_roi((b[:, 0] + b[:, 1]) / 2)
                 b[~ok] = np.nan
@@ -260,12 +278,14 @@ class Tracker:
     # -- stages -----------------------------------------------------------------------------
     def _measure(self, frame: Frame, robots: NDArray[np.intp] | slice, targets: Bars, margin: float,
                  geom: NDArray, log_tol: float, heading: Vector, turn_gate: float | Vector,
-                 learned: NDArray | None = None) -> tuple[Mask, Bars, NDArray]:
+                 learned: NDArray | None = None, chroma: bool = False) -> tuple[Mask, Bars, NDArray]:
         """Measure `robots` with full-resolution bar patches around `targets`
         (m, 2, 2), given their expected geometry (m, 4) (spacing, bar areas,
         extent), heading and gates: ok (m,), bars (m, 2, 2), geometry (m, 4).
         `learned`: their learned geometry, NaN where there is none, when it is
-        not `geom` (tracking: `geom` is, all of it known)."""
+        not `geom` (tracking: `geom` is, all of it known); `chroma`: measure
+        the chroma siting offset on these marks, if this frame samples it
+        (the tracked path; acquisition keeps its cost)."""
         p = self.params
         m = len(targets)
         side = min(math.ceil(float(geom[:, 3].max()) + 2 * margin) // 2 * 2 + 1, min(self.size) - 1)
@@ -348,12 +368,30 @@ class Tracker:
         spacing = np.hypot(fb[:, 0], fb[:, 1])
         ok &= ((np.abs(np.log(spacing / geom[:, 0])) <= log_tol)
                & (np.abs(wrap(np.arctan2(fb[:, 1], fb[:, 0]) - heading)) <= turn_gate))
+        if chroma and self.chroma.sampling:
+            whole = ok if partial is None else ok & ~partial
+            self._chroma_samples(buf, pixels, soft - origins, np.flatnonzero(np.repeat(whole, 2)),
+                                 fb / spacing[:, None], self.rate[robots, :2])
+        if self.chroma.engaged:
+            bars -= self.chroma.shift
         if np.count_nonzero(ok) < m:
             bars[~ok] = np.nan
         geometry = np.concatenate([spacing[:, None], area, extent.reshape(m, 2).max(axis=1)[:, None]], axis=1)
         if partial is not None:
             geometry[partial] = np.nan       # nothing to learn from a partly seen marker
         return ok, bars, geometry
+
+    def _chroma_samples(self, buf: bl.PatchBuffers, pixels: NDArray[np.uint8], soft: Points,
+                        marks: NDArray[np.intp], axis: Points, motion: Points) -> None:
+        """Measure the chroma siting offset on `marks` (indices of the 2m
+        patches `pixels` in `buf`: whole marks of valid pairs), their chroma centroids
+        `soft` (2m, 2) in patch coordinates; `axis` (m, 2) the pairs'
+        back-to-front unit vectors, `motion` (m, 2) px per frame."""
+        if len(marks):
+            marks = marks[self.chroma.pick(len(marks))]
+            r = marks // 2
+            across = np.column_stack([-axis[r, 1], axis[r, 0]]) if self._touching else None
+            self.chroma.observe(soft[marks], LumaPatches(buf, pixels, marks), across, motion[r])
 
     def _patch_buffers(self, count: int, side: int) -> bl.PatchBuffers:
         """The buffers of `count` patches of `side` px (a few sizes kept)."""
