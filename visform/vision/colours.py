@@ -5,11 +5,26 @@ chromaticity ``c / (R + G + B)`` (unchanged by brightness, so robust to lighting
 ramps, vignetting and exposure changes), it is nearer to class k's centre than to
 every other class and to the grey point, within `radius`, and its brightest
 channel reaches `min_value` (dark body, shadows and grey floor are class 0).
+A pale class (its centre within `radius` of grey, so that the grey point would
+take most of its disc) also reaches pixels paler than its centre along its own
+hue: a pixel whose chromaticity offset from grey points within `hue_deg` of the
+class's offset, and is at least `pale` times as long (and PALE_FLOOR), belongs
+to it unless it is nearer another class or a background colour -- so a pale
+yellow or light cyan mark, read paler still at the field's edge, is told
+from white and grey by its direction, not by its saturation alone, while
+white lines and grey poles (offsets below PALE_FLOOR) stay no class.
 The rule is evaluated once per quantised colour into a lookup table (5 bits per
 channel: 32 KB, cache-resident; RoboCup's SSL-Vision uses the same scheme), so
 classifying a pixel is one table read whatever the number of classes; the read
 goes through the pixel's BGR565 code (one OpenCV conversion), which names the
 same cell.
+
+Light whose colour changes across the field (warmer on one side, whiter and
+dimmer at an edge) shifts every chromaticity there; :func:`estimate_light`
+measures that shift on the floor (a smooth, robust fit of the floor's colour
+over the frame, relative to its mean) and :class:`LightField` divides it out of
+the pixels before their lookup, so one table serves the whole field and the
+table is never rebuilt.
 """
 
 from __future__ import annotations
@@ -33,6 +48,7 @@ BITS = 5
 CLUTTER = 255                  # lookup value of bright colours of no class (see ColourClasses.lut)
 CLUTTER_CHROMA = 0.08          # ... farther than this from grey and the background in chromaticity
 CLUTTER_VALUE = 60             # ... brightest channel at least this and twice min_value
+PALE_FLOOR = 0.03             # a pale reach never comes nearer grey than this (white lines, poles)
 _SHIFT = 8 - BITS
 
 
@@ -87,7 +103,9 @@ class ColourClasses:
     colours learned by calibration), a chromaticity `radius` and a `min_value`;
     `nominal` names the marker colour each class stands for (default: `rgb`);
     `background` colours (e.g. the floor under the rig's light, learned by
-    calibration) compete as "no class", like the grey point.
+    calibration) compete as "no class", like the grey point. Each class also
+    reaches pixels paler than its centre (see the module docstring): offsets
+    from grey within `hue_deg` of its own and at least `pale` times as long.
 
     In a calibration file (`visform calibrate colours` writes it)::
 
@@ -97,6 +115,8 @@ class ColourClasses:
         background = [[170, 150, 120]]              # optional
         radius = 0.16
         min_value = 60
+        hue_deg = 20.0                              # optional: the pale reach's hue tolerance
+        pale = 0.35                                 # optional: ... and its least saturation, a fraction
 
         [colours.fit]      # optional, informational (how the classes were fitted)
     """
@@ -106,6 +126,8 @@ class ColourClasses:
     min_value: int = 60
     nominal: tuple[RGB, ...] | None = None
     background: tuple[RGB, ...] = ()
+    hue_deg: float = 20.0
+    pale: float = 0.35
 
     @classmethod
     def from_table(cls, t: Table) -> "ColourClasses":
@@ -126,7 +148,9 @@ class ColourClasses:
         if t.has("fit"):
             t.table("fit")          # informational: not read
         spec = cls(rgb, t.float("radius", 0.16, positive=True, high=1.0),
-                   t.int("min_value", 60, low=0, high=255), nominal, background)
+                   t.int("min_value", 60, low=0, high=255), nominal, background,
+                   t.float("hue_deg", 20.0, nonnegative=True, high=90.0),
+                   t.float("pale", 0.35, positive=True, high=1.0))
         t.done()
         return spec
 
@@ -139,6 +163,8 @@ class ColourClasses:
             table["background"] = [list(c) for c in self.background]
         table["radius"] = float(self.radius)
         table["min_value"] = int(self.min_value)
+        table["hue_deg"] = float(self.hue_deg)
+        table["pale"] = float(self.pale)
         return table
 
     @classmethod
@@ -176,12 +202,44 @@ class ColourClasses:
         nearest = d.argmin(axis=1)
         ok = ((nearest < len(self.rgb)) & (d[np.arange(len(d)), nearest] <= self.radius)
               & (cells.max(axis=1) >= self.min_value))
+        pale, hue = self._pale_reach(chroma, d, nearest)
+        pale &= cells.max(axis=1) >= self.min_value
+        nearest = np.where(pale, hue, nearest)
+        ok |= pale
         table = np.where(ok, nearest + 1, 0).astype(np.uint8)
         if clutter:
             bright = cells.max(axis=1) >= max(2 * self.min_value, CLUTTER_VALUE)   # not dark noise
             plain = d[:, len(self.rgb):].min(axis=1) <= CLUTTER_CHROMA      # near grey or the background
             table[~ok & bright & ~plain] = CLUTTER
         return table
+
+    def _pale_reach(self, chroma: NDArray, d: NDArray,
+                    nearest: NDArray[np.intp]) -> tuple[NDArray[np.bool_], NDArray[np.intp]]:
+        """Which cells (m,) of chromaticity `chroma` the pale reach gives to a
+        class, and that class (0-based) for each: cells nearest grey (`nearest`,
+        of the distances `d` (m, K + 1 + backgrounds) to the class centres, grey
+        and the backgrounds) whose offset from grey lies within hue_deg of a
+        pale class's offset (a class within `radius` of grey, which the grey
+        point would cut to less than half its disc), at least pale x and at
+        most 1 + radius / its length long, and nearer that class than every
+        other class and background."""
+        k = len(self.rgb)
+        offsets = chroma - 1.0 / 3.0
+        own = chromaticity(np.array(self.rgb, float)) - 1.0 / 3.0                  # (K, 3)
+        length = np.linalg.norm(own, axis=1)
+        sat = np.linalg.norm(offsets, axis=1)
+        cos = (offsets @ own.T) / np.maximum(sat[:, None] * length[None], 1e-12)      # (m, K)
+        best = cos.argmax(axis=1)                                                  # the class of nearest hue
+        rows = np.arange(len(chroma))
+        reach = ((cos[rows, best] >= np.cos(np.radians(self.hue_deg)))
+                 & (length[best] < self.radius)
+                 & (sat >= np.maximum(self.pale * length[best], PALE_FLOOR))
+                 & (sat <= length[best] + self.radius))
+        # nearer that class than any other class or background: only grey may be nearer
+        others = d.copy()
+        others[rows, best] = np.inf
+        others[:, k] = np.inf
+        return reach & (nearest == k) & (d[rows, best] < others.min(axis=1)), best
 
     def directions(self) -> NDArray[np.float64]:
         """(K + 1, 3) unit BGR directions, one per class number (row 0 unused): the
