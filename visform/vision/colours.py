@@ -293,3 +293,101 @@ def classify(pixels: Image, lut: Lut) -> NDArray[np.uint8]:
     code = cv2.cvtColor(image, cv2.COLOR_BGR2BGR565).view(np.uint16)
     # every code names a cell of the 2^16 table: "wrap" changes nothing, but reads faster than "raise"
     return _lut565(lut).take(code, mode="wrap").reshape(pixels.shape[:-1])
+
+
+LIGHT_BLOCKS = (32, 18)    # the frame averaged into this many blocks (across, down) to measure the floor
+LIGHT_DARK = 20.0          # blocks whose brightest channel is below this say nothing of the light's colour
+LIGHT_LEVELS = 0.7         # the floor's blocks: log brightness within this of the median block's
+LIGHT_EVEN = 0.02          # a correction below this (|log gain|) everywhere: the light is even, none applied
+LIGHT_MAX = 0.3            # corrections are clipped to this |log gain| per channel
+_TERMS = 6                 # the fit: 1, x, y, x^2, xy, y^2 over the frame
+
+
+@dataclass(frozen=True, eq=False)
+class LightField:
+    """The light's colour across a frame relative to its mean, as a smooth
+    per-channel gain: `coef` (6, 3) quadratic-surface coefficients of the log
+    BGR gain that takes a pixel's colour to the one it would have under the
+    frame's mean light (the three channels' logs sum to 0: brightness is left
+    alone, only the chromaticity is corrected) over a `size` (w, h) frame."""
+
+    coef: NDArray[np.float64]
+    size: tuple[int, int]
+
+    def log_gain(self, uv: NDArray) -> NDArray[np.float64]:
+        """(m, 3) log BGR gains at pixel positions `uv` (m, 2)."""
+        return np.clip(_terms(np.asarray(uv, float), self.size) @ self.coef, -LIGHT_MAX, LIGHT_MAX)
+
+    def correct_patches(self, patches: Image, centres: NDArray) -> Image:
+        """`patches` (b, h, w, 3) corrected by the gain at their `centres` (b, 2)
+        (a patch is small: the light is even over it)."""
+        gain = np.exp(self.log_gain(centres)).astype(np.float32)
+        out = patches * gain[:, None, None, :]
+        return np.minimum(out, 255.0, out=out).astype(np.uint8)
+
+    def correct(self, image: Image, stride: int) -> Image:
+        """A whole frame, or one decimated by `stride` (its pixel (i, j) is the
+        frame's (i s, j s)), corrected pixel by pixel (one OpenCV multiply by a
+        fixed-point gain image kept per size)."""
+        return cv2.multiply(image, _gain_image(self, image.shape[1], image.shape[0], stride), scale=1.0 / 128)
+
+
+@functools.lru_cache(maxsize=8)
+def _gain_image(light: LightField, w: int, h: int, stride: int) -> Image:
+    u, v = np.meshgrid(np.arange(w, dtype=float) * stride, np.arange(h, dtype=float) * stride)
+    g = np.exp(light.log_gain(np.column_stack([u.ravel(), v.ravel()])))
+    return np.clip(np.rint(g * 128), 0, 255).astype(np.uint8).reshape(h, w, 3)
+
+
+def _terms(uv: NDArray, size: tuple[int, int]) -> NDArray[np.float64]:
+    x = uv[:, 0] / max(size[0] - 1, 1) - 0.5
+    y = uv[:, 1] / max(size[1] - 1, 1) - 0.5
+    return np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+
+
+def estimate_light(frame: Image) -> LightField | None:
+    """The light's colour across `frame` (BGR), measured on the floor: the frame
+    averaged into LIGHT_BLOCKS blocks, those of the commonest surface (bright
+    enough, within a factor 2 of the median block's brightness) kept, each
+    block's colour as log chromaticity (log BGR minus their mean), a quadratic surface fitted to it per channel by
+    least squares, twice dropping blocks more than 3 robust deviations off (robots,
+    lines, balls, clutter). The correction divides the surface out relative to
+    its mean over the frame. None when the light is even (no correction reaches
+    LIGHT_EVEN), when under a third of the blocks are bright enough to tell, or
+    when the surface explains the floor poorly (a patterned floor, not the light:
+    the inliers' spread exceeds a third of the surface's range)."""
+    h, w = frame.shape[:2]
+    bw, bh = LIGHT_BLOCKS
+    blocks = cv2.resize(frame, (bw, bh), interpolation=cv2.INTER_AREA).reshape(-1, 3).astype(float)
+    v, u = np.divmod(np.arange(bw * bh), bw)
+    uv = np.column_stack([(u + 0.5) * w / bw - 0.5, (v + 0.5) * h / bh - 0.5])
+    logs = np.log(np.maximum(blocks, 1.0))
+    level = logs.mean(axis=1)
+    use = blocks.max(axis=1) >= LIGHT_DARK
+    if np.count_nonzero(use) < len(use) / 3:
+        return None
+    use &= np.abs(level - np.median(level[use])) <= LIGHT_LEVELS     # the floor: the commonest surface
+    if np.count_nonzero(use) < len(use) / 3:
+        return None
+    chroma = logs - level[:, None]
+    terms = _terms(uv, (w, h))
+    for _ in range(3):
+        coef = np.linalg.lstsq(terms[use], chroma[use], rcond=None)[0]
+        resid = np.abs(chroma - terms @ coef).max(axis=1)
+        spread = 1.4826 * float(np.median(resid[use])) + 1e-3
+        keep = use & (resid <= 3.0 * spread)
+        if np.count_nonzero(keep) < _TERMS * 3:
+            return None
+        use = keep
+    coef = np.linalg.lstsq(terms[use], chroma[use], rcond=None)[0]
+    full = terms @ coef
+    mean = full.mean(axis=0)
+    coef = -coef
+    coef[0] += mean                                     # the gain is 1 at the frame's mean light
+    correction = full - mean
+    size = float(np.abs(correction).max())
+    spread = 1.4826 * float(np.median(np.abs(chroma - full).max(axis=1)[use]))
+    span = float((correction.max(axis=0) - correction.min(axis=0)).max())
+    if size < LIGHT_EVEN or spread > span / 3:
+        return None
+    return LightField(coef, (w, h))

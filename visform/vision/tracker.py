@@ -69,7 +69,7 @@ from numpy.typing import NDArray
 from visform.common.angles import wrap_angle as wrap
 from visform.common.specs import MarkerGeometry
 from visform.vision import blobs as bl
-from visform.vision.colours import CLUTTER, ColourClasses, MarkerColours, classify
+from visform.vision.colours import CLUTTER, ColourClasses, LightField, MarkerColours, classify, estimate_light
 
 Frame = NDArray[np.uint8]       # (H, W, 3) BGR
 Points = NDArray[np.float64]    # (n, 2) u, v px
@@ -122,6 +122,7 @@ class TrackerParams:
     mark_area_tol: float = 1.8        # front / back area within the model's ratio x/÷ this
     round_axis: float = 2.5           # a disc's larger second moment at most this multiple of the smaller
     clutter_fraction: float = 0.3     # other coloured pixels around a pair, at most this fraction of its area
+    light_every: int = 30             # frames between measurements of the light across the floor (0: never)
 
 
 class Tracker:
@@ -191,6 +192,8 @@ class Tracker:
         self._log_tol, self._turn_gate = np.log1p(params.spacing_tol), np.radians(params.turn_gate_deg)
         self._short = max(params.whole_fraction, params.hidden_fraction)   # bar area fractions worth a look
         self._buffers: dict[tuple[int, int], bl.PatchBuffers] = {}           # by patch count and size
+        self.light: LightField | None = None     # the light's colour across the floor, when uneven
+        self._frames, self._light_at = 0, -params.light_every                # frame count, last measured
 
     # -- per frame --------------------------------------------------------------------------
     def update(self, frame: Frame) -> Detections:
@@ -199,6 +202,7 @@ class Tracker:
             raise ValueError(f"expected a {self.size[0]}x{self.size[1]} BGR uint8 frame, "
                              f"got shape {frame.shape} {frame.dtype}")
         p = self.params
+        self._frames += 1
         # robots seen last frame, with a learned marker geometry (a marker first seen
         # partly hidden or cut by the edge has none yet: it is searched for again)
         ready = self.tracked & np.isfinite(self.geom).all(axis=1)
@@ -274,7 +278,7 @@ class Tracker:
         origins = bl.patch_origins(flat, side, self.size)
         pixels = bl.gather(frame, origins, side)
         cls = self.cls[robots].ravel()
-        classes = classify(pixels, self.lut)
+        classes = classify(pixels if self.light is None else self.light.correct_patches(pixels, flat), self.lut)
         np.equal(classes, cls[:, None, None], out=buf.patch_masks)
         found = bl.label(buf.mosaic, side)
         a = geom[:, 1:3].ravel()
@@ -384,6 +388,8 @@ class Tracker:
         The frame is decimated by a third of the learned bar width; before
         anything is learned, by 2 and, if that finds nothing, not at all."""
         p = self.params
+        if p.light_every and self._frames - self._light_at >= p.light_every:
+            self.light, self._light_at = estimate_light(frame), self._frames
         known = np.isfinite(self.geom).all(axis=1)
         if known.any() or self.expected is not None:
             g = self.geom[known] if known.any() else self.expected[None]
@@ -410,8 +416,8 @@ class Tracker:
         spaced `ratio` x sqrt(mark area) apart, or `spacing` px when given."""
         p = self.params
         h, w = frame.shape[0] // s, frame.shape[1] // s       # frame[::s, ::s], without a strided read
-        small = classify(frame if s == 1 else cv2.resize(frame[:h * s, :w * s], (w, h),
-                                                         interpolation=cv2.INTER_NEAREST), self.lut)
+        small = frame if s == 1 else cv2.resize(frame[:h * s, :w * s], (w, h), interpolation=cv2.INTER_NEAREST)
+        small = classify(small if self.light is None else self.light.correct(small, s), self.lut)
         if self.roi is not None:
             small *= self._roi_at(s)
         classes = np.unique(self.cls[lost])
@@ -504,7 +510,10 @@ class Tracker:
         side = int(min(np.ceil(np.max(half) * 2 * np.sqrt(2)) // 2 * 2 + 3, min(self.size) - 1))
         mid = (ci + cj) / 2
         origins = bl.patch_origins(mid, side, self.size)
-        cls = bl.spaced(classify(bl.gather(frame, origins, side), self.lut))   # (q, side + 1, side)
+        pixels = bl.gather(frame, origins, side)
+        if self.light is not None:
+            pixels = self.light.correct_patches(pixels, mid)
+        cls = bl.spaced(classify(pixels, self.lut))   # (q, side + 1, side)
         marks = ((cls != 0) & (cls != CLUTTER)).view(np.uint8)
         rim = cv2.dilate(marks.reshape(-1, side), _RIM).reshape(cls.shape)
         along = (d / spacing[:, None])[:, None, :]
