@@ -5,14 +5,15 @@ chromaticity ``c / (R + G + B)`` (unchanged by brightness, so robust to lighting
 ramps, vignetting and exposure changes), it is nearer to class k's centre than to
 every other class and to the grey point, within `radius`, and its brightest
 channel reaches `min_value` (dark body, shadows and grey floor are class 0).
-A pale class (its centre within `radius` of grey, so that the grey point would
-take most of its disc) also reaches pixels paler than its centre along its own
-hue: a pixel whose chromaticity offset from grey points within `hue_deg` of the
-class's offset, and is at least `pale` times as long (and PALE_FLOOR), belongs
-to it unless it is nearer another class or a background colour -- so a pale
-yellow or light cyan mark, read paler still at the field's edge, is told
-from white and grey by its direction, not by its saturation alone, while
-white lines and grey poles (offsets below PALE_FLOOR) stay no class.
+A pale class (its centre within `radius` of grey: a disc of that radius would
+hold grey itself and half the hues) is a cone instead: a pixel whose
+chromaticity offset from grey points within `hue_deg` of the class's offset,
+is at least `pale` times as long (and PALE_FLOOR) and at most its length plus
+`radius`, belongs to it unless it is nearer another class or a background
+colour -- so a pale yellow or light cyan mark, read paler still at the field's
+edge, is told from white and grey by its direction, not by its saturation
+alone, while white lines and grey poles (offsets below PALE_FLOOR) and
+tinted things of other hues (a brown pole beside pale yellow) stay no class.
 The rule is evaluated once per quantised colour into a lookup table (5 bits per
 channel: 32 KB, cache-resident; RoboCup's SSL-Vision uses the same scheme), so
 classifying a pixel is one table read whatever the number of classes; the read
@@ -103,9 +104,10 @@ class ColourClasses:
     colours learned by calibration), a chromaticity `radius` and a `min_value`;
     `nominal` names the marker colour each class stands for (default: `rgb`);
     `background` colours (e.g. the floor under the rig's light, learned by
-    calibration) compete as "no class", like the grey point. Each class also
-    reaches pixels paler than its centre (see the module docstring): offsets
-    from grey within `hue_deg` of its own and at least `pale` times as long.
+    calibration) compete as "no class", like the grey point. A pale class
+    (within `radius` of grey) is a cone of hues instead (see the module
+    docstring): offsets from grey within `hue_deg` of its own, at least `pale`
+    times as long.
 
     In a calibration file (`visform calibrate colours` writes it)::
 
@@ -115,7 +117,7 @@ class ColourClasses:
         background = [[170, 150, 120]]              # optional
         radius = 0.16
         min_value = 60
-        hue_deg = 20.0                              # optional: the pale reach's hue tolerance
+        hue_deg = 20.0                              # optional: a pale class's hue tolerance, degrees
         pale = 0.35                                 # optional: ... and its least saturation, a fraction
 
         [colours.fit]      # optional, informational (how the classes were fitted)
@@ -200,12 +202,12 @@ class ColourClasses:
                              chromaticity(np.array(self.background, float).reshape(-1, 3))])
         d = np.linalg.norm(chroma[:, None, :] - centres[None, :, :], axis=2)   # (cells, K+1)
         nearest = d.argmin(axis=1)
-        ok = ((nearest < len(self.rgb)) & (d[np.arange(len(d)), nearest] <= self.radius)
-              & (cells.max(axis=1) >= self.min_value))
-        pale, hue = self._pale_reach(chroma, d, nearest)
-        pale &= cells.max(axis=1) >= self.min_value
+        k = len(self.rgb)
+        saturated = np.append(~self._pale_classes(), np.zeros(d.shape[1] - k, bool))   # by centre
+        ok = saturated[nearest] & (d[np.arange(len(d)), nearest] <= self.radius)
+        pale, hue = self._pale_cone(chroma, d)
         nearest = np.where(pale, hue, nearest)
-        ok |= pale
+        ok = (ok | pale) & (cells.max(axis=1) >= self.min_value)
         table = np.where(ok, nearest + 1, 0).astype(np.uint8)
         if clutter:
             bright = cells.max(axis=1) >= max(2 * self.min_value, CLUTTER_VALUE)   # not dark noise
@@ -213,33 +215,35 @@ class ColourClasses:
             table[~ok & bright & ~plain] = CLUTTER
         return table
 
-    def _pale_reach(self, chroma: NDArray, d: NDArray,
-                    nearest: NDArray[np.intp]) -> tuple[NDArray[np.bool_], NDArray[np.intp]]:
-        """Which cells (m,) of chromaticity `chroma` the pale reach gives to a
-        class, and that class (0-based) for each: cells nearest grey (`nearest`,
-        of the distances `d` (m, K + 1 + backgrounds) to the class centres, grey
-        and the backgrounds) whose offset from grey lies within hue_deg of a
-        pale class's offset (a class within `radius` of grey, which the grey
-        point would cut to less than half its disc), at least pale x and at
-        most 1 + radius / its length long, and nearer that class than every
-        other class and background."""
+    def _pale_classes(self) -> NDArray[np.bool_]:
+        """(K,) which classes are pale: their centre within `radius` of grey."""
+        own = chromaticity(np.array(self.rgb, float)) - 1.0 / 3.0
+        return np.linalg.norm(own, axis=1) < self.radius
+
+    def _pale_cone(self, chroma: NDArray, d: NDArray) -> tuple[NDArray[np.bool_], NDArray[np.intp]]:
+        """Which cells (m,) of chromaticity `chroma` belong to a pale class, and
+        that class (0-based) for each: the cell's offset from grey lies within
+        hue_deg of the class's offset, is at least pale x (and PALE_FLOOR) and at
+        most its length + radius long, and the cell is nearer that class than
+        every other class and background (`d`: (m, K + 1 + backgrounds)
+        distances to the class centres, grey and the backgrounds)."""
         k = len(self.rgb)
         offsets = chroma - 1.0 / 3.0
         own = chromaticity(np.array(self.rgb, float)) - 1.0 / 3.0                  # (K, 3)
         length = np.linalg.norm(own, axis=1)
         sat = np.linalg.norm(offsets, axis=1)
         cos = (offsets @ own.T) / np.maximum(sat[:, None] * length[None], 1e-12)      # (m, K)
-        best = cos.argmax(axis=1)                                                  # the class of nearest hue
+        cos[:, ~self._pale_classes()] = -np.inf
+        best = cos.argmax(axis=1)                                                  # the pale class of nearest hue
         rows = np.arange(len(chroma))
-        reach = ((cos[rows, best] >= np.cos(np.radians(self.hue_deg)))
-                 & (length[best] < self.radius)
-                 & (sat >= np.maximum(self.pale * length[best], PALE_FLOOR))
-                 & (sat <= length[best] + self.radius))
-        # nearer that class than any other class or background: only grey may be nearer
         others = d.copy()
         others[rows, best] = np.inf
-        others[:, k] = np.inf
-        return reach & (nearest == k) & (d[rows, best] < others.min(axis=1)), best
+        others[:, k] = np.inf                                                      # grey does not compete
+        cone = ((cos[rows, best] >= np.cos(np.radians(self.hue_deg)))
+                & (sat >= np.maximum(self.pale * length[best], PALE_FLOOR))
+                & (sat <= length[best] + self.radius)
+                & (d[rows, best] < others.min(axis=1)))
+        return cone, best
 
     def directions(self) -> NDArray[np.float64]:
         """(K + 1, 3) unit BGR directions, one per class number (row 0 unused): the

@@ -122,6 +122,8 @@ class TrackerParams:
     mark_area_tol: float = 1.8        # front / back area within the model's ratio x/÷ this
     round_axis: float = 2.5           # a disc's larger second moment at most this multiple of the smaller
     clutter_fraction: float = 0.3     # other coloured pixels around a pair, at most this fraction of its area
+    thin_width: float = 0.6           # ... not counting long thin things (a pole, a line, a cable): at most this
+    thin_length: float = 3.0          # fraction of the marks' narrower side wide and this many widths long
     light_every: int = 30             # frames between measurements of the light across the floor (0: never)
 
 
@@ -157,6 +159,8 @@ class Tracker:
         self._round = f.disc
         self._rebuild = not f.disc and f.across > f.along      # a partly hidden mark rebuilt from its partner
         self._footprint = max(marker.footprint) / marker.mark_spacing   # the marks' longer extent / spacing
+        narrow = min(2 * m.radius if m.disc else min(m.along, m.across) for m in marker.marks)
+        self._thin = params.thin_width * narrow / marker.mark_spacing    # a thin thing's widest / spacing
         # image angles grow clockwise on the screen (v points down): forward is
         # back-to-front minus the model's counterclockwise offset, unless mirrored
         self.image_offset = float(np.radians(marker.heading_offset)) * (1.0 if mirrored else -1.0)
@@ -503,7 +507,11 @@ class Tracker:
         robot's top: another design's third patch lies in it), sampled on a
         grid, the pixels of other classes or CLUTTER, except within two pixels
         of a class pixel (a mark's blurred rim, mixed with the body, is
-        CLUTTER too), cover at most clutter_fraction of the pair's own."""
+        CLUTTER too) and except long thin things (a pole, a line, a cable, an
+        arm's edge touching the tag: connected parts of those pixels at most
+        thin_width of the marks' narrower side wide and thin_length widths
+        long, by their second moments), cover at most clutter_fraction of the
+        pair's own. Another robot's tag is compact, and counts."""
         d = ci - cj
         spacing = np.hypot(d[:, 0], d[:, 1])
         half = spacing * (self._footprint * 0.6) + 1.0
@@ -516,6 +524,15 @@ class Tracker:
         cls = bl.spaced(classify(pixels, self.lut))   # (q, side + 1, side)
         marks = ((cls != 0) & (cls != CLUTTER)).view(np.uint8)
         rim = cv2.dilate(marks.reshape(-1, side), _RIM).reshape(cls.shape)
+        other = ((cls != 0) & (cls != ki[:, None, None]) & (cls != kj[:, None, None])
+                 & ((cls != CLUTTER) | (rim == 0)))
+        parts = bl.label(other.view(np.uint8).reshape(-1, side), side)
+        thin = np.zeros(len(parts.area) + 1, bool)      # by label (0: no part)
+        if len(parts.area):
+            ev = _eigen(bl.second_moments(parts))
+            width = np.sqrt(12.0 * ev[:, 1])            # a strip's width and length from its moments
+            thin[1:] = ((width <= self._thin * spacing[parts.patch])
+                        & (np.sqrt(12.0 * ev[:, 0]) >= self.params.thin_length * np.maximum(width, 1.0)))
         along = (d / spacing[:, None])[:, None, :]
         across = np.concatenate([-along[..., 1:], along[..., :1]], axis=-1)
         pts = (mid - origins)[:, None, :] + (along * _GRID[:, :1] + across * _GRID[:, 1:]) * half[:, None, None]
@@ -523,8 +540,9 @@ class Tracker:
         row = np.arange(len(ci))[:, None]
         c = cls[row, q[..., 1], q[..., 0]]
         own = (c == ki[:, None]) | (c == kj[:, None])
-        other = (c != 0) & ~own & ((c != CLUTTER) | (rim[row, q[..., 1], q[..., 0]] == 0))
-        return other.sum(axis=1) <= self.params.clutter_fraction * own.sum(axis=1)
+        labels = parts.labels.reshape(cls.shape)[row, q[..., 1], q[..., 0]]
+        clutter = other[row, q[..., 1], q[..., 0]] & ~thin[labels]
+        return clutter.sum(axis=1) <= self.params.clutter_fraction * own.sum(axis=1)
 
     def _learn(self, found: Mask, uv: Points, heading: Vector, meas: NDArray, known: bool) -> None:
         """Motion and the learned marker geometry from this frame (`known`: every
