@@ -84,3 +84,12 @@ def test_from_robots_and_learned_classes():
 def test_robot_list_validation(value, message):
     with pytest.raises(InputError, match=message):
         robots_from_json(value, "m.json: robots")
+
+
+def test_pale_class_keys_round_trip_and_old_tables_load():
+    old = ColourClasses.from_table(Table({"classes": [[245, 238, 165]], "radius": 0.16}, "cal.toml: colours"))
+    assert (old.hue_deg, old.pale) == (20.0, 0.35)          # the defaults
+    cc = ColourClasses(((245, 238, 165), RED), hue_deg=12.5, pale=0.5)
+    assert ColourClasses.from_table(Table(cc.to_table(), "cal.toml: colours")) == cc
+    with pytest.raises(InputError, match=r"cal\.toml: colours\.pale"):
+        ColourClasses.from_table(Table({"classes": [[1, 2, 3]], "pale": 0.0}, "cal.toml: colours"))

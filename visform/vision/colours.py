@@ -351,9 +351,10 @@ def _terms(uv: NDArray, size: tuple[int, int]) -> NDArray[np.float64]:
 
 def estimate_light(frame: Image) -> LightField | None:
     """The light's colour across `frame` (BGR), measured on the floor: the frame
-    averaged into LIGHT_BLOCKS blocks, those of the commonest surface (bright
-    enough, within a factor 2 of the median block's brightness) kept, each
-    block's colour as log chromaticity (log BGR minus their mean), a quadratic surface fitted to it per channel by
+    averaged into LIGHT_BLOCKS blocks, each block's colour as log chromaticity
+    (log BGR minus their mean), those of the commonest surface kept (bright
+    enough, within a factor 2 of the median block's brightness and LIGHT_MAX of
+    its log chromaticity: not a rail or the floor around the field), a quadratic surface fitted to it per channel by
     least squares, twice dropping blocks more than 3 robust deviations off (robots,
     lines, balls, clutter). The correction divides the surface out relative to
     its mean over the frame. None when the light is even (no correction reaches
@@ -374,6 +375,9 @@ def estimate_light(frame: Image) -> LightField | None:
     if np.count_nonzero(use) < len(use) / 3:
         return None
     chroma = logs - level[:, None]
+    use &= np.abs(chroma - np.median(chroma[use], axis=0)).max(axis=1) <= LIGHT_MAX   # ... and colour
+    if np.count_nonzero(use) < len(use) / 3:
+        return None
     terms = _terms(uv, (w, h))
     for _ in range(3):
         coef = np.linalg.lstsq(terms[use], chroma[use], rcond=None)[0]
