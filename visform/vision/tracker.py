@@ -9,13 +9,16 @@ and pixels of another class are left out of a mark's centroid, so touching
 marks stay apart; there is no dark-body test, its place taken by an
 isolation test (few other coloured pixels -- another class, or CLUTTER, a
 bright colour of no class -- in a robot-sized square around the pair: another
-design's multi-colour tag, a ball or a rail fails it); acquisition checks
+design's multi-colour tag, a ball or a rail fails it; long thin parts of
+them, a pole, a line or a cable touching the tag, do not count); acquisition checks
 blob size against the expected marks (learned, or the model's sizes in px),
 roundness for discs and the model's front/back area ratio; a partly hidden
 disc is kept while it is mostly seen, not rebuilt. The reported heading is
 the robot's forward direction: the back-to-front direction turned by the
 model's heading offset. An optional region of interest bounds the search and the
-detections. Per frame:
+detections. When the light's colour varies across the field, the search
+measures it on the floor (`colours.estimate_light`, every light_every frames)
+and every lookup, tracked or not, sees the pixels with it divided out. Per frame:
 
 1. **Tracked robots** (found in the previous frame): one small patch per bar
    around its predicted position (constant velocity and turn rate), all
