@@ -300,6 +300,7 @@ def classify(pixels: Image, lut: Lut) -> NDArray[np.uint8]:
 
 
 LIGHT_BLOCKS = (32, 18)    # the frame averaged into this many blocks (across, down) to measure the floor
+LIGHT_SAMPLES = 5          # ... each the mean of n x n pixels spread evenly over it
 LIGHT_DARK = 20.0          # blocks whose brightest channel is below this say nothing of the light's colour
 LIGHT_LEVELS = 0.7         # the floor's blocks: log brightness within this of the median block's
 LIGHT_EVEN = 0.02          # a correction below this (|log gain|) everywhere: the light is even, none applied
@@ -351,7 +352,8 @@ def _terms(uv: NDArray, size: tuple[int, int]) -> NDArray[np.float64]:
 
 def estimate_light(frame: Image) -> LightField | None:
     """The light's colour across `frame` (BGR), measured on the floor: the frame
-    averaged into LIGHT_BLOCKS blocks, each block's colour as log chromaticity
+    averaged into LIGHT_BLOCKS blocks (LIGHT_SAMPLES^2 pixels evenly spread over
+    each: a strided read, not a pass over the frame), each block's colour as log chromaticity
     (log BGR minus their mean), those of the commonest surface kept (bright
     enough, within a factor 2 of the median block's brightness and LIGHT_MAX of
     its log chromaticity: not a rail or the floor around the field), a quadratic surface fitted to it per channel by
@@ -363,9 +365,15 @@ def estimate_light(frame: Image) -> LightField | None:
     the inliers' spread exceeds a third of the surface's range)."""
     h, w = frame.shape[:2]
     bw, bh = LIGHT_BLOCKS
-    blocks = cv2.resize(frame, (bw, bh), interpolation=cv2.INTER_AREA).reshape(-1, 3).astype(float)
+    n = LIGHT_SAMPLES
+    sx, sy = max(w // (bw * n), 1), max(h // (bh * n), 1)
+    grid = frame[:sy * bh * n:sy, :sx * bw * n:sx]                       # n x n samples per block
+    if grid.shape[:2] != (bh * n, bw * n):
+        return None                                                      # a frame too small to tell
+    blocks = cv2.resize(np.ascontiguousarray(grid).astype(np.float32), (bw, bh),    # n x n means
+                        interpolation=cv2.INTER_AREA).reshape(-1, 3).astype(float)
     v, u = np.divmod(np.arange(bw * bh), bw)
-    uv = np.column_stack([(u + 0.5) * w / bw - 0.5, (v + 0.5) * h / bh - 0.5])
+    uv = np.column_stack([(u * n + (n - 1) / 2) * sx, (v * n + (n - 1) / 2) * sy])
     logs = np.log(np.maximum(blocks, 1.0))
     level = logs.mean(axis=1)
     use = blocks.max(axis=1) >= LIGHT_DARK
@@ -375,9 +383,11 @@ def estimate_light(frame: Image) -> LightField | None:
     if np.count_nonzero(use) < len(use) / 3:
         return None
     chroma = logs - level[:, None]
-    use &= np.abs(chroma - np.median(chroma[use], axis=0)).max(axis=1) <= LIGHT_MAX   # ... and colour
-    if np.count_nonzero(use) < len(use) / 3:
-        return None
+    off = np.abs(chroma - np.median(chroma[use], axis=0)).max(axis=1)
+    use &= off <= LIGHT_MAX                                              # ... and colour
+    kept = np.count_nonzero(use)
+    if kept < len(use) / 3 or np.count_nonzero(use & (off >= LIGHT_EVEN)) < kept / 10:
+        return None                                                      # (the usual frame: even light)
     terms = _terms(uv, (w, h))
     for _ in range(3):
         coef = np.linalg.lstsq(terms[use], chroma[use], rcond=None)[0]
