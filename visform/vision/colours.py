@@ -350,14 +350,21 @@ def _terms(uv: NDArray, size: tuple[int, int]) -> NDArray[np.float64]:
     return np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
 
 
+def _fit(terms: NDArray, values: NDArray, use: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Least-squares coefficients of `values` (m, 3) on `terms` (m, 6) over the
+    rows `use` (normal equations: 6 unknowns, well conditioned on [-0.5, 0.5])."""
+    t = terms[use]
+    return np.linalg.solve(t.T @ t, t.T @ values[use])
+
+
 def estimate_light(frame: Image) -> LightField | None:
     """The light's colour across `frame` (BGR), measured on the floor: the frame
-    averaged into LIGHT_BLOCKS blocks (LIGHT_SAMPLES^2 pixels evenly spread over
-    each: a strided read, not a pass over the frame), each block's colour as log chromaticity
-    (log BGR minus their mean), those of the commonest surface kept (bright
-    enough, within a factor 2 of the median block's brightness and LIGHT_MAX of
-    its log chromaticity: not a rail or the floor around the field), a quadratic surface fitted to it per channel by
-    least squares, twice dropping blocks more than 3 robust deviations off (robots,
+    averaged into LIGHT_BLOCKS blocks (LIGHT_SAMPLES^2 pixels evenly spread
+    over each, not a pass over the whole frame), each block's colour as log
+    chromaticity (log BGR minus their mean), those of the commonest surface
+    kept (bright enough, within a factor 2 of the median block's brightness and
+    LIGHT_MAX of its log chromaticity: not a rail or the floor around the
+    field), a quadratic surface fitted to it per channel by least squares, twice dropping blocks more than 3 robust deviations off (robots,
     lines, balls, clutter). The correction divides the surface out relative to
     its mean over the frame. None when the light is even (no correction reaches
     LIGHT_EVEN), when under a third of the blocks are bright enough to tell, or
@@ -366,14 +373,13 @@ def estimate_light(frame: Image) -> LightField | None:
     h, w = frame.shape[:2]
     bw, bh = LIGHT_BLOCKS
     n = LIGHT_SAMPLES
-    sx, sy = max(w // (bw * n), 1), max(h // (bh * n), 1)
-    grid = frame[:sy * bh * n:sy, :sx * bw * n:sx]                       # n x n samples per block
-    if grid.shape[:2] != (bh * n, bw * n):
+    if w < bw * n or h < bh * n:
         return None                                                      # a frame too small to tell
-    blocks = cv2.resize(np.ascontiguousarray(grid).astype(np.float32), (bw, bh),    # n x n means
-                        interpolation=cv2.INTER_AREA).reshape(-1, 3).astype(float)
+    grid = cv2.resize(frame, (bw * n, bh * n), interpolation=cv2.INTER_NEAREST)   # n x n pixels a block
+    blocks = cv2.resize(grid.astype(np.float32), (bw, bh), interpolation=cv2.INTER_AREA).reshape(-1, 3)
+    blocks = blocks.astype(float)
     v, u = np.divmod(np.arange(bw * bh), bw)
-    uv = np.column_stack([(u * n + (n - 1) / 2) * sx, (v * n + (n - 1) / 2) * sy])
+    uv = np.column_stack([(u + 0.5) * w / bw - 0.5, (v + 0.5) * h / bh - 0.5])
     logs = np.log(np.maximum(blocks, 1.0))
     level = logs.mean(axis=1)
     use = blocks.max(axis=1) >= LIGHT_DARK
@@ -389,15 +395,14 @@ def estimate_light(frame: Image) -> LightField | None:
     if kept < len(use) / 3 or np.count_nonzero(use & (off >= LIGHT_EVEN)) < kept / 10:
         return None                                                      # (the usual frame: even light)
     terms = _terms(uv, (w, h))
-    for _ in range(3):
-        coef = np.linalg.lstsq(terms[use], chroma[use], rcond=None)[0]
+    for _ in range(2):
+        coef = _fit(terms, chroma, use)
         resid = np.abs(chroma - terms @ coef).max(axis=1)
-        spread = 1.4826 * float(np.median(resid[use])) + 1e-3
-        keep = use & (resid <= 3.0 * spread)
+        keep = use & (resid <= 3.0 * (1.4826 * float(np.median(resid[use])) + 1e-3))
         if np.count_nonzero(keep) < _TERMS * 3:
             return None
         use = keep
-    coef = np.linalg.lstsq(terms[use], chroma[use], rcond=None)[0]
+    coef = _fit(terms, chroma, use)
     full = terms @ coef
     mean = full.mean(axis=0)
     coef = -coef

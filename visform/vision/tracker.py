@@ -529,23 +529,28 @@ class Tracker:
         rim = cv2.dilate(marks.reshape(-1, side), _RIM).reshape(cls.shape)
         other = ((cls != 0) & (cls != ki[:, None, None]) & (cls != kj[:, None, None])
                  & ((cls != CLUTTER) | (rim == 0)))
-        parts = bl.label(other.view(np.uint8).reshape(-1, side), side)
-        thin = np.zeros(len(parts.area) + 1, bool)      # by label (0: no part)
-        if len(parts.area):
-            ev = _eigen(bl.second_moments(parts))
-            width = np.sqrt(12.0 * ev[:, 1])            # a strip's width and length from its moments
-            thin[1:] = ((width <= self._thin * spacing[parts.patch])
-                        & (np.sqrt(12.0 * ev[:, 0]) >= self.params.thin_length * np.maximum(width, 1.0)))
         along = (d / spacing[:, None])[:, None, :]
         across = np.concatenate([-along[..., 1:], along[..., :1]], axis=-1)
         pts = (mid - origins)[:, None, :] + (along * _GRID[:, :1] + across * _GRID[:, 1:]) * half[:, None, None]
         q = np.minimum(np.maximum(np.rint(pts).astype(np.intp), 0), side - 1)
         row = np.arange(len(ci))[:, None]
         c = cls[row, q[..., 1], q[..., 0]]
-        own = (c == ki[:, None]) | (c == kj[:, None])
-        labels = parts.labels.reshape(cls.shape)[row, q[..., 1], q[..., 0]]
-        clutter = other[row, q[..., 1], q[..., 0]] & ~thin[labels]
-        return clutter.sum(axis=1) <= self.params.clutter_fraction * own.sum(axis=1)
+        own = ((c == ki[:, None]) | (c == kj[:, None])).sum(axis=1)
+        clutter = other[row, q[..., 1], q[..., 0]]
+        ok = clutter.sum(axis=1) <= self.params.clutter_fraction * own
+        busy = np.flatnonzero(~ok)
+        if len(busy):       # leave out the long thin parts of the other pixels, and count again
+            parts = bl.label(other[busy].view(np.uint8).reshape(-1, side), side)
+            thin = np.zeros(len(parts.area) + 1, bool)      # by label (0: no part)
+            if len(parts.area):
+                ev = _eigen(bl.second_moments(parts))
+                width = np.sqrt(12.0 * ev[:, 1])            # a strip's width and length from its moments
+                thin[1:] = ((width <= self._thin * spacing[busy][parts.patch])
+                            & (np.sqrt(12.0 * ev[:, 0]) >= self.params.thin_length * np.maximum(width, 1.0)))
+            r = np.arange(len(busy))[:, None]
+            labels = parts.labels.reshape(len(busy), side + 1, side)[r, q[busy, :, 1], q[busy, :, 0]]
+            ok[busy] = (clutter[busy] & ~thin[labels]).sum(axis=1) <= self.params.clutter_fraction * own[busy]
+        return ok
 
     def _learn(self, found: Mask, uv: Points, heading: Vector, meas: NDArray, known: bool) -> None:
         """Motion and the learned marker geometry from this frame (`known`: every
