@@ -5,11 +5,27 @@ chromaticity ``c / (R + G + B)`` (unchanged by brightness, so robust to lighting
 ramps, vignetting and exposure changes), it is nearer to class k's centre than to
 every other class and to the grey point, within `radius`, and its brightest
 channel reaches `min_value` (dark body, shadows and grey floor are class 0).
+A pale class (its centre within `radius` of grey: a disc of that radius would
+hold grey itself and half the hues) is a cone instead: a pixel whose
+chromaticity offset from grey points within `hue_deg` of the class's offset,
+is at least `pale` times as long (and PALE_FLOOR) and at most its length plus
+`radius`, belongs to it unless it is nearer another class or a background
+colour -- so a pale yellow or light cyan mark, read paler still at the field's
+edge, is told from white and grey by its direction, not by its saturation
+alone, while white lines and grey poles (offsets below PALE_FLOOR) and
+tinted things of other hues (a brown pole beside pale yellow) stay no class.
 The rule is evaluated once per quantised colour into a lookup table (5 bits per
 channel: 32 KB, cache-resident; RoboCup's SSL-Vision uses the same scheme), so
 classifying a pixel is one table read whatever the number of classes; the read
 goes through the pixel's BGR565 code (one OpenCV conversion), which names the
 same cell.
+
+Light whose colour changes across the field (warmer on one side, whiter and
+dimmer at an edge) shifts every chromaticity there; :func:`estimate_light`
+measures that shift on the floor (a smooth, robust fit of the floor's colour
+over the frame, relative to its mean) and :class:`LightField` divides it out of
+the pixels before their lookup, so one table serves the whole field and the
+table is never rebuilt.
 """
 
 from __future__ import annotations
@@ -33,6 +49,7 @@ BITS = 5
 CLUTTER = 255                  # lookup value of bright colours of no class (see ColourClasses.lut)
 CLUTTER_CHROMA = 0.08          # ... farther than this from grey and the background in chromaticity
 CLUTTER_VALUE = 60             # ... brightest channel at least this and twice min_value
+PALE_FLOOR = 0.03             # a pale reach never comes nearer grey than this (white lines, poles)
 _SHIFT = 8 - BITS
 
 
@@ -87,7 +104,10 @@ class ColourClasses:
     colours learned by calibration), a chromaticity `radius` and a `min_value`;
     `nominal` names the marker colour each class stands for (default: `rgb`);
     `background` colours (e.g. the floor under the rig's light, learned by
-    calibration) compete as "no class", like the grey point.
+    calibration) compete as "no class", like the grey point. A pale class
+    (within `radius` of grey) is a cone of hues instead (see the module
+    docstring): offsets from grey within `hue_deg` of its own, at least `pale`
+    times as long.
 
     In a calibration file (`visform calibrate colours` writes it)::
 
@@ -97,6 +117,8 @@ class ColourClasses:
         background = [[170, 150, 120]]              # optional
         radius = 0.16
         min_value = 60
+        hue_deg = 20.0                              # optional: a pale class's hue tolerance, degrees
+        pale = 0.35                                 # optional: ... and its least saturation, a fraction
 
         [colours.fit]      # optional, informational (how the classes were fitted)
     """
@@ -106,6 +128,8 @@ class ColourClasses:
     min_value: int = 60
     nominal: tuple[RGB, ...] | None = None
     background: tuple[RGB, ...] = ()
+    hue_deg: float = 20.0
+    pale: float = 0.35
 
     @classmethod
     def from_table(cls, t: Table) -> "ColourClasses":
@@ -126,7 +150,9 @@ class ColourClasses:
         if t.has("fit"):
             t.table("fit")          # informational: not read
         spec = cls(rgb, t.float("radius", 0.16, positive=True, high=1.0),
-                   t.int("min_value", 60, low=0, high=255), nominal, background)
+                   t.int("min_value", 60, low=0, high=255), nominal, background,
+                   t.float("hue_deg", 20.0, nonnegative=True, high=90.0),
+                   t.float("pale", 0.35, positive=True, high=1.0))
         t.done()
         return spec
 
@@ -139,6 +165,8 @@ class ColourClasses:
             table["background"] = [list(c) for c in self.background]
         table["radius"] = float(self.radius)
         table["min_value"] = int(self.min_value)
+        table["hue_deg"] = float(self.hue_deg)
+        table["pale"] = float(self.pale)
         return table
 
     @classmethod
@@ -174,14 +202,48 @@ class ColourClasses:
                              chromaticity(np.array(self.background, float).reshape(-1, 3))])
         d = np.linalg.norm(chroma[:, None, :] - centres[None, :, :], axis=2)   # (cells, K+1)
         nearest = d.argmin(axis=1)
-        ok = ((nearest < len(self.rgb)) & (d[np.arange(len(d)), nearest] <= self.radius)
-              & (cells.max(axis=1) >= self.min_value))
+        k = len(self.rgb)
+        saturated = np.append(~self._pale_classes(), np.zeros(d.shape[1] - k, bool))   # by centre
+        ok = saturated[nearest] & (d[np.arange(len(d)), nearest] <= self.radius)
+        pale, hue = self._pale_cone(chroma, d)
+        nearest = np.where(pale, hue, nearest)
+        ok = (ok | pale) & (cells.max(axis=1) >= self.min_value)
         table = np.where(ok, nearest + 1, 0).astype(np.uint8)
         if clutter:
             bright = cells.max(axis=1) >= max(2 * self.min_value, CLUTTER_VALUE)   # not dark noise
             plain = d[:, len(self.rgb):].min(axis=1) <= CLUTTER_CHROMA      # near grey or the background
             table[~ok & bright & ~plain] = CLUTTER
         return table
+
+    def _pale_classes(self) -> NDArray[np.bool_]:
+        """(K,) which classes are pale: their centre within `radius` of grey."""
+        own = chromaticity(np.array(self.rgb, float)) - 1.0 / 3.0
+        return np.linalg.norm(own, axis=1) < self.radius
+
+    def _pale_cone(self, chroma: NDArray, d: NDArray) -> tuple[NDArray[np.bool_], NDArray[np.intp]]:
+        """Which cells (m,) of chromaticity `chroma` belong to a pale class, and
+        that class (0-based) for each: the cell's offset from grey lies within
+        hue_deg of the class's offset, is at least pale x (and PALE_FLOOR) and at
+        most its length + radius long, and the cell is nearer that class than
+        every other class and background (`d`: (m, K + 1 + backgrounds)
+        distances to the class centres, grey and the backgrounds)."""
+        k = len(self.rgb)
+        offsets = chroma - 1.0 / 3.0
+        own = chromaticity(np.array(self.rgb, float)) - 1.0 / 3.0                  # (K, 3)
+        length = np.linalg.norm(own, axis=1)
+        sat = np.linalg.norm(offsets, axis=1)
+        cos = (offsets @ own.T) / np.maximum(sat[:, None] * length[None], 1e-12)      # (m, K)
+        cos[:, ~self._pale_classes()] = -np.inf
+        best = cos.argmax(axis=1)                                                  # the pale class of nearest hue
+        rows = np.arange(len(chroma))
+        others = d.copy()
+        others[rows, best] = np.inf
+        others[:, k] = np.inf                                                      # grey does not compete
+        cone = ((cos[rows, best] >= np.cos(np.radians(self.hue_deg)))
+                & (sat >= np.maximum(self.pale * length[best], PALE_FLOOR))
+                & (sat <= length[best] + self.radius)
+                & (d[rows, best] < others.min(axis=1)))
+        return cone, best
 
     def directions(self) -> NDArray[np.float64]:
         """(K + 1, 3) unit BGR directions, one per class number (row 0 unused): the
@@ -235,3 +297,120 @@ def classify(pixels: Image, lut: Lut) -> NDArray[np.uint8]:
     code = cv2.cvtColor(image, cv2.COLOR_BGR2BGR565).view(np.uint16)
     # every code names a cell of the 2^16 table: "wrap" changes nothing, but reads faster than "raise"
     return _lut565(lut).take(code, mode="wrap").reshape(pixels.shape[:-1])
+
+
+LIGHT_BLOCKS = (32, 18)    # the frame averaged into this many blocks (across, down) to measure the floor
+LIGHT_SAMPLES = 5          # ... each the mean of n x n pixels spread evenly over it
+LIGHT_DARK = 20.0          # blocks whose brightest channel is below this say nothing of the light's colour
+LIGHT_LEVELS = 0.7         # the floor's blocks: log brightness within this of the median block's
+LIGHT_EVEN = 0.02          # a correction below this (|log gain|) everywhere: the light is even, none applied
+LIGHT_MAX = 0.3            # corrections are clipped to this |log gain| per channel
+_TERMS = 6                 # the fit: 1, x, y, x^2, xy, y^2 over the frame
+
+
+@dataclass(frozen=True, eq=False)
+class LightField:
+    """The light's colour across a frame relative to its mean, as a smooth
+    per-channel gain: `coef` (6, 3) quadratic-surface coefficients of the log
+    BGR gain that takes a pixel's colour to the one it would have under the
+    frame's mean light (the three channels' logs sum to 0: brightness is left
+    alone, only the chromaticity is corrected) over a `size` (w, h) frame."""
+
+    coef: NDArray[np.float64]
+    size: tuple[int, int]
+
+    def log_gain(self, uv: NDArray) -> NDArray[np.float64]:
+        """(m, 3) log BGR gains at pixel positions `uv` (m, 2)."""
+        return np.clip(_terms(np.asarray(uv, float), self.size) @ self.coef, -LIGHT_MAX, LIGHT_MAX)
+
+    def correct_patches(self, patches: Image, centres: NDArray) -> Image:
+        """`patches` (b, h, w, 3) corrected by the gain at their `centres` (b, 2)
+        (a patch is small: the light is even over it)."""
+        gain = np.exp(self.log_gain(centres)).astype(np.float32)
+        out = patches * gain[:, None, None, :]
+        return np.minimum(out, 255.0, out=out).astype(np.uint8)
+
+    def correct(self, image: Image, stride: int) -> Image:
+        """A whole frame, or one decimated by `stride` (its pixel (i, j) is the
+        frame's (i s, j s)), corrected pixel by pixel (one OpenCV multiply by a
+        fixed-point gain image kept per size)."""
+        return cv2.multiply(image, _gain_image(self, image.shape[1], image.shape[0], stride), scale=1.0 / 128)
+
+
+@functools.lru_cache(maxsize=8)
+def _gain_image(light: LightField, w: int, h: int, stride: int) -> Image:
+    u, v = np.meshgrid(np.arange(w, dtype=float) * stride, np.arange(h, dtype=float) * stride)
+    g = np.exp(light.log_gain(np.column_stack([u.ravel(), v.ravel()])))
+    return np.clip(np.rint(g * 128), 0, 255).astype(np.uint8).reshape(h, w, 3)
+
+
+def _terms(uv: NDArray, size: tuple[int, int]) -> NDArray[np.float64]:
+    x = uv[:, 0] / max(size[0] - 1, 1) - 0.5
+    y = uv[:, 1] / max(size[1] - 1, 1) - 0.5
+    return np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+
+
+def _fit(terms: NDArray, values: NDArray, use: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Least-squares coefficients of `values` (m, 3) on `terms` (m, 6) over the
+    rows `use` (normal equations: 6 unknowns, well conditioned on [-0.5, 0.5])."""
+    t = terms[use]
+    return np.linalg.solve(t.T @ t, t.T @ values[use])
+
+
+def estimate_light(frame: Image) -> LightField | None:
+    """The light's colour across `frame` (BGR), measured on the floor: the frame
+    averaged into LIGHT_BLOCKS blocks (LIGHT_SAMPLES^2 pixels evenly spread
+    over each, not a pass over the whole frame), each block's colour as log
+    chromaticity (log BGR minus their mean), those of the commonest surface
+    kept (bright enough, within a factor 2 of the median block's brightness and
+    LIGHT_MAX of its log chromaticity: not a rail or the floor around the
+    field), a quadratic surface fitted to it per channel by least squares, twice dropping blocks more than 3 robust deviations off (robots,
+    lines, balls, clutter). The correction divides the surface out relative to
+    its mean over the frame. None when the light is even (no correction reaches
+    LIGHT_EVEN), when under a third of the blocks are bright enough to tell, or
+    when the surface explains the floor poorly (a patterned floor, not the light:
+    the inliers' spread exceeds a third of the surface's range)."""
+    h, w = frame.shape[:2]
+    bw, bh = LIGHT_BLOCKS
+    n = LIGHT_SAMPLES
+    if w < bw * n or h < bh * n:
+        return None                                                      # a frame too small to tell
+    grid = cv2.resize(frame, (bw * n, bh * n), interpolation=cv2.INTER_NEAREST)   # n x n pixels a block
+    blocks = cv2.resize(grid.astype(np.float32), (bw, bh), interpolation=cv2.INTER_AREA).reshape(-1, 3)
+    blocks = blocks.astype(float)
+    v, u = np.divmod(np.arange(bw * bh), bw)
+    uv = np.column_stack([(u + 0.5) * w / bw - 0.5, (v + 0.5) * h / bh - 0.5])
+    logs = np.log(np.maximum(blocks, 1.0))
+    level = logs.mean(axis=1)
+    use = blocks.max(axis=1) >= LIGHT_DARK
+    if np.count_nonzero(use) < len(use) / 3:
+        return None
+    use &= np.abs(level - np.median(level[use])) <= LIGHT_LEVELS     # the floor: the commonest surface
+    if np.count_nonzero(use) < len(use) / 3:
+        return None
+    chroma = logs - level[:, None]
+    off = np.abs(chroma - np.median(chroma[use], axis=0)).max(axis=1)
+    use &= off <= LIGHT_MAX                                              # ... and colour
+    kept = np.count_nonzero(use)
+    if kept < len(use) / 3 or np.count_nonzero(use & (off >= LIGHT_EVEN)) < kept / 10:
+        return None                                                      # (the usual frame: even light)
+    terms = _terms(uv, (w, h))
+    for _ in range(2):
+        coef = _fit(terms, chroma, use)
+        resid = np.abs(chroma - terms @ coef).max(axis=1)
+        keep = use & (resid <= 3.0 * (1.4826 * float(np.median(resid[use])) + 1e-3))
+        if np.count_nonzero(keep) < _TERMS * 3:
+            return None
+        use = keep
+    coef = _fit(terms, chroma, use)
+    full = terms @ coef
+    mean = full.mean(axis=0)
+    coef = -coef
+    coef[0] += mean                                     # the gain is 1 at the frame's mean light
+    correction = full - mean
+    size = float(np.abs(correction).max())
+    spread = 1.4826 * float(np.median(np.abs(chroma - full).max(axis=1)[use]))
+    span = float((correction.max(axis=0) - correction.min(axis=0)).max())
+    if size < LIGHT_EVEN or spread > span / 3:
+        return None
+    return LightField(coef, (w, h))

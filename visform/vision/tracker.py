@@ -9,13 +9,16 @@ and pixels of another class are left out of a mark's centroid, so touching
 marks stay apart; there is no dark-body test, its place taken by an
 isolation test (few other coloured pixels -- another class, or CLUTTER, a
 bright colour of no class -- in a robot-sized square around the pair: another
-design's multi-colour tag, a ball or a rail fails it); acquisition checks
+design's multi-colour tag, a ball or a rail fails it; long thin parts of
+them, a pole, a line or a cable touching the tag, do not count); acquisition checks
 blob size against the expected marks (learned, or the model's sizes in px),
 roundness for discs and the model's front/back area ratio; a partly hidden
 disc is kept while it is mostly seen, not rebuilt. The reported heading is
 the robot's forward direction: the back-to-front direction turned by the
 model's heading offset. An optional region of interest bounds the search and the
-detections. Per frame:
+detections. When the light's colour varies across the field, the search
+measures it on the floor (`colours.estimate_light`, every light_every frames)
+and every lookup, tracked or not, sees the pixels with it divided out. Per frame:
 
 1. **Tracked robots** (found in the previous frame): one small patch per bar
    around its predicted position (constant velocity and turn rate), all
@@ -75,7 +78,7 @@ from visform.common.angles import wrap_angle as wrap
 from visform.common.specs import MarkerGeometry
 from visform.vision import blobs as bl
 from visform.vision.chroma import ChromaShift, LumaPatches
-from visform.vision.colours import CLUTTER, ColourClasses, MarkerColours, classify
+from visform.vision.colours import CLUTTER, ColourClasses, LightField, MarkerColours, classify, estimate_light
 
 Frame = NDArray[np.uint8]       # (H, W, 3) BGR
 Points = NDArray[np.float64]    # (n, 2) u, v px
@@ -129,6 +132,9 @@ class TrackerParams:
     round_axis: float = 2.5           # a disc's larger second moment at most this multiple of the smaller
     clutter_fraction: float = 0.3     # other coloured pixels around a pair, at most this fraction of its area
     chroma_siting: bool = True        # measure the video's chroma siting offset and take it off the centroids
+    thin_width: float = 0.6           # ... not counting long thin things (a pole, a line, a cable): at most this
+    thin_length: float = 3.0          # fraction of the marks' narrower side wide and this many widths long
+    light_every: int = 30             # frames between measurements of the light across the floor (0: never)
 
 
 class Tracker:
@@ -163,6 +169,8 @@ class Tracker:
         self._round = f.disc
         self._rebuild = not f.disc and f.across > f.along      # a partly hidden mark rebuilt from its partner
         self._footprint = max(marker.footprint) / marker.mark_spacing   # the marks' longer extent / spacing
+        narrow = min(2 * m.radius if m.disc else min(m.along, m.across) for m in marker.marks)
+        self._thin = params.thin_width * narrow / marker.mark_spacing    # a thin thing's widest / spacing
         # image angles grow clockwise on the screen (v points down): forward is
         # back-to-front minus the model's counterclockwise offset, unless mirrored
         self.image_offset = float(np.radians(marker.heading_offset)) * (1.0 if mirrored else -1.0)
@@ -201,6 +209,8 @@ class Tracker:
         self.chroma = ChromaShift()              # the video's chroma siting offset (see visform.vision.chroma)
         self.chroma.sampling = params.chroma_siting
         self._touching = marker.touching
+        self.light: LightField | None = None     # the light's colour across the floor, when uneven
+        self._frames, self._light_at = 0, -params.light_every                # frame count, last measured
 
     @property
     def chroma_shift(self) -> NDArray[np.float64]:
@@ -217,6 +227,7 @@ class Tracker:
         p = self.params
         if p.chroma_siting:
             self.chroma.next_frame()
+        self._frames += 1
         # robots seen last frame, with a learned marker geometry (a marker first seen
         # partly hidden or cut by the edge has none yet: it is searched for again)
         ready = self.tracked & np.isfinite(self.geom).all(axis=1)
@@ -294,7 +305,7 @@ class Tracker:
         origins = bl.patch_origins(flat, side, self.size)
         pixels = bl.gather(frame, origins, side)
         cls = self.cls[robots].ravel()
-        classes = classify(pixels, self.lut)
+        classes = classify(pixels if self.light is None else self.light.correct_patches(pixels, flat), self.lut)
         np.equal(classes, cls[:, None, None], out=buf.patch_masks)
         found = bl.label(buf.mosaic, side)
         a = geom[:, 1:3].ravel()
@@ -422,6 +433,8 @@ class Tracker:
         The frame is decimated by a third of the learned bar width; before
         anything is learned, by 2 and, if that finds nothing, not at all."""
         p = self.params
+        if p.light_every and self._frames - self._light_at >= p.light_every:
+            self.light, self._light_at = estimate_light(frame), self._frames
         known = np.isfinite(self.geom).all(axis=1)
         if known.any() or self.expected is not None:
             g = self.geom[known] if known.any() else self.expected[None]
@@ -448,8 +461,8 @@ class Tracker:
         spaced `ratio` x sqrt(mark area) apart, or `spacing` px when given."""
         p = self.params
         h, w = frame.shape[0] // s, frame.shape[1] // s       # frame[::s, ::s], without a strided read
-        small = classify(frame if s == 1 else cv2.resize(frame[:h * s, :w * s], (w, h),
-                                                         interpolation=cv2.INTER_NEAREST), self.lut)
+        small = frame if s == 1 else cv2.resize(frame[:h * s, :w * s], (w, h), interpolation=cv2.INTER_NEAREST)
+        small = classify(small if self.light is None else self.light.correct(small, s), self.lut)
         if self.roi is not None:
             small *= self._roi_at(s)
         classes = np.unique(self.cls[lost])
@@ -535,25 +548,47 @@ class Tracker:
         robot's top: another design's third patch lies in it), sampled on a
         grid, the pixels of other classes or CLUTTER, except within two pixels
         of a class pixel (a mark's blurred rim, mixed with the body, is
-        CLUTTER too), cover at most clutter_fraction of the pair's own."""
+        CLUTTER too) and except long thin things (a pole, a line, a cable, an
+        arm's edge touching the tag: connected parts of those pixels at most
+        thin_width of the marks' narrower side wide and thin_length widths
+        long, by their second moments), cover at most clutter_fraction of the
+        pair's own. Another robot's tag is compact, and counts."""
         d = ci - cj
         spacing = np.hypot(d[:, 0], d[:, 1])
         half = spacing * (self._footprint * 0.6) + 1.0
         side = int(min(np.ceil(np.max(half) * 2 * np.sqrt(2)) // 2 * 2 + 3, min(self.size) - 1))
         mid = (ci + cj) / 2
         origins = bl.patch_origins(mid, side, self.size)
-        cls = bl.spaced(classify(bl.gather(frame, origins, side), self.lut))   # (q, side + 1, side)
+        pixels = bl.gather(frame, origins, side)
+        if self.light is not None:
+            pixels = self.light.correct_patches(pixels, mid)
+        cls = bl.spaced(classify(pixels, self.lut))   # (q, side + 1, side)
         marks = ((cls != 0) & (cls != CLUTTER)).view(np.uint8)
         rim = cv2.dilate(marks.reshape(-1, side), _RIM).reshape(cls.shape)
+        other = ((cls != 0) & (cls != ki[:, None, None]) & (cls != kj[:, None, None])
+                 & ((cls != CLUTTER) | (rim == 0)))
         along = (d / spacing[:, None])[:, None, :]
         across = np.concatenate([-along[..., 1:], along[..., :1]], axis=-1)
         pts = (mid - origins)[:, None, :] + (along * _GRID[:, :1] + across * _GRID[:, 1:]) * half[:, None, None]
         q = np.minimum(np.maximum(np.rint(pts).astype(np.intp), 0), side - 1)
         row = np.arange(len(ci))[:, None]
         c = cls[row, q[..., 1], q[..., 0]]
-        own = (c == ki[:, None]) | (c == kj[:, None])
-        other = (c != 0) & ~own & ((c != CLUTTER) | (rim[row, q[..., 1], q[..., 0]] == 0))
-        return other.sum(axis=1) <= self.params.clutter_fraction * own.sum(axis=1)
+        own = ((c == ki[:, None]) | (c == kj[:, None])).sum(axis=1)
+        clutter = other[row, q[..., 1], q[..., 0]]
+        ok = clutter.sum(axis=1) <= self.params.clutter_fraction * own
+        busy = np.flatnonzero(~ok)
+        if len(busy):       # leave out the long thin parts of the other pixels, and count again
+            parts = bl.label(other[busy].view(np.uint8).reshape(-1, side), side)
+            thin = np.zeros(len(parts.area) + 1, bool)      # by label (0: no part)
+            if len(parts.area):
+                ev = _eigen(bl.second_moments(parts))
+                width = np.sqrt(12.0 * ev[:, 1])            # a strip's width and length from its moments
+                thin[1:] = ((width <= self._thin * spacing[busy][parts.patch])
+                            & (np.sqrt(12.0 * ev[:, 0]) >= self.params.thin_length * np.maximum(width, 1.0)))
+            r = np.arange(len(busy))[:, None]
+            labels = parts.labels.reshape(len(busy), side + 1, side)[r, q[busy, :, 1], q[busy, :, 0]]
+            ok[busy] = (clutter[busy] & ~thin[labels]).sum(axis=1) <= self.params.clutter_fraction * own[busy]
+        return ok
 
     def _learn(self, found: Mask, uv: Points, heading: Vector, meas: NDArray, known: bool) -> None:
         """Motion and the learned marker geometry from this frame (`known`: every
