@@ -34,7 +34,8 @@ given another class or none, and the worst-confused pair.
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
+import sys
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
@@ -43,10 +44,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.calibrate.file import write_table
+from visform.calibrate.marks import find_marks, hue_cost
 from visform.common.angles import wrap_angle as wrap
 from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry
 from visform.common.tables import Table, load_csv_rows
+from visform.io.markers import px_per_unit
 from visform.vision.colours import ColourClasses, MarkerColours, chromaticity, classify
 
 Frame = NDArray[np.uint8]        # (H, W, 3) BGR
@@ -67,6 +70,9 @@ RADII = np.round(np.arange(0.03, 0.401, 0.01), 3)   # chromaticity radii searche
 RADIUS_MARGIN = 1.5
 PLATEAU = 1e-3                   # radii within this of the best objective count as best
 MIN_VALUE_FRACTION = 60 / 220    # min_value against the bars' brightness, as nominal 60 is of a 220 bar
+LABEL_REACH = 2.0                # px: a label's centre is this near the marks' midpoint
+FEW_PIXELS = 0.5                 # warn when a class's marks have under this fraction of the model's area
+MATCH_PX = 3.0                   # a detection this near a sighting's found centre finds it (the eval rule)
 
 
 @dataclass(frozen=True)
@@ -79,6 +85,7 @@ class Sighting:
     uv: tuple[float, float]
     heading: float = float("nan")
     where: str = ""
+    reach: float | None = None       # px the marks' midpoint may lie from `uv` (None: a click's, by the model)
 
 
 @dataclass(frozen=True)
@@ -91,6 +98,7 @@ class BarSample:
     body: Pixels
     background: Pixels
     centres: NDArray[np.float64]     # (2, 2) front, back
+    areas: tuple[int, int] = (0, 0)  # px of the front and back marks found (before their cores are taken)
 
 
 @dataclass(frozen=True)
@@ -106,6 +114,9 @@ class ColourFit:
     confusion_nominal: NDArray[np.float64]
     bars: int
     frames: int
+    mark_pixels: NDArray[np.float64] | None = None   # (K,) per class, px of one mark found, per sighting
+    expected: NDArray[np.float64] | None = None      # (K,) ... the marker model's area in px (NaN: unknown)
+    found: tuple[int, int, int] | None = None       # clicked robots the nominal, the learned classes find; of
 
     @property
     def misclassified(self) -> NDArray[np.float64]:
@@ -175,7 +186,8 @@ def sightings_from_labels(labels, where: str, max_frames: int = MAX_FRAMES) -> l
     if len(frames) > max_frames:
         frames = frames[np.unique(np.linspace(0, len(frames) - 1, max_frames).round().astype(int))]
     keep = vis & np.isin(labels.frame, frames)
-    return [Sighting(int(f), int(r), (float(u), float(v)), float(a), f"{where}: frame {int(f)}, robot {int(r)}")
+    return [Sighting(int(f), int(r), (float(u), float(v)), float(a), f"{where}: frame {int(f)}, robot {int(r)}",
+                     LABEL_REACH)
             for f, r, u, v, a in zip(labels.frame[keep], labels.robot[keep], labels.u[keep],
                                      labels.v[keep], labels.heading[keep])]
 
@@ -233,7 +245,8 @@ def find_bars(frame: Frame, s: Sighting, front: RGB, back: RGB, bars: bool = Tru
     far = np.hypot(fu + bx - x0 - mid[0], fv + by - y0 - mid[1]) > 1.5 * spacing
     floor = big[far & ~_candidates(big, _floor_colour(big))]
     step = max(1, int(np.ceil(len(floor) / BACKGROUND_PER_SIGHTING)))
-    return BarSample(s, cores[0], cores[1], body, floor[::step], centres + (x0, y0))
+    areas = (int(np.count_nonzero(labels == i)), int(np.count_nonzero(labels == j)))
+    return BarSample(s, cores[0], cores[1], body, floor[::step], centres + (x0, y0), areas)
 
 
 def _floor_colour(win: Frame) -> NDArray[np.float64]:
@@ -320,6 +333,61 @@ def _pair(win: Frame, click: NDArray, heading: float, nominal: NDArray, edge: tu
     return labels, ok[i], ok[j], cand, np.array([c[i], c[j]])
 
 
+# -- sampling one robot's marks by the marker model ------------------------------------------
+
+def sample_marks(frame: Frame, s: Sighting, front: RGB, back: RGB, model: MarkerGeometry,
+                 others: Sequence[tuple[float, float]] = ()) -> BarSample:
+    """Sample the marks, body (bars) and surroundings of the robot sighted at
+    `s`, found by the marker model `model` in px (visform.calibrate.marks);
+    which mark is the front is told by the nominal hues `front`, `back` when
+    the model's marks look alike. `others`: the other sightings' positions in
+    this frame, kept out of the floor's samples. InputError naming the
+    sighting when nothing near it stands out as a robot's marks."""
+    found = find_marks(frame, s.uv, model, s.reach)
+    if found is None:
+        reach = max(6.0, model.mark_spacing) if s.reach is None else s.reach
+        raise InputError(f"{s.where}: no robot at ({s.uv[0]:.1f}, {s.uv[1]:.1f}): nothing within {reach:.0f} px "
+                         f"stands out as a {model.model} marker ({model.mark_spacing:.1f} px between its marks)")
+    h, w = frame.shape[:2]
+    x0, y0 = found.origin
+    fh, fw = found.front.shape
+    inside = np.s_[max(y0, 0):min(y0 + fh, h), max(x0, 0):min(x0 + fw, w)]
+    local = np.s_[max(y0, 0) - y0:min(y0 + fh, h) - y0, max(x0, 0) - x0:min(x0 + fw, w) - x0]
+    win = frame[inside]
+    masks = [found.front[local], found.back[local]]
+    f, b = model.marks
+    if f.disc == b.disc and f.extent == b.extent and f.area == b.area:     # alike: the hues tell them apart
+        swapped = hue_cost(win[masks[1]], front) + hue_cost(win[masks[0]], back)
+        if swapped < hue_cost(win[masks[0]], front) + hue_cost(win[masks[1]], back):
+            masks = masks[::-1]
+    kernel = np.ones((3, 3), np.uint8)
+    cores, centres = [], []
+    for m in masks:
+        core = cv2.erode(m.astype(np.uint8), kernel).astype(bool)
+        cores.append(win[core if core.any() else m])
+        vv, uu = np.nonzero(m)
+        centres.append((uu.mean() + max(x0, 0), vv.mean() + max(y0, 0)) if len(uu) else found.centre)
+    centres = np.array(centres, float)
+    mid, spacing = np.asarray(found.centre), model.mark_spacing
+    body = win.reshape(-1, 3)[:0]
+    vv, uu = np.mgrid[inside[0], inside[1]]
+    if model.model == "bars":       # the body between the bars
+        marks = cv2.dilate((masks[0] | masks[1]).astype(np.uint8), kernel).astype(bool)
+        body = win[(np.hypot(uu - mid[0], vv - mid[1]) <= max(1.0, 0.3 * spacing)) & ~marks]
+    # the floor around the robot, other sightings' robots left out, and what surrounds the marks
+    clear = 0.5 * float(np.hypot(*model.footprint)) + 3.0
+    big, bx, by, _ = _crop(frame, found.centre, int(np.ceil(clear + 3 * spacing)))
+    fv, fu = np.mgrid[0:big.shape[0], 0:big.shape[1]]
+    far = np.hypot(fu + bx - mid[0], fv + by - mid[1]) > clear
+    for o in others:
+        far &= np.hypot(fu + bx - o[0], fv + by - o[1]) > clear + 3.0
+    floor = big[far]
+    step = max(1, int(np.ceil(len(floor) / BACKGROUND_PER_SIGHTING)))
+    background = np.concatenate([floor[::step], win[found.surround[local]]])
+    return BarSample(s, cores[0], cores[1], body, background, centres,
+                     (int(np.count_nonzero(masks[0])), int(np.count_nonzero(masks[1]))))
+
+
 # -- fitting the classes -------------------------------------------------------------------
 
 def _confusion(classes: ColourClasses, groups: Sequence[Pixels]) -> NDArray[np.float64]:
@@ -337,9 +405,11 @@ def _scaled(chroma: NDArray) -> RGB:
     return tuple(int(x) for x in np.clip(np.rint(c * 255.0 / c.max()), 0, 255))
 
 
-def fit_colours(samples: Sequence[BarSample], robots: Sequence[MarkerColours]) -> ColourFit:
+def fit_colours(samples: Sequence[BarSample], robots: Sequence[MarkerColours],
+                model: MarkerGeometry | None = None) -> ColourFit:
     """Colour classes from the bar samples of `robots` (classes in the order of
-    :meth:`ColourClasses.from_robots`)."""
+    :meth:`ColourClasses.from_robots`); `model` in px, when known, gives each
+    class's expected mark area."""
     nominal = ColourClasses.from_robots(robots)
     colours = {r.id: r for r in robots}
     pools: dict[RGB, list[Pixels]] = {c: [] for c in nominal.rgb}
@@ -372,24 +442,89 @@ def fit_colours(samples: Sequence[BarSample], robots: Sequence[MarkerColours]) -
     best = np.flatnonzero(objective <= objective.min() + PLATEAU)
     radius = float(min(max(nominal.radius, RADIUS_MARGIN * RADII[best[0]]), RADII[best[-1]]))
     fit = classes(round(radius, 3))
+    areas: dict[RGB, list[int]] = {c: [] for c in nominal.rgb}
+    expected: dict[RGB, list[float]] = {c: [] for c in nominal.rgb}
+    marks = model.marks if model is not None else (None, None)
+    for s in samples:
+        r = colours[s.sighting.robot]
+        for c, a, m in zip((tuple(r.front), tuple(r.back)), s.areas, marks):
+            areas[c].append(a)
+            expected[c].append(m.area if m is not None else np.nan)
     return ColourFit(fit, nominal, np.array([len(g) for g in groups]), _confusion(fit, groups),
                      _confusion(nominal, groups), len(samples),
-                     len({s.sighting.frame for s in samples}))
+                     len({s.sighting.frame for s in samples}),
+                     np.array([np.mean(areas[c]) for c in nominal.rgb]),
+                     np.array([np.mean(expected[c]) for c in nominal.rgb]))
 
 
 def calibrate_colours(frames: Mapping[int, Frame], sightings: Sequence[Sighting],
-                      robots: Sequence[MarkerColours], model: MarkerGeometry | None = None) -> ColourFit:
-    """Sample every sighting in its frame and fit the classes; `model`: the
-    marker model (default bars)."""
+                      robots: Sequence[MarkerColours], model: MarkerGeometry | None = None,
+                      homography: NDArray | None = None, check: bool = True) -> ColourFit:
+    """Sample every sighting in its frame, fit the classes and (`check`) make
+    sure they find every clicked robot the nominal ones find (InputError naming
+    the class that fails, and why, when they find fewer). `model`: the marker
+    model (default bars); with its sizes in px (units px, or m and a
+    `homography`) the marks are found by the model's size and shape
+    (`sample_marks`), otherwise by the nominal colours (`find_bars`)."""
+    if not sightings:
+        raise InputError("no robots to sample: no visible robot in the labels or clicks")
     colours = {r.id: r for r in robots}
-    bars = model is None or model.model == "bars"
+    size = next(iter(frames.values())).shape[1::-1]
+    k = px_per_unit(model.units, homography, size) if model is not None else None
+    px = model.scaled(k, "px") if k is not None else None
     samples = []
     for s in sightings:
         r = colours[s.robot]
-        samples.append(find_bars(frames[s.frame], s, tuple(r.front), tuple(r.back), bars))
-    if not samples:
-        raise InputError("no robots to sample: no visible robot in the labels or clicks")
-    return fit_colours(samples, robots)
+        if px is None:
+            samples.append(find_bars(frames[s.frame], s, tuple(r.front), tuple(r.back),
+                                     model is None or model.model == "bars"))
+        else:
+            others = [o.uv for o in sightings if o.frame == s.frame and o is not s]
+            samples.append(sample_marks(frames[s.frame], s, tuple(r.front), tuple(r.back), px, others))
+    fit = fit_colours(samples, robots, px)
+    if check:
+        fit = check_classes(frames, samples, robots, fit, model, homography)
+    return fit
+
+
+def check_classes(frames: Mapping[int, Frame], samples: Sequence[BarSample], robots: Sequence[MarkerColours],
+                  fit: ColourFit, model: MarkerGeometry | None, homography: NDArray | None) -> ColourFit:
+    """Track each sampled frame afresh (an acquisition) with the nominal and
+    with the learned classes; `fit` with the counts of sampled robots each
+    finds, or InputError naming the learned class that loses a robot (and the
+    stage it was lost at, visform.vision.explain) when they find fewer."""
+    from visform.io.markers import make_tracker
+    from visform.vision.explain import explain
+
+    ids = [r.id for r in robots]
+    found = {}
+    lost_by = {}
+    for classes, name in ((fit.nominal, "nominal"), (fit.classes, "learned")):
+        hits = []
+        for f in sorted({s.sighting.frame for s in samples}):
+            tracker = make_tracker(robots, frames[f].shape[1::-1], model, homography, classes)
+            det = tracker.update(frames[f])
+            for s in samples:
+                if s.sighting.frame != f:
+                    continue
+                i = ids.index(s.sighting.robot)
+                hit = bool(det.detected[i]) and float(np.hypot(*(det.uv[i] - s.centres.mean(axis=0)))) <= MATCH_PX
+                hits.append((s, hit))
+                if name == "learned" and not hit:
+                    lost_by.setdefault(id(s), (tracker, frames[f], i))
+        found[name] = {id(s): h for s, h in hits}
+    nominal, learned = (sum(found[k].values()) for k in ("nominal", "learned"))
+    if learned < nominal:
+        s = next(s for s in samples if found["nominal"][id(s)] and not found["learned"][id(s)])
+        tracker, frame, i = lost_by[id(s)]
+        why = explain(tracker, frame, [i])[0]
+        r = robots[i]
+        marks = ([why.mark] if why.mark else ["front", "back"])
+        names = " and ".join(f"class {fit.nominal.index(getattr(r, m))} {list(getattr(r, m))} (robot {r.id} {m})"
+                             for m in marks)
+        raise InputError(f"{names}: the learned classes find {learned} of the {len(samples)} sampled robots, "
+                         f"the nominal ones {nominal}; {s.sighting.where} is lost: {why.text}; nothing written")
+    return replace(fit, found=(nominal, learned, len(samples)))
 
 
 def classes_from_calibration(calibration) -> ColourClasses | None:
@@ -429,16 +564,21 @@ def _rgb(c) -> str:
 
 
 def report(fit: ColourFit) -> str:
-    """The table printed by the command."""
+    """The table printed by the command: per class its colours, sampled pixels,
+    misclassification rates and pixels per mark against the model's area."""
     rate = lambda x: f"{100 * x:7.2f} %"  # noqa: E731
     lines = [f"{'class':<6}{'nominal RGB':>16}{'learned RGB':>17}{'pixels':>9}"
-             f"{'misclassified':>15}{'(nominal classes)':>19}"]
+             f"{'misclassified':>15}{'(nominal classes)':>19}{'px/mark':>9}{'(model)':>9}"]
     names = ["floor"] + [_rgb(c) for c in fit.nominal.rgb]
     bg = _rgb(fit.classes.background[0]) if fit.classes.background else "-"
     for k in range(len(names)):
         nom, learned = ("-", bg) if k == 0 else (names[k], _rgb(fit.classes.rgb[k - 1]))
+        per_mark = ""
+        if k and fit.mark_pixels is not None:
+            e = fit.expected[k - 1]
+            per_mark = f"{fit.mark_pixels[k - 1]:9.0f}{'-' if not np.isfinite(e) else f'{e:.0f}':>9}"
         lines.append(f"{k:<6d}{nom:>16}{learned:>17}{fit.pixels[k]:9d}"
-                     f"{rate(fit.misclassified[k]):>15}{rate(fit.misclassified_nominal[k]):>19}")
+                     f"{rate(fit.misclassified[k]):>15}{rate(fit.misclassified_nominal[k]):>19}{per_mark}")
     i, j, x = fit.worst()
     if x > 0:
         given = "no class" if j == 0 else f"class {j} {names[j]}"
@@ -449,7 +589,22 @@ def report(fit: ColourFit) -> str:
     lines.append(f"radius {fit.classes.radius:g} (nominal {fit.nominal.radius:g}), min_value "
                  f"{fit.classes.min_value} (nominal {fit.nominal.min_value}); {fit.bars} bar pairs in "
                  f"{fit.frames} frames")
+    if fit.found is not None:
+        nominal, learned, n = fit.found
+        lines.append(f"tracked afresh on the sampled frames: the learned classes find {learned} of the {n} "
+                     f"robots, the nominal ones {nominal}")
     return "\n".join(lines)
+
+
+def few_pixels(fit: ColourFit) -> list[str]:
+    """Warnings for classes whose marks were found with under FEW_PIXELS of
+    the model's area (per sighting): too few to learn a colour from."""
+    if fit.mark_pixels is None:
+        return []
+    return [f"class {k + 1} {list(c)}: {a:.0f} px per mark found, under half the marker model's {e:.0f} px "
+            "(clicks far off, another marker model, or marks blurred into their surround)"
+            for k, (c, a, e) in enumerate(zip(fit.nominal.rgb, fit.mark_pixels, fit.expected))
+            if np.isfinite(e) and a < FEW_PIXELS * e]
 
 
 def colours_table(fit: ColourFit, source: str) -> dict:
@@ -463,7 +618,24 @@ def colours_table(fit: ColourFit, source: str) -> dict:
         "misclassified_nominal": [round(float(m), 6) for m in fit.misclassified_nominal],
         "worst": [i, j, round(x, 6)] if x > 0 else [],      # true row, given column, fraction
     }
+    if fit.mark_pixels is not None:
+        table["fit"]["pixels_per_mark"] = [round(float(a), 1) for a in fit.mark_pixels]
+    if fit.found is not None:
+        table["fit"]["found"] = {"nominal": fit.found[0], "learned": fit.found[1], "of": fit.found[2]}
     return table
+
+
+def _homography(out: str | Path, source) -> NDArray | None:
+    """The floor-to-image homography that sizes a marker model given in m: the
+    source's own (a dataset's), else the [camera] the calibration file being
+    written already has."""
+    H = getattr(source, "homography", None)
+    if H is None and Path(out).exists():
+        from visform.calibrate.file import read_calibration
+
+        camera = read_calibration(out).camera
+        H = None if camera is None else camera.homography
+    return H
 
 
 def calibrate_colours_command(args: argparse.Namespace) -> int:
@@ -490,8 +662,10 @@ def calibrate_colours_command(args: argparse.Namespace) -> int:
     else:
         raise InputError(f"{args.source}: --clicks CSV is needed (frame,robot,u,v: where the robots are)")
     frames = _frames(source, {s.frame for s in sightings}, where)
-    fit = calibrate_colours(frames, sightings, robots, model)
+    fit = calibrate_colours(frames, sightings, robots, model, _homography(args.out, source))
     print(report(fit))
+    for line in few_pixels(fit):
+        sys.stderr.write(f"visform: warning: {line}\n")
     write_table(args.out, "colours", colours_table(fit, str(args.source)))
     if model is not None:       # `visform track --calibration` then knows the model too
         write_table(args.out, "markers", model.to_table())
