@@ -111,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument("--out", default="track-out", help="output directory (default track-out)")
     track.add_argument("--video", action="store_true", help="write annotated.mp4")
     track.add_argument("--publish", metavar="udp://HOST:PORT", help="send each frame's poses as one JSON line")
+    track.add_argument("--explain", action="store_true",
+                       help="say why each robot not found was lost: poses.csv's lost column, explain.csv and a "
+                            "summary per robot")
     track.add_argument("--roi", metavar="CSV", help="region of interest: clicked polygon points (u,v per line)")
     track.add_argument("--decode-threads", type=int, metavar="N",
                        help="FFmpeg threads decoding a video file (default 0: OpenCV's, one per CPU)")

@@ -16,6 +16,11 @@ before it:
   pixel column is in ideal (undistorted) pixels and the world poses are
   corrected for the distortion;
 - with ``--video``, ``OUT/annotated.mp4``;
+- with ``--explain``, for each robot not found in a frame the stage that lost
+  it (visform.vision.explain, run only for those robots): a ``lost`` column
+  last in poses.csv (``stage`` or ``stage:mark``, empty when found),
+  ``OUT/explain.csv`` (``frame,t,robot,stage,mark,detail``) and a summary per
+  robot printed at the end;
 - with ``--formation FILE`` (visform.apps.formation_file), ``OUT/errors.csv``
   (``frame,t,e1..e{2n}``, seed eq. (2) order, in the formation's units: the
   filtered image positions for px, their world positions for m; against each
@@ -101,17 +106,18 @@ class PosesWriter(_Flushing):
     """Writes poses.csv rows, a whole frame at a time (the text of csv.writer,
     formatted a frame at once); `world` adds the WORLD_COLUMNS after the spec's."""
 
-    def __init__(self, path: Path, ids: Sequence[int], world: bool = False):
+    def __init__(self, path: Path, ids: Sequence[int], world: bool = False, lost: bool = False):
         super().__init__(path)
-        self.csv.writerow(POSES_HEADER + (WORLD_COLUMNS if world else ()))
+        self.csv.writerow(POSES_HEADER + (WORLD_COLUMNS if world else ()) + (("lost",) if lost else ()))
         self.fh.flush()
         self.ids = list(ids)
 
     def write(self, frame: int, t: float, det: Detections, pose_f: NDArray, rates: NDArray,
-              world: NDArray | None = None, measured: NDArray | None = None) -> None:
+              world: NDArray | None = None, measured: NDArray | None = None,
+              lost: Sequence[str] | None = None) -> None:
         """One frame's rows; `measured` (n, 3) the measurement the filter
         took (default: the detections), `world` (n, 6) measured and filtered
-        world poses."""
+        world poses, `lost` (n,) the stage that lost each robot ("" when found)."""
         z = np.column_stack([det.uv, det.heading]) if measured is None else measured
         z = np.where(det.detected[:, None], z, np.nan)      # no raw columns for a robot not seen
         cells = _texts(np.concatenate([z, pose_f, rates], axis=1), 4)
@@ -123,6 +129,8 @@ class PosesWriter(_Flushing):
             row = cells[i * k:(i + 1) * k]
             if extra is not None:
                 row += extra[i * 6:(i + 1) * 6]
+            if lost is not None:
+                row.append(lost[i])
             lines.append(f"{head}{rid},{int(d)},{','.join(row)}\r\n")
         self.fh.write("".join(lines))   # one call: an interrupt never leaves half a frame
         self._written()
@@ -139,6 +147,41 @@ class ErrorsWriter(_Flushing):
     def write(self, frame: int, t: float, e: NDArray) -> None:
         self.csv.writerow([frame, f"{t:.6f}", *("" if not math.isfinite(x) else f"{x:.9g}" for x in e)])
         self._written()
+
+
+class ExplainWriter(_Flushing):
+    """explain.csv: ``frame,t,robot,stage,mark,detail``, a row per robot not
+    found in a frame (visform.vision.explain), and the counts per robot and
+    stage for the summary."""
+
+    def __init__(self, path: Path, ids: Sequence[int]):
+        super().__init__(path)
+        self.csv.writerow(["frame", "t", "robot", "stage", "mark", "detail"])
+        self.fh.flush()
+        self.ids = list(ids)
+        self.counts: dict[int, dict[str, int]] = {i: {} for i in self.ids}
+
+    def write(self, frame: int, t: float, tracker, image: Frame, detected: NDArray) -> list[str]:
+        """Explain the robots not `detected` in this frame; their codes (n,) ("" when found)."""
+        from visform.vision.explain import explain
+
+        lost = np.flatnonzero(~detected)
+        codes = [""] * len(self.ids)
+        for i, why in zip(lost, explain(tracker, image, lost)):
+            rid = self.ids[i]
+            codes[i] = why.code
+            self.counts[rid][why.code] = self.counts[rid].get(why.code, 0) + 1
+            self.csv.writerow([frame, f"{t:.6f}", rid, why.stage, why.mark or "", why.text])
+        self._written()
+        return codes
+
+    def summary(self, frames: int) -> str:
+        """Per robot, the frames it was lost in, by stage."""
+        lines = [f"not found, by the stage that lost it ({frames} frames):"]
+        for rid, c in self.counts.items():
+            stages = ", ".join(f"{k} {v}" for k, v in sorted(c.items(), key=lambda kv: -kv[1]))
+            lines.append(f"  robot {rid}: {sum(c.values())} frames" + (f" ({stages})" if c else ""))
+        return "\n".join(lines)
 
 
 def _roi(args: argparse.Namespace, cal, size: tuple[int, int]) -> NDArray | None:
@@ -244,7 +287,9 @@ def track_command(args: argparse.Namespace) -> int:
     dt = 1.0 / source.fps
     perception = Perception(robots, source.size, dt, EstimationSpec(), colour_classes=classes, homography=H,
                             marker=model, roi=_roi(args, cal, source.size), lens=lens)
-    writer = PosesWriter(out / "poses.csv", ids, world=H is not None)
+    explaining = bool(getattr(args, "explain", False))
+    writer = PosesWriter(out / "poses.csv", ids, world=H is not None, lost=explaining)
+    explained = ExplainWriter(out / "explain.csv", ids) if explaining else None
     errors = ErrorsWriter(out / "errors.csv", len(robots)) if form is not None else None
     slots = form.assignment() if form is not None else None
     video = open_writer(out / "annotated.mp4", source.fps, source.size) if args.video else None
@@ -267,7 +312,8 @@ def track_command(args: argparse.Namespace) -> int:
             t_prev = t
             est = perception.update(frame, missing)
             det, f = est.detections, est.filtered
-            writer.write(k, t, det, f.pose, f.rates, est.world, est.measured)
+            lost = None if explained is None else explained.write(k, t, perception.tracker, frame, det.detected)
+            writer.write(k, t, det, f.pose, f.rates, est.world, est.measured, lost)
             if publish is not None:
                 publish.send(k, t, det.detected, est.measured, np.column_stack([f.pose, f.rates]), est.world)
             drawn = (None, None)
@@ -292,6 +338,8 @@ def track_command(args: argparse.Namespace) -> int:
         bar.close()
         decoded.close()
         writer.close()
+        if explained is not None:
+            explained.close()
         if errors is not None:
             errors.close()
         if video is not None:
@@ -303,6 +351,9 @@ def track_command(args: argparse.Namespace) -> int:
     if fault is not None:
         raise InputError(f"{fault}; {out / 'poses.csv'} keeps the {frames} frames tracked before it")
     print(f"tracked {frames} frames, {len(robots)} robots, {seen} detections -> {out / 'poses.csv'}")
+    if explained is not None:
+        print(explained.summary(frames))
+        print(f"why each robot was not found, per frame -> {out / 'explain.csv'} (and poses.csv's lost column)")
     stopped = getattr(source, "stop_reason", None)
     if stopped:
         sys.stderr.write(f"visform: note: {stopped}; outputs keep every frame tracked\n")

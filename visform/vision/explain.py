@@ -140,7 +140,7 @@ def _stages(t: Tracker, frame: Frame, classes: NDArray[np.uint8], r: int) -> Why
     cut = edge[i][:, None] | edge[j][None]
     ref = np.where(cut, np.maximum(ai, aj), (ai + aj) / 2)
     with np.errstate(divide="ignore"):
-        off = np.abs(np.log(dist / (np.sqrt(ref) * ratio) if spacing is None else np.log(dist / spacing)))
+        off = np.abs(np.log(dist / (np.sqrt(ref) * ratio if spacing is None else spacing)))
         log_area = np.log(ai / aj) - (0.0 if t.bars else t._log_area)
     spaced = off <= np.log(ratio_tol)
     want = (np.sqrt(ref) * ratio) if spacing is None else np.full_like(dist, spacing)
