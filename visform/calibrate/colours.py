@@ -490,40 +490,43 @@ def calibrate_colours(frames: Mapping[int, Frame], sightings: Sequence[Sighting]
 def check_classes(frames: Mapping[int, Frame], samples: Sequence[BarSample], robots: Sequence[MarkerColours],
                   fit: ColourFit, model: MarkerGeometry | None, homography: NDArray | None) -> ColourFit:
     """Track each sampled frame afresh (an acquisition) with the nominal and
-    with the learned classes; `fit` with the counts of sampled robots each
-    finds, or InputError naming the learned class that loses a robot (and the
-    stage it was lost at, visform.vision.explain) when they find fewer."""
+    with the learned classes: a sampled robot is found when it is reported
+    within MATCH_PX of its marks, misplaced when reported farther. `fit` with
+    the counts found, or InputError naming the learned class that fails (and
+    why: the stage that lost the robot, visform.vision.explain, or where it
+    was reported) when the learned classes find fewer or misplace more."""
     from visform.io.markers import make_tracker
     from visform.vision.explain import explain
 
     ids = [r.id for r in robots]
-    found = {}
-    lost_by = {}
+    seen: dict[str, list[tuple[BarSample, float, object, int]]] = {}
     for classes, name in ((fit.nominal, "nominal"), (fit.classes, "learned")):
-        hits = []
+        seen[name] = []
         for f in sorted({s.sighting.frame for s in samples}):
             tracker = make_tracker(robots, frames[f].shape[1::-1], model, homography, classes)
             det = tracker.update(frames[f])
-            for s in samples:
-                if s.sighting.frame != f:
-                    continue
+            for s in (s for s in samples if s.sighting.frame == f):
                 i = ids.index(s.sighting.robot)
-                hit = bool(det.detected[i]) and float(np.hypot(*(det.uv[i] - s.centres.mean(axis=0)))) <= MATCH_PX
-                hits.append((s, hit))
-                if name == "learned" and not hit:
-                    lost_by.setdefault(id(s), (tracker, frames[f], i))
-        found[name] = {id(s): h for s, h in hits}
-    nominal, learned = (sum(found[k].values()) for k in ("nominal", "learned"))
-    if learned < nominal:
-        s = next(s for s in samples if found["nominal"][id(s)] and not found["learned"][id(s)])
-        tracker, frame, i = lost_by[id(s)]
-        why = explain(tracker, frame, [i])[0]
+                off = float(np.hypot(*(det.uv[i] - s.centres.mean(axis=0)))) if det.detected[i] else np.inf
+                seen[name].append((s, off, tracker, i))
+    count = {k: (sum(o <= MATCH_PX for _, o, _, _ in v), sum(MATCH_PX < o < np.inf for _, o, _, _ in v))
+             for k, v in seen.items()}
+    (nominal, misplaced), (learned, wrong) = count["nominal"], count["learned"]
+    if learned < nominal or wrong > misplaced:
+        for (s, o_nom, _, _), (_, off, tracker, i) in zip(seen["nominal"], seen["learned"]):
+            if off > MATCH_PX and (o_nom <= MATCH_PX or np.isfinite(off) > np.isfinite(o_nom)):
+                break
         r = robots[i]
-        marks = ([why.mark] if why.mark else ["front", "back"])
+        if np.isfinite(off):
+            mark, why = None, f"reported {off:.1f} px from its marks"
+        else:
+            lost = explain(tracker, frames[s.sighting.frame], [i])[0]
+            mark, why = lost.mark, f"lost: {lost.text}"
         names = " and ".join(f"class {fit.nominal.index(getattr(r, m))} {list(getattr(r, m))} (robot {r.id} {m})"
-                             for m in marks)
-        raise InputError(f"{names}: the learned classes find {learned} of the {len(samples)} sampled robots, "
-                         f"the nominal ones {nominal}; {s.sighting.where} is lost: {why.text}; nothing written")
+                             for m in ([mark] if mark else ["front", "back"]))
+        raise InputError(f"{names}: the learned classes find {learned} of the {len(samples)} sampled robots "
+                         f"({wrong} misplaced), the nominal ones {nominal} ({misplaced}); {s.sighting.where} is "
+                         f"{why}; nothing written")
     return replace(fit, found=(nominal, learned, len(samples)))
 
 

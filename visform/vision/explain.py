@@ -19,8 +19,10 @@ learned (visform.vision.tracker), in order:
 - ``body`` (bars): the body between the bars is not darker than them;
   ``isolation`` (dots, halves): too much else coloured around the pair;
 - ``hidden``, ``edge``: a pair passes, but the full-resolution measurement
-  finds both marks mostly hidden, or cut by the frame's edge; ``measure``:
-  it rejects the pair otherwise (spacing, turn);
+  finds its marks too small against the areas learned for the robot (both
+  marks; a disc, which cannot be rebuilt from its partner, alone), or cut by
+  the frame's edge; ``measure``: it rejects the pair otherwise (spacing,
+  turn);
 - ``roi``: the robot passes every stage only where the region of interest
   excludes it;
 - ``search``: it passes every stage here (the tracker's decimated search
@@ -220,9 +222,16 @@ def _measured(t: Tracker, frame: Frame, r: int, pair: NDArray, areas: NDArray, l
         return Why("search", None, f"found at full resolution at ({mid[0]:.1f}, {mid[1]:.1f}): missed by the "
                                    "decimated search, or its marks went to another lost robot")
     learned = t.geom[r, 1:3]
-    if np.isfinite(learned).all() and max(af / learned[0], ab / learned[1]) < t.params.hidden_fraction:
-        return Why("hidden", None, f"both marks mostly hidden ({af:.0f} and {ab:.0f} px of "
-                                   f"{learned[0]:.0f} and {learned[1]:.0f} learned)")
+    if np.isfinite(learned).all():
+        frac = np.array([af, ab]) / learned
+        small = frac < t.params.hidden_fraction
+        if small.all() or (small.any() and not t._rebuild):
+            k = int(np.argmin(frac))
+            mark = None if small.all() else ("front", "back")[k]
+            what = "both marks" if small.all() else f"its {mark} mark"
+            return Why("hidden", mark, f"{what} under {t.params.hidden_fraction:.0%} of the learned area "
+                                       f"({af:.0f} and {ab:.0f} px of {learned[0]:.0f} and {learned[1]:.0f}): "
+                                       "partly hidden, or paler here than where it was learned")
     if cut:
         return Why("edge", None, "its marks are cut by the frame's edge")
     return Why("measure", None, "the full-resolution measurement rejects the pair (spacing or turn)")
