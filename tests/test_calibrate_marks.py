@@ -220,3 +220,15 @@ def test_cli_click_on_no_robot_or_off_the_frame_names_it(tmp_path, capsys, where
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and re.search(message, err), err
     assert not rig.exists()
+
+
+def test_labelled_robots_not_found_are_skipped_not_fatal(scene):
+    # a label (unlike a click) may sit on a robot whose marks do not stand out (a pole
+    # over the tag): it is skipped and counted; here one label moved onto the bare floor
+    model, frames, uv, _, _ = scene
+    sightings = [cc.Sighting(f, r.id, tuple(uv[f, i]), where=f"labels: frame {f}, robot {r.id}",
+                             reach=cc.LABEL_REACH, required=False) for f in CLICKED for i, r in enumerate(ROBOTS)]
+    sightings[0] = replace(sightings[0], uv=(20.0, 20.0))
+    fit = cc.calibrate_colours({f: frames[f] for f in CLICKED}, sightings, ROBOTS, model, CAMERA.homography())
+    assert fit.skipped == 1 and fit.bars == 8
+    assert "1 labelled robots skipped" in cc.report(fit)

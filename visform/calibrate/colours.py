@@ -86,6 +86,7 @@ class Sighting:
     heading: float = float("nan")
     where: str = ""
     reach: float | None = None       # px the marks' midpoint may lie from `uv` (None: a click's, by the model)
+    required: bool = True            # a click must be found; a label (a pole over the tag) may be skipped
 
 
 @dataclass(frozen=True)
@@ -117,6 +118,7 @@ class ColourFit:
     mark_pixels: NDArray[np.float64] | None = None   # (K,) per class, px of one mark found, per sighting
     expected: NDArray[np.float64] | None = None      # (K,) ... the marker model's area in px (NaN: unknown)
     found: tuple[int, int, int] | None = None       # clicked robots the nominal, the learned classes find; of
+    skipped: int = 0                                 # labelled robots whose marks were not found
 
     @property
     def misclassified(self) -> NDArray[np.float64]:
@@ -187,7 +189,7 @@ def sightings_from_labels(labels, where: str, max_frames: int = MAX_FRAMES) -> l
         frames = frames[np.unique(np.linspace(0, len(frames) - 1, max_frames).round().astype(int))]
     keep = vis & np.isin(labels.frame, frames)
     return [Sighting(int(f), int(r), (float(u), float(v)), float(a), f"{where}: frame {int(f)}, robot {int(r)}",
-                     LABEL_REACH)
+                     LABEL_REACH, required=False)
             for f, r, u, v, a in zip(labels.frame[keep], labels.robot[keep], labels.u[keep],
                                      labels.v[keep], labels.heading[keep])]
 
@@ -472,16 +474,24 @@ def calibrate_colours(frames: Mapping[int, Frame], sightings: Sequence[Sighting]
     size = next(iter(frames.values())).shape[1::-1]
     k = px_per_unit(model.units, homography, size) if model is not None else None
     px = model.scaled(k, "px") if k is not None else None
-    samples = []
+    samples, skipped = [], 0
     for s in sightings:
         r = colours[s.robot]
-        if px is None:
-            samples.append(find_bars(frames[s.frame], s, tuple(r.front), tuple(r.back),
-                                     model is None or model.model == "bars"))
-        else:
-            others = [o.uv for o in sightings if o.frame == s.frame and o is not s]
-            samples.append(sample_marks(frames[s.frame], s, tuple(r.front), tuple(r.back), px, others))
-    fit = fit_colours(samples, robots, px)
+        try:
+            if px is None:
+                samples.append(find_bars(frames[s.frame], s, tuple(r.front), tuple(r.back),
+                                         model is None or model.model == "bars"))
+            else:
+                others = [o.uv for o in sightings if o.frame == s.frame and o is not s]
+                samples.append(sample_marks(frames[s.frame], s, tuple(r.front), tuple(r.back), px, others))
+        except InputError:
+            if s.required:
+                raise
+            skipped += 1
+    if not samples:
+        raise InputError(f"{sightings[0].where.split(':')[0]}: no labelled robot's marks found "
+                         f"({skipped} tried)")
+    fit = replace(fit_colours(samples, robots, px), skipped=skipped)
     if check:
         fit = check_classes(frames, samples, robots, fit, model, homography)
     return fit
@@ -592,6 +602,8 @@ def report(fit: ColourFit) -> str:
     lines.append(f"radius {fit.classes.radius:g} (nominal {fit.nominal.radius:g}), min_value "
                  f"{fit.classes.min_value} (nominal {fit.nominal.min_value}); {fit.bars} bar pairs in "
                  f"{fit.frames} frames")
+    if fit.skipped:
+        lines.append(f"{fit.skipped} labelled robots skipped: nothing near their labels stood out as their marks")
     if fit.found is not None:
         nominal, learned, n = fit.found
         lines.append(f"tracked afresh on the sampled frames: the learned classes find {learned} of the {n} "
