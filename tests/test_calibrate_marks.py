@@ -232,3 +232,25 @@ def test_labelled_robots_not_found_are_skipped_not_fatal(scene):
     fit = cc.calibrate_colours({f: frames[f] for f in CLICKED}, sightings, ROBOTS, model, CAMERA.homography())
     assert fit.skipped == 1 and fit.bars == 8
     assert "1 labelled robots skipped" in cc.report(fit)
+
+
+def test_a_narrower_radius_is_tried_when_the_wide_classes_fail_the_check(scene, monkeypatch):
+    # the check (stood in for: it refuses any radius above the nominal 0.16) makes the
+    # command fall back to the narrower radii the samples allow, widest first
+    model, frames, uv, _, _ = scene
+    sub, sightings = {f: frames[f] for f in CLICKED}, _sightings(_clicks(uv))
+    wide = cc.calibrate_colours(sub, sightings, ROBOTS, model, CAMERA.homography(), check=False)
+    assert wide.classes.radius > 0.16 and 0.16 in wide.narrower
+    tried = []
+
+    def check(frames, samples, robots, fit, model, homography):
+        tried.append(fit.classes.radius)
+        if fit.classes.radius > 0.16:
+            raise InputError("too wide")
+        return fit
+
+    monkeypatch.setattr(cc, "check_classes", check)
+    fit = cc.calibrate_colours(sub, sightings, ROBOTS, model, CAMERA.homography())
+    assert tried == [wide.classes.radius] + [r for r in wide.narrower if r >= 0.16]
+    assert fit.classes.radius == 0.16 and fit.widest == wide.classes.radius
+    assert fit.classes.rgb == wide.classes.rgb and "radius narrowed from" in cc.report(fit)

@@ -119,6 +119,8 @@ class ColourFit:
     expected: NDArray[np.float64] | None = None      # (K,) ... the marker model's area in px (NaN: unknown)
     found: tuple[int, int, int] | None = None       # clicked robots the nominal, the learned classes find; of
     skipped: int = 0                                 # labelled robots whose marks were not found
+    narrower: tuple[float, ...] = ()                 # smaller radii to try when these classes fail the check
+    widest: float | None = None                      # the radius the samples chose, when a narrower one is used
 
     @property
     def misclassified(self) -> NDArray[np.float64]:
@@ -408,10 +410,11 @@ def _scaled(chroma: NDArray) -> RGB:
 
 
 def fit_colours(samples: Sequence[BarSample], robots: Sequence[MarkerColours],
-                model: MarkerGeometry | None = None) -> ColourFit:
+                model: MarkerGeometry | None = None, radius: float | None = None) -> ColourFit:
     """Colour classes from the bar samples of `robots` (classes in the order of
     :meth:`ColourClasses.from_robots`); `model` in px, when known, gives each
-    class's expected mark area."""
+    class's expected mark area; `radius` replaces the chromaticity radius the
+    samples choose (one of a fit's `narrower` radii)."""
     nominal = ColourClasses.from_robots(robots)
     colours = {r.id: r for r in robots}
     pools: dict[RGB, list[Pixels]] = {c: [] for c in nominal.rgb}
@@ -442,8 +445,10 @@ def fit_colours(samples: Sequence[BarSample], robots: Sequence[MarkerColours],
     conf = [_confusion(classes(r), groups) for r in RADII]
     objective = np.array([np.mean(1.0 - np.diag(c)[1:]) + (1.0 - c[0, 0]) for c in conf])
     best = np.flatnonzero(objective <= objective.min() + PLATEAU)
-    radius = float(min(max(nominal.radius, RADIUS_MARGIN * RADII[best[0]]), RADII[best[-1]]))
-    fit = classes(round(radius, 3))
+    chosen = round(float(min(max(nominal.radius, RADIUS_MARGIN * RADII[best[0]]), RADII[best[-1]])), 3)
+    fit = classes(chosen if radius is None else radius)
+    narrower = tuple(sorted({round(float(r), 3) for r in (nominal.radius, RADII[best[0]]) if r < fit.radius},
+                            reverse=True))
     areas: dict[RGB, list[int]] = {c: [] for c in nominal.rgb}
     expected: dict[RGB, list[float]] = {c: [] for c in nominal.rgb}
     marks = model.marks if model is not None else (None, None)
@@ -456,7 +461,7 @@ def fit_colours(samples: Sequence[BarSample], robots: Sequence[MarkerColours],
                      _confusion(nominal, groups), len(samples),
                      len({s.sighting.frame for s in samples}),
                      np.array([np.mean(areas[c]) for c in nominal.rgb]),
-                     np.array([np.mean(expected[c]) for c in nominal.rgb]))
+                     np.array([np.mean(expected[c]) for c in nominal.rgb]), narrower=narrower)
 
 
 def calibrate_colours(frames: Mapping[int, Frame], sightings: Sequence[Sighting],
@@ -492,9 +497,18 @@ def calibrate_colours(frames: Mapping[int, Frame], sightings: Sequence[Sighting]
         raise InputError(f"{sightings[0].where.split(':')[0]}: no labelled robot's marks found "
                          f"({skipped} tried)")
     fit = replace(fit_colours(samples, robots, px), skipped=skipped)
-    if check:
-        fit = check_classes(frames, samples, robots, fit, model, homography)
-    return fit
+    if not check:
+        return fit
+    try:
+        return check_classes(frames, samples, robots, fit, model, homography)
+    except InputError as failed:    # the classes reach too far: a narrower radius, if one passes
+        for radius in fit.narrower:
+            try:
+                narrow = replace(fit_colours(samples, robots, px, radius), skipped=skipped, widest=fit.classes.radius)
+                return check_classes(frames, samples, robots, narrow, model, homography)
+            except InputError:
+                continue
+        raise failed
 
 
 def check_classes(frames: Mapping[int, Frame], samples: Sequence[BarSample], robots: Sequence[MarkerColours],
@@ -599,6 +613,9 @@ def report(fit: ColourFit) -> str:
                      f"{given}: {100 * x:.2f} %")
     else:
         lines.append("worst-confused pair: none (every sampled pixel given its own class)")
+    if fit.widest is not None:
+        lines.append(f"radius narrowed from {fit.widest:g}: classes that wide found fewer robots, or misplaced "
+                     "more, than the nominal ones")
     lines.append(f"radius {fit.classes.radius:g} (nominal {fit.nominal.radius:g}), min_value "
                  f"{fit.classes.min_value} (nominal {fit.nominal.min_value}); {fit.bars} bar pairs in "
                  f"{fit.frames} frames")

@@ -69,7 +69,8 @@ def explain(tracker: Tracker, frame: Frame, robots: Sequence[int]) -> list[Why]:
     `frame`, which the tracker has just been updated with."""
     if not len(robots):
         return []
-    classes = classify(frame, tracker.lut)
+    light = getattr(tracker, "light", None)      # the tracker's correction of uneven light, when it has one
+    classes = classify(frame if light is None else light.correct(frame, 1), tracker.lut)
     inside = None if tracker.roi is None else classes * tracker.roi
     out = []
     for r in robots:
