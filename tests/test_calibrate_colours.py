@@ -233,7 +233,7 @@ CASES = {
     "unknown robot": (_on_folder(lambda b: b.clicks + [(1, 9, 100.0, 100.0)]), "line 6: robot 9: unknown"),
     "unknown frame": (_on_folder(lambda b: [(7, *c[1:]) for c in b.clicks]), "frame 7: the source has 3 frames"),
     "click off the frame": (_on_folder(lambda b: b.clicks[:3] + [(0, 4, 700.0, 20.0)]),
-                            r"line 5: \(700, 20\) is off the 640x480 frame"),
+                            r"line 5 \(frame 0, robot 4\): \(700, 20\) is off the 640x480 frame"),
     "no bar near the click": (_on_folder(lambda b: b.clicks[:3] + [(1, 4, 600.0, 30.0)]),
                               r"line 5 \(frame 1, robot 4\): no \[245, 140, 30\] front and \[40, 90, 230\] "
                               r"back bar pair found near \(600.0, 30.0\)"),

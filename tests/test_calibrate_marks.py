@@ -208,7 +208,7 @@ def test_cli_reports_pixels_per_mark_and_the_check(tmp_path, capsys):
 @pytest.mark.parametrize("where,message", [
     ((600.0, 40.0), r"clicks.csv: line 5 \(frame 4, robot 1\): no robot at \(600.0, 40.0\): nothing within "
                     r"16 px stands out as a dots marker"),
-    ((700.0, 40.0), r"clicks.csv: line 5: \(700, 40\) is off the 640x480 frame"),
+    ((700.0, 40.0), r"clicks.csv: line 5 \(frame 4, robot 1\): \(700, 40\) is off the 640x480 frame"),
 ])
 def test_cli_click_on_no_robot_or_off_the_frame_names_it(tmp_path, capsys, where, message):
     frames, uv, _, _ = _scenes(DOTS)

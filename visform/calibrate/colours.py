@@ -172,7 +172,7 @@ def read_clicks(path: str | Path, robot_ids: Iterable[int], size: tuple[int, int
             raise InputError(f"{where}: robot {robot}: unknown (the markers name robots "
                              f"{', '.join(map(str, sorted(ids)))})")
         if not (np.isfinite(u) and np.isfinite(v) and -0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5):
-            raise InputError(f"{where}: ({u:g}, {v:g}) is off the {w}x{h} frame")
+            raise InputError(f"{where} (frame {frame}, robot {robot}): ({u:g}, {v:g}) is off the {w}x{h} frame")
         if (frame, robot) in seen:
             raise InputError(f"{where}: robot {robot} clicked twice in frame {frame}")
         seen.add((frame, robot))
