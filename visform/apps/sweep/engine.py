@@ -34,14 +34,15 @@ CONNECT_TIMEOUT_S = 10.0
 # A local cluster's Dask settings, for a few long single-threaded CPU-bound
 # tasks rather than Dask's defaults (which serve a live dashboard and
 # memory-hungry dataframes). Everything a worker process does besides the run
-# takes the GIL from the run's thread; with the defaults a run took 1.3x its
-# CPU time alone (bench: sweep.run_in_worker).
+# takes the GIL from the run's thread. Measured with the defaults (a 10 s
+# paper-experiment run): the worker process spent 1.28x the CPU time of the
+# same run alone, its run's thread 1.08x (bench: sweep.run_in_worker).
 LOCAL_CONFIG = {
     # a thread sampling the running task's stack every 10 ms, for a dashboard not served here
     "distributed.worker.profile.enabled": False,
     # set by the nanny to hand freed memory back to the OS at once; it also fixes glibc's
     # mmap threshold at 128 kB, so every frame-sized array is mapped and unmapped afresh
-    # (3.5x the page faults of the same run alone)
+    # (3.3x the page faults of the same run alone)
     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
     # each server's event-loop health tick (20 ms), resource monitor (500 ms) and memory
     # monitor (100 ms): the runs' memory is bounded (the peak RSS benchmark), seconds do
