@@ -45,7 +45,8 @@ LOCAL_CONFIG = {
     # (3.3x the page faults of the same run alone)
     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
     # each server's event-loop health tick (20 ms), resource monitor (500 ms) and memory
-    # monitor (100 ms): the runs' memory is bounded (the peak RSS benchmark), seconds do
+    # monitor (100 ms): the runs' memory is bounded (the peak RSS benchmark), checks a
+    # second apart are enough
     "distributed.admin.tick.interval": "1s",
     "distributed.admin.system-monitor.interval": "5s",
     "distributed.worker.memory.monitor-interval": "1s",
@@ -71,67 +72,63 @@ def default_workers() -> int:
     return max(1, int(CPU_COUNT))
 
 
-@contextmanager
-def _sigint_blocked() -> Iterator[None]:
-    """SIGINT blocked while the local cluster starts: its event-loop thread and
-    the worker processes it spawns inherit the mask, so a terminal's Ctrl-C
-    (sent to the whole process group) reaches only this process, which then
-    stops the cluster itself. A SIGINT that arrives meanwhile is delivered
-    after."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
 class Cluster:
-    """A Dask client and what it runs on. A local cluster of its own starts its
-    workers in the background (`wait` waits for them) and holds LOCAL_CONFIG
-    until `close`, which closes it."""
+    """A Dask client and what it runs on. A local cluster of its own starts in
+    a thread of its own (`wait` waits for its workers, and raises what stopped
+    one from starting) and holds LOCAL_CONFIG until `close`, which closes it."""
 
     def __init__(self, workers: int | None, scheduler: str | None):
         dd = distributed()
-        self._local = self._settings = None
+        self.client = self._local = self._settings = self._failed = None
+        self._starting: threading.Thread | None = None
         if scheduler is not None:
             try:
                 self.client = dd.Client(scheduler, timeout=CONNECT_TIMEOUT_S)
             except (OSError, TimeoutError, ValueError) as exc:
                 raise InputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
             n = len(self.client.scheduler_info(n_workers=-1)["workers"])
-            self.workers, self.description = 0, f"{n} worker(s) at {scheduler}"
+            self.description = f"{n} worker(s) at {scheduler}"
             return
         import dask
 
-        self.workers = workers or default_workers()
-        self.description = f"{self.workers} local worker(s)"
+        n = workers or default_workers()
+        self.description = f"{n} local worker(s)"
         # read by each nanny as the cluster makes it, on its event loop: held until close
         self._settings = dask.config.set(LOCAL_CONFIG)
+        self._starting = threading.Thread(target=self._start, args=(dd, n), name="visform-sweep-cluster",
+                                          daemon=True)
+        self._starting.start()
+
+    def _start(self, dd, n: int) -> None:
         try:
+            # SIGINT blocked in this thread, so in the cluster's event-loop thread and the worker
+            # processes it spawns: a terminal's Ctrl-C (sent to the whole process group) reaches
+            # only this process, which then stops the cluster itself
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
             # no dashboard; the scheduler's own HTTP server on a free loopback port
-            with _sigint_blocked():
-                self._local = dd.LocalCluster(n_workers=0, threads_per_worker=1, processes=True,
-                                              host="127.0.0.1", dashboard_address=None,
-                                              silence_logs=logging.CRITICAL, preload=[PRELOAD],
-                                              scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
-            self._local.scale(self.workers)          # they boot while this process goes on
+            self._local = dd.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                          host="127.0.0.1", dashboard_address=None,
+                                          silence_logs=logging.CRITICAL, preload=[PRELOAD],
+                                          scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
             self.client = dd.Client(self._local)
-        except BaseException:
-            self.close()
-            raise
+        except BaseException as exc:      # raised by wait()
+            self._failed = exc
 
     def wait(self) -> None:
         """Until every local worker has started (an external cluster: at once)."""
-        if self._local is not None:
-            self.client.wait_for_workers(self.workers)
+        if self._starting is not None:
+            self._starting.join()
+            self._starting = None
+        if self._failed is not None:
+            raise self._failed
 
     def close(self) -> None:
-        client = getattr(self, "client", None)
-        if client is not None:
-            client.close()
+        if self._starting is not None:
+            self._starting.join()
+            self._starting = None
+        if self.client is not None:
+            self.client.close()
+            self.client = None
         if self._local is not None:
             self._local.close()
             self._local = None
