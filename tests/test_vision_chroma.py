@@ -204,3 +204,13 @@ def test_h264_bias_within_bound(name):
 @pytest.mark.parametrize("name", list(MODELS))
 def test_every_model_bias_within_bound(name, path):
     _check_bias(name, path, frames=30)
+
+
+def test_eval_reports_what_was_measured_and_taken_off():
+    from pathlib import Path
+
+    from visform.apps.evaluate import evaluate
+    m = evaluate(Path(__file__).resolve().parents[1] / "datasets" / "clean")   # lossless: nothing taken off
+    assert m["chroma_shift_px"] == [0.0, 0.0]
+    assert all(abs(x) < 0.05 for x in m["chroma_estimate_px"])
+    assert m["chroma_note"].startswith("chroma siting offset: none taken off")
