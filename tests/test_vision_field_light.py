@@ -184,7 +184,8 @@ def test_another_designs_compact_patch_still_fails_the_isolation_test():
     ci, cj, k = ci[None], cj[None], t.cls[:1]
     assert t._isolated(frame, ci, cj, k[:, 0], k[:, 1])[0]
     centre = t.pose[0, :2] + 14 * np.array([-along[1], along[0]])      # on the tag's side
-    square = np.array([[-11, -11], [11, -11], [11, 11], [-11, 11]], float) @ np.array([along, [-along[1], along[0]]])
+    turn = np.array([along, [-along[1], along[0]]])
+    square = np.array([[-11, -11], [11, -11], [11, 11], [-11, 11]], float) @ turn
     patch = frame.copy()
     cv2.fillPoly(patch, [np.rint(centre + square).astype(np.int32)], (170, 100, 100))
     assert not t._isolated(patch, ci, cj, k[:, 0], k[:, 1])[0]

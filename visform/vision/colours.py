@@ -339,9 +339,13 @@ class LightField:
 
 @functools.lru_cache(maxsize=8)
 def _gain_image(light: LightField, w: int, h: int, stride: int) -> Image:
-    u, v = np.meshgrid(np.arange(w, dtype=float) * stride, np.arange(h, dtype=float) * stride)
-    g = np.exp(light.log_gain(np.column_stack([u.ravel(), v.ravel()])))
-    return np.clip(np.rint(g * 128), 0, 255).astype(np.uint8).reshape(h, w, 3)
+    """The fixed-point gains (x 128) of a (h, w) image decimated by `stride`:
+    the smooth surface evaluated on a grid 16 px apart and resized up."""
+    cw, ch = -(-w // 16) + 1, -(-h // 16) + 1
+    u, v = np.meshgrid(np.linspace(0, (w - 1) * stride, cw), np.linspace(0, (h - 1) * stride, ch))
+    g = np.exp(light.log_gain(np.column_stack([u.ravel(), v.ravel()]))).reshape(ch, cw, 3)
+    coarse = np.clip(np.rint(g * 128), 0, 255).astype(np.uint8)
+    return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def _terms(uv: NDArray, size: tuple[int, int]) -> NDArray[np.float64]:
@@ -364,12 +368,14 @@ def estimate_light(frame: Image) -> LightField | None:
     chromaticity (log BGR minus their mean), those of the commonest surface
     kept (bright enough, within a factor 2 of the median block's brightness and
     LIGHT_MAX of its log chromaticity: not a rail or the floor around the
-    field), a quadratic surface fitted to it per channel by least squares, twice dropping blocks more than 3 robust deviations off (robots,
-    lines, balls, clutter). The correction divides the surface out relative to
-    its mean over the frame. None when the light is even (no correction reaches
-    LIGHT_EVEN), when under a third of the blocks are bright enough to tell, or
-    when the surface explains the floor poorly (a patterned floor, not the light:
-    the inliers' spread exceeds a third of the surface's range)."""
+    field), a quadratic surface fitted to them per channel by least squares,
+    twice dropping blocks more than 3 robust deviations off (robots, lines,
+    balls, clutter). The correction divides the surface out relative to its
+    mean over the frame. None when the light is even (90 % of the floor blocks
+    within LIGHT_EVEN of its median colour, or no correction reaching it), when
+    under a third of the blocks are floor, or when the surface explains the
+    floor poorly (a patterned floor, not the light: the inliers' spread exceeds
+    a third of the surface's range)."""
     h, w = frame.shape[:2]
     bw, bh = LIGHT_BLOCKS
     n = LIGHT_SAMPLES
