@@ -191,3 +191,50 @@ def test_another_designs_compact_patch_still_fails_the_isolation_test():
     assert not t._isolated(patch, ci, cj, k[:, 0], k[:, 1])[0]
     strip = pole(frame, centre - 48 * along, centre + 48 * along, 5, (100, 100, 170))
     assert t._isolated(strip, ci, cj, k[:, 0], k[:, 1])[0]
+
+
+DOTS = MarkerGeometry(model="dots", body_length=0.075, body_width=0.075, front_radius=0.016,
+                      back_radius=0.016, heading_offset=90.0, body_colour=(22, 22, 24))
+TEAM, CYAN, RED = (170, 220, 30), (40, 200, 220), (240, 70, 40)
+
+
+def veiled_scene(seed, veil):
+    """Two dots robots near opposite corners of a dark grey field, under a
+    whitish veil growing towards the edges (the renderer's `veil` effect)."""
+    rng = np.random.default_rng(seed)
+    poses = np.column_stack([[-0.5, 0.5], [0.36, -0.36], rng.uniform(-3, 3, 2)])
+    fx = EffectsSpec(field="vss", floor_colour=(28, 30, 30), veil=veil)
+    r = Renderer(CAMERA, DOTS, [(RED, TEAM), (CYAN, TEAM)], fx, seed, arena=[-0.7, 0.7, -0.5, 0.5])
+    return r.render(poses, 0.0).copy(), r.labels(poses)[0]
+
+
+def test_a_veil_over_a_dark_floor_is_measured_and_taken_off():
+    # the veil measured on the floor against the renderer's own (the veiled frame less
+    # the same frame without it, on floor pixels): within 6 grey levels where it exceeds
+    # 10 (measured: at most 4); robots at the veiled corners found within 1 px with it
+    # taken off, and missed without
+    clean, _ = veiled_scene(0, 0.0)
+    frame, uv = veiled_scene(0, 0.65)
+    light = estimate_light(frame)
+    assert light is not None and light.veil is not None
+    floor = (np.abs(clean.astype(int) - [30, 30, 28]).max(axis=2) <= 3)
+    v, u = np.nonzero(floor[::8, ::8])
+    at = np.column_stack([u * 8, v * 8]).astype(float)
+    applied = (frame.astype(float) - clean)[v * 8, u * 8].mean(axis=1)
+    big = applied > 10
+    assert big.sum() > 100
+    assert np.abs(light.veil_at(at[big]) - applied[big]).max() <= 6.0
+    robots = [MarkerColours(1, RED, TEAM), MarkerColours(2, CYAN, TEAM)]
+    shots = [veiled_scene(seed, 0.65) for seed in range(4)]
+
+    def found(**params):
+        n = 0
+        for f, labels in shots:
+            t = Tracker(robots, CAMERA.size, params=TrackerParams(**params),
+                        **tracker_options(DOTS, CAMERA.homography(), CAMERA.size))
+            d = t.update(f)
+            n += int(np.count_nonzero(d.detected & (np.hypot(*(d.uv - labels).T) <= 1.0)))
+            assert not (d.detected & (np.hypot(*(d.uv - labels).T) > 1.0)).any()
+        return n
+    assert found() == 8
+    assert found(light_every=0) < 8
