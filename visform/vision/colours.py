@@ -338,14 +338,25 @@ class LightField:
 
     def correct_patches(self, patches: Image, centres: NDArray) -> Image:
         """`patches` (b, h, w, 3) corrected by the gain at their `centres` (b, 2)
-        (a patch is small: the light is even over it)."""
-        gain = np.exp(self.log_gain(centres)).astype(np.float32)
-        if self.veil is None:
-            out = patches * gain[:, None, None, :]
-        else:
-            out = patches - self.veil_at(centres).astype(np.float32)[:, None, None, None]
-            out *= gain[:, None, None, :]
-        return np.clip(out, 0.0, 255.0, out=out).astype(np.uint8)
+        (a patch is small: the light is even over it); patches where the
+        correction is below the estimate's own precision (LIGHT_EVEN / 2 and
+        2 levels of veil) are left as they are."""
+        log_gain, veil = self.log_gain(centres), self.veil_at(centres)
+        need = (np.abs(log_gain).max(axis=1) >= LIGHT_EVEN / 2) | (veil >= 2.0)
+        if not need.any():
+            return patches
+        some = not need.all()
+        part = patches[need] if some else patches
+        out = part.astype(np.float32)
+        if self.veil is not None:
+            out -= veil[need].astype(np.float32)[:, None, None, None]
+        out *= np.exp(log_gain[need]).astype(np.float32)[:, None, None, :]
+        out = np.clip(out, 0.0, 255.0, out=out).astype(np.uint8)
+        if not some:
+            return out
+        full = patches.copy()
+        full[need] = out
+        return full
 
     def correct(self, image: Image, stride: int) -> Image:
         """A whole frame, or one decimated by `stride` (its pixel (i, j) is the
