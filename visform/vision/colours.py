@@ -341,16 +341,18 @@ class LightField:
         (a patch is small: the light is even over it); patches where the
         correction is below the estimate's own precision (LIGHT_EVEN / 2 and
         2 levels of veil) are left as they are."""
-        log_gain, veil = self.log_gain(centres), self.veil_at(centres)
-        need = (np.abs(log_gain).max(axis=1) >= LIGHT_EVEN / 2) | (veil >= 2.0)
+        grid = _light_grid(self)                        # (rows, cols, 4): B, G, R gains and the veil
+        cell = np.rint(np.asarray(centres) / _GRID_PX).astype(np.intp)
+        at = grid[np.clip(cell[:, 1], 0, grid.shape[0] - 1), np.clip(cell[:, 0], 0, grid.shape[1] - 1)]
+        need = (np.abs(at[:, :3] - 1.0).max(axis=1) >= LIGHT_EVEN / 2) | (at[:, 3] >= 2.0)
         if not need.any():
             return patches
         some = not need.all()
         part = patches[need] if some else patches
         out = part.astype(np.float32)
         if self.veil is not None:
-            out -= veil[need].astype(np.float32)[:, None, None, None]
-        out *= np.exp(log_gain[need]).astype(np.float32)[:, None, None, :]
+            out -= at[need, 3][:, None, None, None]
+        out *= at[need, None, None, :3]
         out = np.clip(out, 0.0, 255.0, out=out).astype(np.uint8)
         if not some:
             return out
@@ -366,6 +368,21 @@ class LightField:
         if veil is not None:
             image = cv2.subtract(image, veil)
         return cv2.multiply(image, gain, scale=1.0 / 128)
+
+
+_GRID_PX = 16                  # the spacing of the light's table for patches
+
+
+@functools.lru_cache(maxsize=8)
+def _light_grid(light: LightField) -> NDArray[np.float32]:
+    """The gains and veil on a grid _GRID_PX apart over the frame (rows, cols,
+    4): what a patch reads at its centre's nearest grid point."""
+    w, h = light.size
+    u, v = np.meshgrid(np.arange(0, w + _GRID_PX, _GRID_PX, dtype=float),
+                       np.arange(0, h + _GRID_PX, _GRID_PX, dtype=float))
+    uv = np.column_stack([u.ravel(), v.ravel()])
+    table = np.column_stack([np.exp(light.log_gain(uv)), light.veil_at(uv)])
+    return table.reshape(u.shape + (4,)).astype(np.float32)
 
 
 @functools.lru_cache(maxsize=8)
