@@ -11,7 +11,8 @@ three regions differ: the smallest colour distance among front-surround,
 back-surround and front-back (marks stand out from what is around them and
 from each other, in colour or in lightness) over the spread of colour inside
 the marks (a mark is one colour: a template straddling an edge, a line or a
-pole spreads). Each region's inner core leaves a pixel's margin to its edges,
+pole spreads) and, a quarter as much, around them (a pose that takes the
+body beside a mark for a mark has the mark in its surround). Each region's inner core leaves a pixel's margin to its edges,
 so blur and half-resolution colour do not count. The best pose is the robot;
 its mark pixels are those within a pixel and a half of each mark nearer (in
 Lab) to that mark's core than to the other mark's or the surround's. Which
@@ -42,6 +43,7 @@ GROW = 1.5                       # px: a mark's pixels lie within this of the te
 NOISE_LAB = 2.0                  # Lab units: colour spread of a flat region (sensor noise) at least
 CONTRAST_MIN = 10.0              # Lab units: a robot's marks differ this much from the surround and each other
 SCORE_MIN = 2.0                  # ... and by this many times their own colour spread
+SURROUND_WEIGHT = 0.25           # the surround's spread counts this much (a mark in it: a wrong pose)
 
 
 @dataclass(frozen=True)
@@ -197,7 +199,8 @@ def _best(spectrum: NDArray, spectra: NDArray, full: NDArray, r: int, side: int,
     d = lambda i, j: np.linalg.norm(mean[:, i] - mean[:, j], axis=-1)        # noqa: E731
     contrast = np.minimum(np.minimum(d(0, 2), d(1, 2)), d(0, 1))
     inner = (count[:, 0] * spread[:, 0] + count[:, 1] * spread[:, 1]) / np.maximum(count[:, 0] + count[:, 1], 1)
-    score = np.where(seen & allowed, contrast / np.sqrt(NOISE_LAB ** 2 + inner), -np.inf)
+    score = np.where(seen & allowed, contrast / np.sqrt(NOISE_LAB ** 2 + inner + SURROUND_WEIGHT * spread[:, 2]),
+                     -np.inf)
     k, j, i = np.unravel_index(np.argmax(score), score.shape)
     return k, j, i, float(contrast[k, j, i]), float(score[k, j, i]), mean[k, :, j, i]
 
