@@ -58,6 +58,7 @@ from visform.io.markers import calibration_marker, calibration_roi, read_markers
 from visform.io.read_ahead import read_ahead
 from visform.io.sources import Source, VideoFile, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
 from visform.vision.colours import ColourClasses
+from visform.vision.explain import explain
 from visform.vision.tracker import Detections
 
 Frame = NDArray[np.uint8]   # (H, W, 3) BGR
@@ -163,8 +164,6 @@ class ExplainWriter(_Flushing):
 
     def write(self, frame: int, t: float, tracker, image: Frame, detected: NDArray) -> list[str]:
         """Explain the robots not `detected` in this frame; their codes (n,) ("" when found)."""
-        from visform.vision.explain import explain
-
         lost = np.flatnonzero(~detected)
         codes = [""] * len(self.ids)
         for i, why in zip(lost, explain(tracker, image, lost)):
