@@ -26,12 +26,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from visform.camera.spec import CHROMA_LOCATIONS, CODECS
 from visform.common.errors import InputError
 
 Image = NDArray[np.uint8]            # (h, w, 3) BGR
 
-CODECS = ("h264", "hevc", "mp4v")
-CHROMA_LOCATIONS = ("left", "center", "topleft")
 DEFAULT_CRF = {"h264": 23, "hevc": 28}                  # the encoders' own defaults
 _ENCODER = {"h264": ("libx264", "x264-params"), "hevc": ("libx265", "x265-params")}
 _CHROMALOC = {"left": 0, "center": 1, "topleft": 2}     # H.264/HEVC VUI chroma_sample_loc_type
