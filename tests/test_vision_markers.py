@@ -273,3 +273,30 @@ def test_track_takes_model_and_region_from_the_calibration_file(tmp_path):
     rows = [line.split(",") for line in (out / "poses.csv").read_text().splitlines()[1:]]
     assert [(r[2], r[3]) for r in rows] == [("1", "1"), ("2", "0")] * 3
     assert abs(float(rows[0][4]) - uv[0, 0]) < POS_PX
+
+
+def test_bars_whose_gap_the_blur_closes_are_found():
+    """Bars 2 px apart (a common two-patch tag): blur fills the gap, so no dark
+    body between them can be seen, and a dark purple bar is about as dark as
+    the body anyway. The tracker judges such a pair as touching marks (the
+    isolation test): every robot found in every frame, within 0.3 px of the
+    renderer's labels (lossless: the sub-pixel centroids of the project's
+    other lossless tests hold to about 0.1 px)."""
+    camera = CameraSpec(width=640, height_px=480, focal_px=800.0, height=1.6)      # 500 px/m
+    model = MarkerGeometry(body_length=0.05, body_width=0.05, bar_length=0.044, bar_width=0.022,
+                           bar_offset=0.013)                                       # gap 4 mm = 2 px
+    team, purple = (170, 220, 30), (70, 40, 130)
+    colours = [((40, 200, 220), team), ((240, 70, 40), purple), ((40, 190, 70), team)]
+    r = Renderer(camera, model, colours, EffectsSpec(noise_sigma=1.0, blur_sigma=0.8), 0,
+                 arena=[-0.7, 0.7, -0.5, 0.5])
+    t = make_tracker([MarkerColours(i + 1, f, b) for i, (f, b) in enumerate(colours)], camera.size, model,
+                     camera.homography())
+    assert not t.dark_body
+    start = np.array([[-0.3, 0.1, 0.4], [0.05, -0.2, 2.0], [0.35, 0.2, -2.5]])
+    for k in range(12):
+        p = start + k * np.array([0.002, -0.0015, 0.03])
+        d = t.update(r.render(p, k / 15))
+        assert d.detected.all(), k
+        assert np.hypot(*(d.uv - r.labels(p)[0]).T).max() <= 0.3
+    wide = MarkerGeometry(bar_offset=0.02, bar_width=0.016)                         # gap 12 mm = 6 px
+    assert make_tracker([MarkerColours(1, (40, 200, 220), team)], camera.size, wide, camera.homography()).dark_body

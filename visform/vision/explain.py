@@ -168,7 +168,7 @@ def _stages(t: Tracker, frame: Frame, classes: NDArray[np.uint8], r: int) -> Why
                                     "line joining them")
     qi, qj = np.nonzero(ok)
     fi, bj = ci[qi], cj[qj]
-    if t.bars:
+    if t.dark_body:
         px = _sample(frame, np.concatenate([(fi + bj) / 2, fi, bj])).max(axis=1)
         q = len(qi)
         good = px[:q] < p.body_dark * np.minimum(px[q:2 * q], px[2 * q:])

@@ -132,6 +132,7 @@ class TrackerParams:
     mark_area_tol: float = 1.8        # front / back area within the model's ratio x/÷ this
     round_axis: float = 2.5           # a disc's larger second moment at most this multiple of the smaller
     clutter_fraction: float = 0.3     # other coloured pixels around a pair, at most this fraction of its area
+    body_gap_px: float = 3.0          # bars: a body gap narrower than this (px) is not checked for darkness
     chroma_siting: bool = True        # measure the video's chroma siting offset and take it off the centroids
     thin_width: float = 0.6           # ... not counting long thin things (a pole, a line, a cable): at most this
     thin_length: float = 3.0          # fraction of the marks' narrower side wide and this many widths long
@@ -163,7 +164,11 @@ class Tracker:
         self.params = params
         self.marker = marker = marker or MarkerGeometry()
         self.bars = marker.model == "bars"
-        self.lut = self.classes.lut(clutter=not self.bars)
+        gap = 2 * marker.bar_offset - marker.bar_width          # the body seen between the bars
+        # bars closer than body_gap_px: blur and half-resolution colour fill the gap, so the pair
+        # is judged as touching marks are (isolation), not by a dark body between them
+        self.dark_body = self.bars and (px_per_unit is None or gap * float(px_per_unit) >= params.body_gap_px)
+        self.lut = self.classes.lut(clutter=not self.dark_body)
         self._ratio = spacing_ratio(marker)
         f, b = marker.marks
         self._log_area = float(np.log(f.area / b.area))
@@ -319,7 +324,7 @@ class Tracker:
         c = chosen if every else np.where(have, chosen, 0)
         dirs = self._bar_dirs[robots].reshape(-1, 3)
         ok = np.ones(m, bool) if every else have.reshape(m, 2).all(axis=1)
-        if self.bars:
+        if self.dark_body:
             hard = found.centroid[c] + origins
             # the body between the bars: darker than both, and the background level of the weights
             px = _sample(frame, np.concatenate([hard, (hard[0::2] + hard[1::2]) / 2]))
@@ -506,7 +511,7 @@ class Tracker:
         r, i, j = np.nonzero(np.isfinite(cost))
         if len(r) == 0:
             return
-        if self.bars:   # a dark body between the bars
+        if self.dark_body:   # a dark body between the bars
             px = _sample(frame, np.concatenate([(centre[i] + centre[j]) / 2, centre[i], centre[j]])).max(axis=1)
             q = len(r)
             cost[r, i, j] = np.where(px[:q] < p.body_dark * np.minimum(px[q:2 * q], px[2 * q:]),
