@@ -305,9 +305,6 @@ LIGHT_DARK = 20.0          # blocks whose brightest channel is below this say no
 LIGHT_LEVELS = 0.7         # the floor's blocks: log brightness within this of the median block's
 LIGHT_EVEN = 0.02          # a correction below this (|log gain|) everywhere: the light is even, none applied
 LIGHT_MAX = 0.3            # corrections are clipped to this |log gain| per channel
-VEIL_DARK = 40.0           # a veil is measured on a black floor: its darkest part at most this grey level
-VEIL_MIN = 15.0            # ... and taken off the pixels when it reaches this many levels somewhere
-VEIL_SPREAD = 8.0          # ... over a grey floor: its channels less than this apart
 _TERMS = 6                 # the fit: 1, x, y, x^2, xy, y^2 over the frame
 
 
@@ -317,20 +314,10 @@ class LightField:
     per-channel gain: `coef` (6, 3) quadratic-surface coefficients of the log
     BGR gain that takes a pixel's colour to the one it would have under the
     frame's mean light (the three channels' logs sum to 0: brightness is left
-    alone, only the chromaticity is corrected) over a `size` (w, h) frame;
-    `veil` (6,), when not None: the coefficients of a whitish veil (grey
-    levels added to every pixel, growing towards the edges over a dark floor),
-    taken off before the gain."""
+    alone, only the chromaticity is corrected) over a `size` (w, h) frame."""
 
     coef: NDArray[np.float64]
     size: tuple[int, int]
-    veil: NDArray[np.float64] | None = None
-
-    def veil_at(self, uv: NDArray) -> NDArray[np.float64]:
-        """(m,) veil grey levels at pixel positions `uv` (m, 2) (0 without one)."""
-        if self.veil is None:
-            return np.zeros(len(uv))
-        return np.maximum(_terms(np.asarray(uv, float), self.size) @ self.veil, 0.0)
 
     def log_gain(self, uv: NDArray) -> NDArray[np.float64]:
         """(m, 3) log BGR gains at pixel positions `uv` (m, 2)."""
@@ -339,20 +326,18 @@ class LightField:
     def correct_patches(self, patches: Image, centres: NDArray) -> Image:
         """`patches` (b, h, w, 3) corrected by the gain at their `centres` (b, 2)
         (a patch is small: the light is even over it); patches where the
-        correction is below the estimate's own precision (LIGHT_EVEN / 2 and
-        2 levels of veil) are left as they are."""
-        grid = _light_grid(self)                        # (rows, cols, 4): B, G, R gains and the veil
+        correction is below the estimate's own precision (LIGHT_EVEN / 2) are
+        left as they are."""
+        grid = _light_grid(self)                        # (rows, cols, 3): B, G, R gains
         cell = np.rint(np.asarray(centres) / _GRID_PX).astype(np.intp)
         at = grid[np.clip(cell[:, 1], 0, grid.shape[0] - 1), np.clip(cell[:, 0], 0, grid.shape[1] - 1)]
-        need = (np.abs(at[:, :3] - 1.0).max(axis=1) >= LIGHT_EVEN / 2) | (at[:, 3] >= 2.0)
+        need = np.abs(at - 1.0).max(axis=1) >= LIGHT_EVEN / 2
         if not need.any():
             return patches
         some = not need.all()
         part = patches[need] if some else patches
         out = part.astype(np.float32)
-        if self.veil is not None:
-            out -= at[need, 3][:, None, None, None]
-        out *= at[need, None, None, :3]
+        out *= at[need, None, None, :]
         out = np.clip(out, 0.0, 255.0, out=out).astype(np.uint8)
         if not some:
             return out
@@ -363,11 +348,8 @@ class LightField:
     def correct(self, image: Image, stride: int) -> Image:
         """A whole frame, or one decimated by `stride` (its pixel (i, j) is the
         frame's (i s, j s)), corrected pixel by pixel (one OpenCV multiply by a
-        fixed-point gain image kept per size; a veil first, by one subtraction)."""
-        gain, veil = _light_images(self, image.shape[1], image.shape[0], stride)
-        if veil is not None:
-            image = cv2.subtract(image, veil)
-        return cv2.multiply(image, gain, scale=1.0 / 128)
+        fixed-point gain image kept per size)."""
+        return cv2.multiply(image, _gain_image(self, image.shape[1], image.shape[0], stride), scale=1.0 / 128)
 
 
 _GRID_PX = 16                  # the spacing of the light's table for patches
@@ -375,30 +357,24 @@ _GRID_PX = 16                  # the spacing of the light's table for patches
 
 @functools.lru_cache(maxsize=8)
 def _light_grid(light: LightField) -> NDArray[np.float32]:
-    """The gains and veil on a grid _GRID_PX apart over the frame (rows, cols,
-    4): what a patch reads at its centre's nearest grid point."""
+    """The gains on a grid _GRID_PX apart over the frame (rows, cols, 3): what
+    a patch reads at its centre's nearest grid point."""
     w, h = light.size
     u, v = np.meshgrid(np.arange(0, w + _GRID_PX, _GRID_PX, dtype=float),
                        np.arange(0, h + _GRID_PX, _GRID_PX, dtype=float))
     uv = np.column_stack([u.ravel(), v.ravel()])
-    table = np.column_stack([np.exp(light.log_gain(uv)), light.veil_at(uv)])
-    return table.reshape(u.shape + (4,)).astype(np.float32)
+    return np.exp(light.log_gain(uv)).reshape(u.shape + (3,)).astype(np.float32)
 
 
 @functools.lru_cache(maxsize=8)
-def _light_images(light: LightField, w: int, h: int, stride: int) -> tuple[Image, Image | None]:
-    """The fixed-point gains (x 128) and the veil (grey levels, or None) of a
-    (h, w) image decimated by `stride`: the smooth surfaces evaluated on a grid
-    16 px apart and resized up."""
+def _gain_image(light: LightField, w: int, h: int, stride: int) -> Image:
+    """The fixed-point gains (x 128) of a (h, w) image decimated by `stride`:
+    the smooth surface evaluated on a grid 16 px apart and resized up."""
     cw, ch = -(-w // 16) + 1, -(-h // 16) + 1
     u, v = np.meshgrid(np.linspace(0, (w - 1) * stride, cw), np.linspace(0, (h - 1) * stride, ch))
-    uv = np.column_stack([u.ravel(), v.ravel()])
-    g = np.exp(light.log_gain(uv)).reshape(ch, cw, 3)
-    gain = cv2.resize(np.clip(np.rint(g * 128), 0, 255).astype(np.uint8), (w, h), interpolation=cv2.INTER_LINEAR)
-    if light.veil is None:
-        return gain, None
-    veil = np.repeat(np.clip(np.rint(light.veil_at(uv)), 0, 255).astype(np.uint8).reshape(ch, cw, 1), 3, axis=2)
-    return gain, cv2.resize(veil, (w, h), interpolation=cv2.INTER_LINEAR)
+    g = np.exp(light.log_gain(np.column_stack([u.ravel(), v.ravel()]))).reshape(ch, cw, 3)
+    coarse = np.clip(np.rint(g * 128), 0, 255).astype(np.uint8)
+    return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def _terms(uv: NDArray, size: tuple[int, int]) -> NDArray[np.float64]:
@@ -443,52 +419,10 @@ def estimate_light(frame: Image) -> LightField | None:
     use = blocks.max(axis=1) >= LIGHT_DARK
     if np.count_nonzero(use) < len(use) / 3:
         return None
-    veil = _veil(blocks, use, terms)
-    if veil is not None:
-        blocks = np.maximum(blocks - np.maximum(terms @ veil, 0.0)[:, None], 1.0)
     logs = np.log(np.maximum(blocks, 1.0))
     level = logs.mean(axis=1)
     coef = _chroma(logs, level, use, terms)
-    if coef is None and veil is None:
-        return None
-    return LightField(np.zeros((_TERMS, 3)) if coef is None else coef, (w, h), veil)
-
-
-def _veil(blocks: NDArray, use: NDArray[np.bool_], terms: NDArray) -> NDArray[np.float64] | None:
-    """The veil's surface coefficients (6,), grey levels, or None: the floor's
-    grey level (blocks of the floor's colour, within a factor 5 of its median
-    level, whose neighbours are floor too) fitted by a quadratic surface (trimmed twice), less its least value
-    over the frame -- when that least value is dark (VEIL_DARK: over a dark
-    floor, brightening is whitish light added, not a gain) and the veil reaches
-    VEIL_MIN -- and only over a grey floor (channels less than VEIL_SPREAD
-    apart): over a coloured one, a veil and a dimming gain with a colour ramp
-    look alike, and only the ramp is measured."""
-    logs = np.log(np.maximum(blocks, 1.0))
-    level = logs.mean(axis=1)
-    chroma = logs - level[:, None]
-    use = use & (np.abs(level - np.median(level[use])) <= np.log(5.0))
-    use &= np.abs(chroma - np.median(chroma[use], axis=0)).max(axis=1) <= LIGHT_MAX
-    bw, bh = LIGHT_BLOCKS       # ... away from its edges (blocks part floor, part rail or line)
-    use = cv2.erode(use.reshape(bh, bw).view(np.uint8), np.ones((3, 3), np.uint8),
-                    borderType=cv2.BORDER_REPLICATE).ravel().astype(bool)
-    if np.count_nonzero(use) < len(use) / 3:
-        return None
-    grey = blocks.mean(axis=1, keepdims=True)
-    for _ in range(2):
-        coef = _fit(terms, grey, use)
-        resid = np.abs(grey - terms @ coef)[:, 0]
-        use = use & (resid <= 3.0 * (1.4826 * float(np.median(resid[use])) + 1.0))
-    if np.median(np.ptp(blocks[use], axis=1)) >= VEIL_SPREAD:
-        return None             # a coloured floor: a veil and a gain with a tint look alike on it
-    coef = _fit(terms, grey, use)[:, 0]
-    x, y = np.meshgrid(np.linspace(-0.5, 0.5, 33), np.linspace(-0.5, 0.5, 19))
-    surface = np.column_stack([np.ones(x.size), x.ravel(), y.ravel(), x.ravel() ** 2, (x * y).ravel(),
-                               y.ravel() ** 2]) @ coef
-    least = float(surface.min())
-    if least > VEIL_DARK or float(surface.max()) - least < VEIL_MIN:
-        return None
-    coef[0] -= least
-    return coef
+    return None if coef is None else LightField(coef, (w, h))
 
 
 def _chroma(logs: NDArray, level: NDArray, use: NDArray[np.bool_], terms: NDArray) -> NDArray[np.float64] | None:

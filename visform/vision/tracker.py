@@ -17,8 +17,7 @@ disc is kept while it is mostly seen, not rebuilt. The reported heading is
 the robot's forward direction: the back-to-front direction turned by the
 model's heading offset. An optional region of interest bounds the search and the
 detections. When the light's colour varies across the field, the search
-measures it on the floor, with a whitish veil over a black floor
-(`colours.estimate_light`, every light_every frames)
+measures it on the floor (`colours.estimate_light`, every light_every frames)
 and every lookup, tracked or not, sees the pixels with it divided out. Per frame:
 
 1. **Tracked robots** (found in the previous frame): one small patch per bar
