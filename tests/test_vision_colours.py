@@ -88,7 +88,7 @@ def test_robot_list_validation(value, message):
 
 def test_pale_class_keys_round_trip_and_old_tables_load():
     old = ColourClasses.from_table(Table({"classes": [[245, 238, 165]], "radius": 0.16}, "cal.toml: colours"))
-    assert (old.hue_deg, old.pale) == (20.0, 0.35)          # the defaults
+    assert (old.hue_deg, old.pale) == (45.0, 0.35)          # the defaults
     cc = ColourClasses(((245, 238, 165), RED), hue_deg=12.5, pale=0.5)
     assert ColourClasses.from_table(Table(cc.to_table(), "cal.toml: colours")) == cc
     with pytest.raises(InputError, match=r"cal\.toml: colours\.pale"):

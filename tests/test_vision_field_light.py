@@ -148,7 +148,7 @@ def pole(frame, a, b, width, rgb):
 
 
 def poled(seeds, width, off):
-    """Scenes with a long pole of a bright colour of no class (CLUTTER) over robot
+    """Scenes with a long orange pole (a bright colour of no class: CLUTTER) over robot
     1's body, along its tag's edge (`off` px from its centre, the tag is 32.5 px
     wide), at a seeded random angle."""
     out = []
@@ -157,13 +157,13 @@ def poled(seeds, width, off):
         a = rng.uniform(0, 2 * np.pi)
         f = np.array([np.cos(a), np.sin(a)])
         c = uv[0] + off * np.array([-f[1], f[0]])
-        out.append((pole(frame, c - 400 * f, c + 400 * f, width, (100, 100, 170)), uv))
+        out.append((pole(frame, c - 400 * f, c + 400 * f, width, (220, 120, 40)), uv))
     return out
 
 
 def test_a_pole_along_a_tag_is_not_another_robots_tag():
     # 20 seeded scenes, a 9-px pole over robot 1's body touching its tag's edge: counted as
-    # clutter it rejects robot 1 in several scenes (measured: 7 of 20); as a thin thing, in
+    # clutter it rejects robot 1 in several scenes (measured: 6 of 20); as a thin thing, in
     # at most 3 (measured 3: the pole then hides part of the tag). Positions within 2.5 px
     # (measured at most 2.1 px: the pole's blurred edge hides a pixel's strip of the tag)
     shots = poled(range(20), 9, 18)

@@ -9,11 +9,14 @@ A pale class (its centre within `radius` of grey: a disc of that radius would
 hold grey itself and half the hues) is a cone instead: a pixel whose
 chromaticity offset from grey points within `hue_deg` of the class's offset,
 is at least `pale` times as long (and PALE_FLOOR) and at most its length plus
-`radius`, belongs to it unless it is nearer another class or a background
+half the `radius`, belongs to it unless it is nearer another class or a background
 colour -- so a pale yellow or light cyan mark, read paler still at the field's
 edge, is told from white and grey by its direction, not by its saturation
 alone, while white lines and grey poles (offsets below PALE_FLOOR) and
-tinted things of other hues (a brown pole beside pale yellow) stay no class.
+things more saturated than the mark (a brown pole beside pale yellow, 28 deg
+from its hue) stay no class. The cone is wide (45 deg): a pale mark's rim,
+mixed with a touching mark of another hue, keeps its own class, which keeps
+its centroid in place.
 The rule is evaluated once per quantised colour into a lookup table (5 bits per
 channel: 32 KB, cache-resident; RoboCup's SSL-Vision uses the same scheme), so
 classifying a pixel is one table read whatever the number of classes; the read
@@ -117,7 +120,7 @@ class ColourClasses:
         background = [[170, 150, 120]]              # optional
         radius = 0.16
         min_value = 60
-        hue_deg = 20.0                              # optional: a pale class's hue tolerance, degrees
+        hue_deg = 45.0                              # optional: a pale class's hue tolerance, degrees
         pale = 0.35                                 # optional: ... and its least saturation, a fraction
 
         [colours.fit]      # optional, informational (how the classes were fitted)
@@ -128,7 +131,7 @@ class ColourClasses:
     min_value: int = 60
     nominal: tuple[RGB, ...] | None = None
     background: tuple[RGB, ...] = ()
-    hue_deg: float = 20.0
+    hue_deg: float = 45.0
     pale: float = 0.35
 
     @classmethod
@@ -151,7 +154,7 @@ class ColourClasses:
             t.table("fit")          # informational: not read
         spec = cls(rgb, t.float("radius", 0.16, positive=True, high=1.0),
                    t.int("min_value", 60, low=0, high=255), nominal, background,
-                   t.float("hue_deg", 20.0, nonnegative=True, high=90.0),
+                   t.float("hue_deg", 45.0, nonnegative=True, high=90.0),
                    t.float("pale", 0.35, positive=True, high=1.0))
         t.done()
         return spec
@@ -241,7 +244,7 @@ class ColourClasses:
         others[:, k] = np.inf                                                      # grey does not compete
         cone = ((cos[rows, best] >= np.cos(np.radians(self.hue_deg)))
                 & (sat >= np.maximum(self.pale * length[best], PALE_FLOOR))
-                & (sat <= length[best] + self.radius)
+                & (sat <= length[best] + self.radius / 2)
                 & (d[rows, best] < others.min(axis=1)))
         return cone, best
 
