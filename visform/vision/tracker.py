@@ -47,8 +47,10 @@ and every lookup, tracked or not, sees the pixels with it divided out. Per frame
    partner (the partner's weight image, shifted until its visible part has the
    measured centroid); a bar partly hidden by something in the scene (its area
    well under the learned one) is rebuilt from its partner's long axis and the
-   learned spacing; a robot whose two bars are both mostly hidden is not
-   reported. Nothing is learned from partial markers.
+   learned spacing, and so is a touching mark (no dark body) grown well over
+   its learned area while its partner is not: it has merged with a touching
+   robot's mark of its colour; a robot whose two bars are both mostly hidden
+   is not reported. Nothing is learned from partial markers.
 
 Blobs that are not part of a valid pair are never reported, so distractors and
 fully hidden robots give no detection; two robots claiming the same blob both
@@ -122,6 +124,9 @@ class TrackerParams:
     ratio_tol: float = 1.35           # acquisition after learning: within the learned ratio x/÷ this
     bar_area_ratio: float = 2.2       # acquisition: the two bars' areas within this factor
     whole_fraction: float = 0.85      # a bar with less of its learned area is partly hidden
+    merged_fraction: float = 1.1      # marks without a dark body: one with more than this multiple of its learned
+                                      # area (and 1.1 x its partner's fraction) has merged with something of its
+                                      # colour (a touching robot's mark): rebuilt from its partner too
     hidden_fraction: float = 0.7      # both bars below this fraction of their learned area: not reported
     edge_fraction: float = 0.3        # a bar cut by the frame edge keeps this much of its partner's area
     learn_rate: float = 0.3           # EMA weight of a new measurement of spacing, area, extent
@@ -360,8 +365,14 @@ class Tracker:
         else:
             frac = area / np.where(np.isfinite(learned[:, 1:3]), learned[:, 1:3], area)
         partial = None                          # (m,) robots whose marker is partly seen, if any
-        if np.count_nonzero(frac < self._short):    # some bar smaller than whole (the usual frame: none)
+        # touching marks (no dark body around them) can merge with a touching robot's mark of their class
+        merged = ((frac > p.merged_fraction) & (frac > 1.1 * frac[:, ::-1])
+                  if self._rebuild and not self.dark_body else None)
+        if np.count_nonzero(frac < self._short) or (merged is not None and merged.any()):
+            # some bar smaller than whole, or grown into a touching blob of its colour (the usual frame: none)
             damaged = (frac < p.whole_fraction) & (frac < 0.9 * frac[:, ::-1])
+            if merged is not None:
+                damaged |= merged
             if edge:
                 damaged &= ~cut
             ok &= ~(frac < p.hidden_fraction).all(axis=1)
