@@ -37,7 +37,8 @@ and every lookup, tracked or not, sees the pixels with it divided out. Per frame
 3. **Sub-pixel pose**: each bar's centroid weighs the pixels of its blob
    (grown by one pixel) by their colour's projection on the class direction,
    i.e. by how much of the pixel the bar covers; the centre is the midpoint of
-   the two centroids and the heading the angle of the back-to-front vector.
+   the two centroids and the heading the angle of the back-to-front vector
+   (halves: the mean of that and the direction across the halves' long axes).
    Those weights see only the decoded chroma, which 4:2:0 video (H.264,
    HEVC, MPEG-4) can carry displaced from luma by a constant siting offset
    (+0.5 px across for a left-sited H.264 camera); the tracker measures it
@@ -140,6 +141,7 @@ class TrackerParams:
     chroma_siting: bool = True        # measure the video's chroma siting offset and take it off the centroids
     thin_width: float = 0.6           # ... not counting long thin things (a pole, a line, a cable): at most this
     thin_length: float = 3.0          # fraction of the marks' narrower side wide and this many widths long
+    heading_from_axes: bool = True    # halves: the heading from the two halves' long axes (see _turn_to_axes)
     light_every: int = 30             # frames between measurements of the light across the floor (0: never)
 
 
@@ -178,6 +180,7 @@ class Tracker:
         self._log_area = float(np.log(f.area / b.area))
         self._round = f.disc
         self._rebuild = not f.disc and f.across > f.along      # a partly hidden mark rebuilt from its partner
+        self._axes = marker.model == "halves" and params.heading_from_axes   # heading from the halves' long axes
         self._footprint = max(marker.footprint) / marker.mark_spacing   # the marks' longer extent / spacing
         narrow = min(2 * m.radius if m.disc else min(m.along, m.across) for m in marker.marks)
         self._thin = params.thin_width * narrow / marker.mark_spacing    # a thin thing's widest / spacing
@@ -390,6 +393,8 @@ class Tracker:
                 soft[pc] = soft[pp] + (sign * learned[one, 0])[:, None] * normal
         if edge:
             partial = cut.any(axis=1) if partial is None else partial | cut.any(axis=1)
+        if self._axes:
+            self._turn_to_axes(soft, weights, side, ok if partial is None else ok & ~partial)
         bars = soft.reshape(m, 2, 2)
         fb = bars[:, 0] - bars[:, 1]
         spacing = np.hypot(fb[:, 0], fb[:, 1])
@@ -407,6 +412,41 @@ class Tracker:
         if partial is not None:
             geometry[partial] = np.nan       # nothing to learn from a partly seen marker
         return ok, bars, geometry
+
+    def _turn_to_axes(self, soft: Points, weights: NDArray, side: int, whole: Mask) -> None:
+        """Halves: the pairs `whole` (m,) take as back-to-front direction the
+        mean of their centroids' one and the one across their two halves' long
+        axes (the axes' mean by doubled angles, turned a quarter), about the same
+        midpoint and spacing (`soft` (2m, 2) changed in place). A half's axis
+        keeps its direction when 4:2:0 video displaces or blurs its colour, while
+        the centroids' difference, over a spacing of about ten pixels, turns by
+        0.6 deg with every tenth of a pixel that one half moves against the other;
+        the two err from different causes, and their mean did better than either
+        on the shipped halves sets.
+        A pair whose axes disagree with each other by more than 20 deg, or with
+        its centroids by more than 10 deg, keeps its centroids."""
+        k = np.flatnonzero(whole)
+        if not len(k):
+            return
+        pair = np.stack([2 * k, 2 * k + 1], axis=1)
+        axis = _axis(weights[pair.ravel()], side).reshape(-1, 2)
+        c, s = np.cos(2 * axis), np.sin(2 * axis)
+        agree = np.abs(wrap(2 * (axis[:, 0] - axis[:, 1]))) <= np.radians(20.0)
+        fb = soft[pair[:, 0]] - soft[pair[:, 1]]
+        along = 0.5 * np.arctan2(s.sum(axis=1), c.sum(axis=1)) + np.pi / 2
+        direction = np.column_stack([np.cos(along), np.sin(along)])
+        dot = np.einsum("kc,kc->k", direction, fb)
+        direction *= np.where(dot < 0, -1.0, 1.0)[:, None]
+        half = np.hypot(fb[:, 0], fb[:, 1]) / 2
+        agree &= np.abs(dot) >= 2 * half * np.cos(np.radians(10.0))
+        if not agree.any():
+            return
+        direction += fb / (2 * half[:, None])                    # the mean of the two directions
+        direction /= np.hypot(direction[:, 0], direction[:, 1])[:, None]
+        mid = (soft[pair[:, 0]] + soft[pair[:, 1]]) / 2
+        new_front, new_back = mid + direction * half[:, None], mid - direction * half[:, None]
+        soft[pair[agree, 0]] = new_front[agree]
+        soft[pair[agree, 1]] = new_back[agree]
 
     def _chroma_samples(self, buf: bl.PatchBuffers, pixels: NDArray[np.uint8], soft: Points,
                         marks: NDArray[np.intp], axis: Points, motion: Points) -> None:
