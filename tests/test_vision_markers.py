@@ -300,3 +300,44 @@ def test_bars_whose_gap_the_blur_closes_are_found():
         assert np.hypot(*(d.uv - r.labels(p)[0]).T).max() <= 0.3
     wide = MarkerGeometry(bar_offset=0.02, bar_width=0.016)                         # gap 12 mm = 6 px
     assert make_tracker([MarkerColours(1, (40, 200, 220), team)], camera.size, wide, camera.homography()).dark_body
+
+
+@pytest.mark.parametrize("rule", [True, False], ids=["merged-rule", "rule-off"])
+def test_a_mark_merged_with_a_touching_blob_of_its_colour_is_rebuilt(rule):
+    # a halves robot tracked on clean frames, then a 10 x 10 px square of its back
+    # (team) colour -- another robot's half -- touching its back half's outer corner
+    # (1 px overlap): the merged blob is ~1.2x the learned area. With the rule the
+    # half is rebuilt from its partner (within the clean-frame bounds); without it
+    # the square moves the centre 1.6 px (measured; heading 8.5 deg), so the test can fail.
+    from visform.io.markers import tracker_options
+    from visform.vision.tracker import Tracker, TrackerParams
+    colours = [(CYAN, TEAM)]
+    params = TrackerParams(merged_fraction=1.1 if rule else np.inf)
+    tracker = Tracker(_robots(colours), CAMERA.size, params=params,
+                      **tracker_options(HALVES, CAMERA.homography(), CAMERA.size, None))
+    pose = np.array([[0.05, -0.02, 0.7]])
+    for k in range(4):
+        p = pose + k * np.array([0.004, -0.003, 0.05])
+        _, frame, (uv, heading, _) = _scene(HALVES, p, colours)
+        d = tracker.update(frame)
+        assert d.detected.all()
+    back_to_front = tracker.pose[0, 2]
+    along = np.array([np.cos(back_to_front), np.sin(back_to_front)])
+    across = np.array([-along[1], along[0]])
+    half_len, half_wid = 0.065 / 2 * 500, 0.065 / 2 * 500          # px, 500 px/m
+    centre = tracker.pose[0, :2] + tracker.rate[0, :2]
+    corner = centre - along * half_len + across * half_wid           # the back half's outer corner
+    start = corner + (along - across) * 1.0                          # 1 px inside it
+    square = np.array([start, start - along * 10, start - along * 10 + across * 10, start + across * 10])
+    p = pose + 4 * np.array([0.004, -0.003, 0.05])
+    _, frame, (uv, heading, _) = _scene(HALVES, p, colours)
+    cv2.fillPoly(frame, [np.round(square * 16).astype(np.int32).reshape(-1, 1, 2)], TEAM[::-1],
+                 lineType=cv2.LINE_AA, shift=4)
+    d = tracker.update(frame)
+    err = float(np.hypot(*(d.uv[0] - uv[0])))
+    if rule:
+        assert d.detected.all()
+        forward = project_heading(CAMERA.homography(), p[:, :2], p[:, 2])
+        assert err < POS_PX and np.degrees(abs(wrap(d.heading[0] - forward[0]))) < HEAD_DEG
+    else:
+        assert not d.detected[0] or err > 1.0
