@@ -214,3 +214,39 @@ def test_eval_reports_what_was_measured_and_taken_off():
     assert m["chroma_shift_px"] == [0.0, 0.0]
     assert all(abs(x) < 0.05 for x in m["chroma_estimate_px"])
     assert m["chroma_note"].startswith("chroma siting offset: none taken off")
+
+
+@needs_av
+def test_halves_heading_from_their_axes_under_4_2_0():
+    # halves through libx264 (left-sited 4:2:0): the heading as the mean of the centroids'
+    # direction and the one across the halves' long axes (TrackerParams.heading_from_axes)
+    # against the centroids' alone, same frames. Measured rms 0.45 vs 0.67 deg (ratio 0.67)
+    # with 24 frames; bound: a ratio of 0.85, and the clean-frame bound 1.5 deg on the max.
+    from visform.camera.homography import project_heading
+    from visform.io.markers import tracker_options
+    from visform.vision.tracker import Tracker, TrackerParams, wrap
+    model, colours = MODELS["halves-same-luma"]
+    r = Renderer(CAMERA, model, colours, EffectsSpec(noise_sigma=1.0, blur_sigma=0.7), 0,
+                 arena=[-0.7, 0.7, -0.5, 0.5])
+    start = np.array([[-0.3, 0.1, 0.4], [0.05, -0.2, 2.0], [0.35, 0.2, -2.5]])
+    frames, forward = [], []
+    for k in range(24):
+        p = start + k * np.array([0.002, -0.0015, 0.03])
+        frames.append(r.render(p, k / 15).copy())
+        forward.append(project_heading(CAMERA.homography(), p[:, :2], p[:, 2]))
+    decoded = codec.round_trip(frames, codec="h264", chroma_location="left", preset="ultrafast")
+    rms = {}
+    for on in (True, False):
+        t = Tracker([MarkerColours(i + 1, f, b) for i, (f, b) in enumerate(colours)], CAMERA.size,
+                    params=TrackerParams(heading_from_axes=on),
+                    **tracker_options(model, CAMERA.homography(), CAMERA.size, None))
+        err = []
+        for f, h in zip(decoded, forward):
+            d = t.update(f)
+            assert d.detected.all()
+            err.append(np.degrees(np.abs(wrap(d.heading - h))))
+        err = np.array(err)
+        rms[on] = float(np.sqrt(np.mean(err ** 2)))
+        if on:
+            assert err.max() < 1.5
+    assert rms[True] <= 0.85 * rms[False], rms
