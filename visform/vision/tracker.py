@@ -393,8 +393,6 @@ class Tracker:
                 soft[pc] = soft[pp] + (sign * learned[one, 0])[:, None] * normal
         if edge:
             partial = cut.any(axis=1) if partial is None else partial | cut.any(axis=1)
-        if self._axes:
-            self._turn_to_axes(soft, weights, side, ok if partial is None else ok & ~partial)
         bars = soft.reshape(m, 2, 2)
         fb = bars[:, 0] - bars[:, 1]
         spacing = np.hypot(fb[:, 0], fb[:, 1])
@@ -404,6 +402,8 @@ class Tracker:
             whole = ok if partial is None else ok & ~partial
             self._chroma_samples(buf, pixels, soft - origins, np.flatnonzero(np.repeat(whole, 2)),
                                  fb / spacing[:, None], self.rate[robots, :2])
+        if self._axes:          # after the chroma samples, which compare the marks' own centroids
+            self._turn_to_axes(soft, weights, side, ok if partial is None else ok & ~partial)
         if self.chroma.engaged:
             bars -= self.chroma.shift
         if np.count_nonzero(ok) < m:
