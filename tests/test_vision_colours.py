@@ -93,3 +93,22 @@ def test_pale_class_keys_round_trip_and_old_tables_load():
     assert ColourClasses.from_table(Table(cc.to_table(), "cal.toml: colours")) == cc
     with pytest.raises(InputError, match=r"cal\.toml: colours\.pale"):
         ColourClasses.from_table(Table({"classes": [[1, 2, 3]], "pale": 0.0}, "cal.toml: colours"))
+
+
+def test_classes_of_one_chromaticity_are_told_apart_by_brightness():
+    """A dark red (129, 39, 33) and an orange (246, 81, 43) mark (one lab's id
+    colours) share a chromaticity within 0.06: each pixel of that hue takes
+    the class whose brightest channel is nearest its own as a ratio (boundary
+    at the geometric mean, 178), so the dark red stays dark red 15 % dimmer
+    and the orange stays orange 20 % dimmer; colours of other hues keep the
+    chromaticity rule."""
+    cc = ColourClasses(((129, 39, 33), (246, 81, 43), (40, 200, 60)))
+    # BGR: dark red; dark red 15 % dimmer; dark red with the orange's chromaticity (noise, 4:2:0 mixing);
+    # orange; orange 20 % dimmer; orange with the dark red's chromaticity; green
+    px = np.array([[[33, 39, 129], [28, 33, 110], [23, 42, 129], [43, 81, 246], [35, 65, 197], [63, 74, 246],
+                    [60, 200, 40]]], np.uint8)
+    assert classify(px, cc.lut()).tolist() == [[1, 1, 1, 2, 2, 2, 3]]
+    # a yellow and an orange 0.15 apart in chromaticity but equally bright keep the chromaticity rule
+    near = ColourClasses(((235, 215, 40), (245, 140, 30)))
+    assert classify(np.array([[[40, 215, 235], [30, 140, 245]]], np.uint8), near.lut()).tolist() == [[1, 2]]
+

@@ -5,6 +5,9 @@ chromaticity ``c / (R + G + B)`` (unchanged by brightness, so robust to lighting
 ramps, vignetting and exposure changes), it is nearer to class k's centre than to
 every other class and to the grey point, within `radius`, and its brightest
 channel reaches `min_value` (dark body, shadows and grey floor are class 0).
+Classes of nearly one chromaticity (a dark red and an orange) are told apart
+by brightness: such a pixel takes the one whose brightest channel is nearest
+its own, as a ratio.
 A pale class (its centre within `radius` of grey: a disc of that radius would
 hold grey itself and half the hues) is a cone instead: a pixel whose
 chromaticity offset from grey points within `hue_deg` of the class's offset,
@@ -52,6 +55,8 @@ BITS = 5
 CLUTTER = 255                  # lookup value of bright colours of no class (see ColourClasses.lut)
 CLUTTER_CHROMA = 0.08          # ... farther than this from grey and the background in chromaticity
 CLUTTER_VALUE = 60             # ... brightest channel at least this and twice min_value
+TWIN_CHROMA = 0.5             # classes this fraction of `radius` apart in chromaticity ...
+TWIN_RATIO = 1.4              # ... and this ratio apart in brightness are told apart by brightness
 PALE_FLOOR = 0.03             # a pale reach never comes nearer grey than this (white lines, poles)
 _SHIFT = 8 - BITS
 
@@ -208,6 +213,7 @@ class ColourClasses:
         k = len(self.rgb)
         saturated = np.append(~self._pale_classes(), np.zeros(d.shape[1] - k, bool))   # by centre
         ok = saturated[nearest] & (d[np.arange(len(d)), nearest] <= self.radius)
+        nearest = self._by_brightness(nearest, ok, cells)
         pale, hue = self._pale_cone(chroma, d)
         nearest = np.where(pale, hue, nearest)
         ok = (ok | pale) & (cells.max(axis=1) >= self.min_value)
@@ -217,6 +223,29 @@ class ColourClasses:
             plain = d[:, len(self.rgb):].min(axis=1) <= CLUTTER_CHROMA      # near grey or the background
             table[~ok & bright & ~plain] = CLUTTER
         return table
+
+    def _by_brightness(self, nearest: NDArray[np.intp], ok: NDArray[np.bool_], cells: NDArray) -> NDArray[np.intp]:
+        """Classes of nearly one chromaticity (centres within TWIN_CHROMA x `radius`)
+        whose brightest channels differ by TWIN_RATIO or more (a dark red and an
+        orange, a dark and a light green) differ in brightness alone: a
+        classified cell (`ok`) nearest one of them goes to the one whose
+        brightest channel is nearest its own in log (a ratio: a dimmer or
+        brighter part of the field moves both alike)."""
+        k = len(self.rgb)
+        rgb = np.array(self.rgb, float)
+        c = chromaticity(rgb)
+        level = np.log(np.maximum(rgb.max(axis=1), 1.0))
+        twins = ((np.linalg.norm(c[:, None] - c[None], axis=2) < TWIN_CHROMA * self.radius)
+                 & (np.abs(level[:, None] - level[None]) >= np.log(TWIN_RATIO)))
+        if not twins.any():
+            return nearest
+        twins |= np.eye(k, dtype=bool)                                           # (K, K), each its own twin
+        cells_of_twins = np.flatnonzero(ok & (np.count_nonzero(twins, axis=1) > 1)[np.minimum(nearest, k - 1)])
+        gap = np.where(twins[nearest[cells_of_twins]],
+                       np.abs(np.log(np.maximum(cells[cells_of_twins].max(axis=1), 1.0))[:, None] - level), np.inf)
+        nearest = nearest.copy()
+        nearest[cells_of_twins] = gap.argmin(axis=1)
+        return nearest
 
     def _pale_classes(self) -> NDArray[np.bool_]:
         """(K,) which classes are pale: their centre within `radius` of grey."""
