@@ -68,10 +68,17 @@ def _disc(frame, centre, radius, rgb):
                cv2.LINE_AA, 4)
 
 
-def test_no_pixels_of_its_colour():
+def _front_erased():
+    """The tracker, a frame with robot 1's front mark painted over with the body
+    (and its blurred rim), and where that mark's centroid was."""
     t, frame = _tracker(), _frame()
-    mask, _ = _mark(t, frame, 1, 0)
+    mask, c = _mark(t, frame, 1, 0)
     _paint(frame, cv2.dilate(mask.astype(np.uint8), np.ones((5, 5))).astype(bool))
+    return t, frame, c
+
+
+def test_no_pixels_of_its_colour():
+    t, frame, _ = _front_erased()
     why = _why(t, frame)
     assert (why.stage, why.mark) == ("colour", "front") and "[240, 70, 40]" in why.text
     assert why.code == "colour:front"
@@ -79,9 +86,7 @@ def test_no_pixels_of_its_colour():
 
 def test_wrong_size():
     # the red dot redrawn with radius 3 px: 28 px, under 0.35 x the model's 201 px
-    t, frame = _tracker(), _frame()
-    mask, c = _mark(t, frame, 1, 0)
-    _paint(frame, cv2.dilate(mask.astype(np.uint8), np.ones((5, 5))).astype(bool))
+    t, frame, c = _front_erased()
     _disc(frame, c, 3.0, RED)
     why = _why(t, frame)
     assert (why.stage, why.mark) == ("size", "front"), why
@@ -89,9 +94,7 @@ def test_wrong_size():
 
 def test_wrong_shape():
     # the red dot redrawn as a 40 x 5 px bar (200 px, a dot's area, not round)
-    t, frame = _tracker(), _frame()
-    mask, c = _mark(t, frame, 1, 0)
-    _paint(frame, cv2.dilate(mask.astype(np.uint8), np.ones((5, 5))).astype(bool))
+    t, frame, c = _front_erased()
     x, y = int(round(c[0])), int(round(c[1]))
     frame[y - 2:y + 3, x - 20:x + 20] = RED[::-1]
     why = _why(t, frame)
@@ -100,9 +103,7 @@ def test_wrong_shape():
 
 def test_pairing_spacing():
     # the red dot moved 40 px away from its team dot (the model's 16 px)
-    t, frame = _tracker(), _frame()
-    mask, c = _mark(t, frame, 1, 0)
-    _paint(frame, cv2.dilate(mask.astype(np.uint8), np.ones((5, 5))).astype(bool))
+    t, frame, c = _front_erased()
     _disc(frame, c + [40.0, 0.0], 8.0, RED)
     why = _why(t, frame)
     assert why.stage == "pairing" and "spacing" in why.text, why

@@ -621,8 +621,6 @@ class Tracker:
         cls = bl.spaced(classify(pixels, self.lut))   # (q, side + 1, side)
         marks = ((cls != 0) & (cls != CLUTTER)).view(np.uint8)
         rim = cv2.dilate(marks.reshape(-1, side), _RIM).reshape(cls.shape)
-        other = ((cls != 0) & (cls != ki[:, None, None]) & (cls != kj[:, None, None])
-                 & ((cls != CLUTTER) | (rim == 0)))
         along = (d / spacing[:, None])[:, None, :]
         across = np.concatenate([-along[..., 1:], along[..., :1]], axis=-1)
         pts = (mid - origins)[:, None, :] + (along * _GRID[:, :1] + across * _GRID[:, 1:]) * half[:, None, None]
@@ -630,11 +628,15 @@ class Tracker:
         row = np.arange(len(ci))[:, None]
         c = cls[row, q[..., 1], q[..., 0]]
         own = ((c == ki[:, None]) | (c == kj[:, None])).sum(axis=1)
-        clutter = other[row, q[..., 1], q[..., 0]]
+        clutter = (c != 0) & (c != ki[:, None]) & (c != kj[:, None]) & ((c != CLUTTER)
+                                                                        | (rim[row, q[..., 1], q[..., 0]] == 0))
         ok = clutter.sum(axis=1) <= self.params.clutter_fraction * own
         busy = np.flatnonzero(~ok)
         if len(busy):       # leave out the long thin parts of the other pixels, and count again
-            parts = bl.label(other[busy].view(np.uint8).reshape(-1, side), side)
+            b = cls[busy]
+            other = ((b != 0) & (b != ki[busy, None, None]) & (b != kj[busy, None, None])
+                     & ((b != CLUTTER) | (rim[busy] == 0)))
+            parts = bl.label(other.view(np.uint8).reshape(-1, side), side)
             thin = np.zeros(len(parts.area) + 1, bool)      # by label (0: no part)
             if len(parts.area):
                 ev = _eigen(bl.second_moments(parts))
