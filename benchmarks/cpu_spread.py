@@ -48,7 +48,7 @@ SCALE = "seed + 1"     # for scale: the same run with another noise draw (a chan
 RUN = """
 import pathlib, sys
 from visform.sim import scenario
-from visform.sim.loop import run
+from visform.session.driver import run
 s = scenario.load(sys.argv[1])
 run(s.with_overrides(seed=s.seed + int(sys.argv[3])), pathlib.Path(sys.argv[2]), video=False, progress=False)
 """

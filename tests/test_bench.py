@@ -142,7 +142,8 @@ def test_per_call_many_takes_turns_and_keeps_figures_apart(monkeypatch):
 
 
 def test_formation_22_scenario_is_the_stated_ring_and_converges(tmp_path):
-    from visform.sim import loop, scenario
+    from visform.session import driver as loop
+    from visform.sim import scenario
     s = scenario.load("formation-22")
     # the file's comments: seed sim 1 gains (section IV), its robot 1's constants
     assert s.n == 22 and s.plane == "world"

@@ -14,7 +14,7 @@ from visform.apps.bench.scale import camera_grid_scenario, grid_scenario
 from visform.apps.cli import main
 from visform.io.runlog import log_header
 from visform.sim import scenario
-from visform.sim.loop import run
+from visform.session.driver import run
 
 
 @pytest.mark.parametrize("n", [2, 3, 100, 1000])

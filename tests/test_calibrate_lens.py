@@ -20,6 +20,7 @@ from visform.camera.spec import EffectsSpec
 from visform.common.errors import InputError
 from visform.sim import scenario
 from visform.sim.perception import Perception, world_poses
+from visform.vision.tracker import Tracker
 from visform.vision.colours import MarkerColours
 
 S = scenario.load("wide-lens")
@@ -101,7 +102,7 @@ def test_world_errors_with_and_without_the_lens_model():
     for pose, uv in zip(poses, raw):
         frame = renderer.render(pose, 0.0)
         for key, lens, H in (("with", SHIPPED.lens, SHIPPED.homography), ("without", None, H_raw)):
-            est = Perception(robots, S.camera.size, 1 / 30, homography=H, lens=lens).update(frame)
+            est = Perception(Tracker(robots, S.camera.size), 1 / 30, lens=lens, world=H).update(frame)
             assert est.detections.detected.all()
             e = np.linalg.norm(est.world[:, :2] - pose[:, :2], axis=1)
             errors[key] += list(e)
@@ -121,7 +122,7 @@ def test_perception_filters_undistorted_points():
                         arena=[-2, 2, -2, 2])
     poses, _ = _grid_poses(np.random.default_rng(2))
     robots = [MarkerColours(r.id, r.front, r.back) for r in S.robots]
-    p = Perception(robots, S.camera.size, 1 / 30, lens=TRUTH)
+    p = Perception(Tracker(robots, S.camera.size), 1 / 30, lens=TRUTH)
     est = p.update(renderer.render(poses[0], 0.0))
     ideal = project(H_TRUE, poses[0][:, :2])
     assert np.abs(est.measured[:, :2] - ideal).max() < 0.3
@@ -230,7 +231,7 @@ def test_wide_lens_converges(tmp_path):
     """wide-lens (40 s): error norm within 2 px (ideal pixels) over the last
     10 s, and the robots' true positions within 1 cm of the desired formation
     mapped to the floor through the true camera (the issue's bounds)."""
-    from visform.sim.loop import run
+    from visform.session.driver import run
 
     result = run(S, tmp_path, video=False)
     log = np.genfromtxt(tmp_path / "log.csv", delimiter=",", names=True)

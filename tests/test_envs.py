@@ -31,14 +31,15 @@ from visform.common.tables import Table  # noqa: E402
 from visform.envs import FormationEnv, FormationParallelEnv, SeedPolicy, record_episode  # noqa: E402
 from visform.sim import scenario  # noqa: E402
 from visform.sim.faults.spec import FaultsSpec  # noqa: E402
-from visform.sim.loop import run  # noqa: E402
+from visform.session.driver import RunHooks, run  # noqa: E402
 
 
 def _loop_errors(s, out, **kw):
-    """`visform run`'s error trajectory (T, 2n) as the loop computed it (its log's history)."""
-    parts = {}
-    run(s, out, video=False, progress=False, figures=False, instrument=lambda p: parts.setdefault("p", p), **kw)
-    return parts["p"].log.history.arrays()["errors"], None
+    """`visform run`'s error trajectory (T, 2n) as the loop computed it (each step's record)."""
+    errors = []
+    run(s, out, video=False, progress=False, figures=False,
+        hooks=RunHooks(on_step=lambda record: errors.append(record.error)), **kw)
+    return np.array(errors), None
 
 
 def _drive(env, policy, seed):

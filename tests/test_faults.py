@@ -31,7 +31,7 @@ from visform.sim.faults.camera import DeliveryFaults, SceneFaults
 from visform.sim.faults.recovery import deviation, recovery_time, true_deviations
 from visform.sim.faults.spec import FaultsSpec
 from visform.sim.faults.world import box_gap, pursuit_voltages
-from visform.sim.loop import run
+from visform.session.driver import run
 from visform.sim.safety import guard_voltages
 from visform.world import World
 

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import pytest
 
-from visform.apps.track import POSES_HEADER
+from visform.session.track import POSES_HEADER
 from visform.io.runlog import log_header
 from visform.vision import synthetic as sy
 

@@ -4,7 +4,7 @@ itself), so the dependency graph is one-way and has no cycle. Imports under
 
 Layers, bottom up (README, "Layout"): common; the stages world, camera,
 formation; estimation and vision (they read camera geometry); io and report;
-calibrate; sim; apps; envs. The package root (the public API) may import any.
+calibrate; sim; session; apps; envs. The package root (the public API) may import any.
 """
 
 from __future__ import annotations
@@ -24,8 +24,9 @@ LAYER = {
     "io": 3, "report": 3,
     "calibrate": 4,
     "sim": 5, "scenarios": 5,
-    "apps": 6,
-    "envs": 7,
+    "session": 6,
+    "apps": 7,
+    "envs": 8,
 }
 
 

@@ -10,7 +10,7 @@ import pytest
 from visform.camera.homography import unproject
 from visform.estimation.jacobian import homography_jacobians
 from visform.sim import scenario
-from visform.sim.loop import run
+from visform.session.driver import run
 
 
 def _log(d, n=3):

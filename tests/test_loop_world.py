@@ -8,7 +8,7 @@ import pytest
 
 from visform.apps.cli import main
 from visform.sim import scenario
-from visform.sim.loop import run
+from visform.session.driver import run
 
 
 def _group_settle(t, errors, cols, fraction=0.02):
@@ -102,12 +102,12 @@ def test_cli_run_bad_scenario_exits_2(tmp_path, capsys):
 
 
 def test_calibration_sets_the_controllers_belief_not_the_world(tmp_path):
-    from visform.apps.run import with_calibrated_models
-    from visform.calibrate.file import read_calibration
+    from visform.session.resolver import resolve
 
     cal = tmp_path / "rig.toml"
     cal.write_text("[robots.2]\nKv = 0.01\nTv = 0.2\nKphi = 0.2\nTphi = 0.3\n")
-    s = with_calibrated_models(scenario.load("paper-sim1"), read_calibration(cal))
+    s0 = scenario.load("paper-sim1")
+    s = resolve(s0, calibration=cal).believed(s0)
     assert (s.robots[1].model.Kv, s.robots[1].model.Tv) == (0.01, 0.2)
     assert s.robots[1].motor.Kv == 0.0119           # the world's truth is unchanged
     assert s.robots[0].model == s.robots[0].motor   # robots without a table keep theirs

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from visform.apps.cli import main
-from visform.apps.track import POSES_HEADER, WORLD_COLUMNS
+from visform.session.track import POSES_HEADER, WORLD_COLUMNS
 from visform.io import sources as src_mod
 from visform.vision import synthetic as sy
 

@@ -28,12 +28,12 @@ from hypothesis import strategies as st
 from hypothesis.control import currently_in_test_context
 
 from visform.apps.cli import main
-from visform.apps.track import load_colour_classes
+from visform.calibrate.colours import classes_from_calibration
 from visform.io.markers import load_markers, make_tracker, read_markers
 from visform.calibrate.file import dumps, read_calibration
 from visform.common.errors import InputError
 from visform.sim import scenario
-from visform.sim.loop import run
+from visform.session.driver import run
 from visform.vision import synthetic as sy
 
 
@@ -315,7 +315,7 @@ def test_calibration_random_values(data):
         path.write_text(dumps(data))
         try:
             cal = read_calibration(path)
-            classes = load_colour_classes(path)
+            classes = classes_from_calibration(cal)
         except InputError as exc:
             _clean(exc, "cal.toml")
             return

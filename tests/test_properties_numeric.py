@@ -20,7 +20,9 @@ from visform.estimation.alphabeta import PoseFilter
 from visform.estimation.jacobian import JacobianEstimator
 from visform.formation.controller import control_step
 from visform.formation.robot_laws import RobotLaws
-from visform.sim import loop, scenario
+from visform.session import driver
+from visform.sim import loop
+from visform.sim import scenario
 from visform.sim.controller import SeedController
 from visform.sim.safety import guard_voltages
 
@@ -163,7 +165,7 @@ def test_corrupted_measurements_never_reach_a_voltage(tmp_path, monkeypatch):
 
     monkeypatch.setattr(loop.IdealSensing, "measure", measure)
     s = scenario.load("paper-sim1").with_overrides(duration=2.0)
-    res = loop.run(s, tmp_path, video=False, progress=False)
+    res = driver.run(s, tmp_path, video=False, progress=False)
     u = _voltages(tmp_path)
     assert len(u) == 100 and np.all(np.isfinite(u)) and np.all(np.abs(u) <= s.controller.u_max)
     assert res.summary["voltage_guard"] == {"nonfinite": 0, "clipped": 0}
@@ -187,7 +189,7 @@ def test_last_guard_zeroes_and_clips_and_counts(tmp_path, monkeypatch):
                 u[1, 1] = 1000.0
             return u
 
-    res = loop.run(s, tmp_path, video=False, progress=False, controller=Broken())
+    res = driver.run(s, tmp_path, video=False, progress=False, controller=Broken())
     u = _voltages(tmp_path)
     assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= s.controller.u_max
     assert np.all(u[2::3, 0] == 0.0)                  # steps 3, 6, ...: uR1 was NaN

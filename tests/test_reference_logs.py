@@ -42,7 +42,7 @@ import pytest
 
 from visform.io.runlog import settle_time
 from visform.sim import scenario
-from visform.sim.loop import run
+from visform.session.driver import run
 
 REFERENCE = pathlib.Path(__file__).parent / "data" / "reference-logs"
 SCENARIOS = ["paper-sim1", "paper-experiment", "experiment-faults"]

@@ -19,7 +19,7 @@ import pytest
 
 from visform.common.errors import InputError
 from visform.sim import scenario
-from visform.sim.loop import run
+from visform.session.driver import run
 from visform.sim.safety import SafetyFilter
 
 SAFE = ["swap-4", pytest.param("crossing-10", marks=pytest.mark.slow),

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from visform.apps.cli import main
-from visform.apps.track import POSES_HEADER
+from visform.session.track import POSES_HEADER
 from visform.vision import synthetic as sy
 
 RED, YELLOW, BLUE, GREEN = (220, 40, 40), (235, 215, 40), (40, 90, 220), (40, 200, 60)

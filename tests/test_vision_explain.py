@@ -210,7 +210,7 @@ def test_track_explain_writes_the_lost_column_explain_csv_and_a_summary(tmp_path
 
 def test_track_without_explain_keeps_the_spec_columns(tmp_path):
     from visform.apps.cli import main
-    from visform.apps.track import POSES_HEADER
+    from visform.session.track import POSES_HEADER
 
     folder = tmp_path / "frames"
     folder.mkdir()

@@ -288,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         with np.errstate(all="ignore"):    # no numpy warning reaches a user's terminal
             return int(getattr(importlib.import_module(module), func)(args) or 0)
     except InputError as exc:
-        sys.stderr.write("visform: error: {}\n".format(str(exc).replace("\n", "\\n")))   # one line
+        sys.stderr.write("visform: error: {}\n".format(exc.as_flag().replace("\n", "\\n")))   # one line
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("visform: interrupted\n")

@@ -21,9 +21,7 @@ coasted steps, latency median / p99 / max, the monotonic clock at t = 0.
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import sys
 import time
 from dataclasses import replace
@@ -33,23 +31,19 @@ from pathlib import Path
 import numpy as np
 
 from visform.common.errors import InputError
-from visform.formation.plan import FormationPlan
+from visform.formation.plan import FormationPlan, SlotAssignment
+from visform.io.background_frames import BackgroundFrames
 from visform.io.live_camera import LiveCamera
 from visform.io.robot_link import RobotLink
 from visform.io.runlog import TIMING_COLUMNS, RunLog
 from visform.io.sources import VideoFile, open_source
 from visform.report.overlay import open_writer
+from visform.session.driver import RunHooks, RunResult, check_steps, check_writable, drive, error_summary
+from visform.session.resolver import resolve
 from visform.sim import scenario as scenario_mod
 from visform.sim.camera_sensing import CameraSensing, estimators
 from visform.sim.controller import SeedController
-from visform.sim.loop import (
-    ClosedLoop,
-    Parts,
-    RunResult,
-    _StopSignals,
-    summarise,
-    write_figures,
-)
+from visform.sim.loop import ClosedLoop, Parts
 from visform.sim.safety import SafetyFilter, VoltageGuard
 from visform.sim.scenario import Scenario
 
@@ -116,19 +110,22 @@ class Timing:
 
 
 def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None, video: bool = True,
-             view_port: int | None = None, announce=print) -> tuple[RunResult, str | None]:
+             view_port: int | None = None, announce=print) -> RunResult:
     """Run scenario `s`'s controller on the rig: frames from `source`,
-    commands to `link`, for s.timing.duration s. Returns the result and why
-    the run ended early (None when it ran its course)."""
+    commands to `link`, for s.timing.duration s; `calibration` (a file, else
+    the scenario's own) resolved into the rig for the camera's frames. The
+    result's ``ended`` says why the run ended early (None when it ran its course)."""
+    check_steps(s)
     src = open_source(source)
     replay = isinstance(src, VideoFile)
     ids = [r.id for r in s.robots]
     cam = LiveCamera(src, replay=replay, fps=s.camera.fps)
     robots = view = frames = None
     try:
+        rig = resolve(s, calibration=calibration, size=cam.size)
+        s = rig.believed(s)
         robots = RobotLink(link, ids)
-        perception, jacobian = estimators(s, calibration, cam.size)
-        H = calibration.camera.homography if calibration is not None and calibration.camera else None
+        perception, jacobian = estimators(s, rig)
         sinks, releases = [], []
         if video:
             writer = open_writer(out / "video.mp4", s.camera.fps, cam.size)
@@ -141,8 +138,6 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
             sinks.append(view.server.publish_frame)
             announce(f"live view: {view.url}")
         if sinks:
-            from visform.apps.view import BackgroundFrames
-
             frames = BackgroundFrames(sinks, releases)     # encoding off the commands' path
         startup_frames = startup_check(cam, perception, robots, ids)
     except BaseException:
@@ -150,51 +145,46 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
             if close:
                 close()
         raise
-    sensing = CameraSensing(cam, perception, jacobian, ids, s.estimation.max_coast, homography=H,
-                            video=frames, desired=lambda t: (s.formation.at(t)[0], None))
+    slots = SlotAssignment(s.formation)
+    sensing = CameraSensing(cam, perception, jacobian, ids, s.estimation.max_coast,
+                            homography=rig.camera.homography, video=frames, desired=slots.drawn)
     log = RunLog(out / "log.csv", s.n, TIMING_COLUMNS)
     # as `visform run` has it, but the robots start wherever they are: the filter separates them
-    safety = SafetyFilter(s, calibration, start_known=False) if s.safety.enabled else None
+    safety = (SafetyFilter(s, rig.camera.homography, start_known=False) if s.safety.enabled else None)
     parts = Parts(None, sensing, SeedController.from_scenario(s, reference_filter=safety), robots,
-                  VoltageGuard(s.controller.u_max), log, {}, safety)
+                  VoltageGuard(s.controller.u_max), log, {}, slots, safety)
     timing = Timing(cam, robots)
-    loop = ClosedLoop(s, parts, log_extra=timing)
-    steps = round(s.timing.duration / s.timing.control_dt)
-    ended, interrupted = None, False
     t0 = time.monotonic()
-    wall0 = time.perf_counter()
-    with _StopSignals() as stop, np.errstate(all="ignore"):
-        try:
-            for _ in range(steps):
-                if stop.asked:
-                    interrupted = True
-                    break
-                rec = loop.step()
-                if view is not None:
-                    view.update(None, rec.t, rec.error, rec.voltages,
-                                timing.latencies[-1] if timing.latencies else None)
-                if cam.ended:
-                    ended = f"{cam.name}: the source ended" + (f" ({cam.stop_reason})" if cam.stop_reason else "")
-                    break
-                if cam.silent_for() > NO_FRAME_S:
-                    ended = (f"{cam.name}: no frame for {NO_FRAME_S:g} s"
-                             + (f" ({cam.stop_reason})" if cam.stop_reason else "") + "; every robot stopped")
-                    break
-        except KeyboardInterrupt:
-            interrupted = True
-        finally:
-            extra = loop.close()       # camera, video, and the robots' stop packets
-            if view is not None:
-                view.close()
-    extra["live"] = {"source": source, "link": link, "t0_monotonic": t0, "startup_frames": startup_frames,
-                     "frames_received": cam.received, "frames_skipped": cam.skipped, **timing.report(),
-                     "ended": ended}
-    summary = summarise(s, log, time.perf_counter() - wall0, interrupted, extra)
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    os.replace(tmp, out / "summary.json")
-    write_figures(s, log, out, loop.slots)
-    return RunResult(summary, out), ended
+
+    def shown(record) -> None:
+        view.update(None, record.t, record.error, record.voltages,
+                    timing.latencies[-1] if timing.latencies else None)
+
+    def end_reason() -> str | None:
+        if cam.ended:
+            return f"{cam.name}: the source ended" + (f" ({cam.stop_reason})" if cam.stop_reason else "")
+        if cam.silent_for() > NO_FRAME_S:
+            return (f"{cam.name}: no frame for {NO_FRAME_S:g} s"
+                    + (f" ({cam.stop_reason})" if cam.stop_reason else "") + "; every robot stopped")
+        return None
+
+    ended: list[str | None] = [None]
+
+    def noted_end() -> str | None:
+        ended[0] = end_reason()
+        return ended[0]
+
+    def report() -> dict:       # after the parts closed: the camera, the video and the robots' stop packets
+        return {"live": {"source": source, "link": link, "t0_monotonic": t0, "startup_frames": startup_frames,
+                         "frames_received": cam.received, "frames_skipped": cam.skipped, **timing.report(),
+                         "ended": ended[0]}}
+
+    hooks = RunHooks(on_step=shown if view is not None else None, end_reason=noted_end, report=report)
+    try:
+        return drive(s, ClosedLoop(s, parts, log_extra=timing), out, hooks, progress=False)
+    finally:
+        if view is not None:
+            view.close()
 
 
 def with_formation(s: Scenario, path: str) -> Scenario:
@@ -211,35 +201,24 @@ def with_formation(s: Scenario, path: str) -> Scenario:
 
 
 def live_command(args) -> int:
-    from visform.apps.run import _check_writable, with_calibrated_models
-
     s = scenario_mod.load(args.scenario).with_overrides(args.duration)
     if s.plane != "image":
         raise InputError(f"{args.scenario}: the live loop needs an image-plane scenario (plane = \"image\")")
     if s.faults.faults:
         raise InputError(f"{args.scenario}: faults: a live run injects no faults (remove the [faults] table)")
-    calibration = None
-    if args.calibration:
-        from visform.calibrate.file import read_calibration
-
-        calibration = read_calibration(args.calibration)
-        s = with_calibrated_models(s, calibration)
     if args.formation:
         s = with_formation(s, args.formation)
     link = "dry-run" if args.dry_run else args.link
     if link is None:
         raise InputError("live: where are the robots? --link udp://HOST:PORT | serial://DEVICE?baud=N, or --dry-run")
     out = Path(args.out) if args.out else Path("runs") / f"live-{s.name}-{datetime.now():%Y%m%d-%H%M%S}"
-    _check_writable(out)
+    check_writable(out)
     say = (lambda line: sys.stderr.write(line + "\n")) if args.dry_run else (lambda line: print(line, flush=True))
-    result, ended = run_live(s, args.source, link, out, calibration=calibration, video=not args.no_video,
-                             view_port=args.view, announce=say)
-    sm = result.summary
+    result = run_live(s, args.source, link, out, calibration=args.calibration, video=not args.no_video,
+                      view_port=args.view, announce=say)
+    sm, ended = result.summary, result.ended
     lat = sm["live"]["latency_ms"]
-    settle = "never" if sm["settle_time"] is None else f"{sm['settle_time']:.2f} s"
-    norms = [("-" if sm[k] is None else f"{sm[k]:.4g}") for k in ("error_norm_initial", "error_norm_final")]
-    say(f"{s.name} live: {sm['steps']} steps in {sm['wall_time_s']:.1f} s; error norm {norms[0]} -> "
-        f"{norms[1]} px, settled (1 %) at {settle}; latency median "
+    say(f"{s.name} live: {sm['steps']} steps in {sm['wall_time_s']:.1f} s; {error_summary(sm)}; latency median "
         + ("-" if lat is None else f"{lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms")
         + f"; {sm['live']['frames_skipped']} frames skipped")
     say(f"outputs in {out}/")

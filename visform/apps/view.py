@@ -141,63 +141,17 @@ class LiveView:
         self.server.close()
 
 
-class BackgroundFrames:
-    """A video writer's `write`/`release` that hands each annotated frame to
-    `sinks` (callables: an mp4 writer's write, the view's publish_frame) on a
-    thread of its own, so encoding never delays the commands. A bounded queue:
-    when the sinks fall more than `depth` frames behind, `write` waits (video
-    frames are never dropped)."""
+class Paced:
+    """A `RunHooks.on_step` for ``visform run --view``: each step shown on the
+    live view, and the run paced to the wall clock (a simulated run shown
+    live runs in real time)."""
 
-    def __init__(self, sinks, release=(), depth: int = 60):
-        self.sinks, self._release = list(sinks), list(release)
-        self._queue: queue.Queue = queue.Queue(maxsize=depth)
-        self._thread = threading.Thread(target=self._drain, name="frames", daemon=True)
-        self._thread.start()
-
-    def _drain(self) -> None:
-        while (frame := self._queue.get()) is not None:
-            for sink in self.sinks:
-                sink(frame)
-
-    def write(self, frame: np.ndarray) -> None:
-        self._queue.put(frame)
-
-    def release(self) -> None:
-        self._queue.put(None)
-        self._thread.join()
-        for release in self._release:
-            release()
-
-
-class ViewedLog:
-    """A run log that also shows each row on the live view and paces the run
-    to the wall clock (a simulated run shown live runs in real time)."""
-
-    def __init__(self, log, view: LiveView, dt: float):
-        self._log, self._view, self._dt = log, view, dt
+    def __init__(self, view: LiveView, dt: float):
+        self._view, self._dt = view, dt
         self._wall0: float | None = None
 
-    def write(self, t, truth, measured, voltages, error, extra=(), *flags) -> None:
-        self._log.write(t, truth, measured, voltages, error, extra, *flags)   # flags: coasting, stale
-        self._view.update(None, t, error, voltages)
+    def __call__(self, record) -> None:
+        t = record.t
+        self._view.update(None, t, record.error, record.voltages)
         self._wall0 = time.monotonic() - t if self._wall0 is None else self._wall0
         time.sleep(max(0.0, self._wall0 + t + self._dt - time.monotonic()))
-
-    def __getattr__(self, name):
-        return getattr(self._log, name)
-
-
-def viewed(view: LiveView, dt: float):
-    """`visform.sim.loop.run`'s instrument hook for ``visform run --view``: the
-    log shown and paced, and a camera run's annotated frames on the page too
-    (encoded off the loop's thread)."""
-    def instrument(parts) -> None:
-        parts.log = ViewedLog(parts.log, view, dt)
-        if hasattr(parts.sensing, "video"):           # a camera run
-            video = parts.sensing.video
-            sinks, releases = [view.server.publish_frame], []
-            if video is not None:
-                sinks.insert(0, video.write)
-                releases.append(video.release)
-            parts.sensing.video = BackgroundFrames(sinks, releases)
-    return instrument

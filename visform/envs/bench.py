@@ -1,7 +1,7 @@
 """`visform bench` cases of the environments (loaded through the
 ``visform.bench`` entry point): control steps per second of an episode of
 :class:`FormationEnv` driven by the seed's controller as a policy, beside
-``visform.sim.loop.run`` on the same scenario (no video, no figures), in one
+``visform.session.driver.run`` on the same scenario (no video, no figures), in one
 run, taking turns. All by CPU time, set-up included (building the parts, the
 reset).
 
@@ -22,7 +22,7 @@ from pathlib import Path
 
 from visform.apps.bench.harness import Budget, Figure, Target, case
 from visform.envs.formation import FormationEnv, SeedPolicy
-from visform.sim import loop
+from visform.session import driver
 from visform.sim import scenario as scenarios
 
 LIKE_FOR_LIKE_MIN = 0.95      # the logged env's steps per second over the loop's
@@ -49,13 +49,13 @@ def _env_case(name: str, scenario_name: str):
             env = FormationEnv(s, tolerance=0.0)          # never terminates early: the whole duration
             logged = FormationEnv(s, tolerance=0.0, log_dir=Path(d) / "env")
             policies = {env: SeedPolicy(env), logged: SeedPolicy(logged)}
-            loop.run(s.with_overrides(duration=0.5), Path(d) / "warmup", video=False, progress=False,
+            driver.run(s.with_overrides(duration=0.5), Path(d) / "warmup", video=False, progress=False,
                      figures=False)
             for e in (env, logged):
                 _episode(e, policies[e], s.seed)
             for k in range(b.loop_repeats):
                 c0 = time.process_time()
-                steps = loop.run(s, Path(d) / f"r{k}", video=False, progress=False, figures=False).summary["steps"]
+                steps = driver.run(s, Path(d) / f"r{k}", video=False, progress=False, figures=False).summary["steps"]
                 loop_rate.append(steps / (time.process_time() - c0))
                 for e, rates in ((env, env_rate), (logged, logged_rate)):
                     c0 = time.process_time()
@@ -67,7 +67,7 @@ def _env_case(name: str, scenario_name: str):
         base = f"{name}.loop"
         return [
             Figure(base, "steps/s", tuple(loop_rate), lower_is_better=False,
-                   note="visform.sim.loop.run (log.csv, summary.json), " + note),
+                   note="visform.session.driver.run (log.csv, summary.json), " + note),
             Figure(f"{name}.env", "steps/s", tuple(env_rate), lower_is_better=False, baseline=base,
                    note="FormationEnv + SeedPolicy (no log_dir: no file), " + note),
             Figure(f"{name}.env_vs_loop", "x", tuple(e / lp for e, lp in zip(env_rate, loop_rate)),

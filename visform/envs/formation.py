@@ -1,6 +1,7 @@
 """FormationEnv: one scenario's closed loop as a Gymnasium environment.
 
-A thin wrapper over :func:`visform.sim.loop.build_parts` and
+A thin wrapper over :func:`visform.sim.loop.build_parts` (with the rig
+:func:`visform.session.resolve` gives) and
 :class:`visform.sim.loop.ClosedLoop`: ``reset(seed=s)`` builds the parts of the
 scenario with seed ``s`` (what ``visform run --seed s`` builds), ``step(a)``
 is one control step of the loop with the policy's voltages in place of the
@@ -65,6 +66,7 @@ from visform.formation.law import reference_velocity_from_error
 from visform.report.overlay import draw_overlay, open_writer
 from visform.sim import scenario as scenarios
 from visform.sim.controller import ReferenceFilter, SeedController
+from visform.session.resolver import resolve
 from visform.sim.loop import ClosedLoop, Observed, build_parts, planned_steps
 from visform.sim.scenario import Scenario
 from visform.sim.sensing import Measurement
@@ -79,22 +81,6 @@ class RewardSpec:
     error: float = 1.0          # per control-plane unit of the error norm |y~|
     voltage: float = 0.0        # per unit of mean((u / u_max)^2) over all motors
     intervention: float = 0.0   # per safety intervention this step
-
-
-class LastFrame:
-    """A frame source wrapper that keeps the last frame delivered (for render)."""
-
-    def __init__(self, source):
-        self.source, self.frame = source, None
-
-    def capture(self, t: float):
-        frame = self.source.capture(t)
-        if frame is not None:
-            self.frame = frame
-        return frame
-
-    def close(self) -> None:
-        self.source.close()
 
 
 def _scenario(scenario: str | Path | Scenario, plane: str | None, duration: float | None) -> Scenario:
@@ -152,8 +138,10 @@ class FormationEnv(gym.Env):
         self._all_known = np.ones(n, np.int8)
         self._loop: ClosedLoop | None = None
         self._last: Observed | None = None      # the latest observation (render draws it)
-        self._frames: LastFrame | None = None
         self._top_view: Renderer | None = None
+        self._sensing = None
+        # what the camera and the controller know, as `visform run` resolves it (the same for every seed)
+        self._rig = resolve(s) if s.plane == "image" or s.calibration is not None else None
         self._closed = False
         self._episodes = 0
 
@@ -176,16 +164,16 @@ class FormationEnv(gym.Env):
         controller = None
         if self.reference_filter is not None:
             controller = SeedController.from_scenario(s, reference_filter=self.reference_filter)
-        parts = build_parts(s, out, video=False, controller=controller, log_format=None if out is None else "csv")
-        if self.action_mode == "reference":
-            self._count_filter(parts.controller)
-        if s.plane == "image":
-            parts.sensing.source = self._frames = LastFrame(parts.sensing.source)
+        parts = build_parts(s, self._rig, out, video=False, controller=controller,
+                            log_format=None if out is None else "csv")
+        if self.action_mode == "reference" and not isinstance(parts.controller, SeedController):
+            raise InputError(f"{self.scenario.name}: reference actions need the seed's controller")
         self.run_scenario = s
+        self._sensing = parts.sensing if s.plane == "image" else None   # its last frame: observed, rendered
         self._loop = ClosedLoop(s, parts)
         self._slots = self._loop.slots        # kept for render() after the episode's loop closed
         self._guard_seen = 0
-        self._filtered = 0
+        self._filtered_seen = 0
         self._last_norm = 0.0
         self._done = False
         o = self._last = self._loop.observe()
@@ -209,10 +197,11 @@ class FormationEnv(gym.Env):
         rec = loop.step(a)
         guard = loop.parts.guard
         counted = guard.clipped + guard.nonfinite
+        filtered = loop.parts.controller.references_changed if self.action_mode == "reference" else 0
         stale = o.measurement.stale
-        interventions = counted - self._guard_seen + self._filtered \
+        interventions = counted - self._guard_seen + filtered - self._filtered_seen \
             + (int(np.count_nonzero(stale)) if stale is not None else 0)
-        self._guard_seen, self._filtered = counted, 0
+        self._guard_seen, self._filtered_seen = counted, filtered
 
         nxt = self._last = loop.observe()
         norm = self._error_norm(nxt)
@@ -254,20 +243,6 @@ class FormationEnv(gym.Env):
         if loop is None:
             return None
         return loop.close()
-
-    def _count_filter(self, controller) -> None:
-        """Count the robots whose reference the controller's reference filter changes."""
-        if not isinstance(controller, SeedController):
-            raise InputError(f"{self.scenario.name}: reference actions need the seed's controller")
-        inner = controller.reference_filter
-        if inner is None:
-            return
-
-        def counted(xi_r_dot, m):
-            out = inner(xi_r_dot, m)
-            self._filtered += int(np.count_nonzero(np.any(out != xi_r_dot, axis=1)))
-            return out
-        controller.reference_filter = counted
 
     def _error_norm(self, o: Observed) -> float:
         """|y~|; while a robot is unknown, the last known norm (0 before any)."""
@@ -313,9 +288,10 @@ class FormationEnv(gym.Env):
         """BGR: the frame the tracker saw last, or the top-down view of the measured poses."""
         s = self.scenario
         if s.plane == "image":
-            if self._frames.frame is None:
+            frame = self._sensing.frame if self._sensing is not None else None
+            if frame is None:
                 return np.zeros((s.camera.height_px, s.camera.width, 3), np.uint8)
-            return self._frames.frame
+            return frame
         if self._top_view is None:
             colours = [(r.front, r.back) for r in s.robots]
             self._top_view = Renderer(s.camera, s.markers, colours, EffectsSpec(), s.seed, arena=s.arena)

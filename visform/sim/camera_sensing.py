@@ -16,23 +16,17 @@ from typing import Protocol
 
 import numpy as np
 
-from visform.calibrate.colours import classes_from_calibration
-from visform.camera.homography import unproject
 from visform.camera.render import Renderer
 from visform.common.errors import InputError
+from visform.common.rig import Rig
+from visform.common.stage_clock import NO_CLOCK, StageClock
 from visform.common.types import Frame, Voltages
-from visform.estimation.jacobian import (
-    JacobianEstimator,
-    homography_jacobians,
-    image_rates,
-)
-from visform.io.markers import calibration_marker, calibration_roi
+from visform.estimation.jacobian import JacobianEstimator, image_rates
 from visform.report.overlay import draw_overlay, open_writer
 from visform.sim.faults.camera import DeliveryFaults, SceneFaults
 from visform.sim.perception import Perception
 from visform.sim.scenario import Scenario
 from visform.sim.sensing import Measurement
-from visform.vision.colours import MarkerColours
 
 _STREAMS = 0xFA_0175   # entropy word that keeps fault randomness apart from the renderer's
 
@@ -46,13 +40,15 @@ class FrameSource(Protocol):
 
 
 class RenderedCamera:
-    """The simulated camera: the renderer's view of the world's true poses."""
+    """The simulated camera: the renderer's view of the world's true poses
+    (`clock` times the render, "render")."""
 
-    def __init__(self, renderer: Renderer, world):
+    def __init__(self, renderer: Renderer, world, clock: StageClock | None = None):
         self.renderer, self.world = renderer, world
+        self.clock = clock or NO_CLOCK
 
     def capture(self, t: float) -> Frame:
-        return self.renderer.render(self.world.poses, t)
+        return self.clock.timed("render", self.renderer.render, self.world.poses, t)
 
     def close(self) -> None:
         """Nothing to release."""
@@ -98,45 +94,48 @@ class CameraSensing:
     """Measurement for image-plane runs from any frame source: perception, then
     speed and turn rate in the image and the online Jacobians J_v, J_phi
     (seed eqs. 17-20) learnt from the voltages applied. Writes the annotated
-    video when given a `video` writer; `desired` (t -> slots (n, 2) in slot
-    order, ideal px, and each robot's slot (n,) or None) is drawn on it through
-    the perception's lens, if any (:meth:`draw_slots`: a run's assignment)."""
+    video when given a `video` writer (``write(frame)``, ``release()``);
+    `desired` (t -> slots (n, 2) in slot order, ideal px, and each robot's
+    slot (n,) or None: a run's SlotAssignment.drawn) is drawn on it through the
+    perception's lens, if any. `clock` times the Jacobians ("jacobian")."""
 
     def __init__(self, source: FrameSource, perception: Perception, jacobian: JacobianEstimator,
-                 robot_ids, max_coast: float, homography=None, video=None, desired=None):
+                 robot_ids, max_coast: float, homography=None, video=None, desired=None,
+                 clock: StageClock | None = None):
         self.source, self.perception, self.jacobian = source, perception, jacobian
         self.distort = perception.lens.distort if perception.lens is not None else None
         self.ids, self.max_coast = list(robot_ids), max_coast
         self.homography, self.video, self.desired = homography, video, desired
+        self.clock = clock or NO_CLOCK
         n = len(self.ids)
         self.frames = 0
         self.last_u = np.zeros((n, 2))
-        self.last_frame: Frame | None = None
+        self._frame: Frame | None = None
         self.J: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def frame(self) -> Frame | None:
+        """The last frame the camera delivered (the tracker's view), None before any."""
+        return self._frame
 
     def measure(self, t: float) -> Measurement:
         frame = self.source.capture(t)
         self.frames += 1
+        if frame is not None:
+            self._frame = frame
         est = self.perception.update(frame)           # None (dropped): the filter coasts
         f, det = est.filtered, est.detections
         speed, turn = image_rates(f.pose, f.rates)
         # A re-acquired track's rates need a second to settle before they teach J.
-        J_v, J_phi = self.jacobian.update(self.last_u, speed, turn,
-                                          valid=~f.coasting & (f.track_age > 1.0))
+        J_v, J_phi = self.clock.timed("jacobian", self.jacobian.update, self.last_u, speed, turn,
+                                      ~f.coasting & (f.track_age > 1.0))
         self.J = (J_v, J_phi)
-        if self.video is not None:
-            self.last_frame = frame if frame is not None else self.last_frame
-            if self.last_frame is not None:
-                slots, slot_of = self.desired(t) if self.desired is not None else (None, None)
-                label = f"t = {t:5.2f} s   J_v = {np.nanmean(J_v):.0f} px/m"
-                self.video.write(draw_overlay(self.last_frame, self.ids, det.detected, det.uv,
-                                              det.heading, slots, label, self.distort, slot_of))
+        if self.video is not None and self._frame is not None:
+            slots, slot_of = self.desired(t) if self.desired is not None else (None, None)
+            label = f"t = {t:5.2f} s   J_v = {np.nanmean(J_v):.0f} px/m"
+            self.video.write(draw_overlay(self._frame, self.ids, det.detected, det.uv,
+                                          det.heading, slots, label, self.distort, slot_of))
         return Measurement(f.pose, speed, turn, J_v, J_phi, f.coasting, f.age > self.max_coast)
-
-    def draw_slots(self, assignment) -> None:
-        """Draw each robot's slot as `assignment` (a SlotAssignment) assigns it."""
-        if self.video is not None:
-            self.desired = assignment.drawn
 
     def applied(self, voltages: Voltages) -> None:
         self.last_u = voltages
@@ -153,35 +152,8 @@ class CameraSensing:
         return out
 
 
-def calibrated_lens(calibration, size: tuple[int, int], where: str):
-    """The calibration's lens model, checked against the frames' `size`; None without one."""
-    cam = calibration.camera if calibration is not None else None
-    if cam is None or cam.lens is None:
-        return None
-    if tuple(cam.image_size) != tuple(size):
-        raise InputError(f"{calibration.path}: camera.image_size: the lens was calibrated on "
-                         f"{cam.image_size[0]}x{cam.image_size[1]} frames, {where} gives {size[0]}x{size[1]}")
-    return cam.lens
-
-
-def jacobian_priors(s: Scenario, calibration) -> tuple[np.ndarray, np.ndarray]:
-    """J_v and J_phi starting values: the configured guesses, else the local
-    Jacobians of a calibration homography at the image centre (never the true
-    camera, which only the renderer knows)."""
-    n, est = s.n, s.estimation
-    H = calibration.camera.homography if calibration is not None and calibration.camera else None   # ideal px
-    if H is None and (est.jv_prior is None or est.jphi_prior is None):
-        raise InputError(f"{s.name}: estimation.jv_prior and jphi_prior are needed when "
-                         "no --calibration file gives a camera homography")
-    if H is not None:
-        centre = unproject(H, np.array([[s.camera.width / 2, s.camera.height_px / 2]]))
-        jv, jphi = homography_jacobians(H, np.repeat(centre, n, axis=0), np.zeros(n))
-    jv = np.full(n, est.jv_prior) if est.jv_prior is not None else jv
-    jphi = np.full(n, est.jphi_prior) if est.jphi_prior is not None else jphi
-    return jv, jphi
-
-
-def simulated_camera(s: Scenario, world, record: str | None = None) -> tuple[FrameSource, dict]:
+def simulated_camera(s: Scenario, world, record: str | None = None,
+                     clock: StageClock | None = None) -> tuple[FrameSource, dict]:
     """The simulated camera's chain of frame sources for scenario `s` watching
     `world`, and its delivery-fault wrapper's drop counts (by fault index)."""
     cam = s.camera
@@ -191,7 +163,7 @@ def simulated_camera(s: Scenario, world, record: str | None = None) -> tuple[Fra
     colours = [(r.front, r.back) for r in s.robots]
     renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena, board=s.board)
     drop_ss, noise_ss = np.random.SeedSequence([s.seed, _STREAMS]).spawn(2)
-    source: FrameSource = RenderedCamera(renderer, world)
+    source: FrameSource = RenderedCamera(renderer, world, clock)
     if s.faults.of("occlusion", "lighting", "noise"):
         source = SceneFaults(source, s.faults, world, cam.homography(), np.random.default_rng(noise_ss))
     if record:
@@ -204,41 +176,28 @@ def simulated_camera(s: Scenario, world, record: str | None = None) -> tuple[Fra
     return source, dropped
 
 
-def estimators(s: Scenario, calibration, size: tuple[int, int]) -> tuple[Perception, JacobianEstimator]:
-    """The perception (frames of `size` px) and the online Jacobian estimator of
-    scenario `s`, with a calibration's colour classes and J priors: what any
-    camera in the loop, simulated or live, is read through."""
+def estimators(s: Scenario, rig: Rig, camera: int = 0,
+               clock: StageClock | None = None) -> tuple[Perception, JacobianEstimator]:
+    """The perception of `rig`'s camera and the online Jacobian estimator of
+    scenario `s` (its estimation settings; the rig's motor models and J
+    priors): what any camera in the loop, simulated or live, is read through."""
     est, dt = s.estimation, s.timing.control_dt
-    if calibration is None and s.calibration is not None:     # the scenario's own calibration file
-        from visform.calibrate.file import read_calibration
-
-        calibration = read_calibration(s.calibration)
-    J_v0, J_phi0 = jacobian_priors(s, calibration)
-    robots = [MarkerColours(r.id, r.front, r.back) for r in s.robots]
-    # the calibration's [markers], else the scenario's other than bars; mark sizes in px only from a
-    # calibration's homography (never the truth); the calibration's [roi], if any
-    model = calibration_marker(calibration) or (None if s.markers.model == "bars" else s.markers)
-    H = calibration.camera.homography if model is not None and calibration and calibration.camera else None
-    perception = Perception(robots, size, dt, est, colour_classes=classes_from_calibration(calibration),
-                            homography=H, marker=model, roi=calibration_roi(calibration, size),
-                            lens=calibrated_lens(calibration, size, f"scenario {s.name}'s camera"))
-    models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in s.robots])
-    jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=J_v0, J_phi0=J_phi0, settings=est.jacobian,
-                                 match_gains=perception.filter.speed_turn_gains(),
-                                 delay=s.camera.latency_frames)
+    perception = Perception.of_rig(rig, dt, est, camera=camera, clock=clock)
+    models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in rig.robots])
+    jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=rig.jv_prior, J_phi0=rig.jphi_prior,
+                                 settings=est.jacobian, match_gains=perception.filter.speed_turn_gains(),
+                                 delay=rig.cameras[camera].latency_frames)
     return perception, jacobian
 
 
-def camera_sensing(s: Scenario, world, out: Path, video: bool = True, record: str | None = None,
-                   calibration=None) -> tuple[CameraSensing, dict]:
-    """Camera-in-the-loop sensing of scenario `s` (the simulated camera, the
-    scenario's estimator, a calibration's colour classes and J priors), and the
-    frame-drop counts of its faults."""
-    cam, est = s.camera, s.estimation
-    source, dropped = simulated_camera(s, world, record)
-    perception, jacobian = estimators(s, calibration, cam.size)
-    writer = open_writer(out / "video.mp4", cam.fps, cam.size) if video else None
-    sensing = CameraSensing(source, perception, jacobian, [r.id for r in s.robots], est.max_coast,
-                            homography=cam.homography(), video=writer,
-                            desired=lambda t: (s.formation.at(t)[0], None))
+def camera_sensing(s: Scenario, rig: Rig, world, video=None, record: str | None = None,
+                   desired=None, clock: StageClock | None = None) -> tuple[CameraSensing, dict]:
+    """Camera-in-the-loop sensing of scenario `s` through `rig` (the simulated
+    camera renders the world; the rig is what the tracker and estimator know),
+    and the frame-drop counts of its faults. `video`: the annotated video's
+    writer; `desired`: the slots drawn on it."""
+    source, dropped = simulated_camera(s, world, record, clock)
+    perception, jacobian = estimators(s, rig, clock=clock)
+    sensing = CameraSensing(source, perception, jacobian, rig.ids, s.estimation.max_coast,
+                            homography=s.camera.homography(), video=video, desired=desired, clock=clock)
     return sensing, dropped

@@ -30,11 +30,13 @@ class SeedController:
     safety filter) may change the reference velocities between the two.
 
     Until every robot has been measured once the robots wait (0 V): the
-    formation law couples all of them through J^-1."""
+    formation law couples all of them through J^-1. ``references_changed``
+    counts the robots whose reference the filter changed, over all steps."""
 
     def __init__(self, laws: RobotLaws, kg, a: float, reference_filter: ReferenceFilter | None = None):
         self.laws, self.kg, self.a = laws, kg, a
         self.reference_filter = reference_filter
+        self.references_changed = 0
         self._zero = np.zeros((laws.n, 2))
 
     @classmethod
@@ -60,7 +62,9 @@ class SeedController:
         """Voltages that follow reference velocities xi_r' (n, 2) given from
         outside the formation law: the reference filter, if any, then the robot laws."""
         if self.reference_filter is not None:
-            xi_r_dot = self.reference_filter(xi_r_dot, m)
+            filtered = self.reference_filter(xi_r_dot, m)
+            self.references_changed += int(np.count_nonzero(np.any(filtered != xi_r_dot, axis=1)))
+            xi_r_dot = filtered
         return self.laws.voltages(xi_r_dot, m.speed, m.pose[:, 2], m.turn_rate, m.J_v, m.J_phi)
 
 

@@ -16,19 +16,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
-
 import numpy as np
-from numpy.typing import NDArray
 
 from visform.camera.homography import unproject, unproject_heading
-from visform.common.specs import MarkerGeometry
 from visform.camera.lens import Lens
+from visform.common.rig import Rig
+from visform.common.stage_clock import NO_CLOCK, StageClock
 from visform.common.types import Frame, Matrix3, Poses
 from visform.estimation.alphabeta import FilteredPoses
 from visform.estimation.spec import EstimationSpec
 from visform.io.markers import tracker_options
-from visform.vision.colours import ColourClasses, MarkerColours
 from visform.vision.tracker import Detections, Tracker
 
 
@@ -54,33 +51,41 @@ def world_poses(H: Matrix3, pose: Poses) -> Poses:
 
 
 class Perception:
-    """Tracker and pose filter of the `robots` in frames of `size` (width,
-    height) arriving every `dt` s. ``update(None)`` is a frame that never came
-    (dropped): the filter coasts one period. `marker`: the marker model (None:
-    bars, their geometry learned from the frames); `roi`: a polygon (k, 2) px
-    outside which nothing is searched or reported; `lens` (the calibrated lens
-    model) undistorts the measurements; `homography` maps world metres to
-    ideal pixels."""
+    """`tracker` (its robots, frame size, marker model, colour classes, region
+    of interest) and a pose filter for frames arriving every `dt` s.
+    ``update(None)`` is a frame that never came (dropped): the filter coasts
+    one period. `lens` (the calibrated lens model) undistorts the
+    measurements; `world` (a homography, world m -> ideal px) adds world
+    poses to each estimate. `clock` (a StageClock) times the tracker
+    ("track") and the filter ("filter")."""
 
-    def __init__(self, robots: Sequence[MarkerColours], size: tuple[int, int], dt: float,
-                 estimation: EstimationSpec = EstimationSpec(),
-                 colour_classes: ColourClasses | None = None, homography: Matrix3 | None = None,
-                 marker: MarkerGeometry | None = None, roi: NDArray | None = None,
-                 lens: Lens | None = None):
-        n = len(robots)
-        self.tracker = Tracker(robots, size, colour_classes=colour_classes,
-                               **tracker_options(marker, homography, size, roi))
+    def __init__(self, tracker: Tracker, dt: float, estimation: EstimationSpec = EstimationSpec(),
+                 lens: Lens | None = None, world: Matrix3 | None = None, clock: StageClock | None = None):
+        n = len(tracker.robots)
+        self.tracker = tracker
         self.filter = estimation.pose_filter(n, dt)
-        self.homography = homography
+        self.world = world
         self.lens = lens
+        self.clock = clock or NO_CLOCK
         self.max_gap = int(math.ceil(estimation.max_coast / dt)) + 1   # coasting longer changes nothing
         self.missed = Detections(np.zeros(n, bool), np.full((n, 2), np.nan), np.full(n, np.nan))
         self._unseen = np.full((n, 3), np.nan)
 
+    @classmethod
+    def of_rig(cls, rig: Rig, dt: float, estimation: EstimationSpec = EstimationSpec(), *,
+               camera: int = 0, world: bool = False, clock: StageClock | None = None) -> "Perception":
+        """The perception of `rig`'s camera number `camera`: its tracker takes
+        the marks' size and the view's handedness from the camera's calibrated
+        homography; `world`: estimates carry world poses through that homography."""
+        cam = rig.cameras[camera]
+        tracker = Tracker(rig.colours, cam.size, colour_classes=rig.colour_classes,
+                          **tracker_options(rig.marker, cam.homography, cam.size, cam.roi))
+        return cls(tracker, dt, estimation, cam.lens, cam.homography if world else None, clock)
+
     def update(self, frame: Frame | None, missing: int = 0) -> Estimate:
         """The estimate after `frame`; `missing` frames were lost before it (the
         filter coasts over their periods first, so its rates stay true)."""
-        det = self.missed if frame is None else self.tracker.update(frame)
+        det = self.missed if frame is None else self.clock.timed("track", self.tracker.update, frame)
         for _ in range(min(missing, self.max_gap)):
             self.filter.update(self._unseen, self.missed.detected)
         z = np.empty((len(det.heading), 3))          # the measured poses [u, v, heading]
@@ -88,9 +93,9 @@ class Perception:
         z[:, 2] = det.heading
         if self.lens is not None and det.detected.any():
             z[det.detected] = self.lens.undistort_poses(z[det.detected])
-        f = self.filter.update(z, det.detected)
+        f = self.clock.timed("filter", self.filter.update, z, det.detected)
         world = None
-        if self.homography is not None:
-            H = self.homography
+        if self.world is not None:
+            H = self.world
             world = np.column_stack([world_poses(H, z), world_poses(H, f.pose)])
         return Estimate(det, f, world, z)

@@ -87,9 +87,12 @@ class SafetyFilter:
     :func:`check_start_and_slots`); a live run's robots start wherever they
     are (False): a pair measured inside the distance is separated by the
     filter (its rows ask for gamma (D + m - d) of opening speed; beyond the
-    speed bound the QP is infeasible and the robots involved stop, counted)."""
+    speed bound the QP is infeasible and the robots involved stop, counted).
+    `homography`: the calibrated one (world m -> px) that places obstacles
+    in an image-plane run; `qp_inputs`: each QP's inputs (positions,
+    references, speed bounds; copies) are appended to it, for replays."""
 
-    def __init__(self, s: Scenario, calibration=None, start_known: bool = True):
+    def __init__(self, s: Scenario, homography=None, start_known: bool = True, qp_inputs: list | None = None):
         spec = s.safety
         where = f"{Path(s.source).name or s.name}: safety"
         self.spec = spec
@@ -108,9 +111,9 @@ class SafetyFilter:
         if self.image:
             arena = np.array([0.0, s.camera.width, 0.0, s.camera.height_px])
             if spec.obstacles:
-                H = calibration.camera.homography if calibration is not None and calibration.camera else None
+                H = homography
                 if H is None:
-                    raise InputError(f"{where}.obstacles: the image plane needs a --calibration "
+                    raise InputError(f"{where}.obstacles: the image plane needs a calibration file's "
                                      "homography to place obstacles in pixels")
         else:
             arena = s.arena
@@ -122,6 +125,7 @@ class SafetyFilter:
         self.dt = s.timing.control_dt
         self._last: tuple | None = None        # the last step's near pairs, for the closing error
         self.deficit = self.deficit_max = 0.0
+        self.qp_inputs = qp_inputs
 
     def __call__(self, xi_r_dot: np.ndarray, m) -> np.ndarray:
         p = m.pose[:, :2]
@@ -131,6 +135,8 @@ class SafetyFilter:
         if self.image:
             v_max = v_max * np.abs(m.J_v)
         self._note_closing(p)
+        if self.qp_inputs is not None:
+            self.qp_inputs.append((p.copy(), np.array(xi_r_dot, copy=True), np.array(v_max, copy=True)))
         u, self.stopped = self.qp.filter(p, xi_r_dot, v_max)
         self._remember(u)
         return u

@@ -10,7 +10,7 @@ import multiprocessing
 import time
 from pathlib import Path
 
-from visform.io.sources import VideoFile
+from visform.io.sources import VideoFile, open_source
 from visform.sim.perception import Perception
 
 
@@ -24,23 +24,17 @@ def decode_seconds(video: VideoFile) -> tuple[int, float]:
 
 def visform_track_seconds(path: Path, markers: Path, out: Path,
                           decode_threads: int | None = None) -> tuple[int, float]:
-    """(frames, wall seconds) of one `visform track FILE --markers M --out OUT
-    [--decode-threads N]` (the command itself: reader thread, tracker, filter, poses.csv)."""
-    import argparse
-    import contextlib
-    import io
+    """(frames, wall seconds) of what `visform track FILE --markers M --out OUT
+    [--decode-threads N]` runs (opening the source, resolving the rig, the
+    reader thread, tracker, filter, poses.csv)."""
+    from visform.apps.track import with_decode_threads
+    from visform.session.resolver import resolve
+    from visform.session.track import track
 
-    from visform.apps.track import track_command
-    args = argparse.Namespace(source=str(path), markers=str(markers), calibration=None, formation=None,
-                              out=str(out), video=False, decode_threads=decode_threads)
-    printed = io.StringIO()
     t0 = time.perf_counter()
-    with contextlib.redirect_stdout(printed):
-        code = track_command(args)
-    sec = time.perf_counter() - t0
-    if code != 0:
-        raise RuntimeError(f"visform track exited {code}")
-    return int(printed.getvalue().split()[1]), sec     # "tracked N frames, ..."
+    source = with_decode_threads(open_source(str(path)), decode_threads)
+    result = track(source, resolve(source=source, markers=markers), out, progress=False)
+    return result.frames, time.perf_counter() - t0
 
 
 LOAD_FRAMES = 64       # frames the load process tracks over and over (its file's first)
@@ -52,11 +46,11 @@ def _track_forever(path: str, markers: str, ready, stop) -> None:
     a loop, until `stop` is set (a child process: its own GIL and core)."""
     import cv2
 
-    from visform.io.markers import load_markers
+    from visform.session.resolver import resolve
     cv2.setNumThreads(1)
     video = VideoFile.open(path)
     frames = [f.copy() for _, _, f in itertools.islice(video, LOAD_FRAMES)]
-    perception = Perception(load_markers(markers), video.size, 1.0 / video.fps)
+    perception = Perception.of_rig(resolve(source=video, markers=markers), 1.0 / video.fps)
     ready.set()
     while not stop.is_set():
         for f in frames:

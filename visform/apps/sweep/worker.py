@@ -36,7 +36,7 @@ def _modules():
     import cv2
 
     from visform.sim import scenario
-    from visform.sim.loop import run
+    from visform.session.driver import run
 
     cv2.setNumThreads(1)          # one core per worker: the cluster's parallelism is its workers
     return scenario, run

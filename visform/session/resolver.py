@@ -1,0 +1,170 @@
+"""The one resolver of a run's or a track's rig (:class:`visform.common.rig.Rig`).
+
+:func:`resolve` reads a scenario, a calibration file, a markers file, a
+region-of-interest file and a frame source's own description (a dataset's
+meta.json), with one precedence for every field:
+
+    explicit arguments (the command line's --markers, --roi)
+    > the calibration file (``calibration=``, else the scenario's ``calibration`` key)
+    > the scenario, or the frame source (a dataset's meta.json)
+
+It is the only reader of those files for runs and tracks; errors name the
+parameter (``calibration``, ``markers``, ``roi``) and the file's field.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
+
+from visform.common.errors import InputError
+from visform.common.rig import CameraRig, Rig, RobotRig
+from visform.common.specs import MarkerGeometry, MotorModel
+from visform.common.tables import Table, load_csv_rows
+from visform.common.types import Matrix3, Points, Vector
+
+if TYPE_CHECKING:
+    from visform.calibrate.file import Calibration
+    from visform.sim.scenario import Scenario
+    from visform.vision.colours import ColourClasses, MarkerColours
+
+
+def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Calibration | None" = None,
+            markers: str | Path | None = None, roi: str | Path | None = None, source=None,
+            robots: "Sequence[MarkerColours] | None" = None, size: tuple[int, int] | None = None) -> Rig:
+    """The rig of a run (`scenario`) or of a track (`source`, the opened frame
+    source: its size and rate, and what a dataset's meta.json carries).
+    `calibration`: a calibration file (or one already read; None: the
+    scenario's ``calibration`` key, if any); `markers`: a markers file (robots'
+    colours and the marker model); `roi`: a CSV of ``u,v`` polygon points;
+    `robots`: the robots' colours when nothing else gives them (a formation
+    file's); `size`: the frames' size when a live camera gives it (else the
+    scenario's camera's, or the source's). Precedence: `markers`/`roi` >
+    calibration > scenario/source."""
+    if scenario is None and source is None:
+        raise ValueError("resolve: a scenario or a source is needed")
+    cal = _calibration(calibration if calibration is not None else
+                       (scenario.calibration if scenario is not None else None))
+    if scenario is not None:
+        size = scenario.camera.size if size is None else size
+        fps, latency = scenario.camera.fps, scenario.camera.latency_frames
+        from visform.vision.colours import MarkerColours
+
+        colours = tuple(MarkerColours(r.id, r.front, r.back) for r in scenario.robots)
+        models: dict[int, MotorModel] = {r.id: r.model for r in scenario.robots}
+        marker = None if scenario.markers.model == "bars" else scenario.markers
+        H, lens = None, None                      # the scenario's camera is the truth: never read here
+    else:
+        size, fps, latency = tuple(source.size) if size is None else size, float(source.fps), 0
+        colours = source.robots
+        models = {}
+        dataset = getattr(source, "dataset", None)
+        marker = dataset.marker if dataset is not None else None
+        H, lens = getattr(source, "homography", None), getattr(source, "lens", None)
+    where = f"scenario {scenario.name}'s camera" if scenario is not None else str(getattr(source, "name", "the source"))
+    classes = None
+    if cal is not None:
+        from visform.calibrate.colours import classes_from_calibration
+
+        if cal.camera is not None:
+            H = cal.camera.homography if cal.camera.homography is not None else H
+            lens = _calibrated_lens(cal, size, where) or lens
+        marker = _calibration_marker(cal) or marker
+        classes = classes_from_calibration(cal)
+        models.update(cal.robots)
+    if markers is not None:
+        from visform.io.markers import read_markers
+
+        m = read_markers(markers)
+        colours, marker = m.robots, m.model or marker
+    if colours is None:
+        colours = tuple(robots) if robots is not None else None
+    if colours is None:
+        raise InputError(f"markers: a markers file is needed for {where} (an image folder carries no colours)",
+                         "markers")
+    polygon = read_roi_file(roi, size) if roi is not None else _calibration_roi(cal, size)
+    camera = CameraRig(tuple(size), fps, H, lens, polygon, latency)
+    rigged = tuple(RobotRig(c.id, c, models.get(c.id)) for c in colours)
+    jv = jphi = None
+    if scenario is not None:
+        jv, jphi = jacobian_priors(scenario, camera.homography)
+    return Rig(rigged, (camera,), marker, classes, jv, jphi, None if cal is None else cal.path)
+
+
+def _calibration(value) -> "Calibration | None":
+    if value is None:
+        return None
+    if isinstance(value, (str, Path)):
+        from visform.calibrate.file import read_calibration
+
+        return read_calibration(value)
+    return value
+
+
+def _calibrated_lens(cal: "Calibration", size: tuple[int, int], where: str):
+    """The calibration's lens model, checked against the frames' `size`; None without one."""
+    cam = cal.camera
+    if cam is None or cam.lens is None:
+        return None
+    if tuple(cam.image_size) != tuple(size):
+        raise InputError(f"{cal.path}: camera.image_size: the lens was calibrated on "
+                         f"{cam.image_size[0]}x{cam.image_size[1]} frames, {where} gives {size[0]}x{size[1]}")
+    return cam.lens
+
+
+def _calibration_marker(cal: "Calibration") -> MarkerGeometry | None:
+    """The marker model of a calibration file's ``[markers]`` (None without one)."""
+    if cal.markers is None:
+        return None
+    return MarkerGeometry.from_table(Table(cal.markers, f"{cal.path}: markers"))
+
+
+def _calibration_roi(cal: "Calibration | None", size: tuple[int, int]) -> Points | None:
+    """The region of interest of a calibration file's ``[roi] polygon`` (None without one)."""
+    if cal is None or cal.roi is None:
+        return None
+    from visform.io.markers import read_roi
+
+    t = Table(cal.roi, f"{cal.path}: roi")
+    polygon = read_roi(t.raw("polygon"), f"{t.where}.polygon", size)
+    t.done()
+    return polygon
+
+
+def read_roi_file(path: str | Path, size: tuple[int, int]) -> Points:
+    """A region of interest from a CSV of clicked points (header ``u,v``)."""
+    from visform.io.markers import read_roi
+
+    rows = [r for r in load_csv_rows(path) if any(c.strip() for c in r)]
+    if not rows or [c.strip() for c in rows[0]] != ["u", "v"]:
+        raise InputError(f"{path}: header must be u,v")
+    pts = []
+    for line, r in enumerate(rows[1:], start=2):
+        try:
+            pts.append([float(c) for c in r])
+        except ValueError:
+            raise InputError(f"{path}: line {line}: u, v must be numbers, got {r!r}") from None
+    return read_roi(pts, str(path), size)
+
+
+def jacobian_priors(s: "Scenario", H: Matrix3 | None) -> tuple[Vector, Vector]:
+    """J_v and J_phi starting values: the configured guesses, else the local
+    Jacobians of the calibrated homography `H` at the image centre (never the
+    true camera, which only the renderer knows)."""
+    from visform.camera.homography import unproject
+    from visform.estimation.jacobian import homography_jacobians
+
+    n, est = s.n, s.estimation
+    if s.plane != "image":
+        return None, None
+    if H is None and (est.jv_prior is None or est.jphi_prior is None):
+        raise InputError(f"{s.name}: estimation.jv_prior and jphi_prior are needed when "
+                         "no calibration file gives a camera homography")
+    if H is not None:
+        centre = unproject(H, np.array([[s.camera.width / 2, s.camera.height_px / 2]]))
+        jv, jphi = homography_jacobians(H, np.repeat(centre, n, axis=0), np.zeros(n))
+    jv = np.full(n, est.jv_prior) if est.jv_prior is not None else jv
+    jphi = np.full(n, est.jphi_prior) if est.jphi_prior is not None else jphi
+    return jv, jphi
