@@ -111,7 +111,7 @@ def test_read_ahead_gives_the_bytes_of_the_sequential_path(tmp_path, capsys, mon
 
     def sequential(source, **_):
         yield from source
-    monkeypatch.setattr("visform.apps.track.read_ahead", sequential)
+    monkeypatch.setattr("visform.session.track.read_ahead", sequential)
     code, cap = track([path, "--markers", markers, "--out", tmp_path / "seq"], capsys)
     assert code == 0, cap.err
     ahead, one, seq = (tmp_path / d / "poses.csv" for d in ("ahead", "one", "seq"))

@@ -132,7 +132,7 @@ def test_image_plane_needs_a_margin_in_pixels_and_a_homography_for_obstacles():
         SafetyFilter(scenario.parse(data, "x.toml"))
     data["safety"] = {"enabled": True, "distance": 40.0, "margin": 10.0,
                       "obstacles": [{"shape": "circle", "centre": [0.0, 0.0], "radius": 0.05}]}
-    with pytest.raises(InputError, match=r"safety\.obstacles: the image plane needs a --calibration"):
+    with pytest.raises(InputError, match=r"safety\.obstacles: the image plane needs a calibration file's homography"):
         SafetyFilter(scenario.parse(data, "x.toml"))
 
 
