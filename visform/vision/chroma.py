@@ -131,10 +131,11 @@ class ChromaShift:
     show what was measured. `sampling` says whether this frame should measure
     (every frame while fewer than `warm` measurements are held, then one frame
     in `every`: the siting is a property of the video, not of the frame), and
-    `pick` which marks (at most `most` a frame)."""
+    `pick` which marks (at most `most` a frame). `measuring` False: the
+    video's siting is not measured (nothing is sampled, the shift stays zero)."""
 
     def __init__(self, capacity: int = 240, warm: int = 60, every: int = 32, most: int = 12, engage: float = 0.1,
-                 motion_px: float = 1.5, huber: float = 1.5):
+                 motion_px: float = 1.5, huber: float = 1.5, measuring: bool = True):
         self.capacity, self.warm, self.every, self.most = capacity, warm, every, most
         self.engage, self.motion_px, self.huber = engage, motion_px, huber
         self._delta = np.zeros((capacity, 2))
@@ -145,7 +146,7 @@ class ChromaShift:
         self.stderr = np.full(2, np.inf)     # its standard errors, px
         self.shift = np.zeros(2)             # applied: the estimate once significant, else zero
         self.engaged = False
-        self.sampling = True
+        self.sampling = measuring
 
     @property
     def samples(self) -> int:

@@ -219,8 +219,7 @@ class Tracker:
         self._log_tol, self._turn_gate = np.log1p(params.spacing_tol), np.radians(params.turn_gate_deg)
         self._short = max(params.whole_fraction, params.hidden_fraction)   # bar area fractions worth a look
         self._buffers: dict[tuple[int, int], bl.PatchBuffers] = {}           # by patch count and size
-        self.chroma = ChromaShift()              # the video's chroma siting offset (see visform.vision.chroma)
-        self.chroma.sampling = params.chroma_siting
+        self.chroma = ChromaShift(measuring=params.chroma_siting)   # the video's chroma siting offset
         self._touching = marker.touching
         self.light: LightField | None = None     # the light's colour across the floor, when uneven
         self._frames, self._light_at = 0, -params.light_every                # frame count, last measured
