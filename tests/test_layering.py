@@ -111,3 +111,40 @@ def test_start_up_loads_no_heavy_library(code):
 
     check = f"{code}\nimport sys; bad = sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r})); assert not bad, bad"
     subprocess.run([sys.executable, "-c", check], check=True)
+
+
+def array_aliases(root: pathlib.Path = ROOT) -> list[str]:
+    """`rel:line name` of every module-level ``Name = NDArray[...]`` (or an
+    annotated one) outside common/types.py, the one home of the array types."""
+    bad = []
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root).as_posix()
+        if rel == "common/types.py":
+            continue
+        for node in ast.parse(path.read_text(), str(path)).body:
+            if isinstance(node, ast.Assign):
+                targets, value = node.targets, node.value
+            elif isinstance(node, ast.AnnAssign) and node.value is not None:
+                targets, value = [node.target], node.value
+            else:
+                continue
+            if isinstance(value, ast.Subscript) and ast.unparse(value.value).split(".")[-1] == "NDArray":
+                bad.extend(f"{rel}:{node.lineno} {ast.unparse(t)}" for t in targets)
+    return bad
+
+
+def test_array_types_are_defined_in_common_types_only():
+    assert array_aliases() == []
+
+
+def test_the_alias_check_catches_one(tmp_path):
+    """The same check on a copy with a plain, an annotated and a ``npt.`` alias."""
+    (tmp_path / "vision").mkdir()
+    (tmp_path / "vision" / "bad.py").write_text(
+        "import numpy as np\nimport numpy.typing as npt\nfrom numpy.typing import NDArray\n"
+        "Frame = NDArray[np.uint8]\nPoints: object = npt.NDArray[np.float64]\n"
+        "def f(x: NDArray[np.uint8]) -> None:\n    y = NDArray[np.uint8]\n")
+    (tmp_path / "common").mkdir()
+    (tmp_path / "common" / "types.py").write_text(
+        "import numpy as np\nfrom numpy.typing import NDArray\nFrame = NDArray[np.uint8]\n")
+    assert array_aliases(tmp_path) == ["vision/bad.py:4 Frame", "vision/bad.py:5 Points"]

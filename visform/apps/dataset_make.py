@@ -23,11 +23,10 @@ from visform.camera.spec import EffectsSpec
 from visform.common.specs import MarkerGeometry
 from visform.common.errors import InputError
 from visform.common.tables import check_number
+from visform.common.types import Poses, Voltages
 from visform.io.dataset import Labels, write_dataset
 from visform.sim import scenario as scenarios
 
-Poses = NDArray[np.float64]        # (n, 3)
-Voltages = NDArray[np.float64]     # (n, 2) [uR, uL]
 
 WANDER_TONES = 3                   # sinusoids summed per robot and channel
 

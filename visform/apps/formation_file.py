@@ -25,16 +25,14 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from numpy.typing import NDArray
 
 from visform.common.errors import InputError
 from visform.common.tables import Table, check_vector, load_toml
+from visform.common.types import Positions, Vector2
 from visform.formation.plan import FormationPlan, SlotAssignment
 from visform.sim import scenario as scenario_mod
 from visform.vision.colours import MarkerColours
 
-Positions = NDArray[np.float64]   # (n, 2)
-Vector = NDArray[np.float64]      # (2,)
 UNITS = ("px", "m")
 
 
@@ -62,7 +60,7 @@ class DesiredFormation:
         return self.plan.desired
 
     @property
-    def velocity(self) -> Vector:
+    def velocity(self) -> Vector2:
         return self.plan.velocity
 
     @property

@@ -54,6 +54,7 @@ from numpy.typing import NDArray
 
 from visform.common.errors import InputError
 from visform.common.tables import Table, load_csv_rows, load_toml
+from visform.common.types import Frame, Poses
 from visform.io.markers import calibration_marker, calibration_roi, read_markers, read_roi
 from visform.io.read_ahead import read_ahead
 from visform.io.sources import Source, VideoFile, open_dataset, open_source  # noqa: F401  (open_dataset: eval)
@@ -62,8 +63,6 @@ from visform.vision.colours import ColourClasses
 from visform.vision.explain import explain
 from visform.vision.tracker import Detections
 
-Frame = NDArray[np.uint8]   # (H, W, 3) BGR
-Poses = NDArray[np.float64]  # (n, 3)
 
 POSES_HEADER = ("frame", "t", "robot", "detected", "u", "v", "heading",
                 "u_f", "v_f", "heading_f", "du", "dv", "dheading")

@@ -22,9 +22,7 @@ from visform.camera.board import BoardSpec, corners_world, square_centres_world
 from visform.camera.lens import Lens, lens_from_values
 from visform.common.errors import InputError
 from visform.common.tables import Table, load_csv_rows, load_toml
-
-Points = NDArray[np.float64]   # (N, 2)
-Matrix3 = NDArray[np.float64]  # (3, 3)
+from visform.common.types import Matrix3, Points
 
 
 def _apply(H: Matrix3, p: Points) -> Points:

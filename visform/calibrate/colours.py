@@ -49,11 +49,10 @@ from visform.common.angles import wrap_angle as wrap
 from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry
 from visform.common.tables import Table, load_csv_rows
+from visform.common.types import Frame, Pixels
 from visform.io.markers import px_per_unit
 from visform.vision.colours import ColourClasses, MarkerColours, chromaticity, classify
 
-Frame = NDArray[np.uint8]        # (H, W, 3) BGR
-Pixels = NDArray[np.uint8]       # (m, 3) BGR
 RGB = tuple[int, int, int]
 
 WINDOWS = (24, 48, 96, 192)      # half-sides of the search windows tried, px

@@ -39,9 +39,8 @@ from visform.common.angles import wrap_angle as wrap
 from visform.common.errors import InputError
 from visform.common.specs import MotorModel
 from visform.common.tables import load_csv_rows
+from visform.common.types import Matrix3, Series
 
-Series = NDArray[np.float64]    # (T,)
-Matrix3 = NDArray[np.float64]   # (3, 3)
 
 MIN_SAMPLES = 30
 MIN_DURATION = 1.0       # s

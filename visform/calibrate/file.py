@@ -51,14 +51,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from visform.camera.lens import Lens, lens_from_values
 from visform.common.errors import InputError
 from visform.common.specs import MotorModel
 from visform.common.tables import Table, load_toml
+from visform.common.types import Matrix3
 
-Matrix3 = NDArray[np.float64]  # (3, 3)
 
 _HEADER = "# visform calibration file: written by `visform calibrate`; comments are not kept.\n"
 _RAW_TABLES = ("colours", "markers", "dynamics", "roi")   # validated by their owners

@@ -33,9 +33,9 @@ import scipy.fft as sfft
 from numpy.typing import NDArray
 
 from visform.common.specs import Mark, MarkerGeometry
+from visform.common.types import Frame
 from visform.vision.colours import chromaticity
 
-Frame = NDArray[np.uint8]        # (H, W, 3) BGR
 
 ANGLE_STEP = np.radians(5.0)     # back-to-front directions tried
 EDGE_MARGIN = 1.0                # px: a region's core keeps this far inside its edges

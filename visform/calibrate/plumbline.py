@@ -30,8 +30,8 @@ from scipy.optimize import least_squares
 from visform.camera.lens import Lens, check_lens, intrinsics, undistort_points
 from visform.common.errors import InputError
 from visform.common.tables import load_csv_rows
+from visform.common.types import Points
 
-Points = NDArray[np.float64]   # (N, 2)
 MIN_POINTS = 3                 # per line: two points are always collinear
 BOUND = 2.0                    # |k1|, |k2| searched within this
 

@@ -32,9 +32,7 @@ from numpy.typing import NDArray
 
 from visform.common.errors import InputError
 from visform.common.tables import Table
-
-Points = NDArray[np.float64]   # (N, 2)
-Matrix3 = NDArray[np.float64]  # (3, 3)
+from visform.common.types import Matrix3, Points
 
 
 @dataclass(frozen=True)

@@ -28,8 +28,8 @@ from numpy.typing import NDArray
 
 from visform.camera.spec import CHROMA_LOCATIONS, CODECS
 from visform.common.errors import InputError
+from visform.common.types import Frame
 
-Image = NDArray[np.uint8]            # (h, w, 3) BGR
 
 DEFAULT_CRF = {"h264": 23, "hevc": 28}                  # the encoders' own defaults
 _ENCODER = {"h264": ("libx264", "x264-params"), "hevc": ("libx265", "x265-params")}
@@ -86,12 +86,12 @@ def subsample(c: NDArray[np.float32], chroma_location: str) -> NDArray[np.float3
     return _121(h, 0)
 
 
-def to_ycc(img: Image) -> NDArray[np.float32]:
+def to_ycc(img: Frame) -> NDArray[np.float32]:
     """BGR (..., 3) as BT.601 limited-range Y, Cb, Cr (..., 3), float."""
     return img.astype(np.float32) @ _BGR_TO_YCC.T + _YCC_OFFSET
 
 
-def to_i420(img: Image, chroma_location: str) -> Image:
+def to_i420(img: Frame, chroma_location: str) -> NDArray[np.uint8]:
     """BGR (h, w, 3), h and w even, as planar Y, Cb, Cr 4:2:0 stacked into
     (3h/2, w) (the layout of FFmpeg's yuv420p)."""
     h, w = img.shape[:2]
@@ -104,7 +104,7 @@ def to_i420(img: Image, chroma_location: str) -> Image:
     return out
 
 
-def write_video(frames: Iterable[Image], path: str | Path, codec: str = "h264", crf: int | None = None,
+def write_video(frames: Iterable[Frame], path: str | Path, codec: str = "h264", crf: int | None = None,
                 chroma_location: str | None = None, fps: float = 15.0, preset: str = "medium") -> int:
     """Encode BGR `frames` (all one even size) into `path` (.mp4); the number
     of frames written. h264/hevc: `crf` (default the encoder's), `chroma_location`
@@ -143,7 +143,7 @@ def write_video(frames: Iterable[Image], path: str | Path, codec: str = "h264", 
     return count
 
 
-def _write_mp4v(frames: Iterable[Image], path: str | Path, fps: float) -> int:
+def _write_mp4v(frames: Iterable[Frame], path: str | Path, fps: float) -> int:
     writer = None
     count = 0
     for img in frames:
@@ -159,7 +159,7 @@ def _write_mp4v(frames: Iterable[Image], path: str | Path, fps: float) -> int:
     return count
 
 
-def read_video(path: str | Path) -> Iterator[Image]:
+def read_video(path: str | Path) -> Iterator[Frame]:
     """The BGR frames of `path` as OpenCV's FFmpeg VideoCapture decodes them."""
     cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
     if not cap.isOpened():
@@ -174,8 +174,8 @@ def read_video(path: str | Path) -> Iterator[Image]:
         cap.release()
 
 
-def round_trip(frames: Iterable[Image], codec: str = "h264", crf: int | None = None,
-               chroma_location: str | None = None, fps: float = 15.0, preset: str = "medium") -> list[Image]:
+def round_trip(frames: Iterable[Frame], codec: str = "h264", crf: int | None = None,
+               chroma_location: str | None = None, fps: float = 15.0, preset: str = "medium") -> list[Frame]:
     """`frames` through a real 4:2:0 encoder and back (a temporary .mp4):
     the decoded BGR frames, one per frame given."""
     with tempfile.TemporaryDirectory(prefix="visform-codec-") as tmp:

@@ -1,4 +1,4 @@
-"""Image effects as small pure functions plus a pre-generated noise bank.
+"""Frame effects as small pure functions plus a pre-generated noise bank.
 
 Cost notes (640x480, one core): drawing fresh Gaussian noise per frame takes
 ~11 ms, so noise comes from a bank generated once and read at a random offset
@@ -14,9 +14,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.camera.spec import Occluder
+from visform.common.types import Frame, Gain
 
-Image = NDArray[np.uint8]          # (h, w, 3) BGR
-Gain = NDArray[np.float32]         # (H, W, 1) lighting factor
 
 JPEG_BLOCK = 16                    # MCU size with 4:2:0 chroma subsampling
 OCCLUDER_COLOURS = ((90, 80, 70), (60, 62, 66), (150, 140, 128))   # RGB: dark cloth, grey, card
@@ -96,7 +95,7 @@ class NoiseBank:
         return self._bank[offset:offset + self.size].reshape(self.shape)
 
 
-def add_noise(img: Image, noise: NDArray, dst: Image | None = None, in_range: bool = False) -> Image:
+def add_noise(img: Frame, noise: NDArray, dst: Frame | None = None, in_range: bool = False) -> Frame:
     """img + signed noise, saturated to 0..255, into dst (may be img). `in_range`:
     the caller knows that no sum leaves 0..255; then int8 noise goes in by a plain
     uint8 add (two's complement: the same sums, none of them wrapping), about 3x
@@ -106,7 +105,7 @@ def add_noise(img: Image, noise: NDArray, dst: Image | None = None, in_range: bo
     return cv2.add(img, noise, dst=dst, dtype=cv2.CV_8U)
 
 
-def jpeg(img: Image, quality: int) -> Image:
+def jpeg(img: Frame, quality: int) -> Frame:
     """JPEG round trip (baseline, 4:2:0, libjpeg via OpenCV)."""
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:

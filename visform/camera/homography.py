@@ -11,10 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-Matrix3 = NDArray[np.float64]   # (3, 3)
-Points = NDArray[np.float64]    # (N, 2)
-Angles = NDArray[np.float64]    # (N,)
-Jacobians = NDArray[np.float64]  # (N, 2, 2)
+from visform.common.types import Angles, Jacobians, Matrix3, Points
 
 
 def project_w(H: Matrix3, p: Points) -> tuple[Points, NDArray[np.float64]]:

@@ -27,10 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.common.errors import InputError
+from visform.common.types import Matrix3, Points, Poses
 
-Points = NDArray[np.float64]    # (N, 2) pixels
-Poses = NDArray[np.float64]     # (n, 3) u, v, heading
-Matrix3 = NDArray[np.float64]   # (3, 3)
 
 MODELS = {"standard": 5, "fisheye": 4}      # model -> number of coefficients
 # Iterate the undistortion to convergence (OpenCV's default is 5 fixed steps,

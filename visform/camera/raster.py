@@ -17,9 +17,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.common.specs import MarkerGeometry
+from visform.common.types import Poses, Quads
 
-Quads = NDArray[np.float64]     # (..., 4, 2) corners, in order around the quad
-Poses = NDArray[np.float64]     # (n, 3) x, y, phi
 Rect = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) in pixels
 
 SUPERSAMPLE = 4                 # per axis; a power of two (box-averaged in 2x steps)

@@ -57,9 +57,8 @@ from visform.camera.scene import (
 )
 from visform.camera.spec import CameraSpec, EffectsSpec
 from visform.common.specs import MarkerGeometry
+from visform.common.types import Frame, Poses
 
-Poses = NDArray[np.float64]      # (n, 3) x, y in m, phi in rad
-Frame = NDArray[np.uint8]        # (H, W, 3) BGR
 RGB = tuple[int, int, int]
 
 VISIBLE_FRACTION = 0.75          # spec: markers at least three quarters unoccluded

@@ -21,9 +21,8 @@ from visform.camera.raster import (
 )
 from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry
+from visform.common.types import Floor, Matrix3
 
-Floor = NDArray[np.float32]       # (H, W, 3) BGR, 0-255
-Matrix3 = NDArray[np.float64]
 
 OUTSIDE_GAIN = 0.45               # the floor beyond the arena walls is this much darker
 TILE_M = 0.5                      # procedural floor: tile size, m

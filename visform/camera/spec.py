@@ -5,16 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from visform.camera.lens import Lens, intrinsics, lens_from_values
 from visform.common.errors import InputError
 from visform.common.tables import Table, check_rgb
+from visform.common.types import Matrix3
 
 CODECS = ("h264", "hevc", "mp4v")                   # 4:2:0 round trips of visform.camera.codec
 CHROMA_LOCATIONS = ("left", "center", "topleft")     # where it sites chroma (h264, hevc)
-
-Matrix3 = NDArray[np.float64]  # (3, 3)
 
 
 @dataclass(frozen=True)

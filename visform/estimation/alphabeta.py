@@ -44,11 +44,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from visform.common.angles import wrap_angle as wrap
 from visform.common.tables import Table
+from visform.common.types import Mask, Poses, Rates, Vector
 
-Poses = NDArray[np.float64]    # (n, 3) [u, v, heading]
-Rates = NDArray[np.float64]    # (n, 3) [du, dv, dheading] per second
-Mask = NDArray[np.bool_]       # (n,)
-Vector = NDArray[np.float64]   # (n,)
 
 HEADING = 2  # column of the angle
 _all_of_rows = np.logical_and.reduce   # ndarray.all's values without its Python wrapper

@@ -51,10 +51,7 @@ from numpy.typing import ArrayLike, NDArray
 from visform.camera.homography import heading_rate_scale, local_scale
 from visform.common.errors import InputError
 from visform.common.tables import Table
-
-Vector = NDArray[np.float64]      # (n,)
-Voltages = NDArray[np.float64]    # (n, 2) [uR, uL]
-Matrix3 = NDArray[np.float64]     # (3, 3)
+from visform.common.types import Matrix3, Vector, Voltages
 
 
 def zoh_step(rate: Vector, gain: Vector, tau: Vector, u: Vector, dt: float,

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 from numpy.typing import ArrayLike
 
-from visform.formation.error_model import Outputs, formation_error
+from visform.common.types import Outputs, Voltages
+from visform.formation.error_model import formation_error
 from visform.formation.law import reference_velocity_from_error
-from visform.formation.robot_laws import RobotLaws, Voltages
+from visform.formation.robot_laws import RobotLaws
 
 
 def control_step(laws: RobotLaws, xi: ArrayLike, phi: ArrayLike, v: ArrayLike,

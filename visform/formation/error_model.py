@@ -12,11 +12,9 @@ is the centroid.  Flattened vectors ``xi.ravel()`` order the coordinates as
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-Positions = NDArray[np.float64]   # (n, 2) robot positions (or velocities) xi_i = [x_i, y_i]
-Outputs = NDArray[np.float64]     # (2n,) output or error vector in eq. (2) order
-Matrix = NDArray[np.float64]      # (2n, 2n)
+from visform.common.types import Matrix2n, Outputs, Positions
 
 
 def _positions(xi: ArrayLike) -> Positions:
@@ -37,7 +35,7 @@ def output(xi: ArrayLike) -> Outputs:
     return y
 
 
-def jacobian(n: int) -> Matrix:
+def jacobian(n: int) -> Matrix2n:
     """Dense J = dy/dxi of seed eq. (1) (2n x 2n): for tests and the dense baseline only."""
     if n < 2:
         raise ValueError(f"need n >= 2 robots, got {n}")

@@ -13,9 +13,8 @@ from typing import Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
+from visform.common.types import Outputs, Positions
 from visform.formation.error_model import (
-    Outputs,
-    Positions,
     apply_jacobian,
     formation_error,
     solve_jacobian,

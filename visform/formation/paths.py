@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-Vector2 = NDArray[np.float64]   # (2,)
+from visform.common.types import Vector2
+
 
 PATHS = ("static", "velocity", "waypoints", "circle", "lissajous")
 

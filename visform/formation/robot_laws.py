@@ -39,14 +39,11 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from visform.common.angles import wrap_angle
+from visform.common.types import Mask, PerRobot, PlaneVelocities, Voltages
 
-PerRobot = NDArray[np.float64]    # (n,)
-Mask = NDArray[np.bool_]          # (n,)
-Velocities = NDArray[np.float64]  # (n, 2) reference velocities xi_ri'
-Voltages = NDArray[np.float64]    # (n, 2) [uR, uL]
 
 _STATE = ("_phi_r", "_phi_r_dot", "_phi_r_ddot", "_v_r", "_v_r_dot", "_held", "_started")
 
@@ -186,7 +183,7 @@ class RobotLaws:
         J = np.asarray(J, dtype=np.float64)
         return np.where(np.abs(J) < self.j_min, np.copysign(self.j_min, J), J)
 
-    def _step(self, xr: Velocities, v: PerRobot, phi: PerRobot, phi_dot: PerRobot,
+    def _step(self, xr: PlaneVelocities, v: PerRobot, phi: PerRobot, phi_dot: PerRobot,
               jv: ArrayLike, jphi: ArrayLike) -> Voltages:
         dt, beta = self.dt, self._beta
         vx, vy = xr.T.copy()                   # contiguous columns: faster ufuncs
@@ -213,7 +210,7 @@ class RobotLaws:
                                           phi_err, u_plus, u_minus, hold, saturated)
         return u
 
-    def _step_missing(self, xr: Velocities, v: PerRobot, phi: PerRobot, phi_dot: PerRobot,
+    def _step_missing(self, xr: PlaneVelocities, v: PerRobot, phi: PerRobot, phi_dot: PerRobot,
                       jv: ArrayLike, jphi: ArrayLike) -> Voltages:
         """Robots with a non-finite input (or a reference speed beyond 1e154) get 0 V
         and keep their previous state."""

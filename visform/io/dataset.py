@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry
 from visform.common.tables import Table, check_rgb, load_json
+from visform.common.types import Frame
 from visform.vision.colours import MarkerColours
 
 FORMAT = "visform-labelled-frames/1"
@@ -33,8 +34,6 @@ DEFAULT_PATTERN = "frames/{frame:06d}.png"
 LABEL_COLUMNS = ("frame", "robot", "u", "v", "heading", "visible")
 POSE_COLUMNS = ("x", "y", "theta")
 PNG_LEVEL = 9                     # zlib level of the PNG frames written (lossless either way)
-
-Frame = NDArray[np.uint8]         # (H, W, 3) BGR
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,8 @@ import time
 from dataclasses import dataclass
 
 from visform.common.errors import InputError
-from visform.io.sources import STREAM_READ_TIMEOUT_S, Frame, Source
+from visform.common.types import Frame
+from visform.io.sources import STREAM_READ_TIMEOUT_S, Source
 
 
 @dataclass(frozen=True)

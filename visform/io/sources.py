@@ -43,12 +43,12 @@ import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 from visform.common.errors import InputError  # noqa: E402
+from visform.common.types import Frame  # noqa: E402
 from visform.vision.colours import MarkerColours, robots_from_json  # noqa: E402
 
 if TYPE_CHECKING:
     from visform.io.dataset import Dataset
 
-Frame = NDArray[np.uint8]           # (H, W, 3) BGR
 Item = tuple[int, float, Frame]     # frame index, t s, frame
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")

@@ -22,12 +22,12 @@ from visform.camera.spec import CameraSpec, EffectsSpec
 from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry, MotorModel, ObstacleSpec, RobotSpec
 from visform.common.tables import Table, check_rgb, check_vector, load_toml
+from visform.common.types import Vector
 from visform.estimation.spec import EstimationSpec
 from visform.formation.plan import FormationPlan
 from visform.sim.controller import StepSchedule
 from visform.sim.faults.spec import FaultsSpec
 
-Vector = NDArray[np.float64]
 
 # Beyond these a value is a typo, not a setting: rejected at load time rather
 # than met at run time as overflowing arithmetic and NaN voltages.
@@ -87,7 +87,7 @@ class StepTest:
     the next start."""
 
     starts: Vector      # (k,) s, increasing
-    u: Vector           # (k, 2) V
+    u: NDArray[np.float64]  # (k, 2) V
 
     @classmethod
     def from_table(cls, t: Table) -> "StepTest":

@@ -12,9 +12,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-Frame = NDArray[np.uint8]       # (H, W, 3) BGR
-Patches = NDArray[np.uint8]     # (b, h, w, 3) BGR
-Points = NDArray[np.float64]    # (m, 2) u, v px
+from visform.common.types import Frame, Patches, Points
+
 
 def patch_origins(centres: Points, side: int, size: tuple[int, int]) -> NDArray[np.intp]:
     """Top-left corners (b, 2) of `side`-px square patches centred near `centres`,

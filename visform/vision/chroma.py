@@ -42,9 +42,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from visform.common.types import Points
 from visform.vision.blobs import PatchBuffers
 
-Points = NDArray[np.float64]                # (m, 2) u, v px
 
 MIN_FIT = 0.25           # luma against chroma weight: correlation^2 at least this (0.3-0.55 on real footage)
 MIN_CONTRAST = 20.0      # grey levels of luma between a mark and its surround, at least

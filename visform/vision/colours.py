@@ -46,10 +46,9 @@ from numpy.typing import NDArray
 
 from visform.common.errors import InputError
 from visform.common.tables import Table, check_rgb
+from visform.common.types import BGRArray, Lut
 
 RGB = tuple[int, int, int]
-Lut = NDArray[np.uint8]        # (2**15,) class index (0: none), indexed by quantised BGR
-Image = NDArray[np.uint8]      # (..., 3) BGR
 
 BITS = 5
 CLUTTER = 255                  # lookup value of bright colours of no class (see ColourClasses.lut)
@@ -317,7 +316,7 @@ def _lut565(lut: Lut) -> Lut:
     return hit[1]
 
 
-def classify(pixels: Image, lut: Lut) -> NDArray[np.uint8]:
+def classify(pixels: BGRArray, lut: Lut) -> NDArray[np.uint8]:
     """Class number of every pixel of (..., 3) BGR uint8 `pixels`, looked up by
     its BGR565 code (``cv2.cvtColor``): two passes over the pixels. Short rows
     (patches) of contiguous pixels go to OpenCV as one long row: its cost per
@@ -355,7 +354,7 @@ class LightField:
         """(m, 3) log BGR gains at pixel positions `uv` (m, 2)."""
         return np.clip(_terms(np.asarray(uv, float), self.size) @ self.coef, -LIGHT_MAX, LIGHT_MAX)
 
-    def correct_patches(self, patches: Image, centres: NDArray) -> Image:
+    def correct_patches(self, patches: BGRArray, centres: NDArray) -> BGRArray:
         """`patches` (b, h, w, 3) corrected by the gain at their `centres` (b, 2)
         (a patch is small: the light is even over it); patches where the
         correction is below the estimate's own precision (LIGHT_EVEN / 2) are
@@ -377,7 +376,7 @@ class LightField:
         full[need] = out
         return full
 
-    def correct(self, image: Image, stride: int) -> Image:
+    def correct(self, image: BGRArray, stride: int) -> BGRArray:
         """A whole frame, or one decimated by `stride` (its pixel (i, j) is the
         frame's (i s, j s)), corrected pixel by pixel (one OpenCV multiply by a
         fixed-point gain image kept per size)."""
@@ -399,7 +398,7 @@ def _light_grid(light: LightField) -> NDArray[np.float32]:
 
 
 @functools.lru_cache(maxsize=8)
-def _gain_image(light: LightField, w: int, h: int, stride: int) -> Image:
+def _gain_image(light: LightField, w: int, h: int, stride: int) -> BGRArray:
     """The fixed-point gains (x 128) of a (h, w) image decimated by `stride`:
     the smooth surface evaluated on a grid 16 px apart and resized up."""
     cw, ch = -(-w // 16) + 1, -(-h // 16) + 1
@@ -422,7 +421,7 @@ def _fit(terms: NDArray, values: NDArray, use: NDArray[np.bool_]) -> NDArray[np.
     return np.linalg.solve(t.T @ t, t.T @ values[use])
 
 
-def estimate_light(frame: Image) -> LightField | None:
+def estimate_light(frame: BGRArray) -> LightField | None:
     """The light's colour across `frame` (BGR), measured on the floor: the frame
     averaged into LIGHT_BLOCKS blocks (LIGHT_SAMPLES^2 pixels evenly spread
     over each, not a pass over the whole frame), each block's colour as log

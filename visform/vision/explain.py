@@ -39,11 +39,11 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from visform.common.types import Frame
 from visform.vision import blobs as bl
 from visform.vision.colours import classify
 from visform.vision.tracker import Tracker, _eigen, _sample
 
-Frame = NDArray[np.uint8]       # (H, W, 3) BGR
 
 STAGES = ("colour", "size", "shape", "pairing", "area-ratio", "body", "isolation", "hidden", "edge",
           "measure", "roi", "search")

@@ -18,9 +18,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-Frame = NDArray[np.uint8]      # (H, W, 3) BGR
-Points = NDArray[np.float64]   # (n, 2) u, v px
-Polygon = NDArray[np.float64]  # (k, 2) u, v px
+from visform.common.types import Frame, Points, Polygon
 
 
 @dataclass(frozen=True)

@@ -79,15 +79,11 @@ from numpy.typing import NDArray
 
 from visform.common.angles import wrap_angle as wrap
 from visform.common.specs import MarkerGeometry
+from visform.common.types import Bars, Frame, Mask, Points, Vector
 from visform.vision import blobs as bl
 from visform.vision.chroma import ChromaShift, LumaPatches
 from visform.vision.colours import CLUTTER, ColourClasses, LightField, MarkerColours, classify, estimate_light
 
-Frame = NDArray[np.uint8]       # (H, W, 3) BGR
-Points = NDArray[np.float64]    # (n, 2) u, v px
-Bars = NDArray[np.float64]      # (n, 2, 2) [front, back] x (u, v) px
-Vector = NDArray[np.float64]    # (n,)
-Mask = NDArray[np.bool_]        # (n,)
 
 _FRONT_BACK = np.array([1.0, -1.0])[None, :, None]   # (1, 2, 1): +half for the front bar, -half the back
 _RIM = np.ones((5, 5), np.uint8)                       # two pixels around a mark

@@ -17,9 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.common.specs import MotorModel
-
-Voltages = NDArray[np.float64]   # (n, 2) [uR, uL], V
-Lags = NDArray[np.float64]       # (n, 4) [a_v, b_v, a_w, b_w] per robot, see lag_coefficients
+from visform.common.types import Lags, Voltages
 
 
 def lag_coefficients(motors: Sequence[MotorModel], dt: float) -> Lags:

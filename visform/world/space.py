@@ -17,14 +17,13 @@ from visform.common.angles import wrap_angle
 from visform.common.errors import InputError
 from visform.common.neighbours import pairs_within
 from visform.common.specs import MarkerGeometry, MotorModel, ObstacleSpec, RobotSpec
+from visform.common.types import Poses, Twists, Voltages
 
 if TYPE_CHECKING:   # the world is built from a scenario but never imports that layer
     from visform.sim.scenario import Scenario
 
-from visform.world.motors import Voltages, common_differential, lag_coefficients
+from visform.world.motors import common_differential, lag_coefficients
 
-Poses = NDArray[np.float64]        # (n, 3) x, y (m), phi (rad) in (-pi, pi]
-Velocities = NDArray[np.float64]   # (n, 2) forward speed v (m/s), yaw rate omega (rad/s)
 
 ROBOT_MASS = 0.3        # kg: a small two-wheeled lab robot with its battery
 WALL_RADIUS = 0.05      # m: walls are 0.1 m thick, their inner faces on the arena bounds
@@ -215,7 +214,7 @@ class World:
         return np.column_stack([rec[:n, p], rec[:n, p + 1], wrap_angle(rec[:n, a])])
 
     @property
-    def velocities(self) -> Velocities:
+    def velocities(self) -> Twists:
         """Forward speed and yaw rate of the bodies as they are now (after contacts)."""
         phi, vx, vy, w = self._read()
         v = self._v + (vx - self._wx) * np.cos(phi) + (vy - self._wy) * np.sin(phi)

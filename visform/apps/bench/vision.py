@@ -25,11 +25,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.apps.evaluate import score, track_all
+from visform.common.types import Frame
 from visform.vision import synthetic as sy
 from visform.vision.colours import MarkerColours
 from visform.vision.tracker import Tracker
 
-Frame = NDArray[np.uint8]
 
 PALETTE = [(220, 40, 40), (235, 215, 40), (40, 90, 220), (40, 200, 60), (230, 120, 30),
            (200, 50, 200), (40, 200, 210)]

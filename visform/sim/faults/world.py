@@ -9,11 +9,10 @@ from dataclasses import replace
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.common.types import Poses, Voltages
+from visform.common.types import Corners, Poses, Voltages
 from visform.sim.faults.spec import INF, FaultsSpec, active
 from visform.world import footprint
 
-Corners = NDArray[np.float64]    # (4, 2) a box's corners in order
 CONTACT_GAP = 1e-3               # m: boxes closer than this touch (pymunk's slop is 0.2 mm)
 
 
