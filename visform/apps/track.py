@@ -54,7 +54,7 @@ from numpy.typing import NDArray
 
 from visform.common.errors import InputError
 from visform.common.tables import Table, load_csv_rows, load_toml
-from visform.common.types import Frame, Poses
+from visform.common.types import Frame
 from visform.io.markers import calibration_marker, calibration_roi, read_markers, read_roi
 from visform.io.read_ahead import read_ahead
 from visform.io.sources import Source, VideoFile, open_dataset, open_source  # noqa: F401  (open_dataset: eval)

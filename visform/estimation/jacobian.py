@@ -51,7 +51,7 @@ from numpy.typing import ArrayLike, NDArray
 from visform.camera.homography import heading_rate_scale, local_scale
 from visform.common.errors import InputError
 from visform.common.tables import Table
-from visform.common.types import Matrix3, Vector, Voltages
+from visform.common.types import Matrix3, Vector
 
 
 def zoh_step(rate: Vector, gain: Vector, tau: Vector, u: Vector, dt: float,
