@@ -35,7 +35,7 @@ def main() -> None:
     loaded_before = [m for m in ("numpy", "cv2") if m in sys.modules]
     for name in THREAD_ENV:        # one thread per pool, as `visform bench` times
         os.environ[name] = "1"
-    from visform.apps.bench import cases, live  # noqa: F401  (registers the cases)
+    from visform.apps.bench import cases  # noqa: F401  (registers the cases)
     from visform.apps.bench.harness import (
         FULL,
         QUICK,

@@ -168,3 +168,32 @@ def test_only_takes_comma_separated_names():
     both = select("control_step.n30,stage.log")
     assert both == [n for n in CASES if "control_step.n30" in n or "stage.log" in n]
     assert "control_step.n300" in both and "stage.log.n100" in both and "stage.physics" not in both
+
+
+# The cases registered when the suite was one module, apps/bench/cases.py (its
+# names, listed from that version): splitting it into a package by topic keeps them.
+CASE_NAMES = (
+    "stage.render.clean", "stage.render.scenario_effects", "stage.render.all_effects",
+    "stage.render.lens_all_effects", "tracker.undistort_1280x720_n10", "stage.classify", "stage.blobs",
+    "stage.track.tracked", "stage.track.acquire", "stage.estimate", "stage.control", "stage.physics",
+    "world_step", "stage.log", "tracker.640x480_n3", "tracker.1280x720_n10", "tracker.1920x1080_n30",
+    "tracker.chroma.1280x720_n10", "tracker.model.1280x720_n10", "tracker.acquire.vss_720p",
+    "control_step.n3", "control_step.n30", "control_step.n300", "control_step.n3000",
+    "stage.render.n30_1080p", "closed_loop.paper_sim1", "closed_loop.paper_experiment.effects",
+    "closed_loop.paper_experiment.no_effects", "closed_loop.formation_22", "closed_loop.formation_22.safety",
+    "closed_loop.grid_to_ring_100.no_safety", "closed_loop.grid_to_ring_100.safety", "safety_filter.n100",
+    "closed_loop.camera_n30_1080p", "world_scale.n3", "world_scale.n10", "world_scale.n30",
+    "world_scale.n100", "world_scale.n300", "world_scale.n1000", "log_share.n100", "stage.log.n100",
+    "startup", "sweep", "offline_tracking.mp4v", "offline_tracking.ffv1", "memory.closed_loop.paper_sim1",
+    "memory.closed_loop.paper_experiment", "memory.long_run.paper_experiment", "live.latency", "live.soak",
+)
+
+
+def test_the_case_package_registers_the_same_cases():
+    """Importing the cases package registers every case of the suite, no more
+    and no fewer (plugins of higher layers, e.g. envs.*, load separately)."""
+    import visform.apps.bench.cases  # noqa: F401  (registers the cases)
+    from visform.apps.bench.harness import CASES
+
+    own = {n for n in CASES if n.split(".")[0] != "envs"}
+    assert own == set(CASE_NAMES) and len(CASE_NAMES) == len(set(CASE_NAMES))

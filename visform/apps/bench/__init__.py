@@ -22,7 +22,7 @@ def bench_command(args) -> int:
     import time
     from datetime import datetime, timezone
 
-    from visform.apps.bench import cases, live  # noqa: F401  (registers the cases)
+    from visform.apps.bench import cases  # noqa: F401  (registers the cases)
     from visform.apps.bench.harness import (
         FULL,
         QUICK,
