@@ -1,3 +1,4 @@
 """The commands: the `visform` CLI (`cli`) and what each subcommand runs
-(`run`, `track`, `evaluate`, `dataset_make`, `rig`, `bench`). Each is a thin
-composition of the layers below."""
+(`run`, `track`, `evaluate`, `dataset_make`, `rig`, `live`, `view`, `sweep`,
+`bench`; `formation_file` reads the formation files of `track` and `live`).
+Each is a thin composition of the layers below."""

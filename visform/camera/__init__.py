@@ -12,5 +12,9 @@ synthetic BGR frames and its image effects. In: true poses (n, 3). Out: frames
   `render(poses, t)` and `labels(poses, t)`.
 - `raster`, `scene`, `effects`: sub-pixel AA drawing, the static floor and
   distractors, the image effects.
+- `poles`: poles that push robots about (occluders following robots over
+  stretches of frames), for datasets.
+- `codec`: a real 4:2:0 video round trip (H.264 / HEVC through PyAV, mp4v
+  through OpenCV): the frames a user's `visform track` would see.
 - `board`: a chessboard lying on the floor or held in front of the camera
   (geometry, texture, its image through the lens), for calibration."""

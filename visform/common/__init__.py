@@ -1,2 +1,3 @@
 """The bottom layer: errors, angles, validated tables, shape-named array
-types and the specs shared by several stages. Imports no stage."""
+types (``types``, their one home), neighbour pairs and the specs shared by
+several stages. Imports no stage."""

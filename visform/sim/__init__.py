@@ -1,2 +1,7 @@
 """The closed loop and its seams: scenarios, the fixed-step loop, sensing
-(ideal or camera), actuation, perception, safety stages and faults."""
+(ideal or camera), the controller, actuation, perception, safety stages and
+faults.
+
+Modules: ``scenario``, ``loop``, ``sensing`` and ``camera_sensing``,
+``perception``, ``controller`` (the loop's Controller protocol and the seed's
+controller), ``actuation``, ``safety``, and the package ``faults``."""

@@ -14,14 +14,17 @@ Modules:
 - `chroma`: the chroma siting offset of 4:2:0 video, measured online from
   marks with luma contrast (chroma minus luma centroid) and taken off every
   mark centroid, so positions stay unbiased under compressed video;
-- `tracker`: `Tracker(robots, frame_size, colour_classes=None, marker=None,
-  px_per_unit=None, roi=None).update(frame) -> Detections(detected, uv,
-  heading)`: mark patches around predicted positions, full-frame search for
-  lost robots, unique pairing, clutter rejection, edge and occlusion handling;
-- `evaluate`: the metrics of `visform eval` (`score`, `evaluate`);
-- `benchmark`: speed and accuracy against per-colour inRange + connected
-  components and against OpenCV's ArUco detector;
+- `tracker`: `Tracker(robots, frame_size, colour_classes=None, params=...,
+  marker=None, px_per_unit=None, roi=None, mirrored=False).update(frame) ->
+  Detections(detected, uv, heading)`: mark patches around predicted
+  positions, full-frame search for lost robots, unique pairing, clutter
+  rejection, edge and occlusion handling;
+- `explain`: why the tracker did not find a robot (`visform track
+  --explain`): the first of its acquisition stages that loses it;
 - `synthetic`: an independent frame generator (robots in pixels, exact
   supersampled anti-aliasing, ArUco robots, clutter and degradations) for
   tests and benchmarks.
+
+(The metrics of `visform eval` are in `visform.apps.evaluate`, the tracker's
+benchmarks in `visform.apps.bench`.)
 """
