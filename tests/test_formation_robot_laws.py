@@ -8,7 +8,7 @@ of the pymunk world.
 import numpy as np
 import pytest
 
-from visform.formation.controller import control_step
+from visform.formation.step import control_step
 from visform.formation.error_model import formation_error
 from visform.formation.law import reference_velocity
 from visform.formation.robot_laws import RobotLaws, saturate, wrap_angle

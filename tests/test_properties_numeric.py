@@ -18,7 +18,7 @@ from hypothesis.extra import numpy as hnp
 
 from visform.estimation.alphabeta import PoseFilter
 from visform.estimation.jacobian import JacobianEstimator
-from visform.formation.controller import control_step
+from visform.formation.step import control_step
 from visform.formation.robot_laws import RobotLaws
 from visform.sim import loop, scenario
 from visform.sim.controller import SeedController

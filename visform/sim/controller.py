@@ -9,7 +9,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from visform.common.types import Positions, Voltages
-from visform.formation.controller import control_step
+from visform.formation.step import control_step
 from visform.formation.error_model import formation_error
 from visform.formation.law import reference_velocity_from_error
 from visform.formation.robot_laws import RobotLaws

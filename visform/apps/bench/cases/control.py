@@ -16,7 +16,7 @@ def _control_case(n: int, target: Target | None):
 
     @case(name)
     def run(b: Budget) -> list[Figure]:
-        from visform.formation.controller import control_step
+        from visform.formation.step import control_step
         from visform.formation.error_model import formation_error, jacobian
         from visform.formation.law import saturating_gain
         x = control_inputs(n)
@@ -53,7 +53,7 @@ def _safety_filter(b: Budget) -> list[Figure]:
     """The barrier filter alone at n = 100: the QP's inputs of a grid-to-ring-100
     run (its first 20 s, where the robots crowd), replayed in order on a fresh
     filter (warm starts as in the run), beside the control step without it."""
-    from visform.formation.controller import control_step
+    from visform.formation.step import control_step
     from visform.sim import loop
     from visform.sim.safety import SafetyFilter
     s = load_scenario("grid-to-ring-100")

@@ -137,7 +137,7 @@ def _estimate(b: Budget) -> list[Figure]:
 
 @case("stage.control")
 def _stage_control(b: Budget) -> list[Figure]:
-    from visform.formation.controller import control_step
+    from visform.formation.step import control_step
     s = load_scenario(EXPERIMENT)
     poses = pose_sequence(s, b.frames)
     laws = robot_laws(s.n, s.timing.control_dt)
