@@ -25,8 +25,8 @@ from visform.camera.render import Renderer
 from visform.camera.spec import CameraSpec, EffectsSpec
 from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry
-from visform.io.markers import make_tracker
 from visform.vision.colours import ColourClasses, MarkerColours
+from visform.vision.tracker_setup import make_tracker
 
 TEAM, CYAN, RED, GREEN = (170, 220, 30), (40, 200, 220), (240, 70, 40), (40, 190, 70)
 COLOURS = [(CYAN, TEAM), (RED, TEAM), (GREEN, TEAM)]

@@ -29,12 +29,13 @@ from hypothesis.control import currently_in_test_context
 
 from visform.apps.cli import main
 from visform.apps.track import load_colour_classes
-from visform.io.markers import load_markers, make_tracker, read_markers
+from visform.io.markers import load_markers, read_markers
 from visform.calibrate.file import dumps, read_calibration
 from visform.common.errors import InputError
 from visform.sim import scenario
 from visform.sim.loop import run
 from visform.vision import synthetic as sy
+from visform.vision.tracker_setup import make_tracker
 
 
 @pytest.fixture(autouse=True)

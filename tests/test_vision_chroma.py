@@ -15,9 +15,9 @@ from visform.camera import codec
 from visform.camera.render import Renderer
 from visform.camera.spec import CameraSpec, EffectsSpec
 from visform.common.specs import MarkerGeometry
-from visform.io.markers import make_tracker
 from visform.vision.chroma import ChromaShift
 from visform.vision.colours import MarkerColours
+from visform.vision.tracker_setup import make_tracker
 
 HAVE_AV = importlib.util.find_spec("av") is not None
 needs_av = pytest.mark.skipif(not HAVE_AV, reason="PyAV (`av`, the `video` extra) is not installed: "
@@ -234,7 +234,7 @@ def test_halves_heading_from_their_axes_under_4_2_0():
     # against the centroids' alone, same frames. Measured rms 0.45 vs 0.67 deg (ratio 0.67)
     # with 24 frames; bound: a ratio of 0.85, and the clean-frame bound 1.5 deg on the max.
     from visform.camera.homography import project_heading
-    from visform.io.markers import tracker_options
+    from visform.vision.tracker_setup import tracker_options
     from visform.vision.tracker import Tracker, TrackerParams, wrap
     model, colours = MODELS["halves-same-luma"]
     r = Renderer(CAMERA, model, colours, EffectsSpec(noise_sigma=1.0, blur_sigma=0.7), 0,

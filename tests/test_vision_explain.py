@@ -14,9 +14,9 @@ import pytest
 from visform.camera.render import Renderer
 from visform.camera.spec import CameraSpec, EffectsSpec
 from visform.common.specs import MarkerGeometry
-from visform.io.markers import make_tracker
 from visform.vision.colours import MarkerColours, classify
 from visform.vision.explain import explain
+from visform.vision.tracker_setup import make_tracker
 
 TEAM, CYAN, RED = (170, 220, 30), (40, 200, 220), (240, 70, 40)
 BODY = (22, 22, 24)

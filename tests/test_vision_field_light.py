@@ -13,9 +13,9 @@ import pytest
 from visform.camera.render import Renderer
 from visform.camera.spec import CameraSpec, EffectsSpec
 from visform.common.specs import MarkerGeometry
-from visform.io.markers import tracker_options
 from visform.vision.colours import ColourClasses, MarkerColours, classify, estimate_light
 from visform.vision.tracker import Tracker, TrackerParams
+from visform.vision.tracker_setup import tracker_options
 
 CAMERA = CameraSpec(width=640, height_px=480, focal_px=800.0, height=1.6)    # 500 px/m
 HALVES = MarkerGeometry(model="halves", body_length=0.075, body_width=0.075, tag_length=0.065,

@@ -17,9 +17,10 @@ from visform.camera.spec import CameraSpec, EffectsSpec
 from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry
 from visform.common.tables import Table
-from visform.io.markers import make_tracker, px_per_unit, read_markers
+from visform.io.markers import read_markers
 from visform.vision.colours import MarkerColours
 from visform.vision.tracker import wrap
+from visform.vision.tracker_setup import make_tracker, px_per_unit
 
 TEAM, CYAN, RED, GREEN = (170, 220, 30), (40, 200, 220), (240, 70, 40), (40, 190, 70)
 CAMERA = CameraSpec(width=640, height_px=480, focal_px=800.0, height=1.6)    # 500 px/m
@@ -309,7 +310,7 @@ def test_a_mark_merged_with_a_touching_blob_of_its_colour_is_rebuilt(rule):
     # (1 px overlap): the merged blob is ~1.2x the learned area. With the rule the
     # half is rebuilt from its partner (within the clean-frame bounds); without it
     # the square moves the centre 1.6 px (measured; heading 8.5 deg), so the test can fail.
-    from visform.io.markers import tracker_options
+    from visform.vision.tracker_setup import tracker_options
     from visform.vision.tracker import Tracker, TrackerParams
     colours = [(CYAN, TEAM)]
     params = TrackerParams(merged_fraction=1.1 if rule else np.inf)

@@ -27,9 +27,9 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from visform.io.markers import make_tracker
 from visform.vision import chroma
 from visform.vision.tracker import Tracker, wrap
+from visform.vision.tracker_setup import make_tracker
 
 MATCH_PX = 3.0
 

@@ -50,8 +50,8 @@ from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry
 from visform.common.tables import Table, load_csv_rows
 from visform.common.types import Frame, Pixels
-from visform.io.markers import px_per_unit
 from visform.vision.colours import ColourClasses, MarkerColours, chromaticity, classify
+from visform.vision.tracker_setup import px_per_unit
 
 RGB = tuple[int, int, int]
 
@@ -518,7 +518,7 @@ def check_classes(frames: Mapping[int, Frame], samples: Sequence[BarSample], rob
     the counts found, or InputError naming the learned class that fails (and
     why: the stage that lost the robot, visform.vision.explain, or where it
     was reported) when the learned classes find fewer or misplace more."""
-    from visform.io.markers import make_tracker
+    from visform.vision.tracker_setup import make_tracker
     from visform.vision.explain import explain
 
     ids = [r.id for r in robots]

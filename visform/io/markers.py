@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,8 +25,7 @@ from numpy.typing import NDArray
 from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry
 from visform.common.tables import Table, check_vector, load_json
-from visform.vision.colours import ColourClasses, MarkerColours, robots_from_json
-from visform.vision.tracker import Tracker
+from visform.vision.colours import MarkerColours, robots_from_json
 
 
 @dataclass(frozen=True)
@@ -47,19 +46,6 @@ def read_markers(path: str | Path) -> Markers:
 def load_markers(path: str | Path) -> tuple[MarkerColours, ...]:
     """The ``robots`` list of a --markers JSON file."""
     return read_markers(path).robots
-
-
-def px_per_unit(units: str, H: NDArray | None, size: tuple[int, int]) -> float | None:
-    """Image pixels per unit of a marker model's sizes: 1 in px; in m, the
-    homography's scale at the image centre (None without a homography)."""
-    if units == "px":
-        return 1.0
-    if H is None:
-        return None
-    from visform.camera.homography import jacobian, unproject
-
-    centre = unproject(H, np.array([[(size[0] - 1) / 2, (size[1] - 1) / 2]]))
-    return float(np.sqrt(abs(np.linalg.det(jacobian(H, centre)[0]))))
 
 
 def read_roi(value: Any, where: str, size: tuple[int, int]) -> NDArray[np.float64]:
@@ -92,33 +78,3 @@ def calibration_roi(cal, size: tuple[int, int]) -> NDArray[np.float64] | None:
     roi = read_roi(t.raw("polygon"), f"{t.where}.polygon", size)
     t.done()
     return roi
-
-
-def tracker_options(model: MarkerGeometry | None, H: NDArray | None, size: tuple[int, int],
-                    roi: NDArray | None = None) -> dict:
-    """The Tracker's keyword arguments for a marker model (None: bars, as
-    learned from the frames), with the marks' size in px and the view's
-    handedness when a homography tells them, and a region of interest."""
-    options = {} if roi is None else {"roi": roi}
-    if model is not None:
-        options.update(marker=model, px_per_unit=px_per_unit(model.units, H, size), mirrored=mirrored(H, size))
-    return options
-
-
-def make_tracker(robots: Sequence[MarkerColours], size: tuple[int, int], model: MarkerGeometry | None = None,
-                 H: NDArray | None = None, classes: ColourClasses | None = None,
-                 roi: NDArray | None = None) -> Tracker:
-    """The tracker for these robots and this marker model (see `tracker_options`)."""
-    return Tracker(robots, size, colour_classes=classes, **tracker_options(model, H, size, roi))
-
-
-def mirrored(H: NDArray | None, size: tuple[int, int]) -> bool:
-    """Whether the homography shows the floor mirrored (the Jacobian's
-    determinant at the image centre is positive; a camera looking down gives
-    a negative one, as image v points down). False without a homography."""
-    if H is None:
-        return False
-    from visform.camera.homography import jacobian, unproject
-
-    centre = unproject(H, np.array([[(size[0] - 1) / 2, (size[1] - 1) / 2]]))
-    return bool(np.linalg.det(jacobian(H, centre)[0]) > 0)

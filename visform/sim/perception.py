@@ -27,9 +27,9 @@ from visform.camera.lens import Lens
 from visform.common.types import Frame, Matrix3, Poses
 from visform.estimation.alphabeta import FilteredPoses
 from visform.estimation.spec import EstimationSpec
-from visform.io.markers import tracker_options
 from visform.vision.colours import ColourClasses, MarkerColours
 from visform.vision.tracker import Detections, Tracker
+from visform.vision.tracker_setup import tracker_options
 
 
 @dataclass(frozen=True)

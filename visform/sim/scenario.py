@@ -216,7 +216,7 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
     markers = MarkerGeometry.from_table(top.table("markers"))
     camera = CameraSpec.from_table(top.table("camera"))
     if markers.units == "px":      # the world and the renderer work in metres
-        from visform.io.markers import px_per_unit
+        from visform.vision.tracker_setup import px_per_unit
 
         markers = markers.scaled(1.0 / px_per_unit("m", camera.homography(), camera.size), "m")
     effects = EffectsSpec.from_table(top.table("effects"))

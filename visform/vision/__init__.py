@@ -19,6 +19,9 @@ Modules:
   Detections(detected, uv, heading)`: mark patches around predicted
   positions, full-frame search for lost robots, unique pairing, clutter
   rejection, edge and occlusion handling;
+- `tracker_setup`: the tracker for a marker model seen through a camera
+  view (`make_tracker`, `tracker_options`): the marks' size in px
+  (`px_per_unit`) and the view's handedness (`mirrored`) from a homography;
 - `explain`: why the tracker did not find a robot (`visform track
   --explain`): the first of its acquisition stages that loses it;
 - `synthetic`: an independent frame generator (robots in pixels, exact

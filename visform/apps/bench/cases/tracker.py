@@ -142,7 +142,7 @@ def _model_sequence(model: str, n: int, frames: int, field: bool) -> tuple:
 def _model_trackers(b: Budget) -> list[Figure]:
     """The tracked path of each marker model, the three timed in turns (so the
     machine's load hits them alike), bars the baseline of the others."""
-    from visform.io.markers import make_tracker
+    from visform.vision.tracker_setup import make_tracker
     runs, notes = [], []
     for model in ("bars", "dots", "halves"):
         frames, robots, m, H = _model_sequence(model, 10, b.frames, False)
@@ -164,7 +164,7 @@ def _acquire_field(b: Budget) -> list[Figure]:
     """All robots lost on a cluttered VSS field at 1280x720: the marker-model
     search (dots, sizes from the model) beside today's full-frame search (the
     bars tracker, nothing learned: decimated by 2, then full resolution)."""
-    from visform.io.markers import make_tracker
+    from visform.vision.tracker_setup import make_tracker
     frames, robots, m, H = _model_sequence("dots", 3, 8, True)
     ours, today = make_tracker(robots, (1280, 720), m, H), make_tracker(robots, (1280, 720))
     if not ours.update(frames[0]).detected.all():
