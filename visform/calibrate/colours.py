@@ -49,11 +49,10 @@ from visform.common.angles import wrap_angle as wrap
 from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry
 from visform.common.tables import Table, load_csv_rows
-from visform.io.markers import px_per_unit
+from visform.common.types import Frame, Pixels
 from visform.vision.colours import ColourClasses, MarkerColours, chromaticity, classify
+from visform.vision.tracker_setup import px_per_unit
 
-Frame = NDArray[np.uint8]        # (H, W, 3) BGR
-Pixels = NDArray[np.uint8]       # (m, 3) BGR
 RGB = tuple[int, int, int]
 
 WINDOWS = (24, 48, 96, 192)      # half-sides of the search windows tried, px
@@ -519,7 +518,7 @@ def check_classes(frames: Mapping[int, Frame], samples: Sequence[BarSample], rob
     the counts found, or InputError naming the learned class that fails (and
     why: the stage that lost the robot, visform.vision.explain, or where it
     was reported) when the learned classes find fewer or misplace more."""
-    from visform.io.markers import make_tracker
+    from visform.vision.tracker_setup import make_tracker
     from visform.vision.explain import explain
 
     ids = [r.id for r in robots]

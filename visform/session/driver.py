@@ -142,12 +142,12 @@ def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = N
     `sensing(s, world)` builds the sensing; `probes` watch the stages (the
     benchmarks' clock), `hooks` the steps. SIGINT or SIGTERM ends the run
     after the step in progress (summary ``"interrupted": true``)."""
-    from visform.session.resolver import resolve
-
     check_steps(s)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if rig is None and (s.plane == "image" or calibration is not None or s.calibration is not None):
+        from visform.session.resolver import resolve   # OpenCV: not for a plain world-plane run
+
         rig = resolve(s, calibration=calibration)
     parts = build_parts(s, rig, out, video, record, controller, sensing, log_format, log_every, probes)
     loop = ClosedLoop(s, parts, clock=probes.clock)

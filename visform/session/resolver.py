@@ -21,9 +21,10 @@ import numpy as np
 
 from visform.common.errors import InputError
 from visform.common.rig import CameraRig, Rig, RobotRig
-from visform.common.specs import MarkerGeometry, MotorModel
-from visform.common.tables import Table, load_csv_rows
+from visform.common.specs import MotorModel
+from visform.common.tables import load_csv_rows
 from visform.common.types import Matrix3, Points, Vector
+from visform.io.markers import calibration_marker, calibration_roi, read_markers, read_roi
 
 if TYPE_CHECKING:
     from visform.calibrate.file import Calibration
@@ -71,12 +72,10 @@ def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Ca
         if cal.camera is not None:
             H = cal.camera.homography if cal.camera.homography is not None else H
             lens = _calibrated_lens(cal, size, where) or lens
-        marker = _calibration_marker(cal) or marker
+        marker = calibration_marker(cal) or marker
         classes = classes_from_calibration(cal)
         models.update(cal.robots)
     if markers is not None:
-        from visform.io.markers import read_markers
-
         m = read_markers(markers)
         colours, marker = m.robots, m.model or marker
     if colours is None:
@@ -84,7 +83,7 @@ def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Ca
     if colours is None:
         raise InputError(f"markers: a markers file is needed for {where} (an image folder carries no colours)",
                          "markers")
-    polygon = read_roi_file(roi, size) if roi is not None else _calibration_roi(cal, size)
+    polygon = read_roi_file(roi, size) if roi is not None else calibration_roi(cal, size)
     camera = CameraRig(tuple(size), fps, H, lens, polygon, latency)
     rigged = tuple(RobotRig(c.id, c, models.get(c.id)) for c in colours)
     jv = jphi = None
@@ -114,29 +113,8 @@ def _calibrated_lens(cal: "Calibration", size: tuple[int, int], where: str):
     return cam.lens
 
 
-def _calibration_marker(cal: "Calibration") -> MarkerGeometry | None:
-    """The marker model of a calibration file's ``[markers]`` (None without one)."""
-    if cal.markers is None:
-        return None
-    return MarkerGeometry.from_table(Table(cal.markers, f"{cal.path}: markers"))
-
-
-def _calibration_roi(cal: "Calibration | None", size: tuple[int, int]) -> Points | None:
-    """The region of interest of a calibration file's ``[roi] polygon`` (None without one)."""
-    if cal is None or cal.roi is None:
-        return None
-    from visform.io.markers import read_roi
-
-    t = Table(cal.roi, f"{cal.path}: roi")
-    polygon = read_roi(t.raw("polygon"), f"{t.where}.polygon", size)
-    t.done()
-    return polygon
-
-
 def read_roi_file(path: str | Path, size: tuple[int, int]) -> Points:
     """A region of interest from a CSV of clicked points (header ``u,v``)."""
-    from visform.io.markers import read_roi
-
     rows = [r for r in load_csv_rows(path) if any(c.strip() for c in r)]
     if not rows or [c.strip() for c in rows[0]] != ["u", "v"]:
         raise InputError(f"{path}: header must be u,v")

@@ -25,8 +25,8 @@ from visform.common.stage_clock import NO_CLOCK, StageClock
 from visform.common.types import Frame, Matrix3, Poses
 from visform.estimation.alphabeta import FilteredPoses
 from visform.estimation.spec import EstimationSpec
-from visform.io.markers import tracker_options
 from visform.vision.tracker import Detections, Tracker
+from visform.vision.tracker_setup import make_tracker
 
 
 @dataclass(frozen=True)
@@ -78,8 +78,7 @@ class Perception:
         the marks' size and the view's handedness from the camera's calibrated
         homography; `world`: estimates carry world poses through that homography."""
         cam = rig.cameras[camera]
-        tracker = Tracker(rig.colours, cam.size, colour_classes=rig.colour_classes,
-                          **tracker_options(rig.marker, cam.homography, cam.size, cam.roi))
+        tracker = make_tracker(rig.colours, cam.size, rig.marker, cam.homography, rig.colour_classes, cam.roi)
         return cls(tracker, dt, estimation, cam.lens, cam.homography if world else None, clock)
 
     def update(self, frame: Frame | None, missing: int = 0) -> Estimate:

@@ -22,12 +22,12 @@ from visform.camera.spec import CameraSpec, EffectsSpec
 from visform.common.errors import InputError
 from visform.common.specs import MarkerGeometry, MotorModel, ObstacleSpec, RobotSpec
 from visform.common.tables import Table, check_rgb, check_vector, load_toml
+from visform.common.types import Vector
 from visform.estimation.spec import EstimationSpec
 from visform.formation.plan import FormationPlan
 from visform.sim.controller import StepSchedule
 from visform.sim.faults.spec import FaultsSpec
 
-Vector = NDArray[np.float64]
 
 # Beyond these a value is a typo, not a setting: rejected at load time rather
 # than met at run time as overflowing arithmetic and NaN voltages.
@@ -87,7 +87,7 @@ class StepTest:
     the next start."""
 
     starts: Vector      # (k,) s, increasing
-    u: Vector           # (k, 2) V
+    u: NDArray[np.float64]  # (k, 2) V
 
     @classmethod
     def from_table(cls, t: Table) -> "StepTest":
@@ -216,7 +216,7 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
     markers = MarkerGeometry.from_table(top.table("markers"))
     camera = CameraSpec.from_table(top.table("camera"))
     if markers.units == "px":      # the world and the renderer work in metres
-        from visform.io.markers import px_per_unit
+        from visform.vision.tracker_setup import px_per_unit
 
         markers = markers.scaled(1.0 / px_per_unit("m", camera.homography(), camera.size), "m")
     effects = EffectsSpec.from_table(top.table("effects"))
