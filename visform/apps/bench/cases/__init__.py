@@ -28,7 +28,7 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
   ``cv2.connectedComponentsWithStats``.
 - ``control_step.nN``: formation law and robot laws of N robots against the
   same step with a dense ``numpy.linalg.solve`` of J.
-- ``closed_loop.*``: simulated seconds per second of ``visform.sim.loop.run``
+- ``closed_loop.*``: simulated seconds per second of ``visform.session.driver.run``
   (physics, sensing, control and logging; no figures, no video), by CPU time
   less that of set-up, and by the loop's own ``wall_time_s``; plus the time
   of each stage inside the loop.

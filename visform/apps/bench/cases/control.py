@@ -54,22 +54,14 @@ def _safety_filter(b: Budget) -> list[Figure]:
     run (its first 20 s, where the robots crowd), replayed in order on a fresh
     filter (warm starts as in the run), beside the control step without it."""
     from visform.formation.step import control_step
-    from visform.sim import loop
+    from visform.session import driver
+    from visform.sim.loop import Probes
     from visform.sim.safety import SafetyFilter
     s = load_scenario("grid-to-ring-100")
     s = s.with_overrides(duration=min(20.0, b.loop_duration or 20.0))
-    calls: list[tuple] = []
-
-    def record(parts) -> None:
-        f = parts.safety
-        inner = f.qp.filter
-
-        def keep(p, xr, v):
-            calls.append((p.copy(), np.array(xr, copy=True), np.array(v, copy=True)))
-            return inner(p, xr, v)
-        f.qp.filter = keep
+    calls: list[tuple] = []        # the QP's inputs, step by step
     with tempfile.TemporaryDirectory() as d:
-        loop.run(s, Path(d), video=False, progress=False, figures=False, instrument=record)
+        driver.run(s, Path(d), video=False, progress=False, figures=False, probes=Probes(qp_inputs=calls))
     replay = SafetyFilter(s).qp
     it = iter(())
 

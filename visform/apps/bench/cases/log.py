@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from visform.apps.bench.harness import QUICK, Budget, Figure, Target, case, per_call_many, times_ms
-from visform.apps.bench.cases.shared import stage_clock
+from visform.common.stage_clock import StageClock
 
 LOG_N = 100
 LOG_VARIANTS = (("csv", 1), ("npz", 1), ("csv", 5), ("npz", 2))   # (format, every k-th step)
@@ -24,18 +24,18 @@ def _log_share(b: Budget) -> list[Figure]:
     figs = []
     for fmt, every in LOG_VARIANTS:
         label = f"log_share.n{LOG_N}.{fmt}" + ("" if every == 1 else f"_every{every}")
-        times: dict[str, list[float]] = {}
         with tempfile.TemporaryDirectory() as d:
-            from visform.sim import loop
-            loop.run(s.with_overrides(duration=min(1.0, s.timing.duration)), Path(d) / "w", video=False,
+            from visform.session import driver
+            from visform.sim.loop import Probes
+            driver.run(s.with_overrides(duration=min(1.0, s.timing.duration)), Path(d) / "w", video=False,
                      progress=False, figures=False, log_format=fmt, log_every=every)
             shares = []
             for k in range(max(3, b.loop_repeats)):
-                times.clear()
+                clock = StageClock()
                 c0 = time.process_time()
-                loop.run(s, Path(d) / f"r{k}", video=False, progress=False, figures=False,
-                         instrument=stage_clock(times), log_format=fmt, log_every=every)
-                shares.append(100 * sum(times["log"]) / (time.process_time() - c0))
+                driver.run(s, Path(d) / f"r{k}", video=False, progress=False, figures=False,
+                           probes=Probes(clock=clock), log_format=fmt, log_every=every)
+                shares.append(100 * sum(clock.times["log"]) / (time.process_time() - c0))
         # the target is met with --log-format npz; log.csv stays the default (text's floor is
         # CPython's %.9g formatting, about 0.15 ms a 100-robot row)
         figs.append(Figure(label, "%", tuple(shares), target=Target("<=", 10) if fmt == "npz" else None,

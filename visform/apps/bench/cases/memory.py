@@ -30,13 +30,13 @@ def peak_rss_mb() -> float:
 def memory_probe(scenario_name: str, duration: float) -> None:
     """Child process of the memory case: run one closed loop (no video, no
     figures) and print its peak RSS after set-up and after the run, MB, as JSON."""
-    from visform.sim import loop
+    from visform.session import driver
     s = load_scenario(scenario_name).with_overrides(duration=duration)
     if s.plane == "image":
         import visform.sim.camera_sensing  # noqa: F401
     before = peak_rss_mb()
     with tempfile.TemporaryDirectory() as d:
-        loop.run(s, Path(d), video=False, progress=False, figures=False)
+        driver.run(s, Path(d), video=False, progress=False, figures=False)
     print(json.dumps({"before_mb": before, "peak_mb": peak_rss_mb()}))
 
 
@@ -78,23 +78,19 @@ def growth_probe(scenario_name: str, duration: float, every_s: float) -> None:
     """Child process of the long-run memory case: one closed loop of
     `duration` simulated s (no video, no figures), its resident memory sampled
     every `every_s` simulated s; prints the samples (t, MB) and the peak, JSON."""
-    from visform.sim import loop
+    from visform.session import driver
     s = load_scenario(scenario_name).with_overrides(duration=duration)
     if s.plane == "image":
         import visform.sim.camera_sensing  # noqa: F401
     samples: list[tuple[float, float]] = []
+    next_t = [0.0]
 
-    def instrument(parts) -> None:
-        write, next_t = parts.log.write, [0.0]
-
-        def sampled(t, *a, **k):
-            write(t, *a, **k)
-            if t >= next_t[0]:
-                samples.append((t, rss_mb()))
-                next_t[0] += every_s
-        parts.log.write = sampled
+    def sample(record) -> None:
+        if record.t >= next_t[0]:
+            samples.append((record.t, rss_mb()))
+            next_t[0] += every_s
     with tempfile.TemporaryDirectory() as d:
-        loop.run(s, Path(d), video=False, progress=False, figures=False, instrument=instrument)
+        driver.run(s, Path(d), video=False, progress=False, figures=False, hooks=driver.RunHooks(on_step=sample))
     print(json.dumps({"samples": samples, "peak_mb": peak_rss_mb()}))
 
 

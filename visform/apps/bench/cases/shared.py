@@ -14,6 +14,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from visform.apps.bench.harness import Budget, Figure, Target, times_ms
+from visform.common.stage_clock import StageClock
+from visform.sim.loop import Probes
 
 EXPERIMENT = "paper-experiment"
 
@@ -146,56 +148,19 @@ def tracker_sequence(width: int, height: int, n: int, frames: int) -> tuple:
 TOP_STAGES = ("sense", "control", "physics", "log")
 
 
-def timed(owner, attr: str, calls: list[float]) -> None:
-    """Time every call of `owner.attr` (a bound method of an object the run was
-    built from) by the thread's CPU clock, about 1 us a call."""
-    fn = getattr(owner, attr)
-
-    def timed(*a, **k):
-        t0 = time.thread_time()
-        try:
-            return fn(*a, **k)
-        finally:
-            calls.append(time.thread_time() - t0)
-    setattr(owner, attr, timed)
-
-
-def stage_clock(times: dict[str, list[float]]):
-    """An `instrument` hook for :func:`visform.sim.loop.run`: times the loop's
-    stages, by stage name, into `times` ("sense" holds render, track, filter and
-    jacobian in camera runs)."""
-    def instrument(parts) -> None:
-        clock = {k: times.setdefault(k, []) for k in TOP_STAGES}
-        timed(parts.sensing, "measure", clock["sense"])
-        timed(parts.controller, "voltages", clock["control"])
-        timed(parts.world, "step_to", clock["physics"])
-        timed(parts.log, "write", clock["log"])
-        timed(parts.log, "close", clock["log"])
-        camera = getattr(parts.sensing, "perception", None)
-        if camera is not None:
-            timed(camera.tracker, "update", times.setdefault("track", []))
-            timed(camera.filter, "update", times.setdefault("filter", []))
-            timed(parts.sensing.jacobian, "update", times.setdefault("jacobian", []))
-            source = parts.sensing.source
-            while not hasattr(source, "renderer"):       # the chain of frame sources
-                source = source.source
-            timed(source.renderer, "render", times.setdefault("render", []))
-    return instrument
-
-
 def loop_figures(name: str, s, b: Budget, target: Target | None, note: str,
                  baseline: str | None = None, **run_kw) -> list[Figure]:
-    """Simulated seconds per CPU second of ``visform.sim.loop.run(s)`` (no
+    """Simulated seconds per CPU second of ``visform.session.driver.run(s)`` (no
     video, no figures; `run_kw` passed on, e.g. the log format), its CPU time
     per control step, and the split by stage from one more, instrumented run
     (the log's share of the step among them)."""
-    from visform.sim import loop
+    from visform.session import driver
     cpu, wall = [], []
     with tempfile.TemporaryDirectory() as d:
-        def cpu_of(sc, out: str, instrument=None) -> tuple[float, dict]:
+        def cpu_of(sc, out: str, clock: StageClock | None = None) -> tuple[float, dict]:
             c0 = time.process_time()
-            sm = loop.run(sc, Path(d) / out, video=False, progress=False, figures=False,
-                          instrument=instrument, **run_kw).summary
+            sm = driver.run(sc, Path(d) / out, video=False, progress=False, figures=False,
+                            probes=Probes(clock=clock), **run_kw).summary
             return time.process_time() - c0, sm
         cpu_of(s.with_overrides(duration=min(1.0, s.timing.duration)), "warmup")
         # set-up, summary and one step, by CPU time: taken off each run's CPU time
@@ -207,8 +172,9 @@ def loop_figures(name: str, s, b: Budget, target: Target | None, note: str,
             cpu.append(sm["duration"] / max(c - fixed, 1e-6))
             wall.append(sm["duration"] / max(sm["wall_time_s"], 1e-3))
             per_step.append((c - fixed) / sm["steps"])
-        times: dict[str, list[float]] = {}      # one more run, instrumented: the split by stage
-        c, sm = cpu_of(s, "stages", stage_clock(times))
+        clock = StageClock()                    # one more run, its stages timed: the split by stage
+        c, sm = cpu_of(s, "stages", clock)
+        times = clock.times
     figs = [Figure(name, "x", tuple(cpu), lower_is_better=False, target=target, note=note,
                    wall=tuple(wall), baseline=baseline),
             times_ms(f"{name}.per_step", per_step, note="CPU time of one control step (set-up taken off)")]
