@@ -125,3 +125,22 @@ def test_a_missing_markers_file_names_the_flag(tmp_path, capsys):
     assert main(["track", str(folder), "--out", str(tmp_path / "t")]) == 2
     err = capsys.readouterr().err
     assert "--markers: a markers file is needed" in err and "Traceback" not in err
+
+
+def test_readme_track_example_runs(tmp_path):
+    """The README's "Tracking as a function" example, on the shipped clean dataset."""
+    import re
+    import subprocess
+    import sys
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    section = readme[readme.index("**Tracking as a function.**"):readme.index("## Scenario files")]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    (tmp_path / "datasets").symlink_to(DATASETS)
+    p = subprocess.run([sys.executable, "-c", "import visform\n" + code], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    frames, detections = (int(x) for x in re.findall(r"(\d+) (?:frames|detections)", p.stdout))
+    rows = (tmp_path / "runs" / "clean-track" / "poses.csv").read_text().splitlines()[1:]
+    assert len(rows) == 3 * frames and frames > 0, p.stdout                 # a row per frame and robot
+    assert detections == sum(r.split(",")[3] == "1" for r in rows) > 0      # what it wrote, it counted

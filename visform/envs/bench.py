@@ -1,7 +1,7 @@
 """`visform bench` cases of the environments (loaded through the
 ``visform.bench`` entry point): control steps per second of an episode of
 :class:`FormationEnv` driven by the seed's controller as a policy, beside
-``visform.session.driver.run`` on the same scenario (no video, no figures), in one
+``visform.run`` on the same scenario (no video, no figures), in one
 run, taking turns. All by CPU time, set-up included (building the parts, the
 reset).
 
@@ -67,7 +67,7 @@ def _env_case(name: str, scenario_name: str):
         base = f"{name}.loop"
         return [
             Figure(base, "steps/s", tuple(loop_rate), lower_is_better=False,
-                   note="visform.session.driver.run (log.csv, summary.json), " + note),
+                   note="visform.run (log.csv, summary.json), " + note),
             Figure(f"{name}.env", "steps/s", tuple(env_rate), lower_is_better=False, baseline=base,
                    note="FormationEnv + SeedPolicy (no log_dir: no file), " + note),
             Figure(f"{name}.env_vs_loop", "x", tuple(e / lp for e, lp in zip(env_rate, loop_rate)),
