@@ -37,17 +37,19 @@ Episodes terminate when the error norm has stayed below `tolerance` (default
 scenario's duration. ``info`` holds what the seed's controller needs
 (``measurement``: the fields of :class:`visform.sim.sensing.Measurement` as
 arrays, ``desired``: (xi_d, xi_d'), ``t``: see :class:`SeedPolicy`), and, on the last
-step, ``report``: the run's summary extras (faults and their recovery, guard counts).
+step, ``report``: the run's summary as ``visform run`` writes it (error norms, faults and
+their recovery, guard counts; with ``log_dir`` also written to the episode's summary.json).
 Every array of an observation or an info is the caller's own, fresh each step:
 later steps never change it, and writing into it (or into the action passed)
 never reaches the loop. With ``log_dir`` each episode writes ``visform run``'s
-``log.csv`` into ``log_dir/episode-NNNN``; without, no file is written (the log
-keeps the running values and history the report reads).
+``log.csv`` and ``summary.json`` into ``log_dir/episode-NNNN``; without, no file
+is written (the log keeps the running values and history the report reads).
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -66,6 +68,7 @@ from visform.formation.law import reference_velocity_from_error
 from visform.report.overlay import draw_overlay, open_writer
 from visform.sim import scenario as scenarios
 from visform.sim.controller import ReferenceFilter, SeedController
+from visform.session.driver import finish
 from visform.session.resolver import resolve
 from visform.sim.loop import ClosedLoop, Observed, build_parts, planned_steps
 from visform.sim.scenario import Scenario
@@ -168,7 +171,7 @@ class FormationEnv(gym.Env):
                             log_format=None if out is None else "csv")
         if self.action_mode == "reference" and not isinstance(parts.controller, SeedController):
             raise InputError(f"{self.scenario.name}: reference actions need the seed's controller")
-        self.run_scenario = s
+        self.run_scenario, self._out, self._wall0 = s, out, time.perf_counter()
         self._sensing = parts.sensing if s.plane == "image" else None   # its last frame: observed, rendered
         self._loop = ClosedLoop(s, parts)
         self._slots = self._loop.slots        # kept for render() after the episode's loop closed
@@ -238,11 +241,12 @@ class FormationEnv(gym.Env):
     # -- pieces ----------------------------------------------------------------------------
 
     def _end_episode(self) -> dict | None:
-        """Close the running episode's loop; its summary extras."""
+        """Close the running episode's loop (as every run ends: the parts
+        closed, the summary, with `log_dir` written to summary.json); the summary."""
         loop, self._loop = self._loop, None
         if loop is None:
             return None
-        return loop.close()
+        return finish(self.run_scenario, loop, self._out, time.perf_counter() - self._wall0, figures=False)
 
     def _error_norm(self, o: Observed) -> float:
         """|y~|; while a robot is unknown, the last known norm (0 before any)."""

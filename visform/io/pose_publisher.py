@@ -36,11 +36,11 @@ class PosePublisher:
     def __init__(self, spec: str, ids: Sequence[int]):
         kind, opt = parse_link(spec)
         if kind != "udp" or opt["per"] != "frame":
-            raise InputError(f"--publish {spec}: expected udp://HOST:PORT")
+            raise InputError(f"publish {spec}: expected udp://HOST:PORT", "publish")
         try:
             self._addr = socket.getaddrinfo(opt["host"], opt["port"], socket.AF_INET, socket.SOCK_DGRAM)[0][4]
         except socket.gaierror as exc:
-            raise InputError(f"--publish {spec}: cannot resolve {opt['host']!r}: {exc.strerror}") from None
+            raise InputError(f"publish {spec}: cannot resolve {opt['host']!r}: {exc.strerror}", "publish") from None
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.ids = [int(i) for i in ids]
         self.sent = self.errors = 0

@@ -117,17 +117,31 @@ def drive(s: Scenario, loop: ClosedLoop, out: Path, hooks: RunHooks = RunHooks()
                     break
         except KeyboardInterrupt:        # how signals arrive outside the main thread
             interrupted = True
+        except BaseException:
+            loop.close()                 # the parts released; no summary of a failed run
+            raise
         finally:
             if bar is not None:
                 bar.close()
-            extra = loop.close()
-        if hooks.report is not None:
-            extra.update(hooks.report())
-        summary = summarise(s, loop.log, time.perf_counter() - wall0, interrupted, extra)
+        summary = finish(s, loop, out, time.perf_counter() - wall0, interrupted, hooks, figures)
+    return RunResult(summary, out, ended)
+
+
+def finish(s: Scenario, loop: ClosedLoop, out: Path | None, wall: float, interrupted: bool = False,
+           hooks: RunHooks = RunHooks(), figures: bool = True) -> dict:
+    """The end of every run, driven here or stepped from outside (the
+    environments): close the parts, the summary (with ``hooks.report()``),
+    written whole to `out`/summary.json with the figures (`out` None: the
+    summary only)."""
+    extra = loop.close()
+    if hooks.report is not None:
+        extra.update(hooks.report())
+    summary = summarise(s, loop.log, wall, interrupted, extra)
+    if out is not None:
         write_summary(out, summary)
         if figures:
             write_figures(s, loop.log, out, loop.slots)
-    return RunResult(summary, out, ended)
+    return summary
 
 
 def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = None,
