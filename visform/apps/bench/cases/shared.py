@@ -146,7 +146,7 @@ def tracker_sequence(width: int, height: int, n: int, frames: int) -> tuple:
 TOP_STAGES = ("sense", "control", "physics", "log")
 
 
-def timed(owner, attr: str, calls: list[float]) -> None:
+def _timed(owner, attr: str, calls: list[float]) -> None:
     """Time every call of `owner.attr` (a bound method of an object the run was
     built from) by the thread's CPU clock, about 1 us a call."""
     fn = getattr(owner, attr)
@@ -166,20 +166,20 @@ def stage_clock(times: dict[str, list[float]]):
     jacobian in camera runs)."""
     def instrument(parts) -> None:
         clock = {k: times.setdefault(k, []) for k in TOP_STAGES}
-        timed(parts.sensing, "measure", clock["sense"])
-        timed(parts.controller, "voltages", clock["control"])
-        timed(parts.world, "step_to", clock["physics"])
-        timed(parts.log, "write", clock["log"])
-        timed(parts.log, "close", clock["log"])
+        _timed(parts.sensing, "measure", clock["sense"])
+        _timed(parts.controller, "voltages", clock["control"])
+        _timed(parts.world, "step_to", clock["physics"])
+        _timed(parts.log, "write", clock["log"])
+        _timed(parts.log, "close", clock["log"])
         camera = getattr(parts.sensing, "perception", None)
         if camera is not None:
-            timed(camera.tracker, "update", times.setdefault("track", []))
-            timed(camera.filter, "update", times.setdefault("filter", []))
-            timed(parts.sensing.jacobian, "update", times.setdefault("jacobian", []))
+            _timed(camera.tracker, "update", times.setdefault("track", []))
+            _timed(camera.filter, "update", times.setdefault("filter", []))
+            _timed(parts.sensing.jacobian, "update", times.setdefault("jacobian", []))
             source = parts.sensing.source
             while not hasattr(source, "renderer"):       # the chain of frame sources
                 source = source.source
-            timed(source.renderer, "render", times.setdefault("render", []))
+            _timed(source.renderer, "render", times.setdefault("render", []))
     return instrument
 
 
