@@ -104,9 +104,12 @@ def evaluate(folder) -> dict:
     """Track a labelled-frames dataset and score it against its labels."""
     from visform.io.sources import open_dataset
 
-    ds, source, robots = open_dataset(folder)
-    label_uv, label_heading, visible = label_arrays(ds.labels, ds.n_frames, [r.id for r in robots])
-    tracker = make_tracker(robots, source.size, ds.marker, ds.homography)
+    from visform.session.resolver import resolve
+
+    ds, source, _ = open_dataset(folder)
+    rig = resolve(source=source)          # the dataset's robots, marker model and homography (meta.json)
+    label_uv, label_heading, visible = label_arrays(ds.labels, ds.n_frames, rig.ids)
+    tracker = make_tracker(rig.colours, rig.camera.size, rig.marker, rig.camera.homography)
     detected, uv, heading, fps = track_all(tracker, (frame for _, _, frame in source))
     if tracker.image_offset:        # labels give the marks' back-to-front direction
         heading = wrap(heading - tracker.image_offset)
