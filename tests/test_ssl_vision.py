@@ -7,8 +7,15 @@ the address parsing. Sockets on 127.0.0.1 only; every loop is bounded."""
 
 from __future__ import annotations
 
+import csv
+import json
 import math
+import pathlib
+import socket
 import struct
+import subprocess
+import sys
+import threading
 import time
 
 import numpy as np
@@ -212,3 +219,114 @@ def test_multicast_on_loopback():
     finally:
         rx.close()
 
+
+
+VSS_DOTS = pathlib.Path(__file__).parent.parent / "datasets" / "vss-dots"
+
+
+class Listener:
+    """Every datagram to 127.0.0.1:port, read by a thread until `close()`."""
+
+    def __init__(self):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.1)
+        self.port = self.sock.getsockname()[1]
+        self.data: list[bytes] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                self.data.append(self.sock.recv(65536))
+            except TimeoutError:
+                continue
+
+    def close(self) -> list[bytes]:
+        time.sleep(0.3)                     # the last datagrams in flight
+        self._stop.set()
+        self._thread.join()
+        self.sock.close()
+        return self.data
+
+
+def test_track_publishes_every_detection_in_mm(tmp_path):
+    """`visform track datasets/vss-dots --publish ssl://127.0.0.1:PORT`: a packet per frame,
+    every detection of poses.csv in it, x and y within 0.01 mm of poses.csv's world columns
+    (m, 6 decimals: 0.001 mm) * 1000, the orientation within 1e-5 rad of theta (float32), the
+    pixels within 1e-3 px of the raw u, v (4 decimals); the team from the markers file."""
+    meta = json.loads((VSS_DOTS / "meta.json").read_text())
+    markers = tmp_path / "markers.json"
+    robots = [dict(r, team="blue" if r["id"] % 2 == 0 else "yellow") for r in meta["robots"]]
+    markers.write_text(json.dumps({"robots": robots, **({"marker": meta["marker"]} if "marker" in meta else {})}))
+    rx = Listener()
+    try:
+        subprocess.run([sys.executable, "-m", "visform", "track", str(VSS_DOTS), "--out", str(tmp_path / "t"),
+                        "--markers", str(markers), "--publish", f"ssl://127.0.0.1:{rx.port}"],
+                       check=True, capture_output=True, timeout=300)
+    finally:
+        data = rx.close()
+    pb = messages()
+    frames, geometry = {}, []
+    for x in data:
+        pkt = pb.SSL_WrapperPacket()
+        pkt.ParseFromString(x)
+        if pkt.HasField("geometry"):
+            geometry.append(pkt.geometry.field)
+        if pkt.HasField("detection"):
+            d = pkt.detection
+            frames[d.frame_number] = d
+    with (tmp_path / "t" / "poses.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert sorted(frames) == sorted({int(r["frame"]) for r in rows})
+    assert geometry and geometry[0].field_length > 0 and geometry[0].field_width > 0
+    checked = 0
+    for row in rows:
+        d = frames[int(row["frame"])]
+        rid = int(row["robot"])
+        team = d.robots_blue if rid % 2 == 0 else d.robots_yellow
+        got = [r for r in team if r.robot_id == rid]
+        other = d.robots_yellow if rid % 2 == 0 else d.robots_blue
+        assert not [r for r in other if r.robot_id == rid]
+        if row["detected"] != "1":
+            assert got == []
+            continue
+        (r,) = got
+        assert abs(r.x - 1000.0 * float(row["x"])) <= 0.01 and abs(r.y - 1000.0 * float(row["y"])) <= 0.01
+        assert abs(math.remainder(r.orientation - float(row["theta"]), 2 * math.pi)) <= 1e-5
+        assert abs(r.pixel_x - float(row["u"])) <= 1e-3 and abs(r.pixel_y - float(row["v"])) <= 1e-3
+        checked += 1
+    assert checked >= 0.9 * len(rows)
+
+
+def test_publishing_without_a_homography_is_refused_in_one_line(tmp_path):
+    markers = tmp_path / "markers.json"
+    markers.write_text(json.dumps({"robots": json.loads((VSS_DOTS / "meta.json").read_text())["robots"]}))
+    p = subprocess.run([sys.executable, "-m", "visform", "track", str(VSS_DOTS / "frames"), "--out",
+                        str(tmp_path / "t"), "--markers", str(markers), "--publish", "ssl://127.0.0.1:9"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "a homography is needed" in p.stderr, p.stderr
+    assert not (tmp_path / "t" / "poses.csv").exists()
+
+
+def test_teams_from_the_markers_file_and_the_calibration(tmp_path):
+    """The markers file's team beats the calibration's [teams]; the default is yellow; a bad
+    value is one line naming the field."""
+    from visform.session.resolver import resolve
+    from visform.sim import scenario
+
+    s = scenario.load("paper-experiment")
+    cal = tmp_path / "cal.toml"
+    cal.write_text('[teams]\n2 = "blue"\n3 = "blue"\n')
+    markers = tmp_path / "markers.json"
+    markers.write_text(json.dumps({"robots": [{"id": r.id, "front": list(r.front), "back": list(r.back),
+                                               **({"team": "yellow"} if r.id == 3 else {})} for r in s.robots]}))
+    assert resolve(s).teams == ["yellow"] * 3
+    assert resolve(s, calibration=cal).teams == ["yellow", "blue", "blue"]
+    assert resolve(s, calibration=cal, markers=markers).teams == ["yellow", "blue", "yellow"]
+    cal.write_text('[teams]\n2 = "red"\n')
+    with pytest.raises(InputError, match=r"teams\.2: expected \"yellow\" or \"blue\", got 'red'"):
+        resolve(s, calibration=cal)

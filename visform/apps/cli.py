@@ -110,7 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument("--formation", metavar="FILE", help="desired formation (scenario or TOML)")
     track.add_argument("--out", default="track-out", help="output directory (default track-out)")
     track.add_argument("--video", action="store_true", help="write annotated.mp4")
-    track.add_argument("--publish", metavar="udp://HOST:PORT", help="send each frame's poses as one JSON line")
+    track.add_argument("--publish", metavar="udp://HOST:PORT | ssl://HOST:PORT",
+                       help="send each frame's poses: one JSON line (udp://) or an SSL-Vision packet (ssl://)")
     track.add_argument("--explain", action="store_true",
                        help="say why each robot not found was lost: poses.csv's lost column, explain.csv and a "
                             "summary per robot")

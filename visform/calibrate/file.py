@@ -26,6 +26,9 @@ note = "..."                    # optional
 [roi]                           # optional: region of interest, nothing is searched outside it
 polygon = [[40, 20], [1240, 20], [1240, 700], [40, 700]]   # image points, px
 
+[teams]                         # optional: each robot's team in SSL-Vision packets (default yellow)
+2 = "blue"
+
 [robots.1]                      # visform calibrate dynamics: seed eq. (6), SI
 Kv = 0.0119                     # m/(s V)
 Tv = 0.132                      # s
@@ -60,7 +63,7 @@ from visform.common.types import Matrix3
 
 
 _HEADER = "# visform calibration file: written by `visform calibrate`; comments are not kept.\n"
-_RAW_TABLES = ("colours", "markers", "dynamics", "roi")   # validated by their owners
+_RAW_TABLES = ("colours", "markers", "dynamics", "roi", "teams")   # validated by their owners
 
 
 @dataclass(frozen=True)
@@ -86,6 +89,7 @@ class Calibration:
     markers: dict | None = None
     dynamics: dict | None = None
     roi: dict | None = None             # raw: ``polygon = [[u, v], ...]`` px, read by `visform track`
+    teams: dict | None = None           # raw: robot id -> "yellow" | "blue" (SSL-Vision packets)
 
     def motor(self, robot_id: int) -> MotorModel:
         """The motor model of robot `robot_id`; InputError if the file has none."""

@@ -38,6 +38,7 @@ class RobotRig:
     id: int
     colours: "MarkerColours"            # nominal front and back marker colours
     model: MotorModel | None = None     # the controller's motor model (None: a track needs none)
+    team: str = "yellow"                # its team in SSL-Vision packets: "yellow" or "blue"
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,10 @@ class Rig:
     @property
     def ids(self) -> list[int]:
         return [r.id for r in self.robots]
+
+    @property
+    def teams(self) -> list[str]:
+        return [r.team for r in self.robots]
 
     @property
     def colours(self) -> tuple["MarkerColours", ...]:

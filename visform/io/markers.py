@@ -6,7 +6,11 @@ scenario's ``[markers]``)::
 
     {"marker": {"model": "dots", "units": "px", "front_radius": 8, "back_radius": 8,
                 "heading_offset": 90},
-     "robots": [{"id": 1, "front": [40, 200, 220], "back": [170, 220, 30]}, ...]}
+     "robots": [{"id": 1, "front": [40, 200, 220], "back": [170, 220, 30], "team": "blue"}, ...]}
+
+A robot's optional ``team`` (``"yellow"`` or ``"blue"``, default yellow) is
+its team in SSL-Vision packets (visform.io.ssl_vision); a calibration file's
+``[teams]`` table (``2 = "blue"``, keys the robots' ids) gives the same.
 
 Sizes in ``"px"`` tell the tracker how large the marks are before it has seen
 any; in ``"m"`` they do so when a homography is known (a calibration file's
@@ -28,10 +32,15 @@ from visform.common.tables import Table, check_vector, load_json
 from visform.vision.colours import MarkerColours, robots_from_json
 
 
+TEAMS = ("yellow", "blue")     # SSL-Vision's two teams
+DEFAULT_TEAM = "yellow"
+
+
 @dataclass(frozen=True)
 class Markers:
     robots: tuple[MarkerColours, ...]
     model: MarkerGeometry | None      # None: not given (the tracker's default, bars)
+    teams: dict[int, str]             # robot id -> team, for the robots whose entry names one
 
 
 def read_markers(path: str | Path) -> Markers:
@@ -40,7 +49,30 @@ def read_markers(path: str | Path) -> Markers:
     if not isinstance(data, dict) or "robots" not in data:
         raise InputError(f"{path}: robots: missing (expected {{\"robots\": [{{\"id\", \"front\", \"back\"}}, ...]}})")
     model = MarkerGeometry.from_table(Table(data["marker"], f"{path}: marker")) if "marker" in data else None
-    return Markers(robots_from_json(data["robots"], f"{path}: robots"), model)
+    robots = robots_from_json(data["robots"], f"{path}: robots")
+    teams = {r["id"]: check_team(r["team"], f"{path}: robots[{i}].team")
+             for i, r in enumerate(data["robots"]) if "team" in r}
+    return Markers(robots, model, teams)
+
+
+def check_team(value: Any, where: str) -> str:
+    """One of TEAMS, else InputError naming `where` and the value."""
+    if value not in TEAMS:
+        raise InputError(f"{where}: expected \"yellow\" or \"blue\", got {value!r}")
+    return value
+
+
+def calibration_teams(cal) -> dict[int, str]:
+    """Robot id -> team of a calibration file's ``[teams]`` (empty without one)."""
+    if cal is None or cal.teams is None:
+        return {}
+    teams = {}
+    for key, value in cal.teams.items():
+        where = f"{cal.path}: teams.{key}"
+        if not str(key).isdigit() or int(key) < 1:
+            raise InputError(f"{where}: keys are robot ids (positive integers: 1 = \"yellow\", 2 = \"blue\")")
+        teams[int(key)] = check_team(value, where)
+    return teams
 
 
 def load_markers(path: str | Path) -> tuple[MarkerColours, ...]:

@@ -40,8 +40,6 @@ import numpy as np
 from visform.common.errors import InputError
 from visform.common.types import Matrix3, Points
 
-TEAMS = ("yellow", "blue")
-DEFAULT_TEAM = "yellow"
 GEOMETRY_EVERY_S = 1.0    # a geometry packet this often, as SSL-Vision sends its own
 MAX_ROBOTS = 64           # robots of one team in one packet: beyond, the packet is dropped
 MAX_DATAGRAM = 65536
@@ -123,7 +121,7 @@ def field_size_mm(H: Matrix3, lens, size: tuple[int, int], roi: Points | None) -
 
 class SslPublisher:
     """Sends SSL-Vision wrapper packets to `spec` (ssl://HOST:PORT) for robots
-    `ids` of `teams` (one of TEAMS per robot), seen by camera `camera_id`;
+    `ids` of `teams` ("yellow" or "blue" per robot), seen by camera `camera_id`;
     `field` (length, width) mm goes out in the geometry packet once a second."""
 
     def __init__(self, spec: str, ids: Sequence[int], teams: Sequence[str], field: tuple[int, int],
@@ -217,7 +215,7 @@ DROP_REASONS = ("undecodable", "no_detection", "stale", "too_many", "not_finite"
 
 class SslReceiver:
     """Listens on `spec` (ssl://HOST:PORT) for the robots `ids` of `teams`
-    (one of TEAMS per robot), in a daemon thread. `max_speed` (m/s): a robot
+    ("yellow" or "blue" per robot), in a daemon thread. `max_speed` (m/s): a robot
     further from its last accepted position than ``max_speed * (dt +
     slack_s) + slack_m`` is a jump (dropped). ``dropped`` counts the packets
     and detections dropped, by reason (DROP_REASONS); ``packets`` those

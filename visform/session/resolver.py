@@ -24,7 +24,8 @@ from visform.common.rig import CameraRig, Rig, RobotRig
 from visform.common.specs import MotorModel
 from visform.common.tables import load_csv_rows
 from visform.common.types import Matrix3, Points, Vector
-from visform.io.markers import calibration_marker, calibration_roi, read_markers, read_roi
+from visform.io.markers import (DEFAULT_TEAM, calibration_marker, calibration_roi, calibration_teams,
+                                read_markers, read_roi)
 
 if TYPE_CHECKING:
     from visform.calibrate.file import Calibration
@@ -75,9 +76,11 @@ def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Ca
         marker = calibration_marker(cal) or marker
         classes = classes_from_calibration(cal)
         models.update(cal.robots)
+    teams = calibration_teams(cal)
     if markers is not None:
         m = read_markers(markers)
         colours, marker = m.robots, m.model or marker
+        teams.update(m.teams)
     if colours is None:
         colours = tuple(robots) if robots is not None else None
     if colours is None:
@@ -85,7 +88,7 @@ def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Ca
                          "markers")
     polygon = read_roi_file(roi, size) if roi is not None else calibration_roi(cal, size)
     camera = CameraRig(tuple(size), fps, H, lens, polygon, latency)
-    rigged = tuple(RobotRig(c.id, c, models.get(c.id)) for c in colours)
+    rigged = tuple(RobotRig(c.id, c, models.get(c.id), teams.get(c.id, DEFAULT_TEAM)) for c in colours)
     jv = jphi = None
     if scenario is not None:
         jv, jphi = jacobian_priors(scenario, camera.homography)

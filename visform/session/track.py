@@ -161,6 +161,42 @@ def _write_figures(out: Path, form, slots, t: NDArray, poses: NDArray, errors: N
     errors_figure(out / "errors.png", t, errors, form.units, f"{name}: formation error")
 
 
+class PoseStream:
+    """Each tracked frame's poses out to `spec`: ``udp://HOST:PORT``, one JSON
+    line (visform.io.pose_publisher), or ``ssl://HOST:PORT``, an SSL-Vision
+    packet (visform.io.ssl_vision: the measured floor poses in mm, the raw
+    pixels, the robots' teams from `rig`; the field is the region of
+    interest's extent on the floor). SSL packets need a homography."""
+
+    def __init__(self, spec: str, rig: Rig):
+        cam = rig.camera
+        self.ssl = spec.startswith("ssl:")
+        if self.ssl:
+            from visform.io.ssl_vision import SslPublisher, field_size_mm
+
+            if cam.homography is None:
+                raise InputError(f"publish {spec}: SSL-Vision packets carry floor positions in mm: a homography "
+                                 "is needed (a calibration file's [camera] homography, or a dataset's)", "publish")
+            self.out = SslPublisher(spec, rig.ids, rig.teams, field_size_mm(cam.homography, cam.lens, cam.size,
+                                                                             cam.roi))
+            self._t0 = time.time()          # the protocol's clock (Unix s) at the source's t = 0
+        else:
+            from visform.io.pose_publisher import PosePublisher
+
+            self.out = PosePublisher(spec, rig.ids)
+
+    def send(self, frame: int, t: float, est) -> None:
+        """Frame `frame` at source time `t` (s): its estimate (visform.sim.perception.Estimate)."""
+        det, f = est.detections, est.filtered
+        if self.ssl:
+            self.out.send(frame, self._t0 + t, det.detected, det.uv, est.world[:, :3])
+        else:
+            self.out.send(frame, t, det.detected, est.measured, np.column_stack([f.pose, f.rates]), est.world)
+
+    def close(self) -> None:
+        self.out.close()
+
+
 @dataclass(frozen=True)
 class TrackResult:
     """What a track did: frames tracked, robot detections over them, the
@@ -190,7 +226,7 @@ def track(source: "Source", rig: Rig, out: str | Path | None = None, *, formatio
     (None: nothing is written, the result only); `formation`: a formation
     file's desired formation (its errors and figures); `video`: annotated.mp4;
     `explain_lost`: why each robot was lost; `publish`: a pose stream's
-    address (visform.io.pose_publisher); `progress` None: a bar when stderr
+    address (:class:`PoseStream`); `progress` None: a bar when stderr
     is a terminal. A source failing mid-way raises InputError after the
     frames before it are written; Ctrl-C ends the track (``interrupted``)."""
     from visform.formation.error_model import formation_error
@@ -208,6 +244,7 @@ def track(source: "Source", rig: Rig, out: str | Path | None = None, *, formatio
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
+    publisher = PoseStream(publish, rig) if publish else None      # before any output: a refusal writes nothing
     dt = 1.0 / source.fps
     perception = Perception.of_rig(rig, dt, EstimationSpec(), world=True)
     writer = PosesWriter(out / "poses.csv", ids, world=H is not None, lost=explain_lost) if out else None
@@ -215,11 +252,6 @@ def track(source: "Source", rig: Rig, out: str | Path | None = None, *, formatio
     errors = ErrorsWriter(out / "errors.csv", len(ids)) if formation is not None else None
     slots = formation.assignment() if formation is not None else None
     annotated = open_writer(out / "annotated.mp4", source.fps, source.size) if video else None
-    publisher = None
-    if publish:
-        from visform.io.pose_publisher import PosePublisher
-
-        publisher = PosePublisher(publish, ids)
     times, plane, errs = [], [], []
     frames = seen = 0
     fault: InputError | None = None
@@ -243,7 +275,7 @@ def track(source: "Source", rig: Rig, out: str | Path | None = None, *, formatio
             if writer is not None:
                 writer.write(k, t, det, f.pose, f.rates, est.world, est.measured, lost)
             if publisher is not None:
-                publisher.send(k, t, det.detected, est.measured, np.column_stack([f.pose, f.rates]), est.world)
+                publisher.send(k, t, est)
             drawn = (None, None)
             if formation is not None:
                 pose = f.pose if formation.units == "px" else est.world[:, 3:]
