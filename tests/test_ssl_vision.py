@@ -12,7 +12,6 @@ import json
 import math
 import pathlib
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -20,42 +19,12 @@ import time
 
 import numpy as np
 import pytest
-
-pytest.importorskip("google.protobuf")
+from ssl_wire import f32, f64, sub, u32
 
 from visform.common.errors import InputError
 from visform.io.ssl_vision import DROP_REASONS, SslPublisher, SslReceiver, messages, parse_ssl
 
-VARINT, FIXED64, LEN, FIXED32 = 0, 1, 2, 5
-
-
-def varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        b, n = n & 0x7F, n >> 7
-        out.append(b | (0x80 if n else 0))
-        if not n:
-            return bytes(out)
-
-
-def tag(field: int, wire: int) -> bytes:
-    return varint(field << 3 | wire)
-
-
-def f32(field: int, x: float) -> bytes:
-    return tag(field, FIXED32) + struct.pack("<f", x)
-
-
-def f64(field: int, x: float) -> bytes:
-    return tag(field, FIXED64) + struct.pack("<d", x)
-
-
-def u32(field: int, n: int) -> bytes:
-    return tag(field, VARINT) + varint(n)
-
-
-def sub(field: int, body: bytes) -> bytes:
-    return tag(field, LEN) + varint(len(body)) + body
+pytest.importorskip("google.protobuf")
 
 
 # two robots of each team: (id, x mm, y mm, orientation rad, pixel_x, pixel_y, confidence); values
@@ -168,7 +137,7 @@ def test_receiver_checks_and_merges():
         assert rx.dropped["jump"] == 1
         moved = (0, 1260.5, -300.25, 1.25, 1.0, 1.0, 1.0)                      # 1 cm: accepted, camera 2
         assert rx.take(wrapper(1, [moved], camera=2), now + 0.06)
-        z, seen = rx.poses(since=now - 1.0)
+        z, seen, _ = rx.poses(since=now - 1.0)
         assert seen.tolist() == [True, True]
         np.testing.assert_allclose(z[0], [1.2605, -0.30025, 1.25], atol=1e-6)
         np.testing.assert_allclose(z[1], [-0.012125, 0.45, -3.0], atol=1e-6)
@@ -187,7 +156,7 @@ def test_publisher_to_receiver_over_udp():
         pub.send(1, pub.unix_time(time.monotonic()), np.array([True]), np.array([[10.0, 20.0]]),
                  np.array([[0.25, -0.125, 0.5]]))
         assert rx.wait(0, timeout=2.0) == 1
-        z, seen = rx.poses(since=-math.inf)
+        z, seen, _ = rx.poses(since=-math.inf)
         assert seen.tolist() == [True]
         np.testing.assert_allclose(z[0], [0.25, -0.125, 0.5], atol=1e-6)
         assert rx.field == (1000, 800) and rx.geometry == 1
@@ -330,3 +299,31 @@ def test_teams_from_the_markers_file_and_the_calibration(tmp_path):
     cal.write_text('[teams]\n2 = "red"\n')
     with pytest.raises(InputError, match=r"teams\.2: expected \"yellow\" or \"blue\", got 'red'"):
         resolve(s, calibration=cal)
+
+
+def test_sensing_turns_packets_into_world_speeds():
+    """A robot driving straight at 0.1 m/s along 0.5 rad, one packet per 0.02 s step (mm on the
+    wire): the filters' speed along the heading converges to 0.1 m/s and the turn rate to 0
+    (a g-h filter follows a constant velocity exactly once settled; 1e-6 after 200 steps)."""
+    from visform.estimation.spec import EstimationSpec
+    from visform.sim.ssl_sensing import SslSensing
+
+    rx = SslReceiver("ssl://127.0.0.1:0", [7], ["blue"], max_speed=1.0)
+    pub = SslPublisher("ssl://127.0.0.1:9", [7], ["blue"], (1000, 1000))
+    try:
+        sensing = SslSensing(rx, EstimationSpec(), 0.02)
+        wall0 = time.monotonic()
+        for k in range(200):
+            d = 0.1 * 0.02 * k
+            pose = np.array([[0.1 + d * math.cos(0.5), -0.2 + d * math.sin(0.5), 0.5]])
+            assert rx.take(pub.packet(k + 1, 1.0 + 0.02 * k, np.array([True]), np.zeros((1, 2)), pose),
+                           wall0 + 0.02 * k)
+            m = sensing.measure(0.02 * k)
+        assert not m.coasting[0] and not m.stale[0]
+        np.testing.assert_allclose(m.pose[0], pose[0], atol=1e-6)
+        assert abs(m.speed[0] - 0.1) < 1e-6 and abs(m.turn_rate[0]) < 1e-6
+        m = sensing.measure(4.0)                     # no packet: the step coasts (after 1.5 periods)
+        assert m.coasting[0] and sensing.coasted == 1
+    finally:
+        pub.close()
+        sensing.close()

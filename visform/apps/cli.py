@@ -196,10 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
     mk.set_defaults(handler="visform.apps.dataset_make:make_command")
 
     live = sub.add_parser("live", help="the closed loop on a real rig, in real time")
-    live.add_argument("source", help="cam:N, a stream URL (http://.../stream.mjpg, rtsp://...), or a video file")
+    live.add_argument("source", help="cam:N, a stream URL (http://.../stream.mjpg, rtsp://...), a video file, "
+                                     "or ssl://HOST:PORT (SSL-Vision packets; a world-plane --scenario)")
     live.add_argument("--scenario", default="paper-experiment",
                       help="the robots, gains, models and formation (default paper-experiment)")
-    live.add_argument("--formation", metavar="FILE", help="desired formation in px (overrides the scenario's)")
+    live.add_argument("--formation", metavar="FILE",
+                      help="desired formation in px (m with ssl://) (overrides the scenario's)")
     live.add_argument("--calibration", metavar="FILE", help="calibration TOML file (homography, colours, models)")
     dest = live.add_mutually_exclusive_group()
     dest.add_argument("--link", metavar="URL", help="the robots: udp://HOST:PORT[?per=robot] or serial://DEVICE?baud=N")

@@ -27,6 +27,7 @@ import time
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -82,18 +83,20 @@ def startup_check(cam: LiveCamera, perception, link: RobotLink, ids, timeout: fl
 
 
 class Timing:
-    """The log's timing columns for the step just taken: when its frame was
-    read (monotonic s; empty for a coasted step), the latency from that frame
-    to its commands going out (ms), and when they went out."""
+    """The log's timing columns for the step just taken: when its frame (or
+    packet) was read (monotonic s; empty for a coasted step), the latency from
+    then to its commands going out (ms), and when they went out. `last()`
+    gives the arrival the sensing took last (an object with ``wall``, a new
+    one per arrival; None before any): the camera's or the packets'."""
 
-    def __init__(self, cam: LiveCamera, link: RobotLink):
-        self.cam, self.link = cam, link
+    def __init__(self, last: Callable[[], object], link: RobotLink):
+        self.last, self.link = last, link
         self._last = None
         self.latencies: list[float] = []
         self.coasted = 0
 
     def __call__(self) -> tuple[float, float, float]:
-        a, sent = self.cam.last, self.link.last_send
+        a, sent = self.last(), self.link.last_send
         if a is None or a is self._last:
             self.coasted += 1
             return math.nan, math.nan, sent
@@ -153,7 +156,7 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
     safety = (SafetyFilter(s, rig.camera.homography, start_known=False) if s.safety.enabled else None)
     parts = Parts(None, sensing, SeedController.from_scenario(s, reference_filter=safety), robots,
                   VoltageGuard(s.controller.u_max), log, {}, slots, safety)
-    timing = Timing(cam, robots)
+    timing = Timing(lambda: cam.last, robots)
     t0 = time.monotonic()
 
     def shown(record) -> None:
@@ -188,13 +191,14 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
 
 
 def with_formation(s: Scenario, path: str) -> Scenario:
-    """Scenario `s` with the desired formation of a formation file (px)."""
+    """Scenario `s` with the desired formation of a formation file (px; m for a world-plane `s`)."""
     from visform.apps.formation_file import read_formation
 
     f = read_formation(path).for_robots([r.id for r in s.robots])
-    if f.units != "px":
-        raise InputError(f"{f.source}: units = {f.units!r}: the live loop controls in the image, "
-                         "give the formation in px")
+    if f.units != s.units:
+        where = "in the image" if s.plane == "image" else "on the floor"
+        raise InputError(f"{f.source}: units = {f.units!r}: the live loop controls {where}, "
+                         f"give the formation in {s.units}")
     if f.t0 == 0.0:         # the file's whole plan (a scenario's: its shapes, switches, assignment)
         return replace(s, formation=f.plan)
     return replace(s, formation=FormationPlan.from_desired(f.desired - f.velocity * f.t0, f.velocity))
@@ -202,8 +206,13 @@ def with_formation(s: Scenario, path: str) -> Scenario:
 
 def live_command(args) -> int:
     s = scenario_mod.load(args.scenario).with_overrides(args.duration)
-    if s.plane != "image":
-        raise InputError(f"{args.scenario}: the live loop needs an image-plane scenario (plane = \"image\")")
+    ssl = args.source.startswith("ssl:")
+    if ssl and s.plane != "world":
+        raise InputError(f"{args.scenario}: live {args.source}: SSL-Vision packets give floor positions: "
+                         "the scenario must be world-plane (plane = \"world\", formation in m)")
+    if not ssl and s.plane != "image":
+        raise InputError(f"{args.scenario}: the live loop needs an image-plane scenario (plane = \"image\"; "
+                         "a world-plane one with an ssl:// source)")
     if s.faults.faults:
         raise InputError(f"{args.scenario}: faults: a live run injects no faults (remove the [faults] table)")
     if args.formation:
@@ -214,18 +223,26 @@ def live_command(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"live-{s.name}-{datetime.now():%Y%m%d-%H%M%S}"
     check_writable(out)
     say = (lambda line: sys.stderr.write(line + "\n")) if args.dry_run else (lambda line: print(line, flush=True))
-    result = run_live(s, args.source, link, out, calibration=args.calibration, video=not args.no_video,
-                      view_port=args.view, announce=say)
+    if ssl:
+        if args.view is not None:
+            raise InputError(f"--view: live {args.source} has no frames to show (the vision is another program's)")
+        from visform.apps.live_ssl import run_live_ssl
+
+        result = run_live_ssl(s, args.source, link, out, calibration=args.calibration)
+    else:
+        result = run_live(s, args.source, link, out, calibration=args.calibration, video=not args.no_video,
+                          view_port=args.view, announce=say)
     sm, ended = result.summary, result.ended
     lat = sm["live"]["latency_ms"]
+    lost = (f"{sum(sm['ssl']['dropped'].values())} packets or detections dropped" if ssl
+            else f"{sm['live']['frames_skipped']} frames skipped")
     say(f"{s.name} live: {sm['steps']} steps in {sm['wall_time_s']:.1f} s; {error_summary(sm)}; latency median "
-        + ("-" if lat is None else f"{lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms")
-        + f"; {sm['live']['frames_skipped']} frames skipped")
+        + ("-" if lat is None else f"{lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms") + f"; {lost}")
     say(f"outputs in {out}/")
     if sm["interrupted"]:
         sys.stderr.write("visform: interrupted; robots stopped; outputs hold every completed step\n")
         return 130
-    if ended and not Path(args.source).is_file():       # a replayed file may end
+    if ended and (ssl or not Path(args.source).is_file()):       # a replayed file may end
         sys.stderr.write(f"visform: error: {ended}; outputs hold every completed step\n")
         return 2
     return 0

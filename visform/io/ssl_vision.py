@@ -269,8 +269,10 @@ class SslReceiver:
         """Check and merge one datagram that arrived at `wall`; whether it was accepted."""
         pkt = self.pb.SSL_WrapperPacket()
         try:
-            pkt.ParseFromString(data)       # proto2: a missing required field fails too
+            pkt.ParseFromString(data)
         except Exception:                   # DecodeError, or anything a hostile datagram triggers
+            return self._drop("undecodable")
+        if not pkt.IsInitialized():         # a required field missing (or sent with another wire type)
             return self._drop("undecodable")
         if pkt.HasField("geometry"):
             self.geometry += 1
@@ -330,16 +332,17 @@ class SslReceiver:
             self._cond.wait_for(lambda: self.seq > seq, max(0.0, timeout))
             return self.seq
 
-    def poses(self, since: float) -> tuple[np.ndarray, np.ndarray]:
+    def poses(self, since: float) -> tuple[np.ndarray, np.ndarray, float]:
         """(n, 3) world poses [x, y, theta] (m, rad) of the robots detected in
-        a packet that arrived after `since` (monotonic s), and the (n,) mask."""
+        a packet that arrived after `since` (monotonic s), the (n,) mask, and
+        when the newest accepted packet arrived (the next call's `since`)."""
         z = np.full((self.n, 3), np.nan)
         with self._cond:
-            robots = list(self._robots)
+            robots, newest = list(self._robots), self.last_wall
         for k, r in enumerate(robots):
             if r is not None and r.wall > since:
                 z[k] = (r.x, r.y, r.theta)
-        return z, np.isfinite(z[:, 0])
+        return z, np.isfinite(z[:, 0]), newest
 
     def silent_for(self, now: float | None = None) -> float:
         """Seconds since the newest accepted packet (inf before the first)."""

@@ -231,7 +231,8 @@ def write_figures(s: Scenario, log: RunLog, out: Path, slots: SlotAssignment | N
         return
     from visform.report.figures import errors_figure, trajectories_figure  # matplotlib: only now
     image = s.plane == "image"
-    poses = arr["measured"] if image else arr["truth"]
+    truth = np.isfinite(arr["truth"]).any()        # a live run has none: what it measured
+    poses = arr["measured"] if image or not truth else arr["truth"]
     slots = SlotAssignment(s.formation) if slots is None else slots
     links = ([(r["t"], slots.at(r["t"])[0]) for r in slots.records]
              if s.formation.assignment == "optimal" else None)

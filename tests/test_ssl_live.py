@@ -1,0 +1,146 @@
+"""`visform live ssl://...`: the closed loop driven by another program's
+SSL-Vision packets. A sender in the test (127.0.0.1 only, bounded by the
+live process's --duration) plays the vision; live runs with --dry-run."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from ssl_wire import f32, f64, sub, u32
+
+from visform.io.ssl_vision import SslPublisher
+from visform.sim import scenario
+
+pytest.importorskip("google.protobuf")
+
+SCENARIO = "paper-sim1"          # world plane, 50 Hz control
+
+
+def free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def malformed(rng: np.random.Generator, valid: bytes, frame: int) -> tuple[str, bytes]:
+    """One of four kinds of bad packet, each dropped by the receiver for one reason."""
+    kind = ("truncated", "wrong_type", "huge", "nan")[frame % 4]
+    if kind == "truncated":                          # cut inside the one top-level field
+        return kind, valid[:int(rng.integers(1, len(valid)))]
+    robot = f32(1, 1.0) + u32(2, 1) + f32(3, 10.0) + f32(4, 20.0) + f32(5, 0.0) + f32(6, 1.0) + f32(7, 1.0)
+    head = f64(2, 1.0) + f64(3, 1.0) + u32(4, 0)
+    if kind == "wrong_type":                         # frame_number as a fixed32 float, x as a varint
+        bad = f32(1, 1.0) + u32(2, 1) + u32(3, 10) + f32(4, 20.0) + f32(6, 1.0) + f32(7, 1.0)
+        body = [f32(1, float(frame)) + head + sub(6, robot), u32(1, frame) + head + sub(6, bad)][frame % 8 // 4]
+        return kind, sub(1, body)
+    if kind == "huge":                               # 1500 robots in one team: past any sane field
+        return kind, sub(1, u32(1, 10 ** 6 + frame) + head + sub(6, robot) * 1500)
+    nan = f32(1, 1.0) + u32(2, 2) + f32(3, float("nan")) + f32(4, 0.0) + f32(5, 0.0) + f32(6, 1.0) + f32(7, 1.0)
+    return kind, sub(1, u32(1, 10 ** 6 + frame) + head + sub(6, robot) + sub(6, nan))
+
+
+class Vision:
+    """Sends the scenario's robots where they start, as SSL-Vision would see
+    them (yellow, mm), every `dt` s, and `bad` malformed packets spread over
+    `spread` s from when the file `started` appears (live's log: it listens);
+    stops when `stop` is set (bounded: 120 s)."""
+
+    def __init__(self, port: int, s, dt: float, bad: int = 0, started=None, spread: float = 2.0):
+        self.pub = SslPublisher(f"ssl://127.0.0.1:{port}", [r.id for r in s.robots], ["yellow"] * s.n, (1600, 1200))
+        self.poses = np.array([r.pose for r in s.robots])
+        self.dt, self.bad, self.started, self.spread = dt, bad, started, spread
+        self.kinds: dict[str, int] = {}
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        rng = np.random.default_rng(30)
+        t0 = time.monotonic()
+        frame = sent_bad = 0
+        t_bad = None
+        while not self.stop.is_set() and time.monotonic() - t0 < 120.0:
+            frame += 1
+            now = time.monotonic()
+            self.pub.send(frame, self.pub.unix_time(now), np.ones(len(self.poses), bool),
+                          np.zeros((len(self.poses), 2)), self.poses)
+            if t_bad is None and self.bad and self.started.exists():
+                t_bad = now
+            due = 0 if t_bad is None else min(self.bad, int(self.bad * (now - t_bad) / self.spread))
+            valid = self.pub.packet(frame, 1.0, np.ones(len(self.poses), bool), np.zeros((len(self.poses), 2)),
+                                    self.poses)
+            while sent_bad < due:
+                kind, data = malformed(rng, valid, sent_bad)
+                self.pub._send(data)
+                self.kinds[kind] = self.kinds.get(kind, 0) + 1
+                sent_bad += 1
+            time.sleep(max(0.0, t0 + frame * self.dt - time.monotonic()))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+        self.pub.close()
+
+
+def live(out, source: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "visform", "live", source, "--scenario", SCENARIO,
+                           "--out", str(out), *args], capture_output=True, text=True, timeout=120)
+
+
+def test_600_malformed_packets_are_dropped_and_counted_while_live_runs(tmp_path):
+    s = scenario.load(SCENARIO)
+    port = free_udp_port()
+    vision = Vision(port, s, s.timing.control_dt, bad=600, started=tmp_path / "log.csv", spread=2.0)
+    try:
+        p = live(tmp_path, f"ssl://127.0.0.1:{port}", "--dry-run", "--duration", "5")
+    finally:
+        vision.close()
+    assert p.returncode == 0, p.stderr
+    sm = json.loads((tmp_path / "summary.json").read_text())
+    dropped = sm["ssl"]["dropped"]
+    assert vision.kinds == {"truncated": 150, "wrong_type": 150, "huge": 150, "nan": 150}
+    # each malformed packet dropped once, for its own reason; nothing valid dropped
+    assert dropped == {"undecodable": 300, "no_detection": 0, "stale": 0, "too_many": 150, "not_finite": 150,
+                       "jump": 0, "no_orientation": 0}, dropped
+    assert sm["steps"] == 250 and not sm["interrupted"] and sm["live"]["ended"] is None
+    assert sm["live"]["packets_received"] >= 200         # the valid ones went on being taken (50 Hz, 5 s)
+    assert sm["coasting_frames"] and max(sm["stopped_frames"]) == 0
+
+
+def test_no_packet_for_half_a_second_stops_every_robot(tmp_path):
+    s = scenario.load(SCENARIO)
+    port = free_udp_port()
+    vision = Vision(port, s, s.timing.control_dt)
+
+    def silence() -> None:        # the vision goes silent 1 s into the run (bounded wait for its start)
+        end = time.monotonic() + 60.0
+        while not (tmp_path / "log.csv").exists() and time.monotonic() < end:
+            time.sleep(0.02)
+        time.sleep(1.0)
+        vision.stop.set()
+
+    threading.Thread(target=silence, daemon=True).start()
+    try:
+        p = live(tmp_path, f"ssl://127.0.0.1:{port}", "--dry-run", "--duration", "10")
+    finally:
+        vision.close()
+    assert p.returncode == 2 and "no packet for 0.5 s; every robot stopped" in p.stderr, p.stderr
+    stops = [line for line in p.stdout.splitlines() if " STOP " in line]
+    assert len(stops) == 3 and all(":+0.000,+0.000" in line for line in stops)
+    sm = json.loads((tmp_path / "summary.json").read_text())
+    assert sm["steps"] < 200 and "no packet" in sm["live"]["ended"]
+
+
+def test_an_image_plane_scenario_is_refused_for_ssl(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "visform", "live", "ssl://127.0.0.1:9", "--scenario",
+                        "paper-experiment", "--dry-run", "--out", str(tmp_path)], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 2 and "must be world-plane" in p.stderr and p.stderr.count("\n") == 1, p.stderr

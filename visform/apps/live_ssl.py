@@ -1,0 +1,114 @@
+"""`visform live ssl://HOST:PORT --scenario S --link ...`: the closed loop on
+a real rig with another program's vision (SSL-Vision, or `visform track
+--publish ssl://...`): its detection packets (visform.io.ssl_vision) ->
+SslSensing (the pose filters, on the world plane, m) -> the seed's
+controller -> the voltage guard -> the robots over the wire protocol.
+
+The same safety as the camera's live loop (visform.apps.live): nothing moves
+until every robot has been seen; a robot unseen for longer than
+``estimation.max_coast`` gets 0 V; voltages are clipped at ``controller.u_max``;
+no accepted packet for NO_FRAME_S stops every robot and ends the run; at every
+end the robots get zero voltages with the STOP flag three times. Robots are
+found in the packets by id and team (``robots_yellow`` or ``robots_blue``:
+the calibration's ``[teams]``, default yellow); x, y arrive in mm.
+
+Outputs as `visform live` (log.csv with the timing columns: ``t_capture`` is
+when the packet arrived; summary.json's ``live`` table, with the packets
+dropped by reason in ``ssl``).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from visform.common.errors import InputError
+from visform.formation.plan import SlotAssignment
+from visform.io.robot_link import RobotLink
+from visform.io.runlog import TIMING_COLUMNS, RunLog
+from visform.io.ssl_vision import SslReceiver
+from visform.session.driver import RunHooks, RunResult, check_steps, drive
+from visform.session.resolver import resolve
+from visform.sim.controller import SeedController
+from visform.sim.loop import ClosedLoop, Parts
+from visform.sim.safety import SafetyFilter, VoltageGuard
+from visform.sim.scenario import Scenario
+from visform.sim.ssl_sensing import SslSensing
+
+NO_PACKET_S = 0.5         # no accepted packet for this long: every robot stopped, the run ends
+STARTUP_S = 5.0           # every robot must be seen within this long after listening starts
+
+
+def max_speed(s: Scenario) -> float:
+    """The fastest any robot of `s` can drive (m/s): both motors at u_max,
+    seed eq. (6)'s steady state Kv (uR + uL); the receiver's jump gate."""
+    return 2.0 * s.controller.u_max * max(r.model.Kv for r in s.robots)
+
+
+def startup_check(sensing: SslSensing, link: RobotLink, ids, source: str, timeout: float = STARTUP_S) -> int:
+    """Packets through the filters until one step has every robot (zero
+    voltages are sent meanwhile); InputError naming the robots not seen
+    within `timeout` s. Returns the packets it took."""
+    end = time.monotonic() + timeout
+    seen = np.zeros(len(ids), bool)
+    zero = np.zeros((len(ids), 2))
+    while time.monotonic() < end:
+        m = sensing.measure(0.0)
+        link.send(zero)
+        seen = ~m.coasting
+        if seen.all():
+            return sensing.rx.packets
+    dropped = {k: v for k, v in sensing.rx.dropped.items() if v}
+    missing = ", ".join(str(i) for i, s in zip(ids, seen) if not s)
+    raise InputError(f"{source}: robot(s) {missing} not seen in {sensing.rx.packets} packets within {timeout:g} s"
+                     + (f" (dropped: {dropped})" if dropped else "")
+                     + " (check the sender's address, the robots' ids and teams (--calibration [teams])); "
+                       "nothing moved")
+
+
+def run_live_ssl(s: Scenario, source: str, link: str, out: Path, *, calibration=None) -> RunResult:
+    """Run world-plane scenario `s`'s controller on the rig: detections from
+    `source` (ssl://HOST:PORT), commands to `link`, for s.timing.duration s.
+    The result's ``ended`` says why the run ended early (None: it ran its course)."""
+    from visform.apps.live import Timing
+
+    check_steps(s)
+    if s.plane != "world":
+        raise InputError(f"{s.name}: live {source}: SSL-Vision gives floor positions: the scenario must be "
+                         "world-plane (plane = \"world\", formation in m)")
+    rig = resolve(s, calibration=calibration)
+    s = rig.believed(s)
+    ids = rig.ids
+    rx = SslReceiver(source, ids, rig.teams, max_speed(s))
+    robots = None
+    try:
+        sensing = SslSensing(rx, s.estimation, s.timing.control_dt)
+        robots = RobotLink(link, ids)
+        startup_packets = startup_check(sensing, robots, ids, source)
+    except BaseException:
+        if robots is not None:
+            robots.close()
+        rx.close()
+        raise
+    slots = SlotAssignment(s.formation)
+    log = RunLog(out / "log.csv", s.n, TIMING_COLUMNS)
+    safety = SafetyFilter(s, None, start_known=False) if s.safety.enabled else None
+    parts = Parts(None, sensing, SeedController.from_scenario(s, reference_filter=safety), robots,
+                  VoltageGuard(s.controller.u_max), log, {}, slots, safety)
+    timing = Timing(lambda: sensing.last, robots)
+    t0 = time.monotonic()
+    ended: list[str | None] = [None]
+
+    def end_reason() -> str | None:
+        if rx.silent_for() > NO_PACKET_S:
+            ended[0] = f"{source}: no packet for {NO_PACKET_S:g} s; every robot stopped"
+        return ended[0]
+
+    def report() -> dict:
+        return {"live": {"source": source, "link": link, "t0_monotonic": t0, "startup_packets": startup_packets,
+                         "packets_received": rx.packets, **timing.report(), "ended": ended[0]}}
+
+    return drive(s, ClosedLoop(s, parts, log_extra=timing), out, RunHooks(end_reason=end_reason, report=report),
+                 progress=False)

@@ -1,0 +1,81 @@
+"""World-plane sensing from another program's vision: SSL-Vision packets
+(visform.io.ssl_vision) -> the pose filters -> speed and turn rate.
+
+The loop is paced by the packets as a live camera paces it by its frames: a
+step waits for the next accepted packet until half a period after it was due,
+else the filters coast over the step. Poses arrive in mm and leave in m;
+robots not in a packet since the last step are coasted, and after
+``estimation.max_coast`` s unseen they are stale (the voltage guard gives them
+0 V). The receiver drops and counts what it cannot trust (undecodable, stale
+frame numbers, NaN, jumps) before the filters see it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from visform.common.types import Voltages
+from visform.estimation.spec import EstimationSpec
+from visform.io.ssl_vision import SslReceiver
+from visform.sim.sensing import Measurement
+
+
+@dataclass(frozen=True)
+class PacketArrival:
+    """The packet a step measured: the receiver's count of accepted packets and
+    when the newest of them arrived (monotonic s)."""
+
+    seq: int
+    wall: float
+
+
+class SslSensing:
+    """Measurement for world-plane runs from `receiver`'s packets, every `dt`
+    s, through the pose filters of `estimation`."""
+
+    def __init__(self, receiver: SslReceiver, estimation: EstimationSpec, dt: float):
+        self.rx, self.dt = receiver, dt
+        self.filter = estimation.pose_filter(receiver.n, dt)
+        self.max_coast = estimation.max_coast
+        self.steps = self.coasted = 0
+        self.last: PacketArrival | None = None      # the packet the last measured step took
+        self._seq = 0
+        self._since = -math.inf
+        self._expected = math.nan
+        self._unseen = (np.full((receiver.n, 3), np.nan), np.zeros(receiver.n, bool))
+
+    def measure(self, t: float) -> Measurement:  # noqa: ARG002 (paced by the packets)
+        now = time.monotonic()
+        first = math.isnan(self._expected)
+        deadline = now + 1.5 * self.dt if first else self._expected + 0.5 * self.dt
+        seq = self.rx.wait(self._seq, deadline - now)
+        self.steps += 1
+        if seq > self._seq:
+            self._seq = seq
+            z, seen, newest = self.rx.poses(self._since)
+            self._since = newest
+            self.last = PacketArrival(seq, newest)
+            self._expected = newest + self.dt
+        else:
+            z, seen = self._unseen
+            self.coasted += 1
+            self._expected = (now if first else self._expected) + self.dt
+        return self.measured(z, seen)
+
+    def measured(self, z: np.ndarray, seen: np.ndarray) -> Measurement:
+        """The filters' step on poses `z` (n, 3) m, rad, where `seen` (n,)."""
+        f = self.filter.update(z, seen)
+        c, s = np.cos(f.pose[:, 2]), np.sin(f.pose[:, 2])
+        speed = f.rates[:, 0] * c + f.rates[:, 1] * s
+        return Measurement(f.pose, speed, f.rates[:, 2], coasting=f.coasting, stale=f.age > self.max_coast)
+
+    def applied(self, voltages: Voltages) -> None:
+        """The filters need no model of the applied voltages."""
+
+    def close(self) -> dict:
+        self.rx.close()
+        return {"ssl": {**self.rx.report(), "coasted_steps": self.coasted}}
