@@ -4,7 +4,9 @@ live process's --duration) plays the vision; live runs with --dry-run."""
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 import subprocess
 import sys
 import threading
@@ -144,3 +146,52 @@ def test_an_image_plane_scenario_is_refused_for_ssl(tmp_path):
                         "paper-experiment", "--dry-run", "--out", str(tmp_path)], capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 2 and "must be world-plane" in p.stderr and p.stderr.count("\n") == 1, p.stderr
+
+
+def calibration_of(s, path):
+    """A calibration file whose [camera] homography is the scenario's camera (a perfect calibration)."""
+    H = s.camera.homography()
+    rows = ", ".join("[" + ", ".join(repr(float(v)) for v in row) + "]" for row in H)
+    path.write_text(f"[camera]\nhomography = [{rows}]\n")
+    return path
+
+
+@pytest.mark.slow
+def test_live_publishes_ssl_packets_of_its_camera(tmp_path):
+    """`visform live REC --calibration --publish ssl://...`: a packet per frame the loop took
+    (after the start-up check's), frame numbers rising, the three robots yellow, each within
+    10 mm of the recording run's truth at that frame (a 400 px/m camera: 4 px), t_capture
+    before t_sent."""
+    from test_ssl_vision import Listener
+
+    from visform.io.ssl_vision import messages
+
+    s = scenario.load("paper-experiment")
+    subprocess.run([sys.executable, "-m", "visform", "run", "--duration", "2", "--no-video",
+                    "--record", str(tmp_path / "cam.mkv"), "--out", str(tmp_path / "run")], check=True,
+                   capture_output=True, timeout=300)
+    cal = calibration_of(s, tmp_path / "cal.toml")
+    rx = Listener()
+    try:
+        p = subprocess.run([sys.executable, "-m", "visform", "live", str(tmp_path / "cam.mkv"), "--dry-run",
+                            "--no-video", "--calibration", str(cal), "--out", str(tmp_path / "live"),
+                            "--publish", f"ssl://127.0.0.1:{rx.port}"], capture_output=True, text=True, timeout=120)
+    finally:
+        data = rx.close()
+    assert p.returncode == 0, p.stderr
+    pb = messages()
+    frames = []
+    for x in data:
+        pkt = pb.SSL_WrapperPacket()
+        pkt.ParseFromString(x)
+        if pkt.HasField("detection"):
+            frames.append(pkt.detection)
+    assert len(frames) >= 15 and all(b.frame_number > a.frame_number for a, b in zip(frames, frames[1:]))
+    assert all(sorted(r.robot_id for r in f.robots_yellow) == [1, 2, 3] and not f.robots_blue for f in frames)
+    assert all(f.t_capture <= f.t_sent for f in frames)
+    with (tmp_path / "run" / "log.csv").open() as fh:
+        truth = list(csv.DictReader(fh))                     # a row per control step = per camera frame
+    worst = max(math.hypot(r.x - 1000 * float(truth[f.frame_number][f"x{r.robot_id}"]),
+                           r.y - 1000 * float(truth[f.frame_number][f"y{r.robot_id}"]))
+                for f in frames for r in f.robots_yellow)
+    assert worst <= 10.0, worst

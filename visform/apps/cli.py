@@ -210,6 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_argument("--out", help="output directory (default runs/live-<scenario>-<timestamp>)")
     live.add_argument("--no-video", action="store_true", help="do not write video.mp4")
     live.add_argument("--view", type=_port, metavar="PORT", help="serve the live view on 127.0.0.1:PORT (0: any)")
+    live.add_argument("--publish", metavar="udp://HOST:PORT | ssl://HOST:PORT",
+                      help="send each frame's poses as track --publish does (a camera source)")
     live.set_defaults(handler="visform.apps.live:live_command")
 
     rig = sub.add_parser("rig", help="the simulator as a rig: real-time world, MJPEG camera, robot link")

@@ -41,6 +41,7 @@ from visform.io.sources import VideoFile, open_source
 from visform.report.overlay import open_writer
 from visform.session.driver import RunHooks, RunResult, check_steps, check_writable, drive, error_summary
 from visform.session.resolver import resolve
+from visform.session.track import PoseStream
 from visform.sim import scenario as scenario_mod
 from visform.sim.camera_sensing import CameraSensing, estimators
 from visform.sim.controller import SeedController
@@ -113,20 +114,23 @@ class Timing:
 
 
 def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None, video: bool = True,
-             view_port: int | None = None, announce=print) -> RunResult:
+             view_port: int | None = None, announce=print, publish: str | None = None) -> RunResult:
     """Run scenario `s`'s controller on the rig: frames from `source`,
     commands to `link`, for s.timing.duration s; `calibration` (a file, else
-    the scenario's own) resolved into the rig for the camera's frames. The
-    result's ``ended`` says why the run ended early (None when it ran its course)."""
+    the scenario's own) resolved into the rig for the camera's frames;
+    `publish`: each frame's poses out as `visform track --publish` sends them
+    (udp:// JSON lines or ssl:// SSL-Vision packets). The result's ``ended``
+    says why the run ended early (None when it ran its course)."""
     check_steps(s)
     src = open_source(source)
     replay = isinstance(src, VideoFile)
     ids = [r.id for r in s.robots]
     cam = LiveCamera(src, replay=replay, fps=s.camera.fps)
-    robots = view = frames = None
+    robots = view = frames = stream = None
     try:
         rig = resolve(s, calibration=calibration, size=cam.size)
         s = rig.believed(s)
+        stream = PoseStream(publish, rig) if publish else None
         robots = RobotLink(link, ids)
         perception, jacobian = estimators(s, rig)
         sinks, releases = [], []
@@ -144,13 +148,16 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
             frames = BackgroundFrames(sinks, releases)     # encoding off the commands' path
         startup_frames = startup_check(cam, perception, robots, ids)
     except BaseException:
-        for close in (robots and robots.close, frames and frames.release, cam.close, view and view.close):
+        for close in (robots and robots.close, frames and frames.release, cam.close, view and view.close,
+                      stream and stream.close):
             if close:
                 close()
         raise
     slots = SlotAssignment(s.formation)
+    published = None if stream is None else (lambda est: stream.send(cam.last.index, cam.last.t_source, est, cam.last.wall))
     sensing = CameraSensing(cam, perception, jacobian, ids, s.estimation.max_coast,
-                            homography=rig.camera.homography, video=frames, desired=slots.drawn)
+                            homography=rig.camera.homography, video=frames, desired=slots.drawn,
+                            on_estimate=published)
     log = RunLog(out / "log.csv", s.n, TIMING_COLUMNS)
     # as `visform run` has it, but the robots start wherever they are: the filter separates them
     safety = (SafetyFilter(s, rig.camera.homography, start_known=False) if s.safety.enabled else None)
@@ -188,6 +195,8 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
     finally:
         if view is not None:
             view.close()
+        if stream is not None:
+            stream.close()
 
 
 def with_formation(s: Scenario, path: str) -> Scenario:
@@ -224,14 +233,16 @@ def live_command(args) -> int:
     check_writable(out)
     say = (lambda line: sys.stderr.write(line + "\n")) if args.dry_run else (lambda line: print(line, flush=True))
     if ssl:
-        if args.view is not None:
-            raise InputError(f"--view: live {args.source} has no frames to show (the vision is another program's)")
+        for flag, value in (("--view", args.view), ("--publish", args.publish)):
+            if value is not None:
+                raise InputError(f"{flag}: live {args.source} has no frames of its own (the vision is another "
+                                 "program's)")
         from visform.apps.live_ssl import run_live_ssl
 
         result = run_live_ssl(s, args.source, link, out, calibration=args.calibration)
     else:
         result = run_live(s, args.source, link, out, calibration=args.calibration, video=not args.no_video,
-                          view_port=args.view, announce=say)
+                          view_port=args.view, announce=say, publish=args.publish)
     sm, ended = result.summary, result.ended
     lat = sm["live"]["latency_ms"]
     lost = (f"{sum(sm['ssl']['dropped'].values())} packets or detections dropped" if ssl

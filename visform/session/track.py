@@ -30,7 +30,7 @@ from visform.common.rig import Rig
 from visform.common.types import Frame
 from visform.estimation.spec import EstimationSpec
 from visform.io.read_ahead import read_ahead
-from visform.sim.perception import Perception
+from visform.sim.perception import Perception, world_poses
 from visform.vision import chroma
 from visform.vision.explain import explain
 from visform.vision.tracker import Detections
@@ -180,16 +180,22 @@ class PoseStream:
             self.out = SslPublisher(spec, rig.ids, rig.teams, field_size_mm(cam.homography, cam.lens, cam.size,
                                                                              cam.roi))
             self._t0 = time.time()          # the protocol's clock (Unix s) at the source's t = 0
+            self.H = cam.homography
         else:
             from visform.io.pose_publisher import PosePublisher
 
             self.out = PosePublisher(spec, rig.ids)
 
-    def send(self, frame: int, t: float, est) -> None:
-        """Frame `frame` at source time `t` (s): its estimate (visform.sim.perception.Estimate)."""
+    def send(self, frame: int, t: float, est, wall: float | None = None) -> None:
+        """Frame `frame` at source time `t` (s), read at monotonic time `wall`
+        if known (a live camera's: the packet's capture time), and its estimate
+        (visform.sim.perception.Estimate; without world poses, the measured
+        ones are mapped here)."""
         det, f = est.detections, est.filtered
         if self.ssl:
-            self.out.send(frame, self._t0 + t, det.detected, det.uv, est.world[:, :3])
+            world = est.world[:, :3] if est.world is not None else world_poses(self.H, est.measured)
+            t_capture = self._t0 + t if wall is None else self.out.unix_time(wall)
+            self.out.send(frame, t_capture, det.detected, det.uv, world)
         else:
             self.out.send(frame, t, det.detected, est.measured, np.column_stack([f.pose, f.rates]), est.world)
 

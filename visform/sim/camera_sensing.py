@@ -97,12 +97,15 @@ class CameraSensing:
     video when given a `video` writer (``write(frame)``, ``release()``);
     `desired` (t -> slots (n, 2) in slot order, ideal px, and each robot's
     slot (n,) or None: a run's SlotAssignment.drawn) is drawn on it through the
-    perception's lens, if any. `clock` times the Jacobians ("jacobian")."""
+    perception's lens, if any. `clock` times the Jacobians ("jacobian");
+    `on_estimate(estimate)` is called with each delivered frame's perception
+    (a live run's pose stream)."""
 
     def __init__(self, source: FrameSource, perception: Perception, jacobian: JacobianEstimator,
                  robot_ids, max_coast: float, homography=None, video=None, desired=None,
-                 clock: StageClock | None = None):
+                 clock: StageClock | None = None, on_estimate=None):
         self.source, self.perception, self.jacobian = source, perception, jacobian
+        self.on_estimate = on_estimate
         self.distort = perception.lens.distort if perception.lens is not None else None
         self.ids, self.max_coast = list(robot_ids), max_coast
         self.homography, self.video, self.desired = homography, video, desired
@@ -125,6 +128,8 @@ class CameraSensing:
             self._frame = frame
         est = self.perception.update(frame)           # None (dropped): the filter coasts
         f, det = est.filtered, est.detections
+        if frame is not None and self.on_estimate is not None:
+            self.on_estimate(est)
         speed, turn = image_rates(f.pose, f.rates)
         # A re-acquired track's rates need a second to settle before they teach J.
         J_v, J_phi = self.clock.timed("jacobian", self.jacobian.update, self.last_u, speed, turn,
