@@ -187,6 +187,7 @@ CASE_NAMES = (
     "world_scale.n100", "world_scale.n300", "world_scale.n1000", "log_share.n100", "stage.log.n100",
     "startup", "sweep", "offline_tracking.mp4v", "offline_tracking.ffv1", "memory.closed_loop.paper_sim1",
     "memory.closed_loop.paper_experiment", "memory.long_run.paper_experiment", "live.latency", "live.soak",
+    "live.ssl_latency",     # added since: SSL-Vision packets in, commands out
 )
 
 

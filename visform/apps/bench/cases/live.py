@@ -6,6 +6,10 @@
   (decoded) to its commands leaving (`log.csv`'s ``latency_ms``), median and
   p99 against the targets (3 ms / 10 ms), and the frames visform itself
   skipped (the loop fell behind the camera); --quick runs 5 s, full 60 s.
+- ``live.ssl_latency``: `visform live ssl://...` (paper-sim1, 50 Hz) fed by
+  SSL-Vision packets from this process on 127.0.0.1: the latency from a
+  packet's arrival (read by the receiver's thread) to its commands leaving
+  (``latency_ms``), median against the target (1 ms); --quick runs 5 s, full 30 s.
 - ``live.soak`` (full runs only; ``visform bench --only live.soak``): 10 minutes
   of rig + live; the live process's resident memory growth from minute 1 to
   the end of its control loop (target <= 5 %; the figures drawn after it are
@@ -19,9 +23,11 @@ import csv
 import json
 import re
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -86,6 +92,64 @@ def _latency(b: Budget) -> list[Figure]:
             Figure("live.latency.p99", "ms", (float(np.percentile(lat, 99)),), target=Target("<=", 10.0), note=note),
             Figure("live.frames_skipped", "frames", (float(summary["live"]["frames_skipped"]),),
                    note=f"of {summary['live']['frames_received']}: replaced before the loop took them (want 0)")]
+
+
+def _log_columns(path: Path) -> dict[str, np.ndarray]:
+    with path.open() as fh:
+        table = list(csv.reader(fh))
+    return {k: np.array([float(r[i]) if r[i] else np.nan for r in table[1:]]) for i, k in enumerate(table[0])}
+
+
+@case("live.ssl_latency")
+def _ssl_latency(b: Budget) -> list[Figure]:
+    from visform.common.errors import InputError
+    from visform.io.ssl_vision import SslPublisher
+    from visform.sim import scenario
+
+    seconds = 5.0 if b is QUICK else 30.0
+    s = scenario.load("paper-sim1")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    try:
+        pub = SslPublisher(f"ssl://127.0.0.1:{port}", [r.id for r in s.robots], ["yellow"] * s.n, (1600, 1200))
+    except InputError as exc:
+        raise Skip(str(exc)) from None
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)     # the robots: commands land here, unread
+    sink.bind(("127.0.0.1", 0))
+    stop = threading.Event()
+    poses, dt = np.array([r.pose for r in s.robots]), s.timing.control_dt
+
+    def vision() -> None:                       # the scenario's robots where they start, every dt
+        t0, k = time.monotonic(), 0
+        while not stop.is_set() and time.monotonic() - t0 < seconds + 120.0:
+            k += 1
+            pub.send(k, pub.unix_time(time.monotonic()), np.ones(s.n, bool), np.zeros((s.n, 2)), poses)
+            time.sleep(max(0.0, t0 + k * dt - time.monotonic()))
+
+    sender = threading.Thread(target=vision, daemon=True)
+    sender.start()
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            p = subprocess.run([sys.executable, "-m", "visform", "live", f"ssl://127.0.0.1:{port}", "--scenario",
+                                "paper-sim1", "--link", f"udp://127.0.0.1:{sink.getsockname()[1]}",
+                                "--duration", str(seconds), "--out", tmp], capture_output=True, text=True,
+                               timeout=seconds + 120.0)
+            if p.returncode != 0:
+                raise RuntimeError(f"live failed: {p.stderr.strip().splitlines()[-1:]}")
+            cols = _log_columns(Path(tmp) / "log.csv")
+            summary = json.loads((Path(tmp) / "summary.json").read_text())
+    finally:
+        stop.set()
+        sender.join()
+        pub.close()
+        sink.close()
+    lat = cols["latency_ms"][np.isfinite(cols["latency_ms"])]
+    note = f"live ssl:// <- packets on 127.0.0.1, paper-sim1 at 50/s, {seconds:g} s, wall clock"
+    return [Figure("live.ssl_latency.median", "ms", tuple(lat), target=Target("<=", 1.0), note=note),
+            Figure("live.ssl_latency.p99", "ms", (float(np.percentile(lat, 99)),), note=note),
+            Figure("live.ssl_coasted", "steps", (float(summary["live"]["coasted_steps"]),),
+                   note=f"of {summary['steps']}: no packet in time (want 0)")]
 
 
 @case("live.soak")
