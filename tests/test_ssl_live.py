@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import signal
 import subprocess
 import sys
 import threading
@@ -195,3 +196,107 @@ def test_live_publishes_ssl_packets_of_its_camera(tmp_path):
                            r.y - 1000 * float(truth[f.frame_number][f"y{r.robot_id}"]))
                 for f in frames for r in f.robots_yellow)
     assert worst <= 10.0, worst
+
+
+# paper-experiment's robots and triangle on the floor (its image-plane goals at t = 0 through
+# its camera, m), held still; the world-plane robot-law gains of the seed's simulations
+FLOOR = """
+name = "experiment-floor"
+description = "paper-experiment's robots and triangle on the floor, for vision from SSL packets"
+plane = "world"
+duration = 30.0
+seed = 1
+arena = [-0.8, 0.8, -0.6, 0.6]
+
+[timing]
+physics_dt = 0.002
+control_dt = 0.0333333333333333
+
+[controller]
+kg = [30, 30, 30, 30, 15, 15]
+a = 50.0
+u_max = 12.0
+
+[formation]
+desired = [-0.62375, 0.32625, -0.72125, 0.52125, -0.52625, 0.52125]
+velocity = [0.0, 0.0]
+""" + "".join(f"""
+[[robots]]
+id = {i}
+pose = {pose}
+gains = [1.0, 1.3, 2.7]
+motor = {{ Kv = {kv}, Tv = {tv}, Kphi = {kphi}, Tphi = {tphi} }}
+front = {front}
+back = [235, 215, 40]
+""" for i, pose, (kv, tv, kphi, tphi), front in [
+    (1, [-0.52375, 0.02375, 1.5707963], (0.0119, 0.132, 0.17, 0.365), [220, 40, 40]),
+    (2, [-0.64875, -0.12625, 0.0], (0.0119, 0.132, 0.17, 0.365), [40, 90, 230]),
+    (3, [-0.37375, -0.10125, 3.1415926], (0.0128, 0.14, 0.22, 0.4), [40, 200, 60])])
+
+
+@pytest.mark.slow
+def test_rig_track_and_live_over_ssl_converge_as_run_does(tmp_path):
+    """`visform rig paper-experiment` as the world; `visform track` of its camera stream
+    publishing SSL packets (a calibration holding the rig's camera homography, a markers
+    file with its robots' colours); `visform live ssl://...` of the same robots on the floor
+    driving the rig. Against `visform run` of that floor scenario (ideal sensing): settle
+    time within 1.3x; error norm within 5 mm after 25 s (2 px of the rig's 400 px/m
+    camera); the rig's true positions within 1 cm of the goals. Real time in three processes:
+    skipped when the rig's world itself ran below 0.8 of real time (the machine too loaded
+    for the premise), with the ratio measured."""
+    from rig_helpers import Rig
+
+    floor = tmp_path / "floor.toml"
+    floor.write_text(FLOOR)
+    sw, s = scenario.load(str(floor)), scenario.load("paper-experiment")
+    subprocess.run([sys.executable, "-m", "visform", "run", str(floor), "--no-video", "--out", str(tmp_path / "ref")],
+                   check=True, capture_output=True, timeout=300)
+    ref = json.loads((tmp_path / "ref" / "summary.json").read_text())
+    cal = calibration_of(s, tmp_path / "cal.toml")
+    markers = tmp_path / "markers.json"
+    markers.write_text(json.dumps({"robots": [{"id": r.id, "front": list(r.front), "back": list(r.back)}
+                                              for r in s.robots]}))
+    port = free_udp_port()
+    rig = Rig(tmp_path / "rig", "--link", "udp://127.0.0.1:0", duration=120)
+    track = None
+    try:
+        track = subprocess.Popen([sys.executable, "-m", "visform", "track", rig.camera, "--calibration", str(cal),
+                                  "--markers", str(markers), "--out", str(tmp_path / "track"),
+                                  "--publish", f"ssl://127.0.0.1:{port}"],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        poses = tmp_path / "track" / "poses.csv"
+        end = time.monotonic() + 60.0
+        while not poses.exists() and time.monotonic() < end and track.poll() is None:
+            time.sleep(0.1)
+        time.sleep(5.0)                      # track's first frames queue while it starts: let it catch up
+        p = subprocess.run([sys.executable, "-m", "visform", "live", f"ssl://127.0.0.1:{port}", "--scenario",
+                            str(floor), "--link", rig.link, "--duration", "27", "--out", str(tmp_path / "live")],
+                           capture_output=True, text=True, timeout=180)
+        assert p.returncode == 0, p.stderr
+        track.send_signal(signal.SIGINT)
+        track.communicate(timeout=30)
+        rig.stop()
+    finally:
+        if track is not None and track.poll() is None:
+            track.kill()
+            track.communicate()
+        rig.kill()
+    truth = rig.truth()
+    late = truth["wall"] > truth["wall"][0] + 5.0
+    pace = np.diff(truth["t"][late][[0, -1]])[0] / np.diff(truth["wall"][late][[0, -1]])[0]
+    if pace < 0.8:
+        pytest.skip(f"the rig's world ran at {pace:.2f} of real time (machine too loaded for a real-time test)")
+    sm = json.loads((tmp_path / "live" / "summary.json").read_text())
+    with (tmp_path / "live" / "log.csv").open() as fh:
+        log = list(csv.DictReader(fh))
+    t = np.array([float(r["t"]) for r in log])
+    norms = np.array([math.sqrt(sum(float(r[f"e{k}"]) ** 2 for k in range(1, 7))) for r in log])
+    assert sm["settle_time"] is not None and sm["settle_time"] <= 1.3 * ref["settle_time"], \
+        (sm["settle_time"], ref["settle_time"])
+    assert np.max(norms[t > 25.0]) <= 0.005
+    t_live = truth["wall"] - sm["live"]["t0_monotonic"]
+    keep = (t_live >= 25.0) & (t_live <= sm["duration"])
+    goal = sw.formation.at(0.0)[0]
+    pos = np.stack([np.column_stack([truth[f"x{i}"][keep], truth[f"y{i}"][keep]]) for i in (1, 2, 3)], axis=1)
+    assert np.max(np.linalg.norm(pos - goal, axis=2)) <= 0.01
+    assert sum(sm["ssl"]["dropped"].values()) == 0 and sm["ssl"]["packets"] > 0.5 * sm["steps"]

@@ -312,18 +312,25 @@ def test_sensing_turns_packets_into_world_speeds():
     pub = SslPublisher("ssl://127.0.0.1:9", [7], ["blue"], (1000, 1000))
     try:
         sensing = SslSensing(rx, EstimationSpec(), 0.02)
-        wall0 = time.monotonic()
+        wall0 = time.monotonic() - 5.0              # arrivals 5 s ago to 1 s ago: before the steps below
         for k in range(200):
             d = 0.1 * 0.02 * k
             pose = np.array([[0.1 + d * math.cos(0.5), -0.2 + d * math.sin(0.5), 0.5]])
             assert rx.take(pub.packet(k + 1, 1.0 + 0.02 * k, np.array([True]), np.zeros((1, 2)), pose),
                            wall0 + 0.02 * k)
-            m = sensing.measure(0.02 * k)
+            z, seen, _ = rx.poses(since=wall0 + 0.02 * k - 0.01)       # this packet's, as a step takes it
+            m = sensing.measured(z, seen)
         assert not m.coasting[0] and not m.stale[0]
         np.testing.assert_allclose(m.pose[0], pose[0], atol=1e-6)
         assert abs(m.speed[0] - 0.1) < 1e-6 and abs(m.turn_rate[0]) < 1e-6
-        m = sensing.measure(4.0)                     # no packet: the step coasts (after 1.5 periods)
+        rx.take(pub.packet(250, 8.0, np.array([True]), np.zeros((1, 2)), pose), time.monotonic())
+        m = sensing.measure(4.0)                     # the first step: takes the newest packet
+        assert not m.coasting[0] and sensing.last.seq == 201
+        m = sensing.measure(4.02)                    # no new packet: the step coasts (half a period late)
         assert m.coasting[0] and sensing.coasted == 1
+        rx.take(pub.packet(300, 9.0, np.array([True]), np.zeros((1, 2)), pose), time.monotonic())
+        m = sensing.measure(4.04)                    # a packet in the step's window: taken
+        assert not m.coasting[0] and sensing.coasted == 1 and sensing.last.seq == 202
     finally:
         pub.close()
         sensing.close()

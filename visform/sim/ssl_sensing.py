@@ -1,9 +1,14 @@
 """World-plane sensing from another program's vision: SSL-Vision packets
 (visform.io.ssl_vision) -> the pose filters -> speed and turn rate.
 
-The loop is paced by the packets as a live camera paces it by its frames: a
-step waits for the next accepted packet until half a period after it was due,
-else the filters coast over the step. Poses arrive in mm and leave in m;
+The loop keeps the control period on the wall clock, whatever the sender's
+rate: step k is due at T0 + k dt and takes the first packet accepted from half
+a period before that to half a period after (at once if it came earlier in
+the window, so a packet in step with the loop goes straight to the
+controller); a step with none coasts the filters. The filters' steps thus
+stay one control period apart (their rates true) for a sender slower or
+faster than the loop; a loop late by more than two periods starts its
+schedule again from now. Poses arrive in mm and leave in m;
 robots not in a packet since the last step are coasted, and after
 ``estimation.max_coast`` s unseen they are stale (the voltage guard gives them
 0 V). The receiver drops and counts what it cannot trust (undecodable, stale
@@ -45,25 +50,28 @@ class SslSensing:
         self.last: PacketArrival | None = None      # the packet the last measured step took
         self._seq = 0
         self._since = -math.inf
-        self._expected = math.nan
+        self._due = math.nan            # when the next step is due (monotonic s)
         self._unseen = (np.full((receiver.n, 3), np.nan), np.zeros(receiver.n, bool))
 
-    def measure(self, t: float) -> Measurement:  # noqa: ARG002 (paced by the packets)
+    def measure(self, t: float) -> Measurement:  # noqa: ARG002 (paced by the wall clock, see the module)
         now = time.monotonic()
-        first = math.isnan(self._expected)
-        deadline = now + 1.5 * self.dt if first else self._expected + 0.5 * self.dt
-        seq = self.rx.wait(self._seq, deadline - now)
+        if math.isnan(self._due) or now - self._due > 2.0 * self.dt:      # the first step, or far behind
+            self._due, close = now, now + 1.5 * self.dt
+        else:
+            opens, close = self._due - 0.5 * self.dt, self._due + 0.5 * self.dt
+            if now < opens:
+                time.sleep(opens - now)
+        seq = self.rx.wait(self._seq, close - time.monotonic())
+        self._due += self.dt
         self.steps += 1
         if seq > self._seq:
             self._seq = seq
             z, seen, newest = self.rx.poses(self._since)
             self._since = newest
             self.last = PacketArrival(seq, newest)
-            self._expected = newest + self.dt
         else:
             z, seen = self._unseen
             self.coasted += 1
-            self._expected = (now if first else self._expected) + self.dt
         return self.measured(z, seen)
 
     def measured(self, z: np.ndarray, seen: np.ndarray) -> Measurement:
