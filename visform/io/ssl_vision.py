@@ -251,6 +251,7 @@ class SslReceiver:
         self._robots: list[Detection | None] = [None] * self.n
         self.seq = 0                         # accepted packets so far (the loop's "new packet" test)
         self.last_wall = math.nan            # when the newest accepted packet arrived (monotonic s)
+        self.period = math.nan               # their mean spacing (s)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._listen, name=f"ssl {spec}", daemon=True)
         self._thread.start()
@@ -317,6 +318,9 @@ class SslReceiver:
                 self._robots[k] = Detection(x, y, r.orientation, d.camera_id, wall, d.t_capture, r.confidence)
             self.packets += 1
             self.seq += 1
+            if self.seq > 1:                   # the mean spacing of accepted packets (an EMA, s)
+                gap = wall - self.last_wall
+                self.period = gap if math.isnan(self.period) else 0.9 * self.period + 0.1 * gap
             self.last_wall = wall
             self._cond.notify_all()
         return True

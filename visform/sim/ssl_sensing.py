@@ -8,7 +8,9 @@ the window, so a packet in step with the loop goes straight to the
 controller); a step with none coasts the filters. The filters' steps thus
 stay one control period apart (their rates true) for a sender slower or
 faster than the loop; a loop late by more than two periods starts its
-schedule again from now. Poses arrive in mm and leave in m;
+schedule again from now. A sender at the control rate (its packets' mean
+spacing within LOCK of dt) pulls the schedule toward its packets' arrivals
+(a fifth of the offset a step), so they come mid-window, not at its edges. Poses arrive in mm and leave in m;
 robots not in a packet since the last step are coasted, and after
 ``estimation.max_coast`` s unseen they are stale (the voltage guard gives them
 0 V). The receiver drops and counts what it cannot trust (undecodable, stale
@@ -27,6 +29,8 @@ from visform.common.types import Voltages
 from visform.estimation.spec import EstimationSpec
 from visform.io.ssl_vision import SslReceiver
 from visform.sim.sensing import Measurement
+
+LOCK = 0.1     # a sender whose packets come within 10 % of the control period sets the steps' phase
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,9 @@ class SslSensing:
             z, seen, newest = self.rx.poses(self._since)
             self._since = newest
             self.last = PacketArrival(seq, newest)
+            due = self._due - self.dt           # this step's time
+            if abs(self.rx.period - self.dt) <= LOCK * self.dt and abs(newest - due) <= 0.5 * self.dt:
+                self._due += 0.2 * (newest - due)
         else:
             z, seen = self._unseen
             self.coasted += 1
