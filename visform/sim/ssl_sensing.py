@@ -50,7 +50,7 @@ class SslSensing:
         self.rx, self.dt = receiver, dt
         self.filter = estimation.pose_filter(receiver.n, dt)
         self.max_coast = estimation.max_coast
-        self.steps = self.coasted = 0
+        self.coasted = 0
         self.last: PacketArrival | None = None      # the packet the last measured step took
         self._seq = 0
         self._since = -math.inf
@@ -67,7 +67,6 @@ class SslSensing:
                 time.sleep(opens - now)
         seq = self.rx.wait(self._seq, close - time.monotonic())
         self._due += self.dt
-        self.steps += 1
         if seq > self._seq:
             self._seq = seq
             z, seen, newest = self.rx.poses(self._since)
