@@ -149,7 +149,7 @@ def test_run_hands_calibrated_colours_to_the_closed_loop(tmp_path, monkeypatch):
     fit = cc.calibrate_colours({0: frame}, [cc.Sighting(0, r.id, tuple(p)) for r, p in zip(s.robots, uv)], robots)
     cal = tmp_path / "rig.toml"
     write_table(cal, "colours", fit.classes.to_table())
-    import visform.sim.perception as camera_loop
+    import visform.vision.tracker_setup as camera_loop   # where the loop's perception makes its tracker
 
     seen = []
     real = camera_loop.Tracker

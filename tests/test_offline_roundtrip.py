@@ -26,7 +26,7 @@ import csv
 import numpy as np
 import pytest
 
-import visform.sim.perception as camera_loop
+import visform.vision.tracker_setup as camera_loop   # where the loop's perception makes its tracker
 from visform.apps.cli import main
 from visform.io.sources import VideoFile
 from visform.sim import scenario
