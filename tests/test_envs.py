@@ -132,6 +132,7 @@ def test_the_report_is_the_same_without_a_log_directory(tmp_path):
         reports.append(_drive(env, SeedPolicy(env), seed=s.seed)[2]["report"])
         env.close()
     assert reports[0]["faults"][0]["kind"] == "push" and reports[0]["path_length_m"] > 0
+    del reports[0]["wall_time_s"], reports[1]["wall_time_s"]      # the summary's one clock reading
     assert reports[1] == reports[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["logged"]
 
@@ -226,7 +227,7 @@ def test_what_a_step_returns_is_the_callers_own(name, action, tmp_path):
             assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
     _, spoiled_report, spoiled_log = episode(tmp_path / "spoiled", spoil=True)
     assert spoiled_log == log
-    assert spoiled_report == report
+    assert {**spoiled_report, "wall_time_s": None} == {**report, "wall_time_s": None}   # but for the clock
 
 
 # -- random policies, seeding, closing ----------------------------------------------------------

@@ -127,19 +127,16 @@ def read_roi_file(path: str | Path, size: tuple[int, int]) -> Points:
     return read_roi(pts, str(path), size)
 
 
-def jacobian_priors(s: "Scenario", H: Matrix3 | None) -> tuple[Vector, Vector]:
+def jacobian_priors(s: "Scenario", H: Matrix3 | None) -> tuple[Vector | None, Vector | None]:
     """J_v and J_phi starting values: the configured guesses, else the local
     Jacobians of the calibrated homography `H` at the image centre (never the
-    true camera, which only the renderer knows)."""
+    true camera, which only the renderer knows); None where neither is given."""
     from visform.camera.homography import unproject
     from visform.estimation.jacobian import homography_jacobians
 
     n, est = s.n, s.estimation
-    if s.plane != "image":
-        return None, None
-    if H is None and (est.jv_prior is None or est.jphi_prior is None):
-        raise InputError(f"{s.name}: estimation.jv_prior and jphi_prior are needed when "
-                         "no calibration file gives a camera homography")
+    if s.plane != "image" or (H is None and (est.jv_prior is None or est.jphi_prior is None)):
+        return None, None          # none known: the camera's estimator refuses to start without them
     if H is not None:
         centre = unproject(H, np.array([[s.camera.width / 2, s.camera.height_px / 2]]))
         jv, jphi = homography_jacobians(H, np.repeat(centre, n, axis=0), np.zeros(n))

@@ -182,6 +182,9 @@ def estimators(s: Scenario, rig: Rig, camera: int = 0,
     scenario `s` (its estimation settings; the rig's motor models and J
     priors): what any camera in the loop, simulated or live, is read through."""
     est, dt = s.estimation, s.timing.control_dt
+    if rig.jv_prior is None or rig.jphi_prior is None:
+        raise InputError(f"{s.name}: estimation.jv_prior and jphi_prior are needed when "
+                         "no calibration file gives a camera homography")
     perception = Perception.of_rig(rig, dt, est, camera=camera, clock=clock)
     models = np.array([[r.model.Kv, r.model.Tv, r.model.Kphi, r.model.Tphi] for r in rig.robots])
     jacobian = JacobianEstimator(*models.T, dt=dt, J_v0=rig.jv_prior, J_phi0=rig.jphi_prior,
