@@ -52,12 +52,13 @@ def malformed(rng: np.random.Generator, valid: bytes, frame: int) -> tuple[str, 
 
 class Vision:
     """Sends the scenario's robots where they start, as SSL-Vision would see
-    them (yellow, mm), every `dt` s, and `bad` malformed packets spread over
+    them (mm; yellow unless `teams`), every `dt` s, and `bad` malformed packets spread over
     `spread` s from when the file `started` appears (live's log: it listens);
     stops when `stop` is set (bounded: 120 s)."""
 
-    def __init__(self, port: int, s, dt: float, bad: int = 0, started=None, spread: float = 2.0):
-        self.pub = SslPublisher(f"ssl://127.0.0.1:{port}", [r.id for r in s.robots], ["yellow"] * s.n, (1600, 1200))
+    def __init__(self, port: int, s, dt: float, bad: int = 0, started=None, spread: float = 2.0, teams=None):
+        self.pub = SslPublisher(f"ssl://127.0.0.1:{port}", [r.id for r in s.robots], teams or ["yellow"] * s.n,
+                                (1600, 1200))
         self.poses = np.array([r.pose for r in s.robots])
         self.dt, self.bad, self.started, self.spread = dt, bad, started, spread
         self.kinds: dict[str, int] = {}
@@ -300,3 +301,24 @@ def test_rig_track_and_live_over_ssl_converge_as_run_does(tmp_path):
     pos = np.stack([np.column_stack([truth[f"x{i}"][keep], truth[f"y{i}"][keep]]) for i in (1, 2, 3)], axis=1)
     assert np.max(np.linalg.norm(pos - goal, axis=2)) <= 0.01
     assert sum(sm["ssl"]["dropped"].values()) == 0 and sm["ssl"]["packets"] > 0.5 * sm["steps"]
+
+
+def test_teams_and_a_lens_calibration_for_the_packets_robots(tmp_path):
+    """The calibration's [teams] puts robot 2 in the blue team, where the sender has it; its
+    lens (calibrated on another camera's 1280x720 frames) is no concern of a run on packets."""
+    import pathlib
+
+    s = scenario.load(SCENARIO)
+    lens = pathlib.Path(scenario.__file__).parent.parent / "scenarios" / "lens" / "wide-lens.calibration.toml"
+    cal = tmp_path / "rig.toml"
+    cal.write_text(lens.read_text() + '\n[teams]\n2 = "blue"\n')
+    port = free_udp_port()
+    vision = Vision(port, s, s.timing.control_dt, teams=["blue" if r.id == 2 else "yellow" for r in s.robots])
+    try:
+        p = live(tmp_path / "out", f"ssl://127.0.0.1:{port}", "--dry-run", "--calibration", str(cal),
+                 "--duration", "1")
+    finally:
+        vision.close()
+    assert p.returncode == 0, p.stderr
+    sm = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert sm["steps"] == 50 and max(sm["stopped_frames"]) == 0

@@ -78,7 +78,14 @@ def run_live_ssl(s: Scenario, source: str, link: str, out: Path, *, calibration=
     if s.plane != "world":
         raise InputError(f"{s.name}: live {source}: SSL-Vision gives floor positions: the scenario must be "
                          "world-plane (plane = \"world\", formation in m)")
-    rig = resolve(s, calibration=calibration)
+    cal = calibration if calibration is not None else s.calibration
+    size = None
+    if cal is not None:                # its camera is another program's: its lens is checked on its own frames
+        from visform.calibrate.file import read_calibration
+
+        cal = read_calibration(cal)
+        size = cal.camera.image_size if cal.camera is not None and cal.camera.lens is not None else None
+    rig = resolve(s, calibration=cal, size=size)     # the teams and the motor models
     s = rig.believed(s)
     ids = rig.ids
     rx = SslReceiver(source, ids, rig.teams, max_speed(s))
