@@ -7,4 +7,5 @@ ahead of the consumer), ``live_camera`` (the newest frame of a live source),
 ``stream_server`` (MJPEG stream and live status over HTTP), ``markers`` (the
 markers file), ``runlog`` and ``npz_columns`` (the run log, csv or npz),
 ``dataset`` (labelled-frames datasets), ``pose_publisher`` (poses out over
-UDP), ``robot_link`` (the robots' wire protocol and links)."""
+UDP), ``ssl_vision`` and the package ``ssl_proto`` (SSL-Vision's detection
+packets out and in), ``robot_link`` (the robots' wire protocol and links)."""

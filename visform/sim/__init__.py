@@ -2,6 +2,7 @@
 (ideal or camera), the controller, actuation, perception, safety stages and
 faults.
 
-Modules: ``scenario``, ``loop``, ``sensing`` and ``camera_sensing``,
+Modules: ``scenario``, ``loop``, ``sensing``, ``camera_sensing`` and
+``ssl_sensing`` (another program's SSL-Vision packets),
 ``perception``, ``controller`` (the loop's Controller protocol and the seed's
 controller), ``actuation``, ``safety``, and the package ``faults``."""
