@@ -27,12 +27,12 @@ def sweep_command(args) -> int:
     cluster = engine.Cluster(args.workers, args.scheduler)
     closing = None
     try:
-        from visform.apps.run import _check_writable
+        from visform.session.driver import check_writable
         from visform.apps.sweep import spec
 
         sweep = spec.load(args.sweep)
         out = Path(args.out) if args.out else Path("sweeps") / sweep.name
-        _check_writable(out)
+        check_writable(out)
         outcome = engine.execute(sweep, out, cluster=cluster, keep_runs=args.keep_runs)
         # the workers stop while the figures are drawn
         closing = threading.Thread(target=cluster.close, name="visform-sweep-close")
