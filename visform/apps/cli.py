@@ -207,6 +207,11 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_argument("--out", help="output directory (default runs/live-<scenario>-<timestamp>)")
     live.add_argument("--no-video", action="store_true", help="do not write video.mp4")
     live.add_argument("--view", type=_port, metavar="PORT", help="serve the live view on 127.0.0.1:PORT (0: any)")
+    live.add_argument("--view-host", metavar="ADDR",
+                      help="serve the live view on ADDR instead (e.g. 0.0.0.0), behind a token printed at start")
+    live.add_argument("--key", metavar="FILE",
+                      help="the link key (32 bytes, mode 600): authenticated packets, protocol version 2 "
+                           "(default: the calibration's [link] key_file)")
     live.set_defaults(handler="visform.apps.live:live_command")
 
     rig = sub.add_parser("rig", help="the simulator as a rig: real-time world, MJPEG camera, robot link")
@@ -218,6 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
     rig.add_argument("--duration", type=_positive_float, metavar="S", help="wall seconds (default: until Ctrl-C)")
     rig.add_argument("--out", metavar="DIR", help="write truth.csv and rig.json there")
     rig.add_argument("--jpeg-quality", type=_percent, default=90, metavar="Q", help="camera JPEG quality (default 90)")
+    rig.add_argument("--host", metavar="ADDR",
+                     help="serve the camera on ADDR instead of 127.0.0.1 (e.g. 0.0.0.0), behind a token printed at start")
+    rig.add_argument("--key", metavar="FILE",
+                     help="the link key (32 bytes, mode 600): the robots take protocol version 2 only")
     rig.set_defaults(handler="visform.apps.rig:rig_command")
 
     sw = sub.add_parser("sweep", help="many runs over a grid or sample of scenario keys, on Dask")

@@ -13,6 +13,13 @@ clipped at ``controller.u_max``; no frame for NO_FRAME_S stops every robot
 and ends the run; Ctrl-C or SIGTERM ends it after the step in progress; at
 every end the robots get zero voltages with the STOP flag three times.
 
+Authentication (``--key FILE``, else the calibration's ``[link] key_file``):
+protocol version 2, a random session id per start. One owner: before
+sending anything, a source that is a visform rig's stream is asked for its
+``/status.json``; if a live session drives any of our robots, the run is
+refused (exit 2) with nothing sent. ``--view-host ADDR`` serves the live view
+there, behind a token printed in its URL.
+
 Outputs as `visform run` (log.csv with the truth columns empty, plus the
 timing columns; summary.json; figures; video.mp4 unless --no-video), and
 summary.json's ``live`` table: source, link, frames received and skipped,
@@ -21,12 +28,15 @@ coasted steps, latency median / p99 / max, the monotonic clock at t = 0.
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import time
+import urllib.request
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
+from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
 
@@ -34,7 +44,7 @@ from visform.common.errors import InputError
 from visform.formation.plan import FormationPlan, SlotAssignment
 from visform.io.background_frames import BackgroundFrames
 from visform.io.live_camera import LiveCamera
-from visform.io.robot_link import RobotLink
+from visform.io.robot_link import RobotLink, read_key
 from visform.io.runlog import TIMING_COLUMNS, RunLog
 from visform.io.sources import VideoFile, open_source
 from visform.report.overlay import open_writer
@@ -81,6 +91,30 @@ def startup_check(cam: LiveCamera, perception, link: RobotLink, ids, timeout: fl
                      "nothing moved")
 
 
+def check_owner(source: str, ids) -> None:
+    """InputError (one line) when `source` is a visform rig's stream whose
+    ``/status.json`` says a live session drives any of robots `ids`. A
+    source with no such status (a camera, a file) is not asked further."""
+    u = urlsplit(source)
+    if u.scheme not in ("http", "https"):
+        return
+    url = urlunsplit((u.scheme, u.netloc, u.path.rsplit("/", 1)[0] + "/status.json", u.query, ""))
+    try:
+        with urllib.request.urlopen(url, timeout=3) as r:
+            status = json.loads(r.read())
+    except (OSError, ValueError):
+        return                                  # not a visform rig: nothing says who drives the robots
+    owners = status.get("owners") if isinstance(status, dict) else None
+    for o in owners if isinstance(owners, list) else ():
+        taken = sorted(set(o.get("robots", ())) & {int(i) for i in ids}) if isinstance(o, dict) else []
+        if taken:
+            who = f"session {o['session']}" if o.get("session") else "an unauthenticated controller"
+            shown = urlunsplit((u.scheme, u.netloc, urlsplit(url).path, "", ""))    # the token not echoed
+            raise InputError(f"{shown}: robot(s) {', '.join(map(str, taken))} are driven by {who}; "
+                             "another controller owns this rig: nothing sent (stop it, or wait for its "
+                             "robots' watchdog)")
+
+
 class Timing:
     """The log's timing columns for the step just taken: when its frame was
     read (monotonic s; empty for a coasted step), the latency from that frame
@@ -110,10 +144,13 @@ class Timing:
 
 
 def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None, video: bool = True,
-             view_port: int | None = None, announce=print) -> RunResult:
+             view_port: int | None = None, announce=print, key_file: str | None = None,
+             view_host: str | None = None) -> RunResult:
     """Run scenario `s`'s controller on the rig: frames from `source`,
     commands to `link`, for s.timing.duration s; `calibration` (a file, else
-    the scenario's own) resolved into the rig for the camera's frames. The
+    the scenario's own) resolved into the rig for the camera's frames;
+    `key_file` (else the calibration's [link] key_file): authenticated
+    commands; `view_host`: the view served there behind a token. The
     result's ``ended`` says why the run ended early (None when it ran its course)."""
     check_steps(s)
     src = open_source(source)
@@ -124,7 +161,10 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
     try:
         rig = resolve(s, calibration=calibration, size=cam.size)
         s = rig.believed(s)
-        robots = RobotLink(link, ids)
+        key_file = key_file or rig.key_file
+        key = read_key(key_file) if key_file else None
+        check_owner(source, ids)
+        robots = RobotLink(link, ids, key=key)
         perception, jacobian = estimators(s, rig)
         sinks, releases = [], []
         if video:
@@ -134,7 +174,7 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
         if view_port is not None:
             from visform.apps.view import LiveView
 
-            view = LiveView(view_port, s.name, "live", s.units, ids, s.controller.u_max)
+            view = LiveView(view_port, s.name, "live", s.units, ids, s.controller.u_max, host=view_host)
             sinks.append(view.server.publish_frame)
             announce(f"live view: {view.url}")
         if sinks:
@@ -176,8 +216,10 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
 
     def report() -> dict:       # after the parts closed: the camera, the video and the robots' stop packets
         return {"live": {"source": source, "link": link, "t0_monotonic": t0, "startup_frames": startup_frames,
+                         "protocol": 1 if robots.key is None else 2,
+                         "session": None if robots.session is None else f"{robots.session:016x}",
                          "frames_received": cam.received, "frames_skipped": cam.skipped, **timing.report(),
-                         "ended": ended[0]}}
+                         "ended": ended[0], **({"view": view.server.stats()} if view is not None else {})}}
 
     hooks = RunHooks(on_step=shown if view is not None else None, end_reason=noted_end, report=report)
     try:
@@ -214,8 +256,10 @@ def live_command(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"live-{s.name}-{datetime.now():%Y%m%d-%H%M%S}"
     check_writable(out)
     say = (lambda line: sys.stderr.write(line + "\n")) if args.dry_run else (lambda line: print(line, flush=True))
+    if args.view_host is not None and args.view is None:
+        raise InputError("live: --view-host needs --view PORT")
     result = run_live(s, args.source, link, out, calibration=args.calibration, video=not args.no_video,
-                      view_port=args.view, announce=say)
+                      view_port=args.view, announce=say, key_file=args.key, view_host=args.view_host)
     sm, ended = result.summary, result.ended
     lat = sm["live"]["latency_ms"]
     say(f"{s.name} live: {sm['steps']} steps in {sm['wall_time_s']:.1f} s; {error_summary(sm)}; latency median "

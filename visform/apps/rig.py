@@ -2,9 +2,12 @@
 
 The scenario's pymunk world steps in real time; its camera is served as MJPEG
 over HTTP on 127.0.0.1 (``http://127.0.0.1:PORT/stream.mjpg``, read by OpenCV
-as an IP camera is); the robots' voltages arrive over the wire protocol
+as an IP camera is; ``--host ADDR``: there, behind a token printed in the
+URL); the robots' voltages arrive over the wire protocol
 (visform.io.robot_link) by UDP or serial, and the robots obey the firmware's
-rule: a robot with no valid command for WATCHDOG_S has its motors off.
+rule: a robot with no valid command for WATCHDOG_S has its motors off. With
+``--key FILE`` they take authenticated packets (version 2) only, from one
+session at a time.
 
 Optional outputs (``--out DIR``), never read by ``visform live``:
 ``truth.csv`` (per camera frame: ``wall`` = the monotonic clock, ``t``, each
@@ -12,7 +15,7 @@ robot's true ``x,y,phi`` and the applied ``uR,uL``) and ``rig.json`` (packet
 counters, watchdog trips, frames, overruns).
 
 ``http://127.0.0.1:PORT/status.json`` (and ``/events``) give the counters
-live. The first line on stdout says where the camera and the link are:
+live, and ``owners``: which session drives which robots now. The first line on stdout says where the camera and the link are:
 ``rig: camera http://127.0.0.1:PORT/stream.mjpg link udp://HOST:PORT``.
 """
 
@@ -33,12 +36,16 @@ import numpy as np
 
 from visform.common.errors import InputError
 from visform.io.robot_link import (
+    VERSION,
+    VERSION_KEYED,
     CommandState,
+    Key,
     SlipDecoder,
     open_serial,
     parse_link,
+    read_key,
 )
-from visform.io.stream_server import StreamServer
+from visform.io.stream_server import StreamServer, new_token
 from visform.sim import scenario as scenario_mod
 from visform.sim.camera_sensing import simulated_camera
 from visform.sim.scenario import Scenario
@@ -118,12 +125,13 @@ class Receiver:
             return self.state.volts(now)
 
     def report(self) -> dict:
-        """Packet counters and watchdog stops so far."""
+        """Packet counters, watchdog stops and who drives the robots now."""
         with self.lock:
             counts = dict(self.state.counts)
             counts["oversized"] += self.slip.oversized     # frames too long to be a packet
             counts["packets"] += self.slip.oversized
-            return {"link": self.where, "counts": counts,
+            return {"link": self.where, "protocol": VERSION if self.state.key is None else VERSION_KEYED,
+                    "owners": self.state.owners(time.monotonic()), "counts": counts,
                     "watchdog_trips": [{"wall": w, "robot": r} for w, r in self.state.trips]}
 
     def close(self) -> dict:
@@ -157,15 +165,21 @@ class TruthLog:
         self._fh.close()
 
 
+RIG_ROUTES = {"/stream.mjpg", "/status.json", "/events"}     # what a rig served beyond 127.0.0.1 answers
+
+
 def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path | None,
-            jpeg_quality: int = 90, announce=print) -> dict:
+            jpeg_quality: int = 90, announce=print, key: Key | None = None, host: str | None = None) -> dict:
     """Run the rig until `duration` wall seconds have passed (None: until
-    interrupted); returns what rig.json holds."""
+    interrupted); returns what rig.json holds. `key`: the robots take
+    version 2 only (authenticated, one session at a time); `host`: serve the
+    camera there, behind a token (None: 127.0.0.1, no token)."""
     world = World.from_scenario(s)
     cam = s.camera
     camera, _ = simulated_camera(s, world)      # the renderer (and scene faults) as `visform run` has them
-    state = CommandState([r.id for r in s.robots], u_max=s.controller.u_max)
-    server = StreamServer(port, jpeg_quality=jpeg_quality)
+    state = CommandState([r.id for r in s.robots], u_max=s.controller.u_max, key=key)
+    server = (StreamServer(port, jpeg_quality=jpeg_quality) if host is None else
+              StreamServer(port, jpeg_quality=jpeg_quality, host=host, token=new_token(), routes=RIG_ROUTES))
     try:
         receiver = Receiver(link, state)
     except Exception:
@@ -175,7 +189,7 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         truth = TruthLog(out / "truth.csv", s.n)
-    announce(f"rig: camera {server.url}/stream.mjpg link {receiver.where}")
+    announce(f"rig: camera {server.with_token('/stream.mjpg')} link {receiver.where}")
     period = 1.0 / cam.fps
     chunk = max(1, round(CHUNK_S / s.timing.physics_dt)) * s.timing.physics_dt
     frames = overruns = 0
@@ -194,7 +208,8 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
                 if truth is not None:
                     truth.write(now, t, poses, u)
                 frames += 1
-                server.publish_status({"t": t, "frames": frames, "overruns": overruns, **receiver.report()})
+                server.publish_status({"t": t, "frames": frames, "overruns": overruns, **receiver.report(),
+                                       "stream": server.stats()})
                 next_frame += period
             t += chunk
             world.step_to(u, t)
@@ -208,6 +223,7 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
         interrupted = True
     finally:
         report = receiver.close()
+        report["stream"] = server.stats()
         server.close()
         if truth is not None:
             truth.close()
@@ -224,8 +240,9 @@ def rig_command(args) -> int:
     s = scenario_mod.load(args.scenario)
     if s.plane != "image":
         raise InputError(f"{args.scenario}: a rig needs a camera: plane = \"image\" scenarios only")
+    key = read_key(args.key) if args.key else None
     report = run_rig(s, args.port, args.link, args.duration, Path(args.out) if args.out else None,
-                     args.jpeg_quality, announce=lambda line: print(line, flush=True))
+                     args.jpeg_quality, announce=lambda line: print(line, flush=True), key=key, host=args.host)
     counts = ", ".join(f"{k} {v}" for k, v in report["counts"].items() if v) or "no packets"
     print(f"rig: {report['frames']} frames; {counts}; {len(report['watchdog_trips'])} watchdog stops, "
           f"{report['overruns']} overruns", flush=True)

@@ -1,4 +1,4 @@
-"""The live view: a page on 127.0.0.1 with the annotated camera stream and the
+"""The live view: a page (on 127.0.0.1 unless asked) with the annotated camera stream and the
 formation error norm, each robot's voltages and the frame rate, updating live
 (server-sent events). Self-contained: no external scripts, styles or fonts.
 Used by ``visform live --view PORT`` and ``visform run --view PORT``."""
@@ -13,7 +13,9 @@ from collections import deque
 
 import numpy as np
 
-from visform.io.stream_server import StreamServer
+from visform.io.stream_server import StreamServer, new_token
+
+VIEW_ROUTES = {"/", "/events", "/stream.mjpg"}     # all a view served beyond 127.0.0.1 answers
 
 PAGE = """<!doctype html>
 <html><head><meta charset="utf-8"><title>visform live</title>
@@ -110,13 +112,16 @@ setInterval(() => { document.body.dataset.stream = String(document.getElementByI
 
 class LiveView:
     """The page, its stream and its status events on ``http://127.0.0.1:PORT``
-    (0: any free port). `update` once a control step."""
+    (0: any free port; `host`: on that address, behind a random token that
+    `url` carries). `update` once a control step."""
 
     def __init__(self, port: int, name: str, mode: str, units: str, ids, u_max: float,
-                 jpeg_quality: int = 80):
-        self.server = StreamServer(port, pages={"/": ("text/html; charset=utf-8", PAGE.encode())},
-                                   jpeg_quality=jpeg_quality)
-        self.url = self.server.url + "/"
+                 jpeg_quality: int = 80, host: str | None = None):
+        page = {"/": ("text/html; charset=utf-8", PAGE.encode())}
+        self.server = (StreamServer(port, pages=page, jpeg_quality=jpeg_quality) if host is None else
+                       StreamServer(port, pages=page, jpeg_quality=jpeg_quality, host=host, token=new_token(),
+                                    routes=VIEW_ROUTES))
+        self.url = self.server.with_token("/")
         self.fixed = {"name": name, "mode": mode, "units": units, "ids": [int(i) for i in ids],
                       "u_max": float(u_max)}
         self._stamps: deque[float] = deque(maxlen=61)

@@ -33,6 +33,9 @@ Kphi = 0.17                     # rad/(s V)
 Tphi = 0.365                    # s
 
 [dynamics]                      # optional: how [robots] was fitted (standard errors...)
+
+[link]                          # optional: the robot link
+key_file = "lab.key"            # the link key (32 bytes, mode 600), relative to this file
 ```
 
 The writer is our own (tomllib only reads): numbers, booleans, strings, lists
@@ -86,6 +89,7 @@ class Calibration:
     markers: dict | None = None
     dynamics: dict | None = None
     roi: dict | None = None             # raw: ``polygon = [[u, v], ...]`` px, read by `visform track`
+    key_file: str | None = None         # [link] key_file, resolved against the file's folder
 
     def motor(self, robot_id: int) -> MotorModel:
         """The motor model of robot `robot_id`; InputError if the file has none."""
@@ -114,8 +118,15 @@ def read_calibration(path: str | Path) -> Calibration:
     raw = {}
     for name in _RAW_TABLES:
         raw[name] = Table(top.raw(name), f"{path}: {name}").data if top.has(name) else None
+    key_file = None
+    if top.has("link"):
+        lt = top.table("link")
+        key_file = lt.str("key_file", None)
+        lt.done()
+        if key_file is not None:
+            key_file = str(path.parent / Path(key_file).expanduser())
     top.done()
-    return Calibration(str(path), camera, robots, **raw)
+    return Calibration(str(path), camera, robots, **raw, key_file=key_file)
 
 
 def read_camera_table(t: Table) -> CameraCalibration:

@@ -52,6 +52,7 @@ class Rig:
     jv_prior: Vector | None = None             # (n,) J_v starting values, px/m
     jphi_prior: Vector | None = None           # (n,) J_phi starting values
     calibration: str | None = None             # the calibration file resolved, if any
+    key_file: str | None = None                # the link key's file (the calibration's [link] key_file)
 
     @property
     def camera(self) -> CameraRig:

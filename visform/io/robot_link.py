@@ -2,7 +2,7 @@
 that carry it (UDP, serial, dry run).
 
 One packet carries the voltages of one or more robots (little-endian, packed;
-the README shows the same layout as a C struct)::
+the README shows the same layouts as C structs). Version 1 (CRC only)::
 
     offset size  field
     0      2     magic    b"VF"
@@ -13,23 +13,43 @@ the README shows the same layout as a C struct)::
     16     6*k   entries  {uint8 id, uint8 flags, int16 uR_mV, int16 uL_mV}
     16+6k  4     crc      uint32 CRC-32 (zlib.crc32) of every byte before it
 
+Version 2 (authenticated, with a 32-byte key shared by controller and robots)::
+
+    0      16    header   as version 1, version = 2
+    16     8     session  uint64, chosen at random when the controller starts
+    24     6*k   entries  as version 1
+    24+6k  16    mac      HMAC-SHA256(key, every byte before it), first 16 bytes
+
 `flags` bit 0 (FLAG_STOP) asks for motors off now. Over UDP one packet is one
 datagram (all robots in one, or one per robot); over serial each packet is
 SLIP-framed (RFC 1055). A receiver accepts a robot's entry when the packet's
-magic, version, length and CRC are right and its seq is newer than the last
-one accepted for that robot (or that robot's watchdog has fired: a restarted
-sender starts again from seq 0). The watchdog: motors off after
-WATCHDOG_S without a valid command.
+magic, version, length and CRC (version 2: MAC, compared in constant time)
+are right and its seq is newer than the last one accepted for that robot (or
+that robot's watchdog has fired: a restarted sender starts again from seq 0).
+The watchdog: motors off after WATCHDOG_S without a valid command.
+
+Version 2's session rule: a robot keeps the session of the last packet it
+took; a packet of another session is dropped (``session``) while that robot
+is live, and taken only once the watchdog (or the owner's STOP) stopped it.
+A robot remembers the last seq of its last SESSION_MEMORY sessions, so a
+replayed capture of any of them is dropped (``replay``) even while it is
+idle. A keyed receiver drops every version-1 packet (``unkeyed``).
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
+import secrets
 import socket
+import stat
 import struct
 import sys
 import time
 import zlib
+from collections import OrderedDict
 from collections.abc import Sequence
+from pathlib import Path
 from dataclasses import dataclass, field
 from urllib.parse import parse_qs, urlsplit
 
@@ -39,15 +59,20 @@ from numpy.typing import NDArray
 from visform.common.errors import InputError
 
 MAGIC = b"VF"
-VERSION = 1
+VERSION = 1                         # CRC only
+VERSION_KEYED = 2                   # session id + HMAC-SHA256/128
 MAX_ROBOTS = 32
 WATCHDOG_S = 0.25                  # motors off after this long without a valid command
 FLAG_STOP = 0x01
 HEADER = struct.Struct("<2sBBIQ")   # magic, version, count, seq, t_us: 16 bytes
 ENTRY = np.dtype([("id", "u1"), ("flags", "u1"), ("uR_mV", "<i2"), ("uL_mV", "<i2")])   # 6 bytes
 CRC = struct.Struct("<I")
+SESSION = struct.Struct("<Q")
+KEY_BYTES = 32
+MAC_BYTES = 16                      # HMAC-SHA256 truncated to its first 16 bytes
+SESSION_MEMORY = 8                  # sessions whose last seq a robot remembers (replays of them dropped)
 MIN_PACKET = HEADER.size + ENTRY.itemsize + CRC.size
-MAX_PACKET = HEADER.size + MAX_ROBOTS * ENTRY.itemsize + CRC.size
+MAX_PACKET = HEADER.size + SESSION.size + MAX_ROBOTS * ENTRY.itemsize + MAC_BYTES
 MV_LIMIT = 32767                    # int16: +-32.767 V on the wire
 
 SLIP_END, SLIP_ESC = b"\xc0", b"\xdb"
@@ -57,11 +82,14 @@ SLIP_ESC_END, SLIP_ESC_ESC = b"\xdb\xdc", b"\xdb\xdd"
 class PacketError(ValueError):
     """A packet that is not a valid command; `reason` is one of REASONS."""
 
-    REASONS = ("short", "oversized", "magic", "version", "length", "crc")
+    REASONS = ("short", "oversized", "magic", "version", "length", "crc", "mac", "unkeyed")
 
     def __init__(self, reason: str):
         super().__init__(reason)
         self.reason = reason
+
+
+ENTRY_REASONS = ("stale", "unknown_id", "session", "replay")   # an entry dropped by the robot's rule
 
 
 @dataclass(frozen=True)
@@ -71,6 +99,57 @@ class Packet:
     ids: NDArray[np.uint8]          # (k,)
     flags: NDArray[np.uint8]        # (k,)
     volts: NDArray[np.float64]      # (k, 2) [uR, uL] V
+    session: int | None = None      # version 2's session id (None: version 1)
+
+
+class Key:
+    """A 32-byte link key, ready to make and check MACs (an HMAC-SHA256
+    state keyed once, copied per packet)."""
+
+    def __init__(self, key: bytes, source: str = "key"):
+        if len(key) != KEY_BYTES:
+            raise InputError(f"{source}: a link key is {KEY_BYTES} bytes, got {len(key)}")
+        self.source = source
+        self._keyed = hmac.new(key, digestmod=hashlib.sha256)
+
+    def mac(self, data: bytes) -> bytes:
+        h = self._keyed.copy()
+        h.update(data)
+        return h.digest()[:MAC_BYTES]
+
+    def __repr__(self) -> str:        # never the key itself
+        return f"Key({self.source!r})"
+
+
+def read_key(path: str | Path) -> Key:
+    """The key in file `path`: 32 raw bytes, or 64 hex digits (whitespace
+    around them ignored). InputError, one line, when the file is missing, is
+    readable or writable by group or others, or holds anything else."""
+    path = Path(path)
+    try:
+        st = path.stat()
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the key file: {exc.strerror or exc}") from None
+    if st.st_mode & 0o077:
+        raise InputError(f"{path}: the key file is open to other users (mode {stat.S_IMODE(st.st_mode):04o}); "
+                         f"chmod 600 {path}")
+    if len(data) == KEY_BYTES:
+        return Key(data, str(path))
+    text = data.strip()
+    try:
+        key = bytes.fromhex(text.decode("ascii")) if len(text) == 2 * KEY_BYTES else None
+    except (UnicodeDecodeError, ValueError):
+        key = None
+    if key is None:
+        raise InputError(f"{path}: a key file holds {KEY_BYTES} bytes, raw or as {2 * KEY_BYTES} hex digits "
+                         f"(got {len(data)} bytes); make one with: (umask 077; head -c 32 /dev/urandom > {path.name})")
+    return Key(key, str(path))
+
+
+def new_session() -> int:
+    """A random, non-zero 64-bit session id (one per controller start)."""
+    return secrets.randbits(64) or 1
 
 
 def to_millivolts(volts: NDArray) -> NDArray[np.int16]:
@@ -79,8 +158,10 @@ def to_millivolts(volts: NDArray) -> NDArray[np.int16]:
     return np.clip(np.rint(mv), -MV_LIMIT, MV_LIMIT).astype(np.int16)
 
 
-def encode(seq: int, t_us: int, ids: Sequence[int], volts: NDArray, flags: Sequence[int] | None = None) -> bytes:
-    """One packet for robots `ids` with voltages `volts` (k, 2) [uR, uL] V."""
+def encode(seq: int, t_us: int, ids: Sequence[int], volts: NDArray, flags: Sequence[int] | None = None,
+           key: Key | None = None, session: int = 0) -> bytes:
+    """One packet for robots `ids` with voltages `volts` (k, 2) [uR, uL] V:
+    version 1, or version 2 of `session` when a `key` is given."""
     k = len(ids)
     if not 1 <= k <= MAX_ROBOTS:
         raise ValueError(f"a packet carries 1..{MAX_ROBOTS} robots, got {k}")
@@ -89,12 +170,19 @@ def encode(seq: int, t_us: int, ids: Sequence[int], volts: NDArray, flags: Seque
     entries["flags"] = 0 if flags is None else flags
     mv = to_millivolts(np.asarray(volts, float).reshape(k, 2))
     entries["uR_mV"], entries["uL_mV"] = mv[:, 0], mv[:, 1]
-    body = HEADER.pack(MAGIC, VERSION, k, seq & 0xFFFFFFFF, t_us & 0xFFFFFFFFFFFFFFFF) + entries.tobytes()
-    return body + CRC.pack(zlib.crc32(body))
+    head = HEADER.pack(MAGIC, VERSION if key is None else VERSION_KEYED, k, seq & 0xFFFFFFFF,
+                       t_us & 0xFFFFFFFFFFFFFFFF)
+    if key is None:
+        body = head + entries.tobytes()
+        return body + CRC.pack(zlib.crc32(body))
+    body = head + SESSION.pack(session & 0xFFFFFFFFFFFFFFFF) + entries.tobytes()
+    return body + key.mac(body)
 
 
-def decode(data: bytes) -> Packet:
-    """The packet in `data`, or PacketError naming what is wrong with it."""
+def decode(data: bytes, key: Key | None = None) -> Packet:
+    """The packet in `data`, or PacketError naming what is wrong with it.
+    With a `key` only version 2 with the right MAC is taken (version 1:
+    ``unkeyed``); without one only version 1."""
     if len(data) > MAX_PACKET:
         raise PacketError("oversized")
     if len(data) < MIN_PACKET:
@@ -102,15 +190,24 @@ def decode(data: bytes) -> Packet:
     magic, version, count, seq, t_us = HEADER.unpack_from(data)
     if magic != MAGIC:
         raise PacketError("magic")
-    if version != VERSION:
+    if key is not None and version == VERSION:
+        raise PacketError("unkeyed")
+    if version != (VERSION if key is None else VERSION_KEYED):
         raise PacketError("version")
-    if not 1 <= count <= MAX_ROBOTS or len(data) != HEADER.size + count * ENTRY.itemsize + CRC.size:
+    start, tail = (HEADER.size, CRC.size) if key is None else (HEADER.size + SESSION.size, MAC_BYTES)
+    if not 1 <= count <= MAX_ROBOTS or len(data) != start + count * ENTRY.itemsize + tail:
         raise PacketError("length")
-    if CRC.unpack_from(data, len(data) - CRC.size)[0] != zlib.crc32(data[:-CRC.size]):
-        raise PacketError("crc")
-    e = np.frombuffer(data, ENTRY, count, HEADER.size)
+    session = None
+    if key is None:
+        if CRC.unpack_from(data, len(data) - CRC.size)[0] != zlib.crc32(data[:-CRC.size]):
+            raise PacketError("crc")
+    else:
+        if not hmac.compare_digest(key.mac(data[:-MAC_BYTES]), data[-MAC_BYTES:]):
+            raise PacketError("mac")
+        session = SESSION.unpack_from(data, HEADER.size)[0]
+    e = np.frombuffer(data, ENTRY, count, start)
     volts = np.column_stack([e["uR_mV"], e["uL_mV"]]).astype(float) / 1000.0
-    return Packet(seq, t_us, e["id"].copy(), e["flags"].copy(), volts)
+    return Packet(seq, t_us, e["id"].copy(), e["flags"].copy(), volts, session)
 
 
 def seq_newer(seq: int, last: int) -> bool:
@@ -168,19 +265,23 @@ def _slip_unescape(frame: bytes) -> bytes:
 class CommandState:
     """The receiver's rule for n robots `ids`: the latest valid voltages per
     robot, their age, and counters of every packet dropped. `volts(now)`
-    applies the watchdog. Times are the receiver's monotonic clock, s."""
+    applies the watchdog. Times are the receiver's monotonic clock, s. With a
+    `key`, version 2 and its session rule (see the module's docstring)."""
 
     ids: Sequence[int]
     u_max: float = MV_LIMIT / 1000.0
     watchdog_s: float = WATCHDOG_S
+    key: Key | None = None
     counts: dict = field(default_factory=lambda: dict.fromkeys(
-        ("packets", "accepted", "stale", "unknown_id", *PacketError.REASONS), 0))
+        ("packets", "accepted", *ENTRY_REASONS, *PacketError.REASONS), 0))
 
     def __post_init__(self):
         n = len(self.ids)
         self._index = {int(r): i for i, r in enumerate(self.ids)}
         self._u = np.zeros((n, 2))
         self._seq = np.zeros(n, np.int64)
+        self._session: list[int | None] = [None] * n     # the session of the last packet taken
+        self._seen: list[OrderedDict] = [OrderedDict() for _ in range(n)]   # session -> last seq taken
         self._valid_at = np.full(n, -np.inf)     # time of the last valid command
         self._live = np.zeros(n, bool)           # watchdog not fired
         self.trips: list[tuple[float, int]] = []  # (time, robot id) the watchdog stopped a robot
@@ -190,7 +291,7 @@ class CommandState:
         """One datagram or one SLIP frame, received at `now`."""
         self.counts["packets"] += 1
         try:
-            p = decode(data)
+            p = decode(data, self.key)
         except PacketError as exc:
             self.counts[exc.reason] += 1
             return
@@ -200,16 +301,38 @@ class CommandState:
             if i is None:
                 self.counts["unknown_id"] += 1
                 continue
-            if self._live[i] and not seq_newer(p.seq, int(self._seq[i])):
-                self.counts["stale"] += 1
+            why = self._refused(i, p)
+            if why is not None:
+                self.counts[why] += 1
                 continue
             self.counts["accepted"] += 1
             self._seq[i] = p.seq
             self._valid_at[i] = now
             self._live[i] = not flag & FLAG_STOP
             self._u[i] = np.clip(u, -self.u_max, self.u_max) if self._live[i] else 0.0
+            if p.session is not None:
+                self._take_session(i, p.session, p.seq)
         if len(self.latency_us) < 100_000:
             self.latency_us.append(int(now * 1e6) - p.t_us)
+
+    def _refused(self, i: int, p: Packet) -> str | None:
+        """Why robot i drops packet p's entry (None: it takes it)."""
+        if p.session is None:                   # version 1: seq alone
+            return "stale" if self._live[i] and not seq_newer(p.seq, int(self._seq[i])) else None
+        last = self._seen[i].get(p.session)
+        if last is not None and not seq_newer(p.seq, last):
+            return "replay"                     # this session's seq already taken (or older)
+        if self._live[i] and p.session != self._session[i]:
+            return "session"                    # another controller while the owner drives
+        return None
+
+    def _take_session(self, i: int, session: int, seq: int) -> None:
+        seen = self._seen[i]
+        seen[session] = seq
+        seen.move_to_end(session)
+        while len(seen) > SESSION_MEMORY:
+            seen.popitem(last=False)
+        self._session[i] = session
 
     def _expire(self, now: float) -> None:
         late = self._live & (now - self._valid_at > self.watchdog_s)
@@ -226,6 +349,15 @@ class CommandState:
     @property
     def live(self) -> NDArray[np.bool_]:
         return self._live.copy()
+
+    def owners(self, now: float) -> list[dict]:
+        """Who drives the robots at `now`: one entry per session (version 1:
+        ``session`` None) with the live robots it owns; [] when none is live."""
+        self._expire(now)
+        by: dict = {}
+        for i in np.flatnonzero(self._live):
+            by.setdefault(self._session[i], []).append(int(self.ids[i]))
+        return [{"session": None if k is None else f"{k:016x}", "robots": v} for k, v in by.items()]
 
 
 # -- the sending side: links -------------------------------------------------------------
@@ -284,8 +416,10 @@ class RobotLink:
     live loop (`start(t)`, `apply(u, t, t_next)`, `stop()`, `close() -> dict`). Every packet
     gets the next sequence number and the monotonic clock at sending."""
 
-    def __init__(self, spec: str, ids: Sequence[int], out=None):
+    def __init__(self, spec: str, ids: Sequence[int], out=None, key: Key | None = None):
         self.spec = spec
+        self.key = key
+        self.session = new_session() if key is not None else None      # one per controller start
         self.ids = [int(i) for i in ids]
         if not 1 <= len(self.ids) <= MAX_ROBOTS or not all(1 <= i <= 255 for i in self.ids):
             raise InputError(f"{spec}: robot ids must be 1..255, at most {MAX_ROBOTS} robots")
@@ -315,7 +449,7 @@ class RobotLink:
             self.seq = (self.seq + 1) & 0xFFFFFFFF
             now = time.monotonic()
             packet = encode(self.seq, int(now * 1e6), [self.ids[i] for i in g], u[g],
-                            [flags] * len(g))
+                            [flags] * len(g), self.key, self.session or 0)
             self._write(packet, g, u, flags)
         self.last_send = time.monotonic()
         return self.last_send
@@ -329,7 +463,8 @@ class RobotLink:
             else:
                 mv = to_millivolts(u[group])
                 cmds = " ".join(f"{self.ids[i]}:{a / 1000:+.3f},{b / 1000:+.3f}" for i, (a, b) in zip(group, mv))
-                self._out.write(f"seq={self.seq} t_us={int(time.monotonic() * 1e6)}"
+                where = "" if self.session is None else f"session={self.session:016x} "
+                self._out.write(f"{where}seq={self.seq} t_us={int(time.monotonic() * 1e6)}"
                                 f"{' STOP' if flags & FLAG_STOP else ''} {cmds}\n")
                 self._out.flush()
             self.sent += 1
@@ -359,5 +494,6 @@ class RobotLink:
                 if h is not None:
                     h.close()
             self._closed = True
-        return {"link": {"spec": self.spec, "packets_sent": self.sent, "send_errors": self.errors,
-                         "last_seq": self.seq}}
+        return {"link": {"spec": self.spec, "protocol": VERSION if self.key is None else VERSION_KEYED,
+                         "session": None if self.session is None else f"{self.session:016x}",
+                         "packets_sent": self.sent, "send_errors": self.errors, "last_seq": self.seq}}

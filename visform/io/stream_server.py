@@ -1,4 +1,4 @@
-"""A small HTTP server on 127.0.0.1 for camera streams and live status:
+"""A small HTTP server (127.0.0.1 unless asked) for camera streams and live status:
 
 - ``/stream.mjpg``: the newest frames as MJPEG (multipart/x-mixed-replace),
   readable by OpenCV/FFmpeg and browsers as an IP camera is;
@@ -8,14 +8,27 @@
 - any page given to the server (``pages={"/": html}``).
 
 Frames are JPEG-encoded once by the publisher, never per client; a slow
-client skips frames instead of queueing them.
+client skips frames instead of queueing them (``frames_dropped`` counts
+them), at most MAX_STREAMS clients stream at once, and a client that takes
+no data for CLIENT_TIMEOUT_S is dropped: the publisher never waits.
+
+Served beyond 127.0.0.1 (``host=``, ``token=``): every request needs the
+token, in the URL (``?token=...``; the page's then answers with a cookie and
+a redirect to itself without it) or in that cookie, compared in constant
+time; without it 403 on every path. Only GET is served (405), and only the
+paths in ``routes`` exist (404).
 """
 
 from __future__ import annotations
 
+import hmac
 import json
+import secrets
+import socket
 import threading
+from http.cookies import CookieError, SimpleCookie
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from urllib.parse import parse_qs
 
 import cv2
 import numpy as np
@@ -23,6 +36,14 @@ import numpy as np
 from visform.common.errors import InputError
 
 BOUNDARY = "visformframe"
+LOOPBACK = "127.0.0.1"
+MAX_STREAMS = 8             # clients streaming at once; more get 503
+CLIENT_TIMEOUT_S = 10.0     # a client that takes nothing for this long is dropped
+
+
+def new_token() -> str:
+    """A random token for a server reachable beyond this machine (128 bits)."""
+    return secrets.token_urlsafe(16)
 
 
 class Latest:
@@ -53,15 +74,22 @@ class Latest:
 
 
 class StreamServer:
-    """Serves frames and status on ``http://127.0.0.1:PORT`` (port 0: any free
-    port; `url` tells which) from a daemon thread until `close()`."""
+    """Serves frames and status on ``http://HOST:PORT`` (port 0: any free
+    port; `url` tells which) from a daemon thread until `close()`. With a
+    `token`, only requests that carry it and ask for one of `routes` (None:
+    every path) are answered (see the module's docstring)."""
 
     def __init__(self, port: int = 0, pages: dict[str, tuple[str, bytes]] | None = None,
-                 jpeg_quality: int = 90, host: str = "127.0.0.1"):
+                 jpeg_quality: int = 90, host: str = LOOPBACK, token: str | None = None,
+                 routes: set[str] | None = None):
         self.frames, self.status = Latest(), Latest()
         self.pages = dict(pages or {})
         self.jpeg_quality = int(jpeg_quality)
+        self.host, self.token, self.routes = host, token, None if routes is None else set(routes)
         self.clients = 0
+        self.frames_dropped = 0         # frames a slow client never got (it got a newer one)
+        self.refused = 0                # requests answered 403/404/405/503
+        self._lock = threading.Lock()
         server = self
         handler = type("Handler", (_Handler,), {"server_ref": server})
         try:
@@ -70,13 +98,23 @@ class StreamServer:
             raise InputError(f"port {port}: cannot serve on {host}: {exc.strerror or exc}") from None
         self._httpd.daemon_threads = True
         self.port = self._httpd.server_address[1]
+        self.cookie = f"visform_token_{self.port}"
         self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.1},
                                         name=f"http:{self.port}", daemon=True)
         self._thread.start()
 
     @property
     def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
+        host = socket.gethostname() if self.host in ("", "0.0.0.0") else self.host
+        return f"http://{host}:{self.port}"
+
+    def with_token(self, path: str) -> str:
+        """The URL of `path`, with the token when there is one."""
+        return self.url + path + ("" if self.token is None else f"?token={self.token}")
+
+    def stats(self) -> dict:
+        return {"host": self.host, "token": self.token is not None, "clients": self.clients,
+                "frames_dropped": self.frames_dropped, "refused": self.refused}
 
     def publish_frame(self, frame: np.ndarray) -> None:
         """A BGR frame (H, W, 3) uint8, JPEG-encoded once for every client."""
@@ -98,15 +136,51 @@ class StreamServer:
 class _Handler(BaseHTTPRequestHandler):
     server_ref: StreamServer
     protocol_version = "HTTP/1.0"
+    timeout = CLIENT_TIMEOUT_S          # socket timeout: a stalled client is dropped
 
     def log_message(self, format, *args):
         pass
 
+    def _refuse(self, code: int, text: bytes) -> None:
+        with self.server_ref._lock:
+            self.server_ref.refused += 1
+        self._reply(code, "text/plain", text)
+
+    def _not_get(self):
+        self._refuse(405, b"only GET\n")
+
+    do_HEAD = do_POST = do_PUT = do_DELETE = do_PATCH = do_OPTIONS = do_TRACE = do_CONNECT = _not_get
+
+    def _authorised(self, query: str) -> tuple[bool, bool]:
+        """(the request carries the token, it came in the URL)."""
+        token = self.server_ref.token
+        if token is None:
+            return True, False
+        given = parse_qs(query).get("token", [None])[-1]
+        if given is not None:
+            return hmac.compare_digest(given.encode(), token.encode()), True
+        try:
+            morsel = SimpleCookie(self.headers.get("Cookie", "")).get(self.server_ref.cookie)
+        except CookieError:
+            morsel = None
+        return morsel is not None and hmac.compare_digest(morsel.value.encode(), token.encode()), False
+
     def do_GET(self):
         srv = self.server_ref
-        path = self.path.split("?", 1)[0]
+        path, _, query = self.path.partition("?")
         try:
-            if path == "/stream.mjpg":
+            ok, in_url = self._authorised(query)
+            if not ok:
+                self._refuse(403, b"forbidden\n")
+            elif srv.routes is not None and path not in srv.routes:
+                self._refuse(404, b"not found\n")
+            elif in_url and path in srv.pages:      # the token once in the URL, then a cookie
+                self.send_response(303)
+                self.send_header("Location", path)
+                self.send_header("Set-Cookie", f"{srv.cookie}={srv.token}; Path=/; HttpOnly; SameSite=Strict")
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+            elif path == "/stream.mjpg":
                 self._stream(srv.frames, multipart=True)
             elif path == "/events":
                 self._stream(srv.status, multipart=False)
@@ -118,9 +192,9 @@ class _Handler(BaseHTTPRequestHandler):
                 ctype, body = srv.pages[path]
                 self._reply(200, ctype, body)
             else:
-                self._reply(404, "text/plain", b"not found\n")
-        except (BrokenPipeError, ConnectionResetError):
-            pass                                   # the client went away
+                self._refuse(404, b"not found\n")
+        except (BrokenPipeError, ConnectionResetError, TimeoutError):
+            pass                                   # the client went away, or stopped reading
 
     def _reply(self, code: int, ctype: str, body: bytes) -> None:
         self.send_response(code)
@@ -138,26 +212,40 @@ class _Handler(BaseHTTPRequestHandler):
             self._reply(200, ctype, value)
 
     def _stream(self, latest: Latest, multipart: bool) -> None:
+        srv = self.server_ref
+        with srv._lock:
+            full = srv.clients >= MAX_STREAMS
+            if not full:
+                srv.clients += 1
+        if full:
+            self._refuse(503, b"too many clients\n")
+            return
+        try:
+            self._send_stream(latest, multipart)
+        finally:
+            with srv._lock:
+                srv.clients -= 1
+
+    def _send_stream(self, latest: Latest, multipart: bool) -> None:
         self.send_response(200)
         self.send_header("Cache-Control", "no-store")
         self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}" if multipart
                          else "text/event-stream")
         self.end_headers()
         srv = self.server_ref
-        srv.clients += 1
-        try:
-            version = 0
-            while not latest.closed:
-                new, value = latest.wait_newer(version)
-                if new == version or value is None:
-                    continue
-                version = new
-                if multipart:
-                    head = (f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
-                            f"Content-Length: {len(value)}\r\n\r\n").encode()
-                    self.wfile.write(head + value + b"\r\n")
-                else:
-                    self.wfile.write(b"data: " + value + b"\n\n")
-                self.wfile.flush()
-        finally:
-            srv.clients -= 1
+        version = None
+        while not latest.closed:
+            new, value = latest.wait_newer(version or 0)
+            if new == (version or 0) or value is None:
+                continue
+            if multipart and version is not None and new > version + 1:
+                with srv._lock:
+                    srv.frames_dropped += new - version - 1
+            version = new
+            if multipart:
+                head = (f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
+                        f"Content-Length: {len(value)}\r\n\r\n").encode()
+                self.wfile.write(head + value + b"\r\n")
+            else:
+                self.wfile.write(b"data: " + value + b"\n\n")
+            self.wfile.flush()

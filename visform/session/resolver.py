@@ -89,7 +89,8 @@ def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Ca
     jv = jphi = None
     if scenario is not None:
         jv, jphi = jacobian_priors(scenario, camera.homography)
-    return Rig(rigged, (camera,), marker, classes, jv, jphi, None if cal is None else cal.path)
+    return Rig(rigged, (camera,), marker, classes, jv, jphi, None if cal is None else cal.path,
+               None if cal is None else cal.key_file)
 
 
 def _calibration(value) -> "Calibration | None":
