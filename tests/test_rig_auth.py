@@ -149,3 +149,28 @@ def test_10000_fuzzed_packets_never_crash_the_rig_or_move_a_robot(tmp_path, key_
     truth = rig.truth()
     assert all(np.all(truth[f"{w}{i}"] == 0) for w in ("uR", "uL") for i in (1, 2, 3))
     assert all(np.ptp(truth[f"x{i}"]) < 1e-6 and np.ptp(truth[f"y{i}"]) < 1e-6 for i in (1, 2, 3))
+
+
+def test_rig_camera_beyond_loopback_needs_its_token(tmp_path):
+    import urllib.error
+    import urllib.request
+
+    import cv2
+
+    rig = Rig(tmp_path, "--link", "udp://127.0.0.1:0", "--host", "127.0.0.1", duration=30)
+    try:
+        assert "/stream.mjpg?token=" in rig.camera
+        base, token = rig.camera.split("/stream.mjpg?token=")
+        cap = cv2.VideoCapture(rig.camera, cv2.CAP_FFMPEG)           # a camera client: the token in the URL
+        ok, frame = cap.read()
+        cap.release()
+        assert ok and frame.shape == (480, 640, 3)
+        assert rig.status()["stream"]["token"] is True             # status.json with the token
+        for path in ("/stream.mjpg", "/status.json", "/events", "/frame.jpg", f"/frame.jpg?token={token}"):
+            with pytest.raises(urllib.error.HTTPError) as exc:
+                urllib.request.urlopen(base + path, timeout=5)
+            assert exc.value.code == (404 if "token" in path else 403), path
+        report = rig.stop()
+    finally:
+        rig.kill()
+    assert report["stream"]["refused"] == 5

@@ -49,8 +49,11 @@ def check_page(browser: Browser, url: str, shot, points: int = 20) -> np.ndarray
     return img
 
 
-def test_page_shows_stream_and_live_plot(tmp_path):
-    view = LiveView(0, "demo", "run", "px", [1, 2], 12.0)
+@pytest.mark.parametrize("host", [None, "127.0.0.1"], ids=["local", "token"])
+def test_page_shows_stream_and_live_plot(tmp_path, host):
+    """Also served beyond 127.0.0.1 (here asked for on 127.0.0.1): the page
+    opened once by its URL with the token, its stream and events by the cookie."""
+    view = LiveView(0, "demo", "run", "px", [1, 2], 12.0, host=host)
     stop = threading.Event()
 
     def feed():                        # a moving square and a decaying error, 30 per second
@@ -68,6 +71,8 @@ def test_page_shows_stream_and_live_plot(tmp_path):
     browser = Browser()
     try:
         check_page(browser, view.url, tmp_path / "view.png")
+        if host is not None:
+            assert browser.evaluate("location.search") == ""           # the token left the address bar
         table = browser.evaluate("document.getElementById('u').rows.length")
         assert table == 3                                       # header + two robots
     finally:
