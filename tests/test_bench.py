@@ -188,6 +188,7 @@ CASE_NAMES = (
     "startup", "sweep", "offline_tracking.mp4v", "offline_tracking.ffv1", "memory.closed_loop.paper_sim1",
     "memory.closed_loop.paper_experiment", "memory.long_run.paper_experiment", "live.latency", "live.soak",
 )
+ADDED_SINCE = ("auth.command_path", "auth.view_reader")     # cases of modules added after the split
 
 
 def test_the_case_package_registers_the_same_cases():
@@ -197,4 +198,4 @@ def test_the_case_package_registers_the_same_cases():
     from visform.apps.bench.harness import CASES
 
     own = {n for n in CASES if n.split(".")[0] != "envs"}
-    assert own == set(CASE_NAMES) and len(CASE_NAMES) == len(set(CASE_NAMES))
+    assert own == set(CASE_NAMES) | set(ADDED_SINCE) and len(CASE_NAMES) == len(set(CASE_NAMES))

@@ -4,6 +4,7 @@ session and replay rule, the drop reasons, and the README's test vector."""
 from __future__ import annotations
 
 import hashlib
+import hmac
 import pathlib
 import re
 import struct
@@ -43,6 +44,12 @@ def test_layout_is_the_documented_one():
     assert struct.unpack_from("<IQQ", p, 4) == (1, 1000, A)
     assert struct.unpack_from("<BBhhBBhh", p, 24) == (1, 0, 1500, -2250, 2, 0, 12000, 1)
     assert p[-16:] == hmac_sha256(bytes(range(32)), p[:-16])[:16]
+
+
+@pytest.mark.parametrize("size", [0, 1, 42, 63, 64, 65, 216])
+def test_the_mac_is_the_hmac_modules(size):
+    data = np.random.default_rng(size).integers(0, 256, size, np.uint8).tobytes()
+    assert KEY.mac(data) == hmac.new(bytes(range(32)), data, "sha256").digest()[:16]
 
 
 def test_readme_shows_the_test_vector():

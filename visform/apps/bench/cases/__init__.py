@@ -53,6 +53,8 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
 - ``memory.closed_loop.*``: peak resident memory of a closed-loop run in a
   fresh process, and its growth over the run.
 - ``live.*``: `visform rig` and `visform live` in two processes (``live``).
+- ``auth.*``: authenticated commands (protocol version 2) against version 1 on
+  the command path, and the loop's latency with a slow view client (``auth``).
 """
 
 from visform.apps.bench.cases import (  # noqa: F401  (each registers its cases, in this order)
@@ -67,4 +69,5 @@ from visform.apps.bench.cases import (  # noqa: F401  (each registers its cases,
     offline,
     memory,
     live,
+    auth,
 )
