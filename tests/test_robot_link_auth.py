@@ -206,3 +206,34 @@ def test_calibration_link_key_file_is_resolved_next_to_the_file(tmp_path):
     (tmp_path / "bad.toml").write_text('[link]\nkey = "lab.key"\n')
     with pytest.raises(InputError, match="key"):
         read_calibration(tmp_path / "bad.toml")
+
+
+def test_live_asks_a_rigs_status_who_owns_the_robots():
+    """check_owner against a stream server publishing a rig's status: a live
+    session on any of our robots refuses (one line, the token not echoed);
+    none, other robots, or a source that is no visform rig: go on."""
+    from visform.apps.live import check_owner
+    from visform.io.stream_server import StreamServer
+
+    rig = StreamServer(0, host="127.0.0.1", token="s3cret", routes={"/stream.mjpg", "/status.json"})
+    plain = StreamServer(0)                                   # publishes no status: 503, as a camera's 404
+    try:
+        source = rig.with_token("/stream.mjpg")
+        rig.publish_status({"owners": [{"session": "00000000000000aa", "robots": [2, 3]}]})
+        with pytest.raises(InputError) as exc:
+            check_owner(source, [1, 2])
+        line = str(exc.value)
+        assert "robot(s) 2 are driven by session 00000000000000aa" in line and "nothing sent" in line
+        assert "s3cret" not in line and "\n" not in line
+        rig.publish_status({"owners": [{"session": None, "robots": [1]}]})
+        with pytest.raises(InputError, match="robot\\(s\\) 1 are driven by an unauthenticated controller"):
+            check_owner(source, [1, 2])
+        check_owner(source, [4, 5])                           # other robots
+        rig.publish_status({"owners": []})
+        check_owner(source, [1, 2])                           # nobody drives
+        check_owner(rig.url + "/stream.mjpg", [1, 2])         # no token: 403, not a status to read
+        check_owner(plain.url + "/stream.mjpg", [1, 2])
+        check_owner("cam:0", [1, 2])
+    finally:
+        rig.close()
+        plain.close()
