@@ -44,7 +44,7 @@ from visform.common.errors import InputError
 from visform.formation.plan import FormationPlan, SlotAssignment
 from visform.io.background_frames import BackgroundFrames
 from visform.io.live_camera import LiveCamera
-from visform.io.robot_link import RobotLink, read_key
+from visform.io.robot_link import VERSION, VERSION_KEYED, RobotLink, read_key
 from visform.io.runlog import TIMING_COLUMNS, RunLog
 from visform.io.sources import VideoFile, open_source
 from visform.report.overlay import open_writer
@@ -153,9 +153,10 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
     commands; `view_host`: the view served there behind a token. The
     result's ``ended`` says why the run ended early (None when it ran its course)."""
     check_steps(s)
+    ids = [r.id for r in s.robots]
+    check_owner(source, ids)                    # before anything else reads the source or sends
     src = open_source(source)
     replay = isinstance(src, VideoFile)
-    ids = [r.id for r in s.robots]
     cam = LiveCamera(src, replay=replay, fps=s.camera.fps)
     robots = view = frames = None
     try:
@@ -163,7 +164,6 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
         s = rig.believed(s)
         key_file = key_file or rig.key_file
         key = read_key(key_file) if key_file else None
-        check_owner(source, ids)
         robots = RobotLink(link, ids, key=key)
         perception, jacobian = estimators(s, rig)
         sinks, releases = [], []
@@ -216,7 +216,7 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
 
     def report() -> dict:       # after the parts closed: the camera, the video and the robots' stop packets
         return {"live": {"source": source, "link": link, "t0_monotonic": t0, "startup_frames": startup_frames,
-                         "protocol": 1 if robots.key is None else 2,
+                         "protocol": VERSION if robots.key is None else VERSION_KEYED,
                          "session": None if robots.session is None else f"{robots.session:016x}",
                          "frames_received": cam.received, "frames_skipped": cam.skipped, **timing.report(),
                          "ended": ended[0], **({"view": view.server.stats()} if view is not None else {})}}

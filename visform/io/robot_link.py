@@ -49,8 +49,8 @@ import time
 import zlib
 from collections import OrderedDict
 from collections.abc import Sequence
-from pathlib import Path
 from dataclasses import dataclass, field
+from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
