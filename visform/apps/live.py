@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import threading
 import time
 import urllib.request
 from dataclasses import replace
@@ -59,6 +60,7 @@ from visform.sim.scenario import Scenario
 
 NO_FRAME_S = 0.5          # no frame for this long: every robot stopped, the run ends
 STARTUP_S = 5.0           # every robot must be seen within this long after the camera opens
+OWNER_WAIT_S = 5.0        # the rig's /status.json must answer within this long
 
 
 class CameraLost(Exception):
@@ -100,7 +102,7 @@ def check_owner(source: str, ids) -> None:
         return
     url = urlunsplit((u.scheme, u.netloc, u.path.rsplit("/", 1)[0] + "/status.json", u.query, ""))
     try:
-        with urllib.request.urlopen(url, timeout=3) as r:
+        with urllib.request.urlopen(url, timeout=OWNER_WAIT_S) as r:
             status = json.loads(r.read())
     except (OSError, ValueError):
         return                                  # not a visform rig: nothing says who drives the robots
@@ -154,8 +156,21 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
     result's ``ended`` says why the run ended early (None when it ran its course)."""
     check_steps(s)
     ids = [r.id for r in s.robots]
-    check_owner(source, ids)                    # before anything else reads the source or sends
+    refused: list[InputError] = []
+
+    def ask() -> None:
+        try:
+            check_owner(source, ids)
+        except InputError as exc:
+            refused.append(exc)
+
+    asker = threading.Thread(target=ask, name="owner", daemon=True)   # asked while the camera opens
+    asker.start()
     src = open_source(source)
+    asker.join(OWNER_WAIT_S)                    # bounded: the request's own timeout
+    if refused:                                 # another session drives: nothing sent
+        getattr(src, "stop", lambda: None)()
+        raise refused[0]
     replay = isinstance(src, VideoFile)
     cam = LiveCamera(src, replay=replay, fps=s.camera.fps)
     robots = view = frames = None

@@ -189,6 +189,7 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         truth = TruthLog(out / "truth.csv", s.n)
+    server.publish_status({"t": 0.0, "frames": 0, "overruns": 0, **receiver.report(), "stream": server.stats()})
     announce(f"rig: camera {server.with_token('/stream.mjpg')} link {receiver.where}")
     period = 1.0 / cam.fps
     chunk = max(1, round(CHUNK_S / s.timing.physics_dt)) * s.timing.physics_dt

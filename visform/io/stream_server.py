@@ -4,7 +4,7 @@
   readable by OpenCV/FFmpeg and browsers as an IP camera is;
 - ``/frame.jpg``: the newest frame alone;
 - ``/events``: server-sent events, one JSON object per status update;
-- ``/status.json``: the newest status;
+- ``/status.json``: the newest status (503 at once before the first);
 - any page given to the server (``pages={"/": html}``).
 
 Frames are JPEG-encoded once by the publisher, never per client; a slow
@@ -186,8 +186,8 @@ class _Handler(BaseHTTPRequestHandler):
                 self._stream(srv.status, multipart=False)
             elif path == "/frame.jpg":
                 self._one(srv.frames, "image/jpeg")
-            elif path == "/status.json":
-                self._one(srv.status, "application/json")
+            elif path == "/status.json":                # at once: nothing yet is an answer too
+                self._one(srv.status, "application/json", wait=0.0)
             elif path in srv.pages:
                 ctype, body = srv.pages[path]
                 self._reply(200, ctype, body)
@@ -204,8 +204,8 @@ class _Handler(BaseHTTPRequestHandler):
         self.end_headers()
         self.wfile.write(body)
 
-    def _one(self, latest: Latest, ctype: str) -> None:
-        _, value = latest.wait_newer(0, timeout=2.0)
+    def _one(self, latest: Latest, ctype: str, wait: float = 2.0) -> None:
+        _, value = latest.wait_newer(0, timeout=wait) if wait > 0 else (latest.version, latest.value)
         if value is None:
             self._reply(503, "text/plain", b"nothing published yet\n")
         else:
