@@ -65,6 +65,8 @@ def test_rig_serves_its_camera_drops_bad_packets_and_stops_robots_by_watchdog(tm
             sock.sendto(p, addr)
             if i % 20 == 19:
                 time.sleep(0.002)                        # paced: the kernel drops none
+            if i % 100 == 99:                            # and in step with the rig however loaded
+                rig.wait_for(lambda st: st["counts"]["packets"] == i + 1)
         u = np.array([[3.0, 3.0], [2.0, 2.5], [-1.0, 1.0]])
         for seq in range(1, 31):                         # 1 s of valid commands at 30 Hz
             time.sleep(1 / 30)
