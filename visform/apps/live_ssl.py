@@ -26,7 +26,7 @@ import numpy as np
 
 from visform.common.errors import InputError
 from visform.formation.plan import SlotAssignment
-from visform.io.robot_link import RobotLink
+from visform.io.robot_link import RobotLink, read_key
 from visform.io.runlog import TIMING_COLUMNS, RunLog
 from visform.io.ssl_vision import SslReceiver
 from visform.session.driver import RunHooks, RunResult, check_steps, drive
@@ -68,10 +68,13 @@ def startup_check(sensing: SslSensing, link: RobotLink, ids, source: str, timeou
                        "nothing moved")
 
 
-def run_live_ssl(s: Scenario, source: str, link: str, out: Path, *, calibration=None) -> RunResult:
+def run_live_ssl(s: Scenario, source: str, link: str, out: Path, *, calibration=None,
+                 key_file: str | None = None) -> RunResult:
     """Run world-plane scenario `s`'s controller on the rig: detections from
-    `source` (ssl://HOST:PORT), commands to `link`, for s.timing.duration s.
-    The result's ``ended`` says why the run ended early (None: it ran its course)."""
+    `source` (ssl://HOST:PORT), commands to `link` (authenticated with
+    `key_file`, else the calibration's [link] key_file), for
+    s.timing.duration s. The result's ``ended`` says why the run ended early
+    (None: it ran its course)."""
     from visform.apps.live import Timing
 
     check_steps(s)
@@ -92,7 +95,8 @@ def run_live_ssl(s: Scenario, source: str, link: str, out: Path, *, calibration=
     robots = None
     try:
         sensing = SslSensing(rx, s.estimation, s.timing.control_dt)
-        robots = RobotLink(link, ids)
+        key_file = key_file or rig.key_file
+        robots = RobotLink(link, ids, key=read_key(key_file) if key_file else None)
         startup_packets = startup_check(sensing, robots, ids, source)
     except BaseException:
         if robots is not None:
