@@ -1,9 +1,14 @@
 """The loop's output is pinned: `log.csv` of three built-in scenarios, same
-seed, against the reference logs in tests/data/reference-logs, written by
-visform 0.1.0 before the loop was rebuilt around its Sensing, Actuation and
-Controller seams (commit a920b0f), on another x86-64 machine. A change that
-moves these logs beyond the tolerances below is a change of behaviour and
-must say so.
+seed, against the reference logs in tests/data/reference-logs. paper-sim1's
+was written by visform 0.1.0 before the loop was rebuilt around its Sensing,
+Actuation and Controller seams (commit a920b0f), on another x86-64 machine;
+the two camera scenarios' were written again on an Intel Xeon when the
+renderer went from 4x to 2x supersampling (with its fills' measured growth
+taken off and a tag's halves painted without a seam): a deliberate change of
+every rendered pixel, which moved paper-experiment's measurements by 0.065 px
+and experiment-faults' by 0.67 px (its faults make it chaotic), beyond the
+tolerances. A change that moves these logs beyond the tolerances below is a
+change of behaviour and must say so.
 
 Pinned is the behaviour, not the bits: OpenCV and numpy pick their SIMD
 kernels per CPU (and IPP its own), so the camera loop's renders, centroids
@@ -18,7 +23,9 @@ paper-experiment and experiment-faults on one AMD EPYC (AVX2) under six other
 kernel choices (OpenCV with AVX2, then AVX, then everything above SSE3
 disabled through OPENCV_CPU_DISABLE; ``cv2.setUseOptimized(False)``, which
 also turns IPP off; numpy without its X86_V3 kernels; all of these at once)
-and against the reference written elsewhere. SPREAD is the largest
+and against the reference then written elsewhere (with the 2x renderer,
+OpenCV without AVX2 on the Intel machine moved paper-experiment's new
+reference by 0.0025 px, within that spread). SPREAD is the largest
 difference it measured between any two distinct logs over all rows, robots,
 scenarios and choices; each tolerance is MARGIN times that, rounded up. The
 world-only paper-sim1 moves far less (no camera: the kernel choices agree,

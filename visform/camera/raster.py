@@ -1,11 +1,14 @@
 """Sub-pixel, anti-aliased drawing of small polygons and rectangles.
 
-Polygons are drawn into a patch supersampled `SUPERSAMPLE` times per axis with
-OpenCV's anti-aliased fill at 8 fractional bits, then box-averaged down: the
-result is a premultiplied BGRA patch (alpha = coverage).  OpenCV's AA fill
-grows a shape by half a (supersampled) pixel, so polygons are first inset by
-that much.  Measured on random bars of 15-22 x 5-7 px: the coverage centroid is
-within 0.04 px of the exact polygon centroid (mean 0.004 px).
+Polygons are drawn into a patch supersampled `SUPERSAMPLE` (2) times per axis
+with OpenCV's anti-aliased fill at 8 fractional bits, then box-averaged down:
+the result is a premultiplied BGRA patch (alpha = coverage).  OpenCV's fills
+grow a shape (the anti-aliased one by 0.68 of a supersampled pixel, the plain
+one by half of one), so polygons are first inset by that much.  The rendered
+marks' coverage centroids lie within 0.05 px of the exact centroids of their
+projections (tests/test_camera_render.py; 0.07 px for a two-half tag under a
+camera tilted 30 degrees).  2x was chosen over 4x for speed (a robot's patch
+a quarter of the pixels); 4x halved those errors.
 """
 
 from __future__ import annotations
@@ -22,10 +25,15 @@ Quads = NDArray[np.float64]     # (..., 4, 2) corners, in order around the quad
 Poses = NDArray[np.float64]     # (n, 3) x, y, phi
 Rect = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) in pixels
 
-SUPERSAMPLE = 4                 # per axis; a power of two (box-averaged in 2x steps)
+SUPERSAMPLE = 2                 # per axis; a power of two (box-averaged in 2x steps)
 _SHIFT = 8                      # fractional bits of the fixed-point vertices
 _HALVINGS = SUPERSAMPLE.bit_length() - 1
-AA_GROWTH = 0.5 / SUPERSAMPLE   # px by which OpenCV's AA fill grows a shape
+# px by which OpenCV's fills grow a shape (measured on 400 random rectangles, 10-25 x 5-12 px, at
+# any angle: area less true area over perimeter, 0.68 +/- 0.03 supersampled pixels anti-aliased,
+# 0.49 +/- 0.07 plain, alike at 2x and 4x)
+AA_GROWTH = 0.68 / SUPERSAMPLE
+FILL_GROWTH = 0.5 / SUPERSAMPLE
+UNDER_REACH = 1.0 / SUPERSAMPLE   # px a tag's back half reaches past the cut, under the front's rim
 
 
 def rectangles(centre: NDArray, forward: NDArray, along: NDArray, across: NDArray) -> Quads:
@@ -77,6 +85,27 @@ def robot_polygons(m: MarkerGeometry, shrink: float = 0.0) -> list[NDArray[np.fl
             local = _CORNERS * (np.array([mark.along, mark.across]) / 2 - shrink)
         polys.append((local + [mark.offset, 0.0]) @ turn)
     return polys
+
+
+def painted_polygons(m: MarkerGeometry, px: float) -> tuple[list[NDArray[np.float64]], tuple[int, int]]:
+    """The polygons a robot is painted with, in painting order, and which of
+    them carry the front and the back colour (indices; 0 is the body), for a
+    scale of `px` metres a pixel: `robot_polygons`, inset by what each fill
+    grows a shape (the body's plain fill FILL_GROWTH, the marks' anti-aliased
+    one AA_GROWTH), except that a tag's back half reaches under its front
+    half, painted over it, by UNDER_REACH past the cut. Painted side by side,
+    each half's rim along the cut would mix in the body's colour (a dark seam
+    that moves the centroids apart, 0.05 px at 4x supersampling); over the
+    back colour the front's rim mixes with it alone. (Under the whole front,
+    the back colour would show through the front's outer rim instead.)"""
+    body = robot_polygons(m, FILL_GROWTH * px)[0]
+    _, front, back = robot_polygons(m, AA_GROWTH * px)
+    if m.model != "halves":
+        return [body, front, back], (1, 2)
+    axis = front[0] - front[1]          # _CORNERS order: front 1, 2 and back 0, 3 lie on the cut
+    under = back.copy()
+    under[[0, 3]] += (AA_GROWTH + UNDER_REACH) * px / np.linalg.norm(axis) * axis
+    return [body, under, front], (2, 1)
 
 
 def mark_samples(m: MarkerGeometry, k: tuple[int, int] = (8, 16)) -> NDArray[np.float64]:

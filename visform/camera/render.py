@@ -43,7 +43,7 @@ from visform.camera.raster import (
     box_coverage,
     draw_patch,
     mark_samples,
-    robot_polygons,
+    painted_polygons,
     to_fixed,
 )
 from visform.camera.scene import (
@@ -65,7 +65,7 @@ RGB = tuple[int, int, int]
 VISIBLE_FRACTION = 0.75          # spec: markers at least three quarters unoccluded
 JPEG_BANK = 8                    # compressed noisy floors kept when JPEG and noise are on
 NOISE_BANK = 8                   # noisy floors kept when noise is on without JPEG
-_LINES = [cv2.LINE_8, cv2.LINE_AA, cv2.LINE_AA]   # body, front bar, back bar
+_LINES = [cv2.LINE_8, cv2.LINE_AA, cv2.LINE_AA]   # body, then the two marks
 _KEEP = (1.0 - np.arange(256, dtype=np.float32) / 255).reshape(1, 256)   # alpha -> 1 - coverage
 _PICKS = 256                     # frames' base picks drawn at a time
 _BAR_SAMPLES = (8, 16)           # quadrature grid over each mark (along, across) for `visible`
@@ -131,15 +131,18 @@ class Renderer:
         self._sign = front_sign(self._Hc, self._csize)
         cw, ch = self._csize
         self._clip = np.array([cw, ch, cw, ch])
-        # robot corners at the origin, heading 0, inset by OpenCV's AA growth (in
-        # metres at the image centre's scale: elsewhere within ~0.05 px of exact)
-        centre = hg.unproject(self.H, np.array([[(w - 1) / 2, (h - 1) / 2]]))
-        scale = float(np.sqrt(abs(np.linalg.det(hg.jacobian(self.H, centre)[0]))))
-        polys = robot_polygons(markers, AA_GROWTH / scale)
+        # robot corners at the origin, heading 0, as complex numbers: exact, and the move
+        # inwards by OpenCV's fills' growth a metre a pixel (the inset is linear in the
+        # scale: taken at 1 mm a pixel; each robot's scale is its centre's, sqrt |det J|
+        # = sqrt |det H / w^3|)
+        polys, self._painted = painted_polygons(markers, 0.0)
         local = np.concatenate(polys)
+        inward = (np.concatenate(painted_polygons(markers, 1e-3)[0]) - local) / 1e-3
         self._local = local[:, 0] + 1j * local[:, 1]                     # (k,) complex
+        self._inward = inward[:, 0] + 1j * inward[:, 1]
+        self._det_h = abs(float(np.linalg.det(self._Hc)))
         ends = np.cumsum([len(p) for p in polys]).tolist()
-        self._parts = [slice(a, b) for a, b in zip([0] + ends[:-1], ends)]    # body | front | back
+        self._parts = [slice(a, b) for a, b in zip([0] + ends[:-1], ends)]    # in painting order, body first
         self._body = bgr(markers.body_colour)
         self._Hxy, self._Hw = self._Hc[:, :2].T.copy(), self._Hc[:, 2].copy()
 
@@ -312,8 +315,11 @@ class Renderer:
         n = len(poses)
         if n > len(self._colours):
             raise ValueError(f"Renderer: {n} poses for {len(self._colours)} robots' colours")
-        # world corners as complex numbers: centre + local corner * exp(i phi)
-        z = poses[:, :2].copy().view(np.complex128) + self._local * np.exp(1j * poses[:, 2])[:, None]
+        # world corners as complex numbers: centre + (local corner + inset) * exp(i phi)
+        w = np.abs(poses[:, :2] @ self._Hc[2, :2] + self._Hc[2, 2])
+        metres_per_px = np.sqrt(w * w * w / self._det_h)[:, None]
+        z = poses[:, :2].copy().view(np.complex128) + (self._local + metres_per_px * self._inward) \
+            * np.exp(1j * poses[:, 2])[:, None]
         P = z.view(np.float64).reshape(n, len(self._local), 2) @ self._Hxy + self._Hw     # (n, k, 3)
         uv = P[..., :2] / P[..., 2:]
         ahead = (np.minimum.reduce(P[..., 2], axis=1) > 0) if self._sign > 0 else \
@@ -326,9 +332,11 @@ class Renderer:
 
     def _robot_sprites(self, poses: Poses) -> list[Sprite]:
         sprites = []
+        front, back = self._painted
+        colours = [self._body] * 3
         for i, r, p in self._robot_shapes(poses):
-            f, b = self._colours[i]
-            patch = draw_patch([p[s] for s in self._parts], [self._body, f, b], (r[3] - r[1], r[2] - r[0]),
+            colours[front], colours[back] = self._colours[i]
+            patch = draw_patch([p[s] for s in self._parts], colours, (r[3] - r[1], r[2] - r[0]),
                                line_types=_LINES)
             sprites.append(self._sprite(r, patch))
         return sprites
