@@ -165,11 +165,14 @@ def test_a_pole_along_a_tag_is_not_another_robots_tag():
     # 20 seeded scenes, a 9-px pole over robot 1's body touching its tag's edge: counted as
     # clutter it rejects robot 1 in several scenes (measured: 6 of 20); as a thin thing, in
     # at most 3 (measured 3: the pole then hides part of the tag). Positions within 2.5 px
-    # (measured at most 2.1 px: the pole's blurred edge hides a pixel's strip of the tag)
+    # (measured at most 2.1 px: the pole's blurred edge hides a pixel's strip of the tag).
+    # Without the rule, recall 34/40 with robots drawn at 4x supersampling, 35/40 at 2x:
+    # the rule must still find more
     shots = poled(range(20), 9, 18)
     recall, wrong = score(shots, tol=2.5)
     assert recall >= 37 / 40 and wrong == 0
-    assert score(shots, tol=2.5, thin_width=0.0)[0] <= 34 / 40
+    off = score(shots, tol=2.5, thin_width=0.0)[0]
+    assert off <= 35 / 40 and off < recall
 
 
 def test_another_designs_compact_patch_still_fails_the_isolation_test():
