@@ -6,8 +6,6 @@ Used by ``visform live --view PORT`` and ``visform run --view PORT``."""
 from __future__ import annotations
 
 import math
-import queue
-import threading
 import time
 from collections import deque
 

@@ -30,7 +30,7 @@ from visform.io.markers import (DEFAULT_TEAM, calibration_marker, calibration_ro
 if TYPE_CHECKING:
     from visform.calibrate.file import Calibration
     from visform.sim.scenario import Scenario
-    from visform.vision.colours import ColourClasses, MarkerColours
+    from visform.vision.colours import MarkerColours
 
 
 def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Calibration | None" = None,
