@@ -213,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_argument("--publish", metavar="udp://HOST:PORT | ssl://HOST:PORT",
                       help="send each frame's poses as track --publish does (a camera source)")
     live.add_argument("--view-host", metavar="ADDR",
-                      help="serve the live view on ADDR instead (e.g. 0.0.0.0), behind a token printed at start")
+                      help="serve the live view on ADDR instead (an address of this machine on the lab's network), behind a token printed at start")
     live.add_argument("--key", metavar="FILE",
                       help="the link key (32 bytes, mode 600): authenticated packets, protocol version 2 "
                            "(default: the calibration's [link] key_file)")
@@ -229,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     rig.add_argument("--out", metavar="DIR", help="write truth.csv and rig.json there")
     rig.add_argument("--jpeg-quality", type=_percent, default=90, metavar="Q", help="camera JPEG quality (default 90)")
     rig.add_argument("--host", metavar="ADDR",
-                     help="serve the camera on ADDR instead of 127.0.0.1 (e.g. 0.0.0.0), behind a token printed at start")
+                     help="serve the camera on ADDR instead of 127.0.0.1 (an address of this machine on the lab's network), behind a token printed at start")
     rig.add_argument("--key", metavar="FILE",
                      help="the link key (32 bytes, mode 600): the robots take protocol version 2 only")
     rig.set_defaults(handler="visform.apps.rig:rig_command")

@@ -29,6 +29,7 @@ from __future__ import annotations
 import ipaddress
 import math
 import socket
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -236,8 +237,9 @@ class SslReceiver:
         try:
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)   # more listeners, as SSL's tools
             if a.multicast:
-                self._sock.bind(("", a.port))
-                mreq = socket.inet_aton(a.host) + socket.inet_aton(a.iface or "0.0.0.0")
+                self._sock.bind((a.host, a.port))     # the group's address: its datagrams only, no unicast listener
+                member = socket.inet_aton(a.iface) if a.iface else struct.pack("=I", socket.INADDR_ANY)
+                mreq = socket.inet_aton(a.host) + member    # ip_mreq: group, interface (any: the kernel's route)
                 self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
             else:
                 self._sock.bind((a.host, a.port))

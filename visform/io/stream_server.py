@@ -22,6 +22,7 @@ paths in ``routes`` exist (404).
 from __future__ import annotations
 
 import hmac
+import ipaddress
 import json
 import secrets
 import socket
@@ -73,6 +74,14 @@ class Latest:
             self._cond.notify_all()
 
 
+def _unspecified(host: str) -> bool:
+    """Whether `host` means every interface (empty, or the unspecified address)."""
+    try:
+        return not host or ipaddress.ip_address(host).is_unspecified
+    except ValueError:                  # a host name
+        return False
+
+
 class StreamServer:
     """Serves frames and status on ``http://HOST:PORT`` (port 0: any free
     port; `url` tells which) from a daemon thread until `close()`. With a
@@ -105,7 +114,7 @@ class StreamServer:
 
     @property
     def url(self) -> str:
-        host = socket.gethostname() if self.host in ("", "0.0.0.0") else self.host
+        host = socket.gethostname() if _unspecified(self.host) else self.host
         return f"http://{host}:{self.port}"
 
     def with_token(self, path: str) -> str:
