@@ -18,7 +18,6 @@ from __future__ import annotations
 import csv
 import json
 import re
-import signal
 import socket
 import subprocess
 import sys
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from visform.apps.bench.cases.live import stop_rig
 from visform.apps.bench.harness import QUICK, Budget, Figure, Target, case, per_call_many, times_ms
 
 RIG_LINE = re.compile(r"rig: camera (\S+) link (\S+)")
@@ -130,11 +130,7 @@ def _run(seconds: float, out: Path, reader: bool) -> tuple[np.ndarray, dict]:
     finally:
         if client is not None:
             client.close()
-        rig.send_signal(signal.SIGTERM)
-        try:
-            rig.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            rig.kill()
+        stop_rig(rig)
     with (out / "log.csv").open() as fh:
         table = list(csv.reader(fh))
     col = table[0].index("latency_ms")

@@ -45,6 +45,15 @@ def _rss_mb(pid: int) -> float:
     raise Skip("no /proc/PID/status here")
 
 
+def stop_rig(rig: subprocess.Popen) -> None:
+    """End a `visform rig` child as Ctrl-C would (SIGTERM), killed if it lingers."""
+    rig.send_signal(signal.SIGTERM)
+    try:
+        rig.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        rig.kill()
+
+
 def _rig_and_live(seconds: float, out: Path, sample=None) -> tuple[dict[str, np.ndarray], list]:
     """Run rig + live for `seconds` of control; live's log columns, and
     `sample(pid)` taken once a second while live runs."""
@@ -69,11 +78,7 @@ def _rig_and_live(seconds: float, out: Path, sample=None) -> tuple[dict[str, np.
         if live.returncode != 0:
             raise RuntimeError(f"live failed: {live.stderr.read().strip().splitlines()[-1:]}")
     finally:
-        rig.send_signal(signal.SIGTERM)
-        try:
-            rig.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            rig.kill()
+        stop_rig(rig)
     with (out / "log.csv").open() as fh:
         table = list(csv.reader(fh))
     cols = {k: np.array([float(r[i]) if r[i] else np.nan for r in table[1:]]) for i, k in enumerate(table[0])}
