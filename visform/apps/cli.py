@@ -125,6 +125,16 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(handler="visform.apps.evaluate:eval_command")
 
+    wb = sub.add_parser("workbench", help="a page on 127.0.0.1 to click, calibrate, label and check a rig")
+    wb.add_argument("source", help="what `visform track` takes: video file, image folder, dataset folder, "
+                                   "cam:N or a stream URL")
+    wb.add_argument("--markers", metavar="FILE", help="JSON file with the robots' colours (and marker model)")
+    wb.add_argument("--calibration", metavar="FILE", help="calibration TOML to check with until one is made")
+    wb.add_argument("--out", default="workbench", metavar="DIR",
+                    help="folder of the files the page writes (default workbench)")
+    wb.add_argument("--port", type=_port, default=8765, help="port on 127.0.0.1 (0: any free; default 8765)")
+    wb.set_defaults(handler="visform.apps.workbench.server:workbench_command")
+
     cal = sub.add_parser("calibrate", help="camera, colour and motor-model calibration")
     calsub = cal.add_subparsers(dest="what", required=True, parser_class=_Parser)
     cam = calsub.add_parser("camera", help="world-to-image homography, intrinsics and lens distortion")

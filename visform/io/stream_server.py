@@ -17,6 +17,11 @@ token, in the URL (``?token=...``; the page's then answers with a cookie and
 a redirect to itself without it) or in that cookie, compared in constant
 time; without it 403 on every path. Only GET is served (405), and only the
 paths in ``routes`` exist (404).
+
+An application (``api=``) answers every GET path that the server does not
+(not in ``routes``, or none of the above), and POST (a body of at most
+MAX_BODY bytes, with a Content-Length): it is called with an
+:class:`ApiRequest` and returns ``(status, content type, body)``.
 """
 
 from __future__ import annotations
@@ -27,8 +32,10 @@ import json
 import secrets
 import socket
 import threading
+from dataclasses import dataclass
 from http.cookies import CookieError, SimpleCookie
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Callable
 from urllib.parse import parse_qs
 
 import cv2
@@ -40,6 +47,21 @@ BOUNDARY = "visformframe"
 LOOPBACK = "127.0.0.1"
 MAX_STREAMS = 8             # clients streaming at once; more get 503
 CLIENT_TIMEOUT_S = 10.0     # a client that takes nothing for this long is dropped
+MAX_BODY = 1 << 20          # bytes of a POST body an application takes
+
+
+@dataclass(frozen=True)
+class ApiRequest:
+    """A request handed to an application: the method, the path and query
+    as sent (undecoded), the headers and the body (b"" for GET)."""
+    method: str
+    path: str
+    query: str
+    headers: dict[str, str]
+    body: bytes
+
+
+Answer = tuple[int, str, bytes]     # status, content type, body
 
 
 def new_token() -> str:
@@ -90,8 +112,9 @@ class StreamServer:
 
     def __init__(self, port: int = 0, pages: dict[str, tuple[str, bytes]] | None = None,
                  jpeg_quality: int = 90, host: str = LOOPBACK, token: str | None = None,
-                 routes: set[str] | None = None):
+                 routes: set[str] | None = None, api: Callable[[ApiRequest], Answer] | None = None):
         self.frames, self.status = Latest(), Latest()
+        self.api = api
         self.pages = dict(pages or {})
         self.jpeg_quality = int(jpeg_quality)
         self.host, self.token, self.routes = host, token, None if routes is None else set(routes)
@@ -156,9 +179,35 @@ class _Handler(BaseHTTPRequestHandler):
         self._reply(code, "text/plain", text)
 
     def _not_get(self):
-        self._refuse(405, b"only GET\n")
+        self._refuse(405, b"only GET\n" if self.server_ref.api is None else b"only GET and POST\n")
 
-    do_HEAD = do_POST = do_PUT = do_DELETE = do_PATCH = do_OPTIONS = do_TRACE = do_CONNECT = _not_get
+    def do_POST(self):
+        if self.server_ref.api is None:
+            self._not_get()
+            return
+        length = self.headers.get("Content-Length")
+        path, _, query = self.path.partition("?")
+        try:
+            if not self._authorised(query)[0]:
+                self._refuse(403, b"forbidden\n")
+            elif length is None or not length.isdigit():
+                self._refuse(411, b"a POST needs a Content-Length\n")
+            elif int(length) > MAX_BODY:
+                self._refuse(413, b"body too large\n")
+            else:
+                self._call_api("POST", path, query, self.rfile.read(int(length)))
+        except (BrokenPipeError, ConnectionResetError, TimeoutError):
+            pass
+
+    def _call_api(self, method: str, path: str, query: str, body: bytes) -> None:
+        request = ApiRequest(method, path, query, {k.lower(): v for k, v in self.headers.items()}, body)
+        code, ctype, answer = self.server_ref.api(request)
+        if code >= 400:
+            with self.server_ref._lock:
+                self.server_ref.refused += 1
+        self._reply(code, ctype, answer)
+
+    do_HEAD = do_PUT = do_DELETE = do_PATCH = do_OPTIONS = do_TRACE = do_CONNECT = _not_get
 
     def _authorised(self, query: str) -> tuple[bool, bool]:
         """(the request carries the token, it came in the URL)."""
@@ -182,7 +231,10 @@ class _Handler(BaseHTTPRequestHandler):
             if not ok:
                 self._refuse(403, b"forbidden\n")
             elif srv.routes is not None and path not in srv.routes:
-                self._refuse(404, b"not found\n")
+                if srv.api is None:
+                    self._refuse(404, b"not found\n")
+                else:
+                    self._call_api("GET", path, query, b"")
             elif in_url and path in srv.pages:      # the token once in the URL, then a cookie
                 self.send_response(303)
                 self.send_header("Location", path)
@@ -200,6 +252,8 @@ class _Handler(BaseHTTPRequestHandler):
             elif path in srv.pages:
                 ctype, body = srv.pages[path]
                 self._reply(200, ctype, body)
+            elif srv.api is not None:
+                self._call_api("GET", path, query, b"")
             else:
                 self._refuse(404, b"not found\n")
         except (BrokenPipeError, ConnectionResetError, TimeoutError):
