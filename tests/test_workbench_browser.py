@@ -120,15 +120,16 @@ class User:
     def js(self, expr: str):
         return self.b.evaluate(expr)
 
+    # the page gets whole CSS pixels (clientX, clientY), as from a real mouse
     def move(self, x: float, y: float) -> None:
-        self.b.page("Input.dispatchMouseEvent", type="mouseMoved", x=float(x), y=float(y))
+        self.b.page("Input.dispatchMouseEvent", type="mouseMoved", x=round(x), y=round(y))
 
     def click_at(self, x: float, y: float) -> None:
         for kind in ("mousePressed", "mouseReleased"):
-            self.b.page("Input.dispatchMouseEvent", type=kind, x=float(x), y=float(y), button="left", clickCount=1)
+            self.b.page("Input.dispatchMouseEvent", type=kind, x=round(x), y=round(y), button="left", clickCount=1)
 
     def key(self, name: str, shift: bool = False) -> None:
-        key, code, text = KEYS.get(name, (name, ord(name.upper()), name))
+        key, code, text = KEYS[name] if name in KEYS else (name, ord(name.upper()), name)
         params = dict(key=key, code=key if len(key) > 1 else f"Key{key.upper()}" if key.isalpha() else f"Digit{key}",
                       windowsVirtualKeyCode=code, modifiers=8 if shift else 0)
         self.b.page("Input.dispatchKeyEvent", type="keyDown", text=text, **params)
@@ -152,7 +153,17 @@ class User:
         self.click_at(x, y)
 
     def wait(self, expr: str, timeout: float = 30.0) -> None:
-        assert self.b.wait_for(expr, timeout=timeout), (expr, self.js("document.getElementById('msg').textContent"))
+        """Until `expr` holds; an error the page shows ends the wait at once."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.js(expr):
+                return
+            bad = self.js("document.getElementById('msg').className === 'bad' && "
+                          "document.getElementById('msg').textContent")
+            if bad and not self.js(expr):
+                raise AssertionError(f"the page says: {bad} (waiting for {expr})")
+            time.sleep(0.02)
+        raise AssertionError(f"timed out waiting for {expr}")
 
     def wait_changes(self, n: int) -> None:
         self.changes += n

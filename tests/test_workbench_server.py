@@ -102,7 +102,8 @@ def test_malformed_requests_get_400_and_change_no_file(bench):
 @pytest.mark.parametrize("method, path, code", [
     ("GET", "/nope", 404), ("GET", "/stream.mjpg", 404), ("GET", "/events", 404), ("GET", "/status.json", 404),
     ("POST", "/api/state", 405), ("GET", "/api/change", 405), ("PUT", "/api/change", 405),
-    ("DELETE", "/", 405), ("GET", "/static/../../etc/passwd", 400), ("GET", "//etc/passwd", 400)])
+    ("DELETE", "/", 405), ("GET", "/static/../../etc/passwd", 400),
+    ("GET", "//etc/passwd", 404)])     # http.server folds the leading // to /: no such route
 def test_unknown_paths_and_methods(bench, method, path, code):
     wb, server, url = bench
     before = tree_digest(wb.out)

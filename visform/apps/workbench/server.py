@@ -125,9 +125,9 @@ class Workbench:
     """The routes over a frame store, a click store and the actions; one
     request at a time (the store and the frame decoder are not shared)."""
 
-    def __init__(self, frames, store, actions, out: Path, calibration: str | None = None,
+    def __init__(self, frames, store, out: Path, calibration: str | None = None,
                  markers: str | None = None, token: str | None = None):
-        self.frames, self.store, self.actions = frames, store, actions
+        self.frames, self.store = frames, store
         self.out, self.calibration, self.markers = Path(out), calibration, markers
         self.token = token or new_token()
         self.port: int | None = None            # set once served: the Host a request must name
@@ -215,7 +215,9 @@ class Workbench:
             if what not in ("colours", "homography", "lens"):
                 raise BadRequest(f"calibrate: what={str(what)[:40]!r}: expected colours, homography or lens")
             t0 = time.monotonic()
-            result = self.actions.calibrate(self.store, self.frames, what, markers=self.markers)
+            from visform.apps.workbench import actions      # the calibrate and track code: on first use
+
+            result = actions.calibrate(self.store, self.frames, what, markers=self.markers)
             return _json(200, {**result, "what": what, "seconds": round(time.monotonic() - t0, 3)})
         if path == "/api/check":
             _keys(body, {"frames"}, "check")
@@ -227,7 +229,9 @@ class Workbench:
                     raise BadRequest(f"check: frames: {str(k)[:20]!r} is not a frame number")
                 frame_index(str(k), self.frames.count)
             t0 = time.monotonic()
-            result = self.actions.check(self.frames, self._rig_args(), sorted(set(indices)))
+            from visform.apps.workbench import actions
+
+            result = actions.check(self.frames, self._rig_args(), sorted(set(indices)))
             return _json(200, {**result, "seconds": round(time.monotonic() - t0, 3)})
         _keys(body, set(), "capture")
         index = self.frames.capture()
@@ -263,7 +267,6 @@ def open_workbench(source: str, out: str | Path, markers: str | None = None,
                    calibration: str | None = None) -> Workbench:
     """The frames of `source`, the clicks kept in `out` (picked up again when
     there) and the actions, ready to serve."""
-    from visform.apps.workbench import actions
     from visform.apps.workbench.frames import FrameStore
     from visform.apps.workbench.store import Store
 
@@ -277,7 +280,7 @@ def open_workbench(source: str, out: str | Path, markers: str | None = None,
     out.mkdir(parents=True, exist_ok=True)
     frames = FrameStore.open(source, out, markers=markers)
     store = Store.of(frames, out)
-    return Workbench(frames, store, actions, out, calibration=calibration, markers=markers)
+    return Workbench(frames, store, out, calibration=calibration, markers=markers)
 
 
 def workbench_command(args) -> int:
