@@ -181,11 +181,24 @@ class User:
         else:
             self.click_at(*self.screen_of(u, v))
 
-    def goto(self, frame: int) -> None:
+    def goto(self, frame: int) -> float:
+        """Step there with the arrow keys, or type the frame number when far;
+        the seconds until the page shows it."""
         here = int(self.js("Number(document.body.dataset.frame)"))
-        for _ in range(abs(frame - here)):
-            self.key("ArrowRight" if frame > here else "ArrowLeft")
+        t0 = time.monotonic()
+        if abs(frame - here) > 3:
+            self.click_button("frameno")
+            self.b.page("Input.dispatchKeyEvent", type="keyDown", key="a", code="KeyA", modifiers=2,
+                        windowsVirtualKeyCode=65, commands=["selectAll"])
+            self.b.page("Input.dispatchKeyEvent", type="keyUp", key="a", code="KeyA", modifiers=2,
+                        windowsVirtualKeyCode=65)
+            self.type(str(frame))
+            self.key("Enter")
+        else:
+            for _ in range(abs(frame - here)):
+                self.key("ArrowRight" if frame > here else "ArrowLeft")
         self.wait(f"document.body.dataset.frame === '{frame}'")
+        return time.monotonic() - t0
 
     def items(self, mode: str) -> int:
         return int(self.js(f"(wb.S.state['{mode}'] || []).length"))
@@ -241,12 +254,11 @@ def test_workbench_end_to_end(rig, tmp_path):
         assert fits[0] <= VIEW[0] and fits[1] <= VIEW[1], fits                       # fits a 1280x720 screen
         token = user.js("document.querySelector('meta[name=\"visform-token\"]').content")
 
-        # seeking: key to frame shown, in the page (reported, not asserted)
-        t0 = time.monotonic()
-        user.goto(20)
+        # seeking: a frame number typed to the frame shown, in the page (reported, not asserted)
+        seeks = [user.goto(int(f)) for f in rng.permutation(np.arange(5, FRAMES))[:8]]
+        report["seek_ms_page_median"] = 1000 * float(np.median(seeks))
         user.key("Home")
         user.wait("document.body.dataset.frame === '0'")
-        report["seek_ms_page"] = (time.monotonic() - t0) / 2 * 1000
 
         # Lines: points along floor-straight lines, line after line
         user.key("l")
