@@ -190,6 +190,7 @@ CASE_NAMES = (
     "live.ssl_latency",     # added since: SSL-Vision packets in, commands out
 )
 ADDED_SINCE = ("auth.command_path", "auth.view_reader")     # cases of modules added after the split
+ADDED_SINCE += ("workbench.seek_1280x720",)                # the workbench's random access to video frames
 
 
 def test_the_case_package_registers_the_same_cases():

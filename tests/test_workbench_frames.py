@@ -55,11 +55,26 @@ def _video(path: Path, n: int, fourcc: str = "mp4v") -> None:
 @pytest.fixture(scope="module")
 def video(tmp_path_factory):
     path = tmp_path_factory.mktemp("video") / "numbered.mp4"
-    _video(path, 90)                  # mp4v: a keyframe every 12 frames (FFmpeg's default GOP)
+    _video(path, 90)                  # mp4v: a keyframe every 12 frames (OpenCV's writer)
     return path
 
 
-def test_video_random_access_gives_each_frame_its_own_index(video, tmp_path):
+@pytest.fixture(scope="module", params=["mp4v", "h264"])
+def any_video(request, video, tmp_path_factory):
+    if request.param == "mp4v":
+        return video
+    pytest.importorskip("av")
+    from visform.camera.codec import write_video
+
+    path = tmp_path_factory.mktemp("h264") / "numbered.mp4"
+    # x264's defaults: B-frames (frames decoded out of order) and a keyframe interval of 250,
+    # so the file's one keyframe is its first and every seek decodes forward from it
+    write_video((_numbered(k) for k in range(90)), path, "h264", fps=30.0, preset="veryfast")
+    return path
+
+
+def test_video_random_access_gives_each_frame_its_own_index(any_video, tmp_path):
+    video = any_video
     frames = FrameStore.open(str(video), tmp_path)
     assert (frames.kind, frames.size, frames.count, frames.fps) == ("video", (320, 240), 90, 30.0)
     sequential = [f.copy() for _, _, f in __import__("visform.io.sources", fromlist=["x"]).open_source(str(video))]

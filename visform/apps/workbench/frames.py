@@ -40,7 +40,8 @@ from visform.io.sources import (IMAGE_SUFFIXES, CameraSource, DatasetFrames, Ima
 from visform.vision.colours import MarkerColours
 
 CACHE_FRAMES = 16          # decoded frames kept (1280x720: 2.8 MB each)
-FORWARD_FRAMES = 48        # a frame this few ahead of the decoder's position is decoded to, not sought
+FORWARD_FRAMES = 16        # a frame this few ahead of the decoder is decoded to, not sought (a seek decodes
+                           # from its keyframe on: up to a keyframe interval)
 CAPTURE_WAIT_S = 2.0       # capture() waits this long for a frame newer than the last captured
 CAPTURED = "frames"        # OUT/frames/NNNNNN.png: the captured frames of a live source
 CAPTURE_PATTERN = "{:06d}.png"

@@ -1,13 +1,15 @@
 """The workbench's clicks, mode by mode, each written on every change as the
 file its command reads, inside the workbench's folder OUT:
 
-| mode   | item                                                  | file (command)                                   |
-|--------|-------------------------------------------------------|--------------------------------------------------|
-| robots | frame, robot, u, v: a robot's centre                  | clicks.csv ``frame,robot,u,v`` (calibrate colours --clicks) |
-| floor  | x, y (m), u, v: a floor point and where it is seen    | points.csv ``x,y,u,v`` (calibrate camera --points) |
-| lines  | line, u, v: points along lines straight on the floor  | lines.csv ``line,u,v`` (calibrate camera --lines) |
-| roi    | u, v: the region of interest's corners in order       | roi.csv ``u,v`` (track --roi)                    |
-| labels | frame, robot, visible, back and front marks           | labels/: a labelled-frames dataset (eval)        |
+- robots: frame, robot, u, v (a robot's centre) -> clicks.csv ``frame,robot,u,v``
+  (`calibrate colours --clicks`);
+- floor: x, y (m), u, v (a floor point and where it is seen) -> points.csv
+  ``x,y,u,v`` (`calibrate camera --points`);
+- lines: line, u, v (points along lines straight on the floor) -> lines.csv
+  ``line,u,v`` (`calibrate camera --lines`);
+- roi: u, v (the region's corners in order) -> roi.csv ``u,v`` (`track --roi`);
+- labels: frame, robot, visible, back and front marks -> labels/, a
+  labelled-frames dataset (`eval`).
 
 Pixels are raw frame pixels (the frames as the source gives them). A change
 is ``{"op": "add", "item": ITEM}``, ``{"op": "set", "index": k, "item":

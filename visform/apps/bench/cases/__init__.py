@@ -55,6 +55,8 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
 - ``live.*``: `visform rig` and `visform live` in two processes (``live``).
 - ``auth.*``: authenticated commands (protocol version 2) against version 1 on
   the command path, and the loop's latency with a slow view client (``auth``).
+- ``workbench.seek_1280x720``: the workbench's random access to a frame of a
+  1280x720 video against stepping to the next one (``workbench``).
 """
 
 from visform.apps.bench.cases import (  # noqa: F401  (each registers its cases, in this order)
@@ -70,4 +72,5 @@ from visform.apps.bench.cases import (  # noqa: F401  (each registers its cases,
     memory,
     live,
     auth,
+    workbench,
 )
