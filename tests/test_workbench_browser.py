@@ -163,7 +163,8 @@ class User:
             if bad and not self.js(expr):
                 raise AssertionError(f"the page says: {bad} (waiting for {expr})")
             time.sleep(0.02)
-        raise AssertionError(f"timed out waiting for {expr}")
+        raise AssertionError(f"timed out waiting for {expr}: " + str(self.js(
+            "[document.activeElement.id, document.getElementById('frameno').value, wb.S.want, wb.S.seq, wb.S.frame]")))
 
     def wait_changes(self, n: int) -> None:
         self.changes += n
@@ -187,11 +188,7 @@ class User:
         here = int(self.js("Number(document.body.dataset.frame)"))
         t0 = time.monotonic()
         if abs(frame - here) > 3:
-            self.click_button("frameno")
-            self.b.page("Input.dispatchKeyEvent", type="keyDown", key="a", code="KeyA", modifiers=2,
-                        windowsVirtualKeyCode=65, commands=["selectAll"])
-            self.b.page("Input.dispatchKeyEvent", type="keyUp", key="a", code="KeyA", modifiers=2,
-                        windowsVirtualKeyCode=65)
+            self.click_button("frameno")                 # focused, its number selected
             self.type(str(frame))
             self.key("Enter")
         else:
@@ -320,6 +317,8 @@ def test_workbench_end_to_end(rig, tmp_path):
             user.click_image(u, v, precise=False, noise=0.5)
             user.wait_changes(1)
         assert user.items("roi") == len(poly)
+        user.click_button("cal-roi")
+        user.wait("(document.body.dataset.calibrated || '').includes('roi')", timeout=60)
         shot(browser, tmp_path, "roi")
 
         # Labels: for 10 frames, each robot's back mark then front mark (zoomed), or h when hidden
@@ -341,7 +340,8 @@ def test_workbench_end_to_end(rig, tmp_path):
         user.click_button("check-labelled")
         user.wait(f"document.body.dataset.checked === '{len(LABELLED)}'", timeout=120)
         shot(browser, tmp_path, "labels")
-        report["page_check"] = user.js("wb.S.check.score || null")
+        report["page_check"] = user.js("(({recall, false_detections, pos_err_px}) => ({recall, false_detections, "
+                                       "pos_err_px}))(wb.S.check.labels)")
 
         # a reopened page, then a restarted server, show every click again
         state = user.js("JSON.stringify(wb.S.state)")
@@ -366,10 +366,11 @@ def test_workbench_end_to_end(rig, tmp_path):
 
     # the calibration file made on the page, used by `visform track`
     calibration = out / "calibration.toml"
-    assert calibration.is_file()
+    import tomllib
+    assert {"camera", "colours", "markers", "roi"} <= set(tomllib.loads(calibration.read_text()))
     track = tmp_path / "track"
     assert cli.main(["track", str(root / "rig" / "frames"), "--markers", str(root / "markers.json"),
-                     "--calibration", str(calibration), "--roi", str(out / "roi.csv"), "--out", str(track)]) == 0
+                     "--calibration", str(calibration), "--out", str(track)]) == 0
     with open(track / "poses.csv") as fh:
         poses = {(int(r["frame"]), int(r["robot"])): r for r in csv.DictReader(fh)}
     visible = [r for r in truth if r["visible"]]

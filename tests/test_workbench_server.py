@@ -67,10 +67,10 @@ def test_info_frames_and_state(bench):
     c = http.client.HTTPConnection(host, int(port), timeout=10)
     c.request("GET", "/api/frame?i=7")
     r = c.getresponse()
-    png = r.read()
+    bmp = r.read()
     c.close()
-    assert r.status == 200 and r.getheader("Content-Type") == "image/png"
-    shown = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert r.status == 200 and r.getheader("Content-Type") == "image/bmp"
+    shown = cv2.imdecode(np.frombuffer(bmp, np.uint8), cv2.IMREAD_COLOR)
     original = cv2.imread(str(DATASET / "frames" / "000007.png"), cv2.IMREAD_COLOR)
     assert np.array_equal(shown, original)          # lossless both ways: the page shows the raw colours
     code, text = request(url, "GET", "/api/state")
