@@ -25,6 +25,7 @@ $VISFORM_WORKBENCH_SHOTS as well when set: the README's images)."""
 from __future__ import annotations
 
 import csv
+import http.client
 import json
 import os
 import pathlib
@@ -182,6 +183,13 @@ class User:
         else:
             self.click_at(*self.screen_of(u, v))
 
+    def zoom_on(self, u: float, v: float, steps: int) -> None:
+        """The mouse wheel turned `steps` notches towards (u, v) (1.25x each)."""
+        x, y = self.screen_of(u, v)
+        self.move(x, y)
+        for _ in range(steps):
+            self.b.page("Input.dispatchMouseEvent", type="mouseWheel", x=round(x), y=round(y), deltaX=0, deltaY=-100)
+
     def goto(self, frame: int) -> float:
         """Step there with the arrow keys, or type the frame number when far;
         the seconds until the page shows it."""
@@ -219,6 +227,19 @@ def stop_server(proc) -> None:
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.communicate()
+
+
+def frame_request_s(url: str, i: int) -> float:
+    """Seconds for GET /api/frame?i=N, the whole answer read."""
+    host, port = url.split("//")[1].rstrip("/").split(":")
+    t0 = time.monotonic()
+    c = http.client.HTTPConnection(host, int(port), timeout=10)
+    c.request("GET", f"/api/frame?i={i}")
+    r = c.getresponse()
+    body = r.read()
+    c.close()
+    assert r.status == 200 and body[:2] == b"BM"
+    return time.monotonic() - t0
 
 
 def shot(browser: Browser, path: pathlib.Path, name: str) -> None:
@@ -306,7 +327,11 @@ def test_workbench_end_to_end(rig, tmp_path):
                     user.wait_changes(1)
         user.click_button("cal-colours")
         user.wait("(document.body.dataset.calibrated || '').includes('colours')", timeout=120)
+        at = [r for r in truth if int(r["frame"]) == int(user.js("wb.S.cal.colours.frame"))]
+        user.js("document.getElementById('overlay').value = 'class 2'; document.getElementById('overlay').onchange()")
+        user.zoom_on(np.mean([r["u"] for r in at]), np.mean([r["v"] for r in at]), 4)     # the team colour's mask
         shot(browser, tmp_path, "robots")
+        user.key("w")
 
         # Region of interest: the field and its rails, 8 corners
         user.key("o")
@@ -339,7 +364,10 @@ def test_workbench_end_to_end(rig, tmp_path):
                 user.wait_changes(1)
         user.click_button("check-labelled")
         user.wait(f"document.body.dataset.checked === '{len(LABELLED)}'", timeout=120)
+        at = [r for r in truth if int(r["frame"]) == int(user.js("wb.S.frame"))]
+        user.zoom_on(np.mean([r["u"] for r in at]), np.mean([r["v"] for r in at]), 3)
         shot(browser, tmp_path, "labels")
+        user.key("w")
         report["page_check"] = user.js("(({recall, false_detections, pos_err_px}) => ({recall, false_detections, "
                                        "pos_err_px}))(wb.S.check.labels)")
 
@@ -358,6 +386,8 @@ def test_workbench_end_to_end(rig, tmp_path):
             user.key(key)
             assert int(user.js("document.getElementById('items').dataset.count")) == counts[mode]
         token = user.js("document.querySelector('meta[name=\"visform-token\"]').content")
+        report["frame_request_ms_median"] = 1000 * float(np.median([frame_request_s(url, int(i))
+                                                                    for i in rng.integers(0, FRAMES, 10)]))
         report["refused"] = malformed_requests(url, token, out, FRAMES)
     finally:
         if browser is not None:
