@@ -92,6 +92,18 @@ def test_video_random_access_gives_each_frame_its_own_index(any_video, tmp_path)
     frames.close()
 
 
+def test_stepping_back_decodes_the_run_before_once(video, tmp_path, monkeypatch):
+    frames = FrameStore.open(str(video), tmp_path)
+    reads = []
+    real = frames._reader.frame
+    monkeypatch.setattr(frames._reader, "frame", lambda i: reads.append(i) or real(i))
+    assert _index(frames.frame(60)) == 60 and reads == [60]
+    assert _index(frames.frame(59)) == 59 and reads == [60] + list(range(44, 60))     # one pass: 44-59
+    assert [_index(frames.frame(i)) for i in range(58, 43, -1)] == list(range(58, 43, -1))
+    assert len(reads) == 17                                                        # all from the cache
+    assert _index(frames.frame(20)) == 20 and reads[-1] == 20                      # a jump back: one frame
+
+
 def test_an_uncached_store_still_steps_and_seeks(video, tmp_path):
     frames = FrameStore.open(str(video), tmp_path)
     frames.cache_frames = 0

@@ -2,11 +2,13 @@
 track` takes (visform.io.sources.open_source): a video file, an image folder,
 a labelled-frames dataset, a camera ``cam:N`` or a stream URL.
 
-- A video file seeks as OpenCV's FFmpeg back end does (to the keyframe before
-  the frame, then decoding forward); a frame a little ahead of the last one
-  read is reached by decoding forward without a seek, so stepping costs one
-  decode. The last CACHE_FRAMES frames asked for are kept (least recently
-  used dropped first).
+- A video file seeks as OpenCV's FFmpeg back end does (to the keyframe
+  before a point 16 frames before the frame, then decoding forward); a
+  frame up to FORWARD_FRAMES ahead of the last one read is decoded to without
+  a seek, so stepping costs one decode; a step back (a frame just before the
+  last one asked for) decodes the BACK_RUN frames up to it in one pass, so
+  the next steps back are kept already. The last CACHE_FRAMES frames decoded
+  are kept (least recently used dropped first).
 - An image folder or a dataset reads the one file (a dataset's video as the
   dataset module does).
 - A live source runs a newest-frame reader (visform.io.live_camera) and
@@ -39,7 +41,9 @@ from visform.io.sources import (IMAGE_SUFFIXES, CameraSource, DatasetFrames, Ima
                                 open_source, read_image)
 from visform.vision.colours import MarkerColours
 
-CACHE_FRAMES = 16          # decoded frames kept (1280x720: 2.8 MB each)
+CACHE_FRAMES = 32          # decoded frames kept (1280x720: 2.8 MB each)
+STEP_BACK = 4              # a frame at most this far before the last one asked for is a step back ...
+BACK_RUN = 16              # ... for which this many frames up to it are decoded and kept in one pass
 FORWARD_FRAMES = 16        # a frame this few ahead of the decoder is decoded to, not sought (a seek decodes
                            # from its keyframe on: up to a keyframe interval)
 CAPTURE_WAIT_S = 2.0       # capture() waits this long for a frame newer than the last captured
@@ -78,6 +82,7 @@ class FrameStore:
     _live: Any = field(default=None, repr=False)
     _out: Path | None = field(default=None, repr=False)
     _last_arrival: int = field(default=-1, repr=False)
+    _last: int = field(default=-1, repr=False)      # the frame asked for last
 
     # -- opening -----------------------------------------------------------------------------
 
@@ -148,13 +153,18 @@ class FrameStore:
             img = self._cache.get(i)
             if img is not None:
                 self._cache.move_to_end(i)
+                self._last = i
                 return img
-            img = self._read(i)
-            img.flags.writeable = False
-            if self.cache_frames > 0:
-                self._cache[i] = img
-                while len(self._cache) > self.cache_frames:
-                    self._cache.popitem(last=False)
+            back = self.kind == "video" and self.cache_frames > 0 and i < self._last <= i + STEP_BACK
+            first = max(0, i - min(BACK_RUN, self.cache_frames) + 1) if back else i
+            for k in range(first, i + 1):        # stepping back: the run before i too, in one pass
+                img = self._read(k)
+                img.flags.writeable = False
+                if self.cache_frames > 0:
+                    self._cache[k] = img
+                    while len(self._cache) > self.cache_frames:
+                        self._cache.popitem(last=False)
+            self._last = i
             return img
 
     def _read(self, i: int) -> Frame:

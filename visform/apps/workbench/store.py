@@ -465,8 +465,9 @@ class Store:
                 if len(r) != len(HEADERS[mode]):
                     raise InputError(f"{where}: expected {len(HEADERS[mode])} values, got {len(r)}")
                 item = {c: _parse(c, x, where) for c, x in zip(HEADERS[mode], r)}
-                if frames is not None and frames[k] is not None:
-                    item["frame"] = frames[k]
+                f = frames[k] if frames is not None else None
+                if isinstance(f, int) and not isinstance(f, bool) and 0 <= f < (self.count or 0):
+                    item["frame"] = f                # (a frame no longer in the source is forgotten)
                 items.append(self._item(mode, item, where))
             self.items[mode] = _unique(mode, items, path)
         self._load_labels()

@@ -1,6 +1,7 @@
 """`workbench.seek_1280x720`: the workbench's random access to a 1280x720
 video (visform.apps.workbench.frames), a frame at a random index against the
-next frame (one decode), with the frame cache off so every request decodes."""
+next frame (one decode), with the frame cache off so every request decodes;
+and steps back with the cache on."""
 
 from __future__ import annotations
 
@@ -41,7 +42,7 @@ def _encode_ms(frame, ext: str, params: list[int], repeats: int) -> list[float]:
 
 @case("workbench.seek_1280x720")
 def _seek(b: Budget) -> list[Figure | Skipped]:
-    from visform.apps.workbench.frames import FrameStore
+    from visform.apps.workbench.frames import BACK_RUN, FrameStore
 
     w, h, n = SEEK_SCENE
     frames_in, _, _ = tracker_sequence(w, h, n, b.frames)
@@ -74,17 +75,26 @@ def _seek(b: Budget) -> list[Figure | Skipped]:
             step_wall, step_cpu = _requests(frames, range(start + 1, start + 1 + repeats))
             frame = np.array(frames.frame(count // 2))
             frames.close()
+            frames = FrameStore.open(str(path), Path(d) / "out")      # the cache on, as the workbench runs
+            top = int(rng.integers(repeats + 1, count))
+            frames.frame(top)
+            back_wall, back_cpu = _requests(frames, range(top - 1, top - 1 - repeats, -1))
+            frames.close()
             name = "workbench.seek_1280x720" + ("" if label == "mp4v" else f".{label}")
-            gop = "a keyframe every 12 frames (FFmpeg's mpeg4 default)" if label == "mp4v" else \
+            gop = "a keyframe every 12 frames (OpenCV's writer)" if label == "mp4v" else \
                 "one keyframe in the file (x264's default interval of 250 is longer than the file)"
             figures += [
-                Figure(name, "ms", tuple(seek_wall), target=Target("<=", SEEK_TARGET_MS) if label == "mp4v" else None,
+                Figure(name, "ms", tuple(seek_cpu), target=Target("<=", SEEK_TARGET_MS) if label == "mp4v" else None,
                        baseline=f"{name}.step", wall=tuple(seek_wall),
                        note=f"FrameStore.frame(i) at {repeats} random i of a {count}-frame {w}x{h} {label} file, "
-                            f"{gop}, no cache; wall clock (the page waits on it); CPU median "
-                            f"{np.median(seek_cpu):.1f} ms (decoder threads included)"),
-                Figure(f"{name}.step", "ms", tuple(step_wall), wall=tuple(step_wall),
-                       note=f"the next frame, {repeats} in a row: one decode; CPU median {np.median(step_cpu):.1f} ms"),
+                            f"{gop}, no cache; CPU time of all threads (the decoder's too: on an idle machine the "
+                            "page waits no longer), wall clock beside it"),
+                Figure(f"{name}.step", "ms", tuple(step_cpu), wall=tuple(step_wall),
+                       note=f"the next frame, {repeats} in a row: one decode"),
+                Figure(f"{name}.step_back", "ms", tuple(back_cpu), wall=tuple(back_wall),
+                       note=f"the frame before, {repeats} in a row from a random frame, the cache on: the first "
+                            f"step back decodes the {BACK_RUN} frames before in one pass (largest "
+                            f"{max(back_cpu):.0f} ms CPU), the next come from the cache"),
             ]
             if label == "mp4v":
                 figures += [
