@@ -95,12 +95,12 @@ class FrameStore:
         from visform.io.markers import read_markers
 
         out = Path(out)
+        m = None if markers is None else read_markers(markers)      # before a camera is opened
         src = open_source(str(source))
         robots = getattr(src, "robots", None)
         dataset = getattr(src, "dataset", None)
         marker = dataset.marker if dataset is not None else None
-        if markers is not None:
-            m = read_markers(markers)
+        if m is not None:
             robots, marker = m.robots, m.model or marker
         common = dict(robots=robots, marker=marker, markers_path=None if markers is None else str(markers))
         if isinstance(src, CameraSource):
