@@ -125,6 +125,7 @@ def test_homography_writes_what_the_command_writes_with_residuals(noisy, tmp_pat
     world = np.array([[x, y] for x in (-0.35, -0.1, 0.15, 0.4) for y in (-0.25, 0.0, 0.25)])
     image = project(H, world) + rng.normal(0.0, 0.3, world.shape)
     image[4] += (6.0, -5.0)                             # one misclick: RANSAC leaves it out
+    store.apply("labels", {"op": "add", "item": {"frame": 2, "robot": 1, "visible": 0}})   # labelled before
     for (x, y), (u, v) in zip(world, image):
         store.apply("floor", {"op": "add", "item": {"x": float(x), "y": float(y), "u": float(u), "v": float(v)}})
     result = actions.calibrate(store, frames, "homography")
@@ -141,6 +142,7 @@ def test_homography_writes_what_the_command_writes_with_residuals(noisy, tmp_pat
     fitted = np.array(result["homography"])
     grid = np.array([[x, y] for x in np.linspace(-0.35, 0.4, 6) for y in np.linspace(-0.25, 0.25, 5)])
     assert np.abs(project(fitted, grid) - project(H, grid)).max() < 1.0
+    assert np.allclose(json.loads((store.labels_dir / "meta.json").read_text())["homography"], fitted)
     for p in result["points"]:                          # drawn where the fit puts the world point
         assert math.hypot(p["u"] - p["residual_px"][0] - p["projected"][0],
                           p["v"] - p["residual_px"][1] - p["projected"][1]) < 1e-6

@@ -83,6 +83,8 @@ def calibrate(store: Store, frames, what: str, markers: str | Path | None = None
         raise InputError(f"calibrate: {what!r}: expected one of {', '.join(WHAT)}")
     run = {"colours": _colours, "homography": _homography, "lens": _lens, "roi": _roi}[what]
     result = run(store, frames, markers=markers, at=at)
+    if what in ("homography", "lens"):
+        store.refresh_labels_meta()           # the labels dataset's homography and lens follow the file's
     from visform.common.tables import load_toml
 
     result.update(what=what, file=CALIBRATION, tables=sorted(load_toml(store.calibration)))

@@ -413,6 +413,14 @@ class Store:
         write_atomic(root / "meta.json", (json.dumps(meta, indent=2) + "\n").encode("utf-8"))
         self._label_frames = wanted
 
+    def refresh_labels_meta(self) -> None:
+        """Rewrite the labels dataset's meta.json (after a calibration gave a
+        homography or a lens: `visform eval` sizes a marker model in m by it)."""
+        with self._lock:
+            if self._label_frames:
+                meta = self._meta(self._label_frames)
+                write_atomic(self.labels_dir / "meta.json", (json.dumps(meta, indent=2) + "\n").encode("utf-8"))
+
     def _meta(self, frames: list[int]) -> dict:
         """meta.json of the labels dataset."""
         if self.robots is None:
