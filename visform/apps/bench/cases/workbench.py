@@ -104,5 +104,8 @@ def _seek(b: Budget) -> list[Figure | Skipped]:
                     Figure(f"{name}.png_level1", "ms", tuple(_encode_ms(frame, ".png",
                                                                         [cv2.IMWRITE_PNG_COMPRESSION, 1], repeats)),
                            note="cv2.imencode of that frame as PNG, compression level 1 (lossless: exact pixels)"),
+                    Figure(f"{name}.bmp", "ms", tuple(_encode_ms(frame, ".bmp", [], repeats)),
+                           note="cv2.imencode of that frame as BMP (lossless, uncompressed: what a browser shows "
+                                "with exact pixels at the least cost)"),
                 ]
     return figures
