@@ -413,6 +413,14 @@ class Store:
         write_atomic(root / "meta.json", (json.dumps(meta, indent=2) + "\n").encode("utf-8"))
         self._label_frames = wanted
 
+    def refresh_labels_meta(self) -> None:
+        """Rewrite the labels dataset's meta.json (after a calibration gave a
+        homography or a lens: `visform eval` sizes a marker model in m by it)."""
+        with self._lock:
+            if self._label_frames:
+                meta = self._meta(self._label_frames)
+                write_atomic(self.labels_dir / "meta.json", (json.dumps(meta, indent=2) + "\n").encode("utf-8"))
+
     def _meta(self, frames: list[int]) -> dict:
         """meta.json of the labels dataset."""
         if self.robots is None:
@@ -465,8 +473,9 @@ class Store:
                 if len(r) != len(HEADERS[mode]):
                     raise InputError(f"{where}: expected {len(HEADERS[mode])} values, got {len(r)}")
                 item = {c: _parse(c, x, where) for c, x in zip(HEADERS[mode], r)}
-                if frames is not None and frames[k] is not None:
-                    item["frame"] = frames[k]
+                f = frames[k] if frames is not None else None
+                if isinstance(f, int) and not isinstance(f, bool) and 0 <= f < (self.count or 0):
+                    item["frame"] = f                # (a frame no longer in the source is forgotten)
                 items.append(self._item(mode, item, where))
             self.items[mode] = _unique(mode, items, path)
         self._load_labels()
