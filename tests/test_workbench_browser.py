@@ -16,7 +16,7 @@ tracker compute comes from the frames and those clicks only.
 Shown: lines, floor points and robot clicks made on the page give a
 calibration file; `visform track --calibration` with it finds every visible
 robot (recall >= 99.5 %) with world positions within 2 mm of the truth;
-labels made on the page for 10 frames are within 0.5 px of the rendered truth
+labels made on the page for 10 frames (two clicks, or a drag) are within 0.5 px of the rendered truth
 and `visform eval` scores the tracker on them within 0.5 px; a reopened page
 (a restarted server too) shows every click again; malformed requests get 400
 and change no file. A screenshot of each mode is written (to
@@ -182,6 +182,24 @@ class User:
             self.key("z")
         else:
             self.click_at(*self.screen_of(u, v))
+
+    def drag_image(self, back, front) -> None:
+        """Zoomed to the pixel between them, a drag from `back` to `front`."""
+        back = np.asarray(back) + self.rng.normal(0.0, CLICK_NOISE_PX, 2)
+        front = np.asarray(front) + self.rng.normal(0.0, CLICK_NOISE_PX, 2)
+        self.move(*self.screen_of(*(back + front) / 2))
+        self.key("z")
+        x0, y0 = self.screen_of(*back)
+        x1, y1 = self.screen_of(*front)
+        self.move(x0, y0)
+        self.b.page("Input.dispatchMouseEvent", type="mousePressed", x=round(x0), y=round(y0), button="left",
+                    clickCount=1)
+        for t in np.linspace(0.2, 1.0, 5):
+            self.b.page("Input.dispatchMouseEvent", type="mouseMoved", x=round(x0 + t * (x1 - x0)),
+                        y=round(y0 + t * (y1 - y0)), button="left", buttons=1)
+        self.b.page("Input.dispatchMouseEvent", type="mouseReleased", x=round(x1), y=round(y1), button="left",
+                    clickCount=1)
+        self.key("z")
 
     def zoom_on(self, u: float, v: float, steps: int) -> None:
         """The mouse wheel turned `steps` notches towards (u, v) (1.25x each)."""
@@ -359,8 +377,11 @@ def test_workbench_end_to_end(rig, tmp_path):
                     user.wait_changes(1)
                     continue
                 back, front = eye.marks(row["x"], row["y"], row["theta"])
-                user.click_image(*back)
-                user.click_image(*front)
+                if int(row["robot"]) == 1:                  # a drag from the back mark to the front
+                    user.drag_image(back, front)
+                else:                                       # two clicks
+                    user.click_image(*back)
+                    user.click_image(*front)
                 user.wait_changes(1)
         user.click_button("check-labelled")
         user.wait(f"document.body.dataset.checked === '{len(LABELLED)}'", timeout=120)

@@ -10,6 +10,8 @@ import json
 import pathlib
 import re
 import socket
+import threading
+import time
 
 import cv2
 import numpy as np
@@ -18,6 +20,7 @@ from workbench_client import malformed_requests, request, tree_digest
 
 from visform.apps import cli
 from visform.apps.workbench.server import names_a_path, open_workbench, serve
+from visform.io.stream_server import StreamServer
 
 DATASET = pathlib.Path(__file__).parent.parent / "datasets" / "vss-dots"
 
@@ -146,3 +149,50 @@ def test_the_command_says_what_is_wrong_in_one_line(tmp_path, capsys):
         assert cli.main(["workbench", str(DATASET), "--out", str(tmp_path / "o"),
                          "--port", str(taken.getsockname()[1])]) == 2
         assert "port" in capsys.readouterr().err
+
+
+def test_a_live_stream_is_captured_on_request(tmp_path):
+    """A stream URL (the live view's own MJPEG server, publishing numbered
+    grey levels): no frames until Capture; each capture a numbered frame on
+    disk, served back exactly; a capture without the token adds none."""
+    camera = StreamServer(0)
+    stop = threading.Event()
+
+    def publish():                                      # bounded: at most 100 s
+        k = 0
+        while not stop.is_set() and k < 3000:
+            camera.publish_frame(np.full((240, 320, 3), 40 + (k % 150), np.uint8))
+            k += 1
+            time.sleep(1 / 30)
+
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
+    wb = server = None
+    try:
+        wb = open_workbench(f"{camera.url}/stream.mjpg", tmp_path / "out")
+        server = serve(wb, 0)
+        url = f"http://127.0.0.1:{server.port}"
+        info = json.loads(request(url, "GET", "/api/info")[1])
+        assert info["live"] is True and info["count"] is None
+        assert request(url, "GET", "/api/frame?i=0")[0] == 400
+        for k in range(2):
+            code, text = post(url, wb.token, "/api/capture", {})
+            assert code == 200 and json.loads(text) == {"index": k, "count": k + 1}
+        before = tree_digest(wb.out)
+        assert request(url, "POST", "/api/capture", b"{}", {"Content-Type": "application/json"})[0] == 400
+        assert post(url, wb.token, "/api/capture", {"frame": 3})[0] == 400          # capture takes no keys
+        assert tree_digest(wb.out) == before
+        host, port = url.split("//")[1].split(":")
+        c = http.client.HTTPConnection(host, int(port), timeout=10)
+        c.request("GET", "/api/frame?i=1")
+        shown = cv2.imdecode(np.frombuffer(c.getresponse().read(), np.uint8), cv2.IMREAD_COLOR)
+        c.close()
+        assert np.array_equal(shown, cv2.imread(str(wb.out / "frames" / "000001.png"), cv2.IMREAD_COLOR))
+    finally:
+        if server is not None:
+            server.close()
+        if wb is not None:
+            wb.frames.close()
+        stop.set()
+        thread.join()
+        camera.close()
