@@ -187,7 +187,7 @@ class Workbench:
         f = self.frames
         return {"name": f.name, "width": int(f.size[0]), "height": int(f.size[1]),
                 "count": None if f.count is None else int(f.count), "fps": float(f.fps),
-                "live": bool(getattr(f, "live", False)),
+                "live": bool(f.live),
                 "robots": f.robots_json(),
                 "out": str(self.out)}
 
