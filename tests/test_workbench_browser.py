@@ -59,7 +59,7 @@ ROBOT_CLICK_FRAMES = [0, 13, 26, 39]
 CLICK_NOISE_PX = 0.15
 VIEW = (1280, 720)
 KEYS = {"Enter": ("Enter", 13, "\r"), "ArrowRight": ("ArrowRight", 39, ""), "ArrowLeft": ("ArrowLeft", 37, ""),
-        "Home": ("Home", 36, ""), "Escape": ("Escape", 27, "")}
+        "Home": ("Home", 36, ""), "Escape": ("Escape", 27, ""), "Delete": ("Delete", 46, "")}
 
 
 # -- the rendered rig and the user's eye ---------------------------------------------------------
@@ -360,6 +360,23 @@ def test_workbench_end_to_end(rig, tmp_path):
             user.click_image(u, v, precise=False, noise=0.5)
             user.wait_changes(1)
         assert user.items("roi") == len(poly)
+        user.click_image(640.0, 360.0, precise=False, noise=0.0)        # a slip ...
+        user.wait_changes(1)
+        assert user.items("roi") == len(poly) + 1
+        user.key("Delete")                                               # ... removed where the cursor is
+        user.wait_changes(1)
+        assert user.items("roi") == len(poly)
+        x, y = user.screen_of(640.0, 360.0)                              # a right-button drag pans
+        ox = user.js("wb.S.ox")
+        user.b.page("Input.dispatchMouseEvent", type="mousePressed", x=round(x), y=round(y), button="right",
+                    clickCount=1)
+        user.b.page("Input.dispatchMouseEvent", type="mouseMoved", x=round(x) + 60, y=round(y), button="right",
+                    buttons=2)
+        user.b.page("Input.dispatchMouseEvent", type="mouseReleased", x=round(x) + 60, y=round(y), button="right",
+                    clickCount=1)
+        assert user.js("wb.S.ox") == pytest.approx(ox + 60)
+        assert user.items("roi") == len(poly)                            # and adds nothing
+        user.key("w")
         user.click_button("cal-roi")
         user.wait("(document.body.dataset.calibrated || '').includes('roi')", timeout=60)
         shot(browser, tmp_path, "roi")
