@@ -87,11 +87,13 @@ class FrameStore:
     # -- opening -----------------------------------------------------------------------------
 
     @classmethod
-    def open(cls, source: str, out: str | Path, markers: str | Path | None = None) -> "FrameStore":
+    def open(cls, source: str, out: str | Path, markers: str | Path | None = None,
+             cache_frames: int = CACHE_FRAMES) -> "FrameStore":
         """The frames of `source` (as `visform track` takes it); `out` the
         workbench's folder (a live source's frames are captured into it);
         `markers` a markers file (visform.io.markers), whose robots and model
-        replace a dataset's."""
+        replace a dataset's; `cache_frames` decoded frames kept (0: every
+        request decodes)."""
         from visform.io.markers import read_markers
 
         out = Path(out)
@@ -102,7 +104,8 @@ class FrameStore:
         marker = dataset.marker if dataset is not None else None
         if m is not None:
             robots, marker = m.robots, m.model or marker
-        common = dict(robots=robots, marker=marker, markers_path=None if markers is None else str(markers))
+        common = dict(robots=robots, marker=marker, markers_path=None if markers is None else str(markers),
+                      cache_frames=cache_frames)
         if isinstance(src, CameraSource):
             return cls._open_live(src, out, common)
         if isinstance(src, DatasetFrames):

@@ -66,8 +66,7 @@ def _seek(b: Budget) -> list[Figure | Skipped]:
         except ImportError as exc:
             figures.append(Skipped("workbench.seek_1280x720.h264", f"no PyAV to write H.264: {exc}"))
         for label, path in files.items():
-            frames = FrameStore.open(str(path), Path(d) / "out")
-            frames.cache_frames = 0              # every request decodes
+            frames = FrameStore.open(str(path), Path(d) / "out", cache_frames=0)   # every request decodes
             frames.frame(0)                      # warm-up: the decoder's first frame
             seek_wall, seek_cpu = _requests(frames, jumps)
             start = int(rng.integers(0, count - repeats - 1))
