@@ -18,7 +18,7 @@ import os
 import pstats
 import sys
 
-from visform.apps.bench import THREAD_ENV
+from visform.apps.cli import THREAD_POOLS
 
 # (module, attribute): the calls inside which the suite measures
 MEASURED = (("visform.apps.bench.harness", "per_call_many"), ("visform.sim.loop", "run"),
@@ -33,7 +33,7 @@ def main() -> None:
     p.add_argument("--top", type=int, default=15, help="rows of each listing (default 15)")
     args = p.parse_args()
     loaded_before = [m for m in ("numpy", "cv2") if m in sys.modules]
-    for name in THREAD_ENV:        # one thread per pool, as `visform bench` times
+    for name in THREAD_POOLS:        # one thread per pool, as `visform bench` times
         os.environ[name] = "1"
     from visform.apps.bench import cases  # noqa: F401  (registers the cases)
     from visform.apps.bench.harness import (
@@ -46,7 +46,7 @@ def main() -> None:
     )
 
     load_plugins()
-    limit_threads(THREAD_ENV, loaded_before)
+    limit_threads(THREAD_POOLS, loaded_before)
     names = select(args.name)
     prof = cProfile.Profile()
     depth = [0]

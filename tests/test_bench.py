@@ -3,6 +3,7 @@ never asserted here: the suite measures it, these tests check the harness
 and the 22-robot scenario it runs."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -40,6 +41,20 @@ def test_quick_json_runs_a_subset_with_stable_keys():
     assert out["control_step.n300.baseline"] == "control_step.n300.dense_solve"
     assert out["control_step.n300.ratio"] > 0
     assert not any(k.startswith(("closed_loop", "tracker", "stage", "memory")) for k in out)
+
+
+def test_the_command_holds_the_thread_pools_before_numpy_loads():
+    """`visform` sets the BLAS/OpenMP pools to one thread (unless the user's
+    environment sizes them) before anything imports numpy; a pool sized by
+    the user is kept, and the bench then says its pools were set too late."""
+    from visform.apps.cli import THREAD_POOLS
+
+    clean = {k: v for k, v in os.environ.items() if k not in THREAD_POOLS}
+    for env, held in ((clean, True), ({**clean, "OPENBLAS_NUM_THREADS": "2"}, False)):
+        p = subprocess.run([sys.executable, "-m", "visform.apps.cli", "bench", "--quick", "--json", "--only",
+                            "stage.log"], capture_output=True, text=True, timeout=120, env=env)
+        assert p.returncode == 0, p.stderr
+        assert json.loads(p.stdout)["threads"]["env_set_before_import"] is held
 
 
 def test_only_matching_nothing_is_bad_input():

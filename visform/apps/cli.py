@@ -9,12 +9,20 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import signal
 import sys
 import threading
 import traceback
 
 from visform.common.errors import InputError
+
+# BLAS and OpenMP pools, held to one thread unless the user's environment sets
+# them: every array here is small or batched per robot, and a pool's idle
+# threads spin between calls on the other core (on 2 cores the 30-robot 1080p
+# camera loop took twice the CPU and twice the wall time with OpenBLAS's default)
+THREAD_POOLS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
 
 
 def _positive_float(text: str) -> float:
@@ -289,6 +297,8 @@ def _terminate(signum, frame):  # noqa: ARG001
 
 
 def main(argv: list[str] | None = None) -> int:
+    for name in THREAD_POOLS:          # read when numpy loads (a process that has it already keeps its pools)
+        os.environ.setdefault(name, "1")
     args = build_parser().parse_args(argv)
     module, func = args.handler.split(":")
     # SIGTERM ends every subcommand as Ctrl-C does: outputs closed, exit 130 (an

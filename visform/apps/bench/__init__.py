@@ -10,13 +10,15 @@ from __future__ import annotations
 import os
 import sys
 
-THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-              "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
-
 
 def bench_command(args) -> int:
-    loaded_before = [m for m in ("numpy", "cv2") if m in sys.modules]
-    for name in THREAD_ENV:
+    from visform.apps.cli import THREAD_POOLS
+
+    # numpy and OpenCV size their pools when they load: loaded already with any other
+    # setting (the user's, or none: a caller other than the CLI), the report says so
+    loaded_before = [m for m in ("numpy", "cv2") if m in sys.modules and
+                     any(os.environ.get(name) != "1" for name in THREAD_POOLS)]
+    for name in THREAD_POOLS:
         os.environ[name] = "1"
     import json
     import time
@@ -45,7 +47,7 @@ def bench_command(args) -> int:
     b = QUICK if args.quick else FULL
     load_plugins()
     names = select(args.only)
-    threads = limit_threads(THREAD_ENV, loaded_before)
+    threads = limit_threads(THREAD_POOLS, loaded_before)
     machine = machine_info()
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()
