@@ -19,6 +19,14 @@ line_rms_px = [0.3, 0.4]        # optional: straightness per line after a --line
 fixed = ["principal point"]     # optional: what the fit held fixed, and why in `note`
 note = "..."                    # optional
 
+# several cameras over one floor: a [[cameras]] list instead of [camera], each
+# with the keys above plus its `id` (unique; matched with a scenario's
+# [[cameras]] ids and, for live sources, given in this order), homographies in
+# one common floor frame. One [camera] is a list of one camera, id 1.
+# [[cameras]]
+# id = 1
+# homography = [[...], [...], [...]]
+
 [colours]                       # visform calibrate colours (layout owned by the tracker)
 
 [markers]                       # optional: the marker model (keys as a scenario's [markers])
@@ -52,7 +60,7 @@ import math
 import os
 import re
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -81,12 +89,13 @@ class CameraCalibration:
     view_rms_px: tuple[float, ...] | None = None
     fixed: tuple[str, ...] | None = None
     note: str | None = None
+    id: int = 1                         # the camera's id among several ([[cameras]])
 
 
 @dataclass(frozen=True)
 class Calibration:
     path: str
-    camera: CameraCalibration | None = None
+    cameras: tuple[CameraCalibration, ...] = ()   # [camera] (one) or [[cameras]], ids unique
     robots: dict[int, MotorModel] = field(default_factory=dict)
     colours: dict | None = None         # raw: the tracker validates its own layout
     markers: dict | None = None
@@ -94,6 +103,15 @@ class Calibration:
     roi: dict | None = None             # raw: ``polygon = [[u, v], ...]`` px, read by `visform track`
     teams: dict | None = None           # raw: robot id -> "yellow" | "blue" (SSL-Vision packets)
     key_file: str | None = None         # [link] key_file, resolved against the file's folder
+
+    @property
+    def camera(self) -> CameraCalibration | None:
+        """The first camera (the only one of a one-camera rig), None without any."""
+        return self.cameras[0] if self.cameras else None
+
+    def camera_of(self, camera_id: int) -> CameraCalibration | None:
+        """The camera with id `camera_id`, None if the file has none."""
+        return next((c for c in self.cameras if c.id == camera_id), None)
 
     def motor(self, robot_id: int) -> MotorModel:
         """The motor model of robot `robot_id`; InputError if the file has none."""
@@ -106,11 +124,7 @@ def read_calibration(path: str | Path) -> Calibration:
     """Read and validate a calibration file; errors name the file and field."""
     path = Path(path)
     top = Table(load_toml(path), f"{path}:")
-    camera = None
-    if top.has("camera"):
-        t = top.table("camera")
-        camera = read_camera_table(t)
-        t.done()
+    cameras = _read_cameras(top, path)
     robots: dict[int, MotorModel] = {}
     if top.has("robots"):
         rt = top.table("robots")
@@ -130,11 +144,33 @@ def read_calibration(path: str | Path) -> Calibration:
         if key_file is not None:
             key_file = str(path.parent / Path(key_file).expanduser())
     top.done()
-    return Calibration(str(path), camera, robots, **raw, key_file=key_file)
+    return Calibration(str(path), cameras, robots, **raw, key_file=key_file)
+
+
+def _read_cameras(top: Table, path: Path) -> tuple[CameraCalibration, ...]:
+    """``[camera]`` (a list of one, id 1) or ``[[cameras]]`` (each with a unique ``id``)."""
+    if top.has("camera") and top.has("cameras"):
+        raise InputError(f"{path}: camera, cameras: give one [camera] or a [[cameras]] list, not both")
+    if top.has("camera"):
+        t = top.table("camera")
+        camera = read_camera_table(t)
+        t.done()
+        return (camera,)
+    if not top.has("cameras"):
+        return ()
+    cameras = []
+    for t in top.tables("cameras"):
+        cam = replace(read_camera_table(t), id=t.int("id", low=1, high=999))
+        t.done()
+        if any(c.id == cam.id for c in cameras):
+            raise InputError(f"{t.where}.id: camera id {cam.id} is given twice (ids must be unique)")
+        cameras.append(cam)
+    return tuple(cameras)
 
 
 def read_camera_table(t: Table) -> CameraCalibration:
-    """A calibration file's ``[camera]`` (the caller calls ``t.done()``)."""
+    """A calibration file's ``[camera]`` or one of its ``[[cameras]]`` without
+    its ``id`` (the caller reads that and calls ``t.done()``)."""
     lens = size = None
     if t.has("distortion") or t.has("camera_matrix"):
         K = t.matrix("camera_matrix", (3, 3))

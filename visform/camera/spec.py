@@ -26,7 +26,9 @@ class CameraSpec:
     `distortion` (OpenCV's k1, k2, p1, p2, k3, or k1..k4 with
     ``lens_model = "fisheye"``) makes the frames distorted, with intrinsics K
     from `focal_px` and `principal` (see visform.camera.lens). Without
-    `distortion`: a pinhole camera, raw pixels = ideal pixels."""
+    `distortion`: a pinhole camera, raw pixels = ideal pixels. `id` names the
+    camera among several over one floor (a scenario's ``[[cameras]]``, a
+    calibration file's ``[[cameras]]``, matched by id)."""
 
     width: int = 640
     height_px: int = 480
@@ -41,6 +43,7 @@ class CameraSpec:
     matrix: Matrix3 | None = None                    # given homography, if any
     distortion: tuple[float, ...] = ()               # empty: no lens distortion
     lens_model: str = "standard"                     # or "fisheye"
+    id: int = 1
 
     @classmethod
     def from_table(cls, t: Table) -> "CameraSpec":
@@ -61,6 +64,7 @@ class CameraSpec:
             matrix=t.matrix("homography", (3, 3), None),
             distortion=tuple(float(v) for v in t.vector("distortion", None, [])),
             lens_model=t.str("lens_model", "standard", choices=("standard", "fisheye")),
+            id=t.int("id", 1, low=1, high=999),
         )
         t.done()
         if spec.matrix is not None and abs(np.linalg.det(spec.matrix)) < 1e-12:

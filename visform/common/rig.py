@@ -29,6 +29,7 @@ class CameraRig:
     lens: "Lens | None" = None          # the calibrated lens; measurements are undistorted through it
     roi: Points | None = None           # polygon (k, 2) px: nothing is searched or reported outside it
     latency_frames: int = 0             # the camera's known latency, compensated by the estimator
+    id: int = 1                         # its id among the rig's cameras (the calibration's [[cameras]])
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,8 @@ class RobotRig:
 @dataclass(frozen=True)
 class Rig:
     """The resolved rig (see the module's docstring). ``cameras`` holds one
-    camera per view; today's loop and tracker read ``camera``, the first."""
+    camera per view, in the scenario's (or the live sources') order; one
+    camera is a list of one, and ``camera`` is the first."""
 
     robots: tuple[RobotRig, ...]
     cameras: tuple[CameraRig, ...]

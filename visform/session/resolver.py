@@ -52,6 +52,7 @@ def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Ca
     if scenario is not None:
         size = scenario.camera.size if size is None else size
         fps, latency = scenario.camera.fps, scenario.camera.latency_frames
+        specs = scenario.cameras
         from visform.vision.colours import MarkerColours
 
         colours = tuple(MarkerColours(r.id, r.front, r.back) for r in scenario.robots)
@@ -65,12 +66,13 @@ def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Ca
         dataset = getattr(source, "dataset", None)
         marker = dataset.marker if dataset is not None else None
         H, lens = getattr(source, "homography", None), getattr(source, "lens", None)
+        specs = ()
     where = f"scenario {scenario.name}'s camera" if scenario is not None else str(getattr(source, "name", "the source"))
     classes = None
     if cal is not None:
         from visform.calibrate.colours import classes_from_calibration
 
-        if cal.camera is not None:
+        if cal.camera is not None and len(specs) <= 1:
             H = cal.camera.homography if cal.camera.homography is not None else H
             lens = _calibrated_lens(cal, size, where) or lens
         marker = calibration_marker(cal) or marker
@@ -87,13 +89,30 @@ def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Ca
         raise InputError(f"markers: a markers file is needed for {where} (an image folder carries no colours)",
                          "markers")
     polygon = read_roi_file(roi, size) if roi is not None else calibration_roi(cal, size)
-    camera = CameraRig(tuple(size), fps, H, lens, polygon, latency)
+    cameras = (CameraRig(tuple(size), fps, H, lens, polygon, latency),)
+    if len(specs) > 1:
+        cameras = _scenario_cameras(scenario, cal)
     rigged = tuple(RobotRig(c.id, c, models.get(c.id), teams.get(c.id, DEFAULT_TEAM)) for c in colours)
     jv = jphi = None
     if scenario is not None:
-        jv, jphi = jacobian_priors(scenario, camera.homography)
-    return Rig(rigged, (camera,), marker, classes, jv, jphi, None if cal is None else cal.path,
+        jv, jphi = jacobian_priors(scenario, cameras[0].homography)
+    return Rig(rigged, cameras, marker, classes, jv, jphi, None if cal is None else cal.path,
                None if cal is None else cal.key_file)
+
+
+def _scenario_cameras(scenario: "Scenario", cal: "Calibration | None") -> tuple[CameraRig, ...]:
+    """The rig's cameras of a scenario with several: each calibrated by the
+    calibration file's camera of the same id (never by the simulator's truth)."""
+    cameras = []
+    for spec in scenario.cameras:
+        c = cal.camera_of(spec.id) if cal is not None else None
+        if c is None or c.homography is None:
+            where = f"{cal.path}: cameras" if cal is not None else f"scenario {scenario.name}: calibration"
+            raise InputError(f"{where}: camera {spec.id} has no calibrated homography "
+                             "(each of several cameras needs its [[cameras]] entry, matched by id)", "calibration")
+        lens = _calibrated_lens(cal, spec.size, f"scenario {scenario.name}'s camera {spec.id}", c)
+        cameras.append(CameraRig(spec.size, spec.fps, c.homography, lens, None, spec.latency_frames, spec.id))
+    return tuple(cameras)
 
 
 def _calibration(value) -> "Calibration | None":
@@ -106,9 +125,10 @@ def _calibration(value) -> "Calibration | None":
     return value
 
 
-def _calibrated_lens(cal: "Calibration", size: tuple[int, int], where: str):
-    """The calibration's lens model, checked against the frames' `size`; None without one."""
-    cam = cal.camera
+def _calibrated_lens(cal: "Calibration", size: tuple[int, int], where: str, cam=None):
+    """The lens model of the calibration's camera `cam` (default its first),
+    checked against the frames' `size`; None without one."""
+    cam = cal.camera if cam is None else cam
     if cam is None or cam.lens is None:
         return None
     if tuple(cam.image_size) != tuple(size):

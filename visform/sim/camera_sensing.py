@@ -158,10 +158,10 @@ class CameraSensing:
 
 
 def simulated_camera(s: Scenario, world, record: str | None = None,
-                     clock: StageClock | None = None) -> tuple[FrameSource, dict]:
-    """The simulated camera's chain of frame sources for scenario `s` watching
-    `world`, and its delivery-fault wrapper's drop counts (by fault index)."""
-    cam = s.camera
+                     clock: StageClock | None = None, camera: int = 0) -> tuple[FrameSource, dict]:
+    """The chain of frame sources of scenario `s`'s camera number `camera`
+    watching `world`, and its delivery-fault wrapper's drop counts (by fault index)."""
+    cam = s.cameras[camera]
     if s.effects.codec != "none":
         raise InputError(f"{s.name}: effects.codec {s.effects.codec!r}: a codec round trip is made by "
                          "`visform dataset make` only (the closed loop's camera renders frames without it)")

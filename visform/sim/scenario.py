@@ -6,6 +6,12 @@ experiment), the robots with their true motor constants and the controller's
 belief of them, the desired formation and its motion, and (image plane) the
 camera, its effects and the estimator.  The built-in files live in
 ``visform/scenarios``; their comments document every key.
+
+Cameras: one ``[camera]`` table, or a ``[[cameras]]`` list of them (each with
+its own ``id``) for a floor larger than one view; one ``[camera]`` is a list
+of one. ``sensing`` says what the world-plane controller reads: ``ideal``
+(the true state, the seed's simulations) or ``cameras`` (every camera's
+detections fused into floor poses); the image plane reads its one camera.
 """
 
 from __future__ import annotations
@@ -117,7 +123,7 @@ class Scenario:
     arena: Vector       # (4,) xmin, xmax, ymin, ymax in m; walls on these lines
     robots: tuple[RobotSpec, ...]
     markers: MarkerGeometry
-    camera: CameraSpec
+    cameras: tuple[CameraSpec, ...]     # one or more views of the floor, ids unique
     effects: EffectsSpec
     estimation: EstimationSpec = EstimationSpec()   # pose filters, track rules, online Jacobians
     faults: FaultsSpec = FaultsSpec()               # faults injected into the run (none)
@@ -126,6 +132,12 @@ class Scenario:
     source: str = ""    # where it was read from
     safety: SafetySpec = SafetySpec()                # the barrier filter (off)
     calibration: str | None = None   # a calibration file the run uses without --calibration
+    sensing: str = "ideal"           # "ideal", "cameras" (world plane) or "camera" (image plane)
+
+    @property
+    def camera(self) -> CameraSpec:
+        """The first camera (the only one of an image-plane run)."""
+        return self.cameras[0]
 
     @property
     def n(self) -> int:
@@ -171,6 +183,7 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
     name = top.str("name", Path(filename).stem)
     description = top.str("description", "")
     plane = top.str("plane", choices=("world", "image"))
+    sensing = top.str("sensing", "ideal", choices=("ideal", "cameras")) if plane == "world" else "camera"
     seed = top.int("seed", 0, low=0)
     duration = top.float("duration", positive=True)
 
@@ -214,7 +227,8 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
         raise InputError(f"{filename}: arena: expected [xmin, xmax, ymin, ymax] with min < max")
 
     markers = MarkerGeometry.from_table(top.table("markers"))
-    camera = CameraSpec.from_table(top.table("camera"))
+    cameras = _cameras(top, filename)
+    camera = cameras[0]
     if markers.units == "px":      # the world and the renderer work in metres
         from visform.vision.tracker_setup import px_per_unit
 
@@ -232,11 +246,28 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
 
     if plane == "image":
         timing = Timing(duration, physics_dt, 1.0 / camera.fps)
+        if len(cameras) > 1:
+            raise InputError(f"{filename}: cameras: the image plane is one camera's view; several cameras "
+                             'need plane = "world" with sensing = "cameras"')
     else:
         timing = Timing(duration, physics_dt, control_dt)
     return Scenario(name, description, plane, seed, timing, controller,
-                    formation, arena, robots, markers, camera,
-                    effects, estimation, faults, step_test, board, source, safety, calibration)
+                    formation, arena, robots, markers, cameras,
+                    effects, estimation, faults, step_test, board, source, safety, calibration, sensing)
+
+
+def _cameras(top: Table, filename: str) -> tuple[CameraSpec, ...]:
+    """``[camera]`` (a list of one) or ``[[cameras]]``, ids unique."""
+    if top.has("camera") and top.has("cameras"):
+        raise InputError(f"{filename}: camera, cameras: give one [camera] or a [[cameras]] list, not both")
+    if not top.has("cameras"):
+        return (CameraSpec.from_table(top.table("camera")),)
+    cameras = tuple(CameraSpec.from_table(t) for t in top.tables("cameras"))
+    ids = [c.id for c in cameras]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise InputError(f"{filename}: cameras: camera id {dup[0]} is given twice (ids must be unique)")
+    return cameras
 
 
 def _robot(t: Table) -> RobotSpec:

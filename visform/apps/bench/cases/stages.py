@@ -49,7 +49,7 @@ def _render_lens(b: Budget) -> list[Figure]:
     """All effects through a k1 = -0.3 lens: the scene drawn on the ideal
     canvas and remapped into the raw frame per moving rectangle."""
     s = load_scenario(EXPERIMENT)
-    s = replace(s, camera=replace(s.camera, distortion=WIDE_LENS))
+    s = replace(s, cameras=(replace(s.camera, distortion=WIDE_LENS),))
     r = renderer(s, all_effects(s))
     dt = s.timing.control_dt
     poses = pose_sequence(s, b.frames)
