@@ -129,24 +129,33 @@ def build_parser() -> argparse.ArgumentParser:
     calsub = cal.add_subparsers(dest="what", required=True, parser_class=_Parser)
     cam = calsub.add_parser("camera", help="world-to-image homography, intrinsics and lens distortion")
     src = cam.add_mutually_exclusive_group()
-    src.add_argument("--points", metavar="CSV", help="correspondences with header x,y,u,v (m, px)")
-    src.add_argument("--board", metavar="SOURCE",
+    src.add_argument("--points", metavar="CSV", action="append",
+                     help="correspondences with header x,y,u,v (m, px); once per camera for several "
+                          "cameras over one floor (one floor frame)")
+    src.add_argument("--board", metavar="SOURCE", action="append",
                      help="chessboard views: an image, a folder of images or a video; the floor view "
-                          "(--floor, else the first) gives the homography")
+                          "(--floor, else the first) gives the homography; once per camera for several")
     cam.add_argument("--board-spec", metavar="TOML", help="board size, square size and pose on the floor")
-    cam.add_argument("--floor", metavar="IMAGE", help="with --board: the view of the board on the floor")
+    cam.add_argument("--floor", metavar="IMAGE", action="append",
+                     help="with --board: the view of the board on the floor (once per camera: a board "
+                          "seen by several cameras at once)")
     cam.add_argument("--lens-model", choices=("standard", "fisheye"), default="standard",
                      help="with --board: the distortion model to fit (default standard)")
-    cam.add_argument("--lines", metavar="CSV",
+    cam.add_argument("--lines", metavar="CSV", action="append",
                      help="plumb-line distortion from points along floor-straight lines (line,u,v); "
                           "with --points also the homography")
     cam.add_argument("--focal-px", type=float, metavar="F",
                      help="with --lines: the focal length the coefficients refer to (default: the "
                           "image's half diagonal)")
-    cam.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"),
-                     help="with --lines: the size of the frames the points were clicked on")
-    cam.add_argument("--distortion", metavar="FILE",
-                     help="with --points: a calibration file whose [camera] lens model undistorts the points")
+    cam.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), action="append",
+                     help="the size of the frames the points were clicked on (with --lines: needed; with "
+                          "--points: the view's extent, for the overlaps)")
+    cam.add_argument("--distortion", metavar="FILE", action="append",
+                     help="with --points: a calibration file whose [camera] lens model undistorts the points "
+                          "(several cameras: once per camera, or one file with their [[cameras]])")
+    cam.add_argument("--ids", type=int, nargs="+", metavar="N",
+                     help="the cameras' ids, one per --points/--board/--lines (default 1, 2, ...): written "
+                          "into the file's [[cameras]] list, replacing those ids and keeping the others")
     cam.add_argument("--out", required=True, metavar="FILE", help="calibration TOML to write")
     cam.set_defaults(handler="visform.calibrate.camera:calibrate_camera_command")
     col = calsub.add_parser("colours", help="colour classes for the lighting seen")

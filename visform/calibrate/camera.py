@@ -2,6 +2,13 @@
 point correspondences (CSV ``x,y,u,v``, metres and pixels) or from an image of
 a chessboard lying on the floor at a known place (see board.py).
 
+Several cameras over one floor: one --points CSV (or --board with --floor,
+or --lines) per camera, all in one floor frame (the points' surveyed x, y;
+the board's pose on the floor, for a board seen by two cameras at once),
+each camera fitted on its own; written as the file's ``[[cameras]]`` list
+(ids 1, 2, ... or ``--ids``), with each pair's overlap on the floor and their
+disagreement (mm) on the floor points both saw (visform.calibrate.floor).
+
 The fit is OpenCV's ``findHomography`` with RANSAC (its inliers refined by
 Levenberg-Marquardt). Each point's residual is reported in pixels (measured
 minus projected) and on the floor in millimetres (unprojected measurement minus
@@ -268,13 +275,179 @@ def board_views(source: str, limit: int = 40) -> list[tuple[str, NDArray[np.uint
     return frames
 
 
-def _read_lens_file(path: str):
+def _read_lens_file(path: str, camera_id: int | None = None):
+    """The lens of a calibration file's camera (`camera_id`: of its [[cameras]]
+    list; None: its only camera)."""
     from visform.calibrate.file import read_calibration
 
     cal = read_calibration(path)
-    if cal.camera is None or cal.camera.lens is None:
-        raise InputError(f"{path}: camera.distortion: missing (no lens model in this file)")
-    return cal.camera.lens, cal.camera.image_size
+    if camera_id is not None and len(cal.cameras) > 1:
+        cam = cal.camera_of(camera_id)
+        if cam is None:
+            raise InputError(f"{path}: cameras: no camera {camera_id} (the file has "
+                             f"{', '.join(str(c.id) for c in cal.cameras)})")
+        where = f"{path}: cameras (id {camera_id}).distortion"
+    else:
+        cam, where = cal.camera, f"{path}: camera.distortion"
+    if cam is None or cam.lens is None:
+        raise InputError(f"{where}: missing (no lens model in this file)")
+    return cam.lens, cam.image_size
+
+
+def _image_size(args) -> tuple[int, int] | None:
+    """--image-size W H, if given (the frames the points were clicked on)."""
+    if not getattr(args, "image_size", None):
+        return None
+    w, h = args.image_size
+    if w < 16 or h < 16:
+        raise InputError(f"--image-size: {w} x {h}: too small")
+    return int(w), int(h)
+
+
+@dataclass(frozen=True)
+class CameraResult:
+    """One camera's calibration: its table's keys, and (with a homography) the
+    floor points and ideal pixels it was fitted on, the homography, the
+    frames' size (if known) and its lens (if any)."""
+
+    keys: dict
+    world: Points | None = None
+    ideal: Points | None = None
+    H: Matrix3 | None = None
+    size: tuple[int, int] | None = None
+    lens: Lens | None = None
+
+
+def _listed(value) -> list:
+    """An option given once (a value), several times (a list) or not at all."""
+    if value is None:
+        return []
+    return list(value) if isinstance(value, list) else [value]
+
+
+def per_camera(args) -> tuple[list[int] | None, list]:
+    """The cameras' ids (None: one camera, no --ids) and one namespace per
+    camera with its own --points / --board / --floor / --lines /
+    --distortion / --image-size (an option given once applies to each)."""
+    import argparse
+
+    lists = {k: _listed(getattr(args, k, None)) for k in ("points", "board", "lines", "floor", "distortion")}
+    sizes = getattr(args, "image_size", None)
+    sizes = [] if not sizes else ([sizes] if not isinstance(sizes[0], (list, tuple)) else list(sizes))
+    k = max(len(lists["points"]), len(lists["board"]), len(lists["lines"]), 1)
+    for name, values in (*lists.items(), ("image-size", sizes)):
+        if len(values) not in (0, 1, k) or (len(values) == 1 and k > 1 and name in ("points", "board", "lines")):
+            raise InputError(f"--{name}: given {len(values)} times for {k} cameras (once per camera"
+                             + (", or once for all" if name in ("distortion", "image-size") else "") + ")")
+        if len(values) == 1 and k > 1 and name == "floor":
+            raise InputError(f"--floor: given once for {k} cameras (once per camera: each camera's view "
+                             "of the board on the floor)")
+    ids = getattr(args, "ids", None)
+    if ids is not None:
+        if len(ids) != k:
+            raise InputError(f"--ids: {len(ids)} ids for {k} cameras (one per --points / --board / --lines)")
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        if dup:
+            raise InputError(f"--ids: camera id {dup[0]} is given twice (ids must be unique)")
+        bad = [i for i in ids if not 1 <= i <= 999]
+        if bad:
+            raise InputError(f"--ids: camera id {bad[0]} is outside [1, 999]")
+    elif k > 1:
+        ids = list(range(1, k + 1))
+    one = lambda values, i: values[i] if len(values) == k else (values[0] if values else None)  # noqa: E731
+    spaces = []
+    for i in range(k):
+        ns = argparse.Namespace(**vars(args))
+        for name, values in lists.items():
+            setattr(ns, name, one(values, i))
+        ns.image_size = one(sizes, i)
+        ns.camera_id = None if ids is None else ids[i]
+        spaces.append(ns)
+    return ids, spaces
+
+
+def calibrate_camera_command(args) -> int:
+    """`visform calibrate camera (--points CSV [--distortion FILE] | --board SOURCE
+    --board-spec TOML [--floor IMAGE] | --lines CSV [--points CSV]) --out FILE`;
+    each of --points, --board (with --floor), --lines once per camera for
+    several cameras over one floor (ids 1, 2, ... or --ids), written as the
+    file's [[cameras]] list with the cameras' overlaps and disagreement."""
+    if not (args.points or args.board or args.lines):
+        raise InputError("calibrate camera: give --points CSV, --board SOURCE or --lines CSV")
+    ids, spaces = per_camera(args)
+    if ids is None:
+        result = _calibrate_one(spaces[0])
+        existing = _existing_ids(args.out)
+        if existing:
+            raise InputError(f"{args.out}: has a [[cameras]] list (ids {', '.join(map(str, existing))}): "
+                             "give --ids N to add or replace camera N in it")
+        write_table(args.out, "camera", result.keys)
+        print(f"wrote [camera] to {args.out}" if result.H is not None else
+              f"wrote [camera] (lens model, no homography: add --points CSV for one) to {args.out}")
+        return 0
+    from visform.calibrate.file import write_cameras
+
+    results = {}
+    for cid, ns in zip(ids, spaces):
+        print(f"camera {cid}:")
+        results[cid] = _calibrate_one(ns)
+    listed = write_cameras(args.out, [{"id": cid, **r.keys} for cid, r in results.items()])
+    print(f"wrote cameras {', '.join(map(str, ids))} into the [[cameras]] list of {args.out} "
+          f"(cameras {', '.join(map(str, listed))})")
+    for line in overlap_report(args.out, results):
+        print(line)
+    return 0
+
+
+def _existing_ids(path) -> list[int]:
+    """The ids of the [[cameras]] list in the calibration file at `path` (none: [])."""
+    if not Path(path).is_file():
+        return []
+    data = load_toml(path)
+    cams = data.get("cameras")
+    return [c.get("id") for c in cams if isinstance(c, dict)] if isinstance(cams, list) else []
+
+
+def overlap_report(path, results: dict[int, CameraResult]) -> list[str]:
+    """Per pair of the file's cameras: the floor area both views cover (from
+    the homographies and image sizes), and over the floor points both were
+    calibrated on (this run's), how far apart the two cameras put them (mm)."""
+    from visform.calibrate.file import read_calibration
+    from visform.calibrate.floor import agreement, overlap_area, view_outline
+
+    cal = read_calibration(path)
+    outlines, lines = {}, []
+    for c in cal.cameras:
+        if c.homography is not None and c.image_size is not None:
+            outlines[c.id] = view_outline(c.homography, c.image_size, c.lens, f"{path}: camera {c.id}")
+    for a in range(len(cal.cameras)):
+        for b in range(a + 1, len(cal.cameras)):
+            ca, cb = cal.cameras[a], cal.cameras[b]
+            if ca.homography is None or cb.homography is None:
+                continue
+            head = f"cameras {ca.id} and {cb.id}:"
+            if ca.id in outlines and cb.id in outlines:
+                area = overlap_area(outlines[ca.id], outlines[cb.id])
+                if area == 0.0:
+                    lines.append(f"{head} the views do not overlap")
+                    continue
+                head += f" overlap {area:.2f} m^2;"
+            else:
+                missing = [c.id for c in (ca, cb) if c.id not in outlines]
+                head += f" overlap unknown (no image_size for camera {missing[0]}: --image-size W H);"
+            ra, rb = results.get(ca.id), results.get(cb.id)
+            if ra is None or rb is None or ra.world is None or rb.world is None:
+                lines.append(f"{head} disagreement not measured (calibrate both in one run to compare "
+                             "their points)")
+                continue
+            ag = agreement(ra.world, ra.ideal, ra.H, rb.world, rb.ideal, rb.H)
+            if ag.points == 0:
+                lines.append(f"{head} no floor point calibrated in both views: give a few points in the "
+                             "overlap to both cameras' lists to measure their disagreement there")
+            else:
+                lines.append(f"{head} {ag.points} floor points seen by both: disagreement RMS "
+                             f"{ag.rms_mm:.2f} mm, max {ag.max_mm:.2f} mm")
+    return lines
 
 
 def _lens_keys(lens: Lens, size: tuple[int, int]) -> dict:
@@ -283,11 +456,9 @@ def _lens_keys(lens: Lens, size: tuple[int, int]) -> dict:
             "image_size": [int(size[0]), int(size[1])]}
 
 
-def calibrate_camera_command(args) -> int:
-    """`visform calibrate camera (--points CSV [--distortion FILE] | --board SOURCE
-    --board-spec TOML [--floor IMAGE] | --lines CSV [--points CSV]) --out FILE`."""
-    if not (args.points or args.board or args.lines):
-        raise InputError("calibrate camera: give --points CSV, --board SOURCE or --lines CSV")
+def _calibrate_one(args) -> "CameraResult":
+    """One camera's calibration from `args` (one --points, --board or --lines
+    each): its table's keys and the points its homography was fitted on."""
     lens, size, table = None, None, {}
     if args.lines:
         from visform.calibrate.plumbline import plumbline_command_part
@@ -297,7 +468,7 @@ def calibrate_camera_command(args) -> int:
             raise InputError("--lines: estimates the distortion itself; drop --distortion")
     if args.points:
         if args.distortion:
-            lens, size = _read_lens_file(args.distortion)
+            lens, size = _read_lens_file(args.distortion, getattr(args, "camera_id", None))
         world, image = read_points_csv(args.points)
         where, source = str(args.points), str(args.points)
         if lens is not None:
@@ -355,22 +526,21 @@ def calibrate_camera_command(args) -> int:
         else:
             fit = floor_homography(world, image, lens.K, where)
     else:
-        write_table(args.out, "camera", {**_lens_keys(lens, size), **table, "source": str(args.lines)})
-        print(f"wrote [camera] (lens model, no homography: add --points CSV for one) to {args.out}")
-        return 0
+        return CameraResult({**_lens_keys(lens, size), **table, "source": str(args.lines)})
     if not args.board:
         fit = fit_homography(world, image, where=where)
     print(_table(world, image, fit))
     plane = "ideal (undistorted) " if lens is not None else ""
     print(f"{int(fit.inliers.sum())} of {len(world)} points inliers; {plane}reprojection RMS "
           f"{fit.rms_px:.3f} px, {fit.rms_mm:.2f} mm on the floor")
-    write_table(args.out, "camera", {
+    size = size or _image_size(args)
+    keys = {
         "homography": [[float(v) for v in row] for row in fit.H],
         "reprojection_rms_px": round(fit.rms_px, 4),
         "reprojection_rms_mm": round(fit.rms_mm, 3),
         "points": int(fit.inliers.sum()),
         "source": source,
         **({} if lens is None else {**_lens_keys(lens, size), **table}),
-    })
-    print(f"wrote [camera] to {args.out}")
-    return 0
+        **({"image_size": [int(size[0]), int(size[1])]} if lens is None and size is not None else {}),
+    }
+    return CameraResult(keys, world[fit.inliers], image[fit.inliers], fit.H, size, lens)

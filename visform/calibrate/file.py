@@ -13,7 +13,7 @@ source = "board.png"            # optional
 camera_matrix = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
 distortion = [k1, k2, p1, p2, k3]    # or k1..k4 with lens_model = "fisheye"
 lens_model = "standard"
-image_size = [1280, 720]        # the frames the lens was calibrated on (w, h)
+image_size = [1280, 720]        # the frames the lens (or, without one, the homography) was calibrated on (w, h)
 view_rms_px = [0.1, 0.12]       # optional: reprojection RMS per board view
 line_rms_px = [0.3, 0.4]        # optional: straightness per line after a --lines fit
 fixed = ["principal point"]     # optional: what the fit held fixed, and why in `note`
@@ -26,6 +26,7 @@ note = "..."                    # optional
 # [[cameras]]
 # id = 1
 # homography = [[...], [...], [...]]
+# image_size = [1280, 720]      # the view's extent: the overlaps and the floor left unseen follow
 
 [colours]                       # visform calibrate colours (layout owned by the tracker)
 
@@ -177,6 +178,8 @@ def read_camera_table(t: Table) -> CameraCalibration:
         size = tuple(int(v) for v in t.vector("image_size", 2, positive=True))
         lens = lens_from_values(K, t.vector("distortion"), t.str("lens_model", "standard"), size,
                                 t.where.rstrip(":"))
+    elif t.has("image_size"):             # without a lens: the frames the homography refers to
+        size = tuple(int(v) for v in t.vector("image_size", 2, positive=True))
     H = t.matrix("homography", (3, 3), None) if lens is not None else t.matrix("homography", (3, 3))
     if H is not None and (not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12):
         raise InputError(f"{t.where}.homography: singular matrix")
@@ -211,7 +214,11 @@ def write_table(path: str | Path, name: str, table: dict) -> None:
         if not isinstance(node, dict):
             raise InputError(f"{path}: {k}: is not a table, cannot write {name} into it")
     node[keys[-1]] = table
-    text = _HEADER + dumps(data)
+    _replace(path, _HEADER + dumps(data))
+
+
+def _replace(path: Path, text: str) -> None:
+    """Write `text` to `path` atomically (a temporary file renamed over it)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
@@ -224,6 +231,31 @@ def write_table(path: str | Path, name: str, table: dict) -> None:
     except OSError as exc:
         Path(tmp).unlink(missing_ok=True)
         raise InputError(f"{path}: cannot write: {exc}") from None
+
+
+def write_cameras(path: str | Path, entries: list[dict]) -> list[int]:
+    """Add or replace cameras (each entry a ``[[cameras]]`` table with its
+    ``id``) in the file at `path`, keeping the other cameras (in their order,
+    new ids after them) and every other table; a ``[camera]`` table there
+    becomes camera 1 of the list. Returns the ids of the file's cameras."""
+    path = Path(path)
+    data = load_toml(path) if path.exists() else {}
+    old = data.get("cameras", [])
+    if not isinstance(old, list) or not all(isinstance(c, dict) for c in old):
+        raise InputError(f"{path}: cameras: is not an array of tables, cannot write cameras into it")
+    cameras = [dict(c) for c in old]
+    if isinstance(data.get("camera"), dict):
+        cameras.insert(0, {"id": 1, **data["camera"]})
+    ids = [c.get("id") for c in cameras]
+    for entry in entries:
+        if entry["id"] in ids:
+            cameras[ids.index(entry["id"])] = entry
+        else:
+            cameras.append(entry)
+            ids.append(entry["id"])
+    rest = {k: v for k, v in data.items() if k not in ("camera", "cameras")}
+    _replace(path, _HEADER + dumps({"cameras": cameras, **rest}))
+    return ids
 
 
 # --- a small TOML writer -------------------------------------------------------

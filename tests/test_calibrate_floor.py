@@ -1,0 +1,165 @@
+"""Several cameras calibrated into one floor frame (`visform calibrate camera`
+with one --points CSV per camera): the [[cameras]] list, the overlap and
+disagreement report, the two cameras' estimates of the same robots across
+their overlap, and the bad input of several cameras."""
+
+from __future__ import annotations
+
+import copy
+import re
+
+import numpy as np
+import pytest
+
+from visform.apps import cli
+from visform.calibrate.file import read_calibration, write_table
+from visform.calibrate.floor import overlap_area, unseen_area, view_outline
+from visform.camera.homography import project
+from visform.camera.render import Renderer
+from visform.common.tables import load_toml
+from visform.estimation.spec import EstimationSpec
+from visform.session.resolver import resolve
+from visform.sim import scenario
+from visform.sim.perception import Perception
+
+SIZE = (1280, 720)
+ARENA = [-1.5, 1.5, -0.75, 0.75]          # a 3 m x 1.5 m floor
+# two 1280x720 cameras 2 m up, each over one half and turned and tilted a little
+# (the second mounted the other way round): views 3.0 m x 1.7 m, overlapping ~1.5 m
+CAMERAS = [
+    {"id": 1, "width": 1280, "height_px": 720, "focal_px": 840.0, "height": 2.0,
+     "position": [-0.75, 0.02], "yaw_deg": 2.0, "tilt_deg": 2.0},
+    {"id": 2, "width": 1280, "height_px": 720, "focal_px": 840.0, "height": 2.0,
+     "position": [0.75, -0.03], "yaw_deg": -178.0, "tilt_deg": -2.0},
+]
+
+
+def two_camera_scenario(cameras=CAMERAS) -> scenario.Scenario:
+    data = copy.deepcopy(load_toml(scenario.builtin_path("paper-sim1")))
+    data.pop("camera", None)
+    data.update(cameras=copy.deepcopy(cameras), sensing="cameras", arena=ARENA)
+    return scenario.parse(data, "two-cameras.toml")
+
+
+def clicked_points(s, tmp_path, noise_px=0.3, seed=32) -> list[str]:
+    """Floor marks every 0.3 m; each camera's CSV holds those it sees (10 px
+    inside its frame) at their true pixels plus seeded Gaussian noise."""
+    rng = np.random.default_rng(seed)
+    gx, gy = np.meshgrid(np.arange(-1.35, 1.36, 0.3), np.arange(-0.6, 0.61, 0.3))
+    floor = np.column_stack([gx.ravel(), gy.ravel()])
+    paths = []
+    for cam in s.cameras:
+        uv = project(cam.homography(), floor)
+        inside = np.all((uv > 10) & (uv < np.array(cam.size) - 10), axis=1)
+        uv = uv[inside] + rng.normal(0.0, noise_px, (int(inside.sum()), 2))
+        path = tmp_path / f"cam{cam.id}.csv"
+        path.write_text("x,y,u,v\n" + "".join(f"{x:.4f},{y:.4f},{u:.3f},{v:.3f}\n"
+                                               for (x, y), (u, v) in zip(floor[inside], uv)))
+        paths.append(str(path))
+    return paths
+
+
+def test_two_cameras_calibrated_into_one_floor_agree_within_3_mm_across_their_overlap(tmp_path, capsys):
+    s = two_camera_scenario()
+    csvs = clicked_points(s, tmp_path)
+    out = tmp_path / "cal.toml"
+    argv = ["calibrate", "camera", "--points", csvs[0], "--points", csvs[1], "--image-size", "1280", "720",
+            "--out", str(out)]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    cal = read_calibration(out)
+    assert [c.id for c in cal.cameras] == [1, 2] and all(c.image_size == SIZE for c in cal.cameras)
+    # the report: the overlap's area, the shared floor marks' disagreement
+    m = re.search(r"cameras 1 and 2: overlap ([0-9.]+) m\^2; (\d+) floor points seen by both: "
+                  r"disagreement RMS ([0-9.]+) mm, max ([0-9.]+) mm", printed)
+    assert m, printed
+    true_outlines = [view_outline(c.homography(), c.size) for c in s.cameras]
+    assert float(m.group(1)) == pytest.approx(overlap_area(*true_outlines), abs=0.02)   # the true views'
+    # the shared marks' disagreement holds both cameras' click noise: 0.3 px at ~2.4 mm/px each, a
+    # difference of 0.3 * 2.4 * 2 = 1.44 mm RMS (2-D) from the clicks alone; bound 2 mm
+    assert int(m.group(2)) >= 8 and float(m.group(3)) <= 2.0
+
+    # robots across the overlap, rendered by each true camera and tracked through each calibration
+    rig = resolve(s, calibration=out)
+    colours = [(r.front, r.back) for r in s.robots]
+    rng = np.random.default_rng(7)
+    truth = [np.column_stack([np.linspace(-0.55, 0.55, 3) + 0.05 * k - 0.12,
+                              np.array([-0.55, 0.05, 0.6]) - 0.1 * (k % 3),
+                              rng.uniform(-np.pi, np.pi, 3)]) for k in range(6)]   # 18 robots in the overlap
+    seen = []
+    for i, cam in enumerate(s.cameras):
+        renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena)
+        perception = Perception.of_rig(rig, 1 / 30, EstimationSpec(), camera=i, world=True)
+        world = []
+        for poses in truth:
+            est = perception.update(renderer.render(poses, 0.0))
+            assert est.detections.detected.all()
+            world.append(est.world[:, :2].copy())              # measured (not filtered) floor positions
+        seen.append(np.concatenate(world))
+    gap = np.linalg.norm(seen[0] - seen[1], axis=1) * 1000.0
+    assert gap.max() <= 3.0, gap                                      # the issue's bound
+    for xy in seen:                                                   # and each near the truth
+        assert np.linalg.norm(xy - np.concatenate(truth)[:, :2], axis=1).max() <= 0.003
+
+
+def test_view_outlines_and_areas_against_closed_forms():
+    """A camera looking straight down sees a rectangle: (w/f h) x (h_px/f h);
+    areas counted on the 2 mm raster hold within a cell's width along the
+    edges that cross the floor (3 m long: 0.006 m^2 a cell; bound 0.01)."""
+    from visform.camera.spec import CameraSpec
+
+    cam = CameraSpec(width=800, height_px=600, focal_px=400.0, height=2.0, position=(0.5, 0.0))
+    outline = view_outline(cam.homography(), cam.size)
+    assert outline[:, 0].min() == pytest.approx(0.5 - 2.0, abs=1e-9) and outline[:, 1].max() == pytest.approx(1.5)
+    other = view_outline(CameraSpec(width=800, height_px=600, focal_px=400.0, height=2.0,
+                                    position=(2.5, 0.0)).homography(), cam.size)
+    assert overlap_area(outline, other) == pytest.approx(2.0 * 3.0, abs=0.01)     # x in [0.5, 2.5], y in +-1.5
+    assert unseen_area([outline], (-1.5, 2.5, -1.5, 1.5)) == pytest.approx(0.0, abs=0.01)
+    assert unseen_area([outline], (-1.5, 3.5, -1.5, 1.5)) == pytest.approx(1.0 * 3.0, abs=0.01)
+
+
+def test_one_camera_at_a_time_into_the_list_keeps_the_others(tmp_path, capsys):
+    s = two_camera_scenario()
+    csvs = clicked_points(s, tmp_path)
+    out = tmp_path / "cal.toml"
+    write_table(out, "robots.1", {"Kv": 0.0119, "Tv": 0.132, "Kphi": 0.17, "Tphi": 0.365})
+    assert cli.main(["calibrate", "camera", "--points", csvs[0], "--image-size", "1280", "720",
+                     "--out", str(out)]) == 0                      # the one-camera command: [camera]
+    assert "camera" in load_toml(out)
+    assert cli.main(["calibrate", "camera", "--points", csvs[1], "--ids", "2", "--image-size", "1280", "720",
+                     "--out", str(out)]) == 0                      # camera 2 added: [camera] becomes camera 1
+    data = load_toml(out)
+    assert "camera" not in data and [c["id"] for c in data["cameras"]] == [1, 2] and "robots" in data
+    assert "disagreement not measured" in capsys.readouterr().out   # camera 1's points are not in this run
+    first = read_calibration(out).camera_of(1).homography.copy()
+    assert cli.main(["calibrate", "camera", "--points", csvs[1], "--ids", "2", "--out", str(out)]) == 0
+    cal = read_calibration(out)
+    assert [c.id for c in cal.cameras] == [1, 2]
+    np.testing.assert_array_equal(cal.camera_of(1).homography, first)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--ids", "1", "1"], "--ids: camera id 1 is given twice"),
+    (["--ids", "1"], "--ids: 1 ids for 2 cameras"),
+    (["--image-size", "1280", "720", "--image-size", "640", "480", "--image-size", "1", "1"],
+     "--image-size: given 3 times for 2 cameras"),
+    (["--distortion", "a.toml", "--distortion", "b.toml", "--distortion", "c.toml"],
+     "--distortion: given 3 times for 2 cameras"),
+])
+def test_bad_several_camera_input_is_one_line_exit_2(tmp_path, capsys, extra, message):
+    s = two_camera_scenario()
+    csvs = clicked_points(s, tmp_path)
+    code = cli.main(["calibrate", "camera", "--points", csvs[0], "--points", csvs[1], *extra,
+                     "--out", str(tmp_path / "o.toml")])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and err.count("\n") == 1
+
+
+def test_the_one_camera_command_into_a_camera_list_asks_for_its_id(tmp_path, capsys):
+    s = two_camera_scenario()
+    csvs = clicked_points(s, tmp_path)
+    out = tmp_path / "cal.toml"
+    assert cli.main(["calibrate", "camera", "--points", *csvs[:1], "--points", csvs[1], "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert cli.main(["calibrate", "camera", "--points", csvs[0], "--out", str(out)]) == 2
+    assert "has a [[cameras]] list (ids 1, 2): give --ids N" in capsys.readouterr().err
