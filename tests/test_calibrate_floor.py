@@ -13,7 +13,7 @@ import pytest
 
 from visform.apps import cli
 from visform.calibrate.file import read_calibration, write_table
-from visform.calibrate.floor import overlap_area, unseen_area, view_outline
+from visform.calibrate.floor import overlap_area, view_outline
 from visform.camera.homography import project
 from visform.camera.render import Renderer
 from visform.common.tables import load_toml
@@ -105,7 +105,8 @@ def test_two_cameras_calibrated_into_one_floor_agree_within_3_mm_across_their_ov
 def test_view_outlines_and_areas_against_closed_forms():
     """A camera looking straight down sees a rectangle: (w/f h) x (h_px/f h);
     areas counted on the 2 mm raster hold within a cell's width along the
-    edges that cross the floor (3 m long: 0.006 m^2 a cell; bound 0.01)."""
+    edges that cross the floor (3 m long: 0.006 m^2 a cell; bound 0.01 per
+    two such edges)."""
     from visform.camera.spec import CameraSpec
 
     cam = CameraSpec(width=800, height_px=600, focal_px=400.0, height=2.0, position=(0.5, 0.0))
@@ -114,8 +115,7 @@ def test_view_outlines_and_areas_against_closed_forms():
     other = view_outline(CameraSpec(width=800, height_px=600, focal_px=400.0, height=2.0,
                                     position=(2.5, 0.0)).homography(), cam.size)
     assert overlap_area(outline, other) == pytest.approx(2.0 * 3.0, abs=0.01)     # x in [0.5, 2.5], y in +-1.5
-    assert unseen_area([outline], (-1.5, 2.5, -1.5, 1.5)) == pytest.approx(0.0, abs=0.01)
-    assert unseen_area([outline], (-1.5, 3.5, -1.5, 1.5)) == pytest.approx(1.0 * 3.0, abs=0.01)
+    assert overlap_area(outline, outline) == pytest.approx(4.0 * 3.0, abs=0.02)
 
 
 def test_one_camera_at_a_time_into_the_list_keeps_the_others(tmp_path, capsys):

@@ -3,7 +3,10 @@
 The scenario's pymunk world steps in real time; its camera is served as MJPEG
 over HTTP on 127.0.0.1 (``http://127.0.0.1:PORT/stream.mjpg``, read by OpenCV
 as an IP camera is; ``--host ADDR``: there, behind a token printed in the
-URL); the robots' voltages arrive over the wire protocol
+URL); several cameras (a world-plane scenario's ``[[cameras]]`` with
+``sensing = "cameras"``) each as its own stream, on PORT, PORT + 1, ... in the
+scenario's order (port 0: each on any free port), rendered from the same
+world at each camera's own rate; the robots' voltages arrive over the wire protocol
 (visform.io.robot_link) by UDP or serial, and the robots obey the firmware's
 rule: a robot with no valid command for WATCHDOG_S has its motors off. With
 ``--key FILE`` they take authenticated packets (version 2) only, from one
@@ -15,8 +18,10 @@ robot's true ``x,y,phi`` and the applied ``uR,uL``) and ``rig.json`` (packet
 counters, watchdog trips, frames, overruns).
 
 ``http://127.0.0.1:PORT/status.json`` (and ``/events``) give the counters
-live, and ``owners``: which session drives which robots now. The first line on stdout says where the camera and the link are:
-``rig: camera http://127.0.0.1:PORT/stream.mjpg link udp://HOST:PORT``.
+live, and ``owners``: which session drives which robots now (every
+camera's server gives the same). The first line on stdout says where the camera and the link are:
+``rig: camera http://127.0.0.1:PORT/stream.mjpg link udp://HOST:PORT``, or
+with several cameras ``rig: cameras URL URL ... link udp://HOST:PORT``.
 """
 
 from __future__ import annotations
@@ -175,43 +180,60 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
     version 2 only (authenticated, one session at a time); `host`: serve the
     camera there, behind a token (None: 127.0.0.1, no token)."""
     world = World.from_scenario(s)
-    cam = s.camera
-    camera, _ = simulated_camera(s, world)      # the renderer (and scene faults) as `visform run` has them
+    # the renderers (and scene faults) as `visform run` has them, one per camera
+    cameras = [simulated_camera(s, world, camera=i)[0] for i in range(len(s.cameras))]
     state = CommandState([r.id for r in s.robots], u_max=s.controller.u_max, key=key)
-    server = (StreamServer(port, jpeg_quality=jpeg_quality) if host is None else
-              StreamServer(port, jpeg_quality=jpeg_quality, host=host, token=new_token(), routes=RIG_ROUTES))
+    servers: list[StreamServer] = []
     try:
+        for i in range(len(s.cameras)):         # one stream per camera: port, port + 1, ... (0: any free)
+            at = port + i if port else 0
+            servers.append(StreamServer(at, jpeg_quality=jpeg_quality) if host is None else
+                           StreamServer(at, jpeg_quality=jpeg_quality, host=host, token=new_token(),
+                                        routes=RIG_ROUTES))
         receiver = Receiver(link, state)
     except Exception:
-        server.close()
+        for server in servers:
+            server.close()
         raise
     truth = None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         truth = TruthLog(out / "truth.csv", s.n)
-    server.publish_status({"t": 0.0, "frames": 0, "overruns": 0, **receiver.report(), "stream": server.stats()})
-    announce(f"rig: camera {server.with_token('/stream.mjpg')} link {receiver.where}")
-    period = 1.0 / cam.fps
+    periods = [1.0 / c.fps for c in s.cameras]
     chunk = max(1, round(CHUNK_S / s.timing.physics_dt)) * s.timing.physics_dt
-    frames = overruns = 0
-    t = next_frame = 0.0
+    frames = [0] * len(cameras)
+    overruns = 0
+
+    def status(t: float) -> None:       # every stream's server tells the same (a live run asks any)
+        for server in servers:
+            server.publish_status({"t": t, "frames": frames[0], "overruns": overruns, **receiver.report(),
+                                   "stream": server.stats(),
+                                   **({"frames_per_camera": frames} if len(frames) > 1 else {})})
+
+    status(0.0)
+    urls = [server.with_token("/stream.mjpg") for server in servers]
+    announce(f"rig: camera {urls[0]} link {receiver.where}" if len(urls) == 1 else
+             f"rig: cameras {' '.join(urls)} link {receiver.where}")
+    t = 0.0
+    next_frame = [0.0] * len(cameras)
     interrupted = False
     wall0 = time.monotonic()
     try:
         while duration is None or time.monotonic() - wall0 < duration:
             now = time.monotonic()
             u = receiver.volts(now)
-            if t >= next_frame - 1e-9:
+            due = [k for k in range(len(cameras)) if t >= next_frame[k] - 1e-9]
+            if due:
                 poses = world.poses
-                frame = camera.capture(t)                # None: a scenario's frame-drop fault
-                if frame is not None:
-                    server.publish_frame(frame)
-                if truth is not None:
+                for k in due:
+                    frame = cameras[k].capture(t)        # None: a scenario's frame-drop fault
+                    if frame is not None:
+                        servers[k].publish_frame(frame)
+                    frames[k] += 1
+                    next_frame[k] += periods[k]
+                if truth is not None and 0 in due:
                     truth.write(now, t, poses, u)
-                frames += 1
-                server.publish_status({"t": t, "frames": frames, "overruns": overruns, **receiver.report(),
-                                       "stream": server.stats()})
-                next_frame += period
+                status(t)
             t += chunk
             world.step_to(u, t)
             lag = time.monotonic() - (wall0 + t)
@@ -224,12 +246,16 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
         interrupted = True
     finally:
         report = receiver.close()
-        report["stream"] = server.stats()
-        server.close()
+        report["stream"] = servers[0].stats()
+        if len(servers) > 1:
+            report["streams"] = [server.stats() for server in servers]
+        for server in servers:
+            server.close()
         if truth is not None:
             truth.close()
-    report.update({"scenario": s.name, "frames": frames, "seconds_simulated": round(t, 6),
-                   "overruns": overruns, "interrupted": interrupted})
+    report.update({"scenario": s.name, "frames": frames[0], "seconds_simulated": round(t, 6),
+                   "overruns": overruns, "interrupted": interrupted,
+                   **({"frames_per_camera": frames} if len(frames) > 1 else {})})
     if out is not None:
         tmp = out / "rig.json.tmp"
         tmp.write_text(json.dumps(report, indent=2) + "\n")
@@ -239,8 +265,9 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
 
 def rig_command(args) -> int:
     s = scenario_mod.load(args.scenario)
-    if s.plane != "image":
-        raise InputError(f"{args.scenario}: a rig needs a camera: plane = \"image\" scenarios only")
+    if s.plane != "image" and s.sensing != "cameras":
+        raise InputError(f"{args.scenario}: a rig needs cameras: plane = \"image\", or plane = \"world\" "
+                         "with sensing = \"cameras\"")
     key = read_key(args.key) if args.key else None
     report = run_rig(s, args.port, args.link, args.duration, Path(args.out) if args.out else None,
                      args.jpeg_quality, announce=lambda line: print(line, flush=True), key=key, host=args.host)

@@ -1,6 +1,6 @@
 """Several cameras over one floor: where each calibrated view lies on the
-floor, how much of the floor two views share and how much none sees, and how
-far apart two cameras put the same floor point.
+floor, how much of the floor two views share, and how far apart two cameras
+put the same floor point (the floor none sees: visform.camera.coverage).
 
 A view's outline on the floor is its frame's border (raw pixels, sampled
 along each edge), undistorted through the camera's lens if it has one and
@@ -81,16 +81,6 @@ def overlap_area(a: Points, b: Points, cell: float = RASTER_M) -> float:
     """The floor area (m^2) inside both outlines."""
     raster = FloorRaster(_bounds([a, b]), cell)
     return raster.area(raster.mask(a) & raster.mask(b))
-
-
-def unseen_area(outlines: list[Points], arena: tuple[float, float, float, float], cell: float = RASTER_M) -> float:
-    """The part of the floor rectangle `arena` (xmin, xmax, ymin, ymax) m
-    that no outline covers (m^2)."""
-    raster = FloorRaster(tuple(float(v) for v in arena), cell)
-    seen = np.zeros(raster.shape, bool)
-    for o in outlines:
-        seen |= raster.mask(o)
-    return raster.area(~seen)
 
 
 @dataclass(frozen=True)

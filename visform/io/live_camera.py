@@ -17,6 +17,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 from visform.common.errors import InputError
 from visform.common.types import Frame
@@ -36,8 +37,12 @@ class LiveCamera:
     file in real time. Counts frames received and skipped (replaced by a newer
     one before the loop took them)."""
 
-    def __init__(self, source: Source, replay: bool = False, fps: float | None = None):
-        """`fps`: the frame rate the loop expects (default: the source's own)."""
+    def __init__(self, source: Source, replay: bool = False, fps: float | None = None,
+                 on_frame: Callable[[], None] | None = None):
+        """`fps`: the frame rate the loop expects (default: the source's own);
+        `on_frame()` is called from the reader thread after each frame arrives
+        (several cameras' synchroniser waits on it)."""
+        self.on_frame = on_frame
         self.source, self.name, self.size = source, source.name, source.size
         self.fps = fps or source.fps
         self.dt = 1.0 / source.fps
@@ -68,12 +73,16 @@ class LiveCamera:
                     self.skipped += not self._delivered
                     self._newest, self._delivered = a, False
                     self._cond.notify_all()
+                if self.on_frame is not None:
+                    self.on_frame()
         except InputError as exc:
             self.error = exc
         finally:
             with self._cond:
                 self._ended = True
                 self._cond.notify_all()
+            if self.on_frame is not None:
+                self.on_frame()
 
     @property
     def ended(self) -> bool:
@@ -95,6 +104,21 @@ class LiveCamera:
         """Seconds since the newest frame arrived (inf before the first)."""
         a = self._newest
         return math.inf if a is None else (time.monotonic() if now is None else now) - a.wall
+
+    def take(self) -> Arrival | None:
+        """The newest frame if not delivered yet (it is then delivered), else
+        None, at once (a synchroniser of several cameras paces the loop)."""
+        with self._cond:
+            if self._delivered or self._newest is None:
+                return None
+            self._delivered = True
+            self.last = self._newest
+            return self.last
+
+    def peek(self) -> Arrival | None:
+        """The newest frame if not delivered yet (it stays so), else None."""
+        with self._cond:
+            return None if self._delivered else self._newest
 
     def capture(self, t: float) -> Frame | None:
         """The newest frame not delivered yet, or None (see the module's doc); paced by the
