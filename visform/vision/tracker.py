@@ -227,8 +227,10 @@ class Tracker:
         return self.chroma.shift
 
     # -- per frame --------------------------------------------------------------------------
-    def update(self, frame: Frame) -> Detections:
-        """Measure every robot in one BGR uint8 frame."""
+    def update(self, frame: Frame, search: Mask | None = None) -> Detections:
+        """Measure every robot in one BGR uint8 frame. `search` (n,): the robots
+        worth a full-frame search when not tracked (default: all); several
+        cameras over one floor leave out those expected in another view."""
         if frame.shape != (self.size[1], self.size[0], 3) or frame.dtype != np.uint8:
             raise ValueError(f"expected a {self.size[0]}x{self.size[1]} BGR uint8 frame, "
                              f"got shape {frame.shape} {frame.dtype}")
@@ -270,7 +272,9 @@ class Tracker:
                 self._drop_clashes(bars, found)
 
         if np.count_nonzero(found) < self.n:
-            self._acquire(frame, np.flatnonzero(~found), found, bars, meas)
+            lost = np.flatnonzero(~found if search is None else ~found & search)
+            if len(lost):
+                self._acquire(frame, lost, found, bars, meas)
 
         uv = (bars[:, 0] + bars[:, 1]) / 2
         d = bars[:, 0] - bars[:, 1]

@@ -1,0 +1,335 @@
+"""Floor perception: the frames of several cameras over one floor in, one
+world-plane estimate per robot out.
+
+Per camera: its own tracker (raw pixels), its calibrated lens (undistortion to
+ideal pixels) and its calibrated floor homography (ideal pixels -> metres).
+The cameras' floor measurements of a robot are then fused into one:
+
+- **weights by place in the view.** Each camera's weight is the inverse
+  variance of its floor position for a fixed pixel noise, ``|det d(raw)/d(floor)|``
+  (raw pixels per square metre: lower where the lens compresses its edges or
+  perspective stretches the floor), times a ramp that falls smoothly
+  (smoothstep) to zero towards the frame's border: zero where the robot's
+  marks reach within a few pixels of it, one from :data:`BORDER_RAMP` of the
+  frame's smaller side further in. A camera thus hands a robot over with its
+  weight already near zero: the fused pose moves by that weight times the
+  cameras' disagreement (a few micrometres for a 3 mm disagreement), not by
+  the disagreement.
+- **latency.** Each camera's measurement is advanced by its known latency
+  along the track's rates, so cameras of different latencies agree.
+- **headings** fuse as the weighted circular mean.
+
+The fused poses feed one alpha-beta filter in metres (the scenario's gain
+rules); a robot seen by no camera coasts on it, and after ``max_coast`` its
+track is stale (held, rates zeroed), as with one camera.
+
+Each camera searches its whole frame only for the robots that may be in its
+view: those predicted inside it, and those no camera tracks. A robot known to
+be elsewhere costs a camera nothing.
+
+:func:`unseen_area` gives the part of a floor rectangle that no calibrated view covers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from visform.camera.lens import jacobian_det
+from visform.common.angles import wrap_angle
+from visform.common.errors import InputError
+from visform.common.rig import CameraRig, Rig
+from visform.common.stage_clock import NO_CLOCK, StageClock
+from visform.common.types import Frame, Mask, Matrix3, Poses
+from visform.estimation.alphabeta import FilteredPoses
+from visform.estimation.spec import EstimationSpec
+from visform.vision.tracker import Detections, Tracker
+from visform.vision.tracker_setup import make_tracker
+
+BORDER_RAMP = 0.1    # of the frame's smaller side: the band over which a camera's weight rises from 0 to 1
+BORDER_PAD = 3.0     # px beyond the marks' reach where the weight is still 0
+FLOOR_WEIGHT = 1e-3  # of a camera's weight kept at its border (a robot seen there alone is still measured)
+HANDOVER_WEIGHT = 0.25   # a robot's main camera changes when it keeps less than this share of the weight
+
+
+@dataclass(frozen=True)
+class FloorEstimate:
+    """One step's floor perception of n robots through k cameras.
+
+    ``detections[c]``: camera c's raw detections (its raw frame's pixels, for
+    overlays); ``camera_poses`` (k, n, 3): each camera's floor pose of each
+    robot (m, rad; NaN where it saw none), brought to the estimate's time by
+    its known latency; ``seen`` (n, k): which cameras saw each robot;
+    ``weights`` (n, k): the fusion weights (each seen row sums to 1);
+    ``measured`` (n, 3): the fused floor poses (NaN: seen by none);
+    ``filtered``: the alpha-beta filter's poses and rates in metres."""
+
+    detections: tuple[Detections, ...]
+    camera_poses: np.ndarray
+    seen: np.ndarray
+    weights: np.ndarray
+    measured: Poses
+    filtered: FilteredPoses
+
+    @property
+    def world(self) -> np.ndarray:
+        """(n, 6): measured x, y, theta then filtered x_f, y_f, theta_f, as a
+        one-camera :class:`visform.sim.perception.Estimate`'s ``world``."""
+        return np.column_stack([self.measured, self.filtered.pose])
+
+
+@dataclass(frozen=True)
+class FloorCamera:
+    """One camera as the fusion reads it: its tracker and its calibration."""
+
+    tracker: Tracker
+    rig: CameraRig
+
+    @property
+    def lens(self):
+        return self.rig.lens
+
+
+class FloorPerception:
+    """The fused floor perception of `cameras` (each a :class:`FloorCamera`,
+    every one with a calibrated homography in the one floor frame) for frames
+    arriving every `dt` s; `estimation`: the filter's gain rules and
+    ``max_coast``; `clock` times the trackers ("track"), the fusion ("fuse")
+    and the filter ("filter")."""
+
+    def __init__(self, cameras: Sequence[FloorCamera], dt: float,
+                 estimation: EstimationSpec = EstimationSpec(), clock: StageClock | None = None):
+        if not cameras:
+            raise ValueError("FloorPerception: no cameras")
+        n = {c.tracker.n for c in cameras}
+        if len(n) != 1:
+            raise ValueError("FloorPerception: the cameras' trackers follow different robots")
+        self.n = n.pop()
+        self.cameras = tuple(cameras)
+        self.k = len(self.cameras)
+        for c in self.cameras:
+            if c.rig.homography is None:
+                raise InputError(f"camera {c.rig.id}: no calibrated homography (the floor's cameras need "
+                                 "one each, in one floor frame)", "calibration")
+        self.dt = float(dt)
+        self.clock = clock or NO_CLOCK
+        self.filter = estimation.pose_filter(self.n, self.dt)
+        self.max_coast = estimation.max_coast
+        self.max_gap = int(math.ceil(estimation.max_coast / dt)) + 1
+        H = np.stack([np.asarray(c.rig.homography, float) for c in self.cameras])     # (k, 3, 3) floor -> ideal
+        self.H = H
+        self.H_inv = np.linalg.inv(H)
+        self.lag = np.array([c.rig.latency_frames / c.rig.fps for c in self.cameras])   # s
+        self.size = np.array([c.rig.size for c in self.cameras], float)                  # (k, 2) W, H
+        self.ramp = BORDER_RAMP * self.size.min(axis=1)                                   # (k,) px
+        self.front = np.array([_front_sign(h, s) for h, s in zip(H, self.size)])         # w's sign ahead
+        self._nan = np.full((self.n, 3), np.nan)
+        self._missed = Detections(np.zeros(self.n, bool), np.full((self.n, 2), np.nan), np.full(self.n, np.nan))
+        self.frames = np.zeros(self.k, int)            # frames delivered, per camera
+        self.missing = np.zeros(self.k, int)           # steps without a frame, per camera
+        self.detections = np.zeros(self.k, int)        # robot detections, per camera
+        self.handovers = np.zeros(self.n, int)         # changes of each robot's main camera
+        self._main = np.full(self.n, -1)
+
+    @classmethod
+    def of_rig(cls, rig: Rig, dt: float, estimation: EstimationSpec = EstimationSpec(),
+               clock: StageClock | None = None) -> "FloorPerception":
+        """The floor perception of every camera of `rig`, in its order (each
+        tracker takes the marks' size and the view's handedness from its
+        camera's calibrated homography)."""
+        for c in rig.cameras:
+            if c.homography is None:
+                raise InputError(f"camera {c.id}: no calibrated homography (several cameras over one floor "
+                                 "need a calibration file with one per camera)", "calibration")
+        cams = [FloorCamera(make_tracker(rig.colours, c.size, rig.marker, c.homography, rig.colour_classes,
+                                         c.roi), c) for c in rig.cameras]
+        return cls(cams, dt, estimation, clock)
+
+    # -- per step ---------------------------------------------------------------------------
+    def update(self, frames: Sequence[Frame | None], missing: int = 0) -> FloorEstimate:
+        """The estimate after one frame of each camera, in the cameras' order
+        (None: that camera's frame did not come; its robots are measured by the
+        others, or coast); `missing` whole steps were lost before (the filter
+        coasts over them first)."""
+        if len(frames) != self.k:
+            raise ValueError(f"FloorPerception.update: {len(frames)} frames for {self.k} cameras")
+        for _ in range(min(missing, self.max_gap)):
+            self.filter.update(self._nan, self._missed.detected)
+        search = self._search_masks()
+        dets = []
+        for c, (cam, frame) in enumerate(zip(self.cameras, frames)):
+            if frame is None:
+                self.missing[c] += 1
+                dets.append(self._missed)
+                continue
+            self.frames[c] += 1
+            d = self.clock.timed("track", cam.tracker.update, frame, search[c])
+            self.detections[c] += int(np.count_nonzero(d.detected))
+            dets.append(d)
+        poses, seen, weights, fused = self.clock.timed("fuse", self._fuse, dets)
+        f = self.clock.timed("filter", self.filter.update, fused, seen.any(axis=1))
+        self._count_handovers(weights, seen.any(axis=1))
+        return FloorEstimate(tuple(dets), poses, seen, weights, fused, f)
+
+    def _search_masks(self) -> np.ndarray:
+        """(k, n): the robots each camera searches its frame for when it does
+        not track them: those predicted in its view, and those no track holds."""
+        f = self.filter
+        live = f.started & (f.age + self.dt <= self.max_coast)
+        out = np.ones((self.k, self.n), bool)
+        if not live.any():
+            return out
+        xy = f.gh.predict()[live, :2]
+        raw, ahead = self._to_raw(xy)
+        inside = ahead & (raw[..., 0] >= 0) & (raw[..., 1] >= 0) \
+            & (raw[..., 0] <= self.size[:, None, 0] - 1) & (raw[..., 1] <= self.size[:, None, 1] - 1)
+        out[:, live] = inside
+        return out
+
+    def _to_raw(self, xy: np.ndarray) -> tuple[np.ndarray, Mask]:
+        """Floor points (m, 2) in every camera's raw pixels (k, m, 2), and
+        whether each lies in front of the camera (k, m)."""
+        q = np.einsum("kij,mj->kmi", self.H[:, :, :2], xy) + self.H[:, None, :, 2]
+        w = q[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = q[..., :2] / w[..., None]
+        for c, cam in enumerate(self.cameras):
+            if cam.lens is not None:
+                ok = np.isfinite(uv[c]).all(axis=1)
+                if ok.any():
+                    uv[c, ok] = cam.lens.distort(uv[c, ok])
+        return uv, w * self.front[:, None] > 0
+
+    def _fuse(self, dets: Sequence[Detections]) -> tuple[np.ndarray, np.ndarray, np.ndarray, Poses]:
+        """Each camera's floor poses (k, n, 3), which saw whom (n, k), the
+        normalised weights (n, k) and the fused poses (n, 3)."""
+        k, n = self.k, self.n
+        raw = np.full((k, n, 3), np.nan)
+        for c, d in enumerate(dets):
+            raw[c, :, :2] = d.uv
+            raw[c, :, 2] = d.heading
+        ideal = raw.copy()
+        lens_det = np.ones((k, n))
+        for c, cam in enumerate(self.cameras):
+            hit = dets[c].detected
+            if cam.lens is not None and hit.any():
+                ideal[c, hit] = cam.lens.undistort_poses(raw[c, hit])
+                lens_det[c, hit] = np.abs(jacobian_det(cam.lens.K, cam.lens.D, cam.lens.model, ideal[c, hit, :2]))
+        seen = np.stack([d.detected for d in dets])                        # (k, n)
+        floor, px_per_m2 = _floor_poses(self.H_inv, ideal)
+        weight = px_per_m2 * lens_det * (self._border_ramp(raw[..., :2]) + FLOOR_WEIGHT)
+        weight = np.where(seen & np.isfinite(floor).all(axis=2) & np.isfinite(weight), weight, 0.0)
+        rates = np.where(self.filter.started[:, None], self.filter.gh.dx, 0.0)
+        floor += self.lag[:, None, None] * rates[None]                       # to the estimate's time
+        floor[..., 2] = wrap_angle(floor[..., 2])
+        total = weight.sum(axis=0)                                           # (n,)
+        any_seen = total > 0
+        wn = np.divide(weight, total, out=np.zeros_like(weight), where=any_seen[None])
+        xy = np.nan_to_num(floor[..., :2])
+        fused = np.full((n, 3), np.nan)
+        fused[any_seen, :2] = np.einsum("kn,kni->ni", wn, xy)[any_seen]
+        th = np.nan_to_num(floor[..., 2])
+        fused[any_seen, 2] = np.arctan2((wn * np.sin(th)).sum(axis=0), (wn * np.cos(th)).sum(axis=0))[any_seen]
+        floor[~seen] = np.nan
+        return floor, any_seen[:, None] & (weight.T > 0), wn.T, fused
+
+    def _border_ramp(self, uv: np.ndarray) -> np.ndarray:
+        """(k, n): 0 to 1 with each raw detection's distance from its frame's
+        border, beyond the reach of the robot's marks (its tracker's learned
+        spacing and mark extent; NaN uv: 0)."""
+        W, H = self.size[:, 0, None], self.size[:, 1, None]
+        d = np.minimum(np.minimum(uv[..., 0] + 0.5, W - 0.5 - uv[..., 0]),
+                       np.minimum(uv[..., 1] + 0.5, H - 0.5 - uv[..., 1]))
+        reach = np.stack([_reach(c.tracker) for c in self.cameras]) + BORDER_PAD
+        x = np.clip((d - reach) / self.ramp[:, None], 0.0, 1.0)
+        return np.nan_to_num(x * x * (3.0 - 2.0 * x))
+
+    def _count_handovers(self, weights: np.ndarray, seen: Mask) -> None:
+        """A robot's main camera changes (a handover) when the one it had keeps
+        less than HANDOVER_WEIGHT of its weight (hysteresis: no count for a robot
+        resting where two views weigh alike)."""
+        held = np.take_along_axis(weights, np.maximum(self._main, 0)[:, None], axis=1)[:, 0]
+        change = seen & ((self._main < 0) | (held < HANDOVER_WEIGHT))
+        main = np.where(change, np.argmax(weights, axis=1), self._main)
+        self.handovers += change & (self._main >= 0) & (main != self._main)
+        self._main = main
+
+    def report(self) -> dict:
+        """The summary's keys: per camera its frames, steps without one and
+        detections; per robot its handovers (changes of the camera weighing most)."""
+        return {"cameras": [{"id": c.rig.id, "frames": int(f), "frames_missing": int(m), "detections": int(d)}
+                            for c, f, m, d in zip(self.cameras, self.frames, self.missing, self.detections)],
+                "handovers": [int(h) for h in self.handovers]}
+
+
+def _reach(tracker: Tracker) -> np.ndarray:
+    """(n,) px from a robot's centre to its marks' far ends, as its tracker
+    learned them (before it learned them: the largest learned, else 0)."""
+    g = tracker.geom
+    reach = (g[:, 0] + g[:, 3]) / 2
+    known = np.isfinite(reach)
+    if known.all():
+        return reach
+    fill = float(reach[known].max()) if known.any() else 0.0
+    return np.where(known, reach, fill)
+
+
+def _floor_poses(H_inv: np.ndarray, ideal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ideal image poses (k, n, 3) through each camera's ideal -> floor map
+    H_inv (k, 3, 3): floor poses (k, n, 3) (headings through the map's local
+    Jacobian) and the ideal pixels per square metre there (k, n), 1 / |det J|."""
+    uv = ideal[..., :2]
+    q = np.einsum("kij,knj->kni", H_inv[:, :, :2], uv) + H_inv[:, None, :, 2]
+    w = q[..., 2:]
+    xy = q[..., :2] / w
+    A, h = H_inv[:, None, :2, :2], H_inv[:, None, 2, :2]                 # (k, 1, 2, 2), (k, 1, 2)
+    J = (A - xy[..., :, None] * h[..., None, :]) / w[..., None]           # (k, n, 2, 2) d(floor)/d(ideal)
+    d = np.einsum("knij,knj->kni", J, np.stack([np.cos(ideal[..., 2]), np.sin(ideal[..., 2])], axis=-1))
+    out = np.empty(ideal.shape)
+    out[..., :2] = xy
+    out[..., 2] = np.arctan2(d[..., 1], d[..., 0])
+    det = np.abs(J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return out, 1.0 / det
+
+
+def _front_sign(H: Matrix3, size: np.ndarray) -> float:
+    """The sign of the homogeneous scale w of floor points in front of the
+    camera: w's at the floor point seen at the image centre."""
+    centre = np.linalg.solve(H, np.array([(size[0] - 1) / 2, (size[1] - 1) / 2, 1.0]))
+    return float(np.sign(H[2] @ (centre / centre[2])))
+
+
+def seen_mask(cameras: Sequence[CameraRig], xy: np.ndarray) -> np.ndarray:
+    """(N,) whether any camera's raw frame holds each floor point (N, 2), by
+    its calibrated homography and lens."""
+    seen = np.zeros(len(xy), bool)
+    for c in cameras:
+        if c.homography is None:
+            continue
+        H = np.asarray(c.homography, float)
+        q = xy @ H[:, :2].T + H[:, 2]
+        ahead = q[:, 2] * _front_sign(H, np.asarray(c.size, float)) > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = q[:, :2] / q[:, 2:]
+        ok = ahead & np.isfinite(uv).all(axis=1)
+        if c.lens is not None and ok.any():
+            uv[ok] = c.lens.distort(uv[ok])
+        W, Hh = c.size
+        seen |= ok & (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < Hh - 0.5)
+    return seen
+
+
+def unseen_area(cameras: Sequence[CameraRig], arena: Sequence[float], cell: float = 0.005) -> float:
+    """The area (m^2) of the floor rectangle `arena` [xmin, xmax, ymin, ymax]
+    that no camera's frame holds (by the calibrated homographies, lenses and
+    frame sizes), counted on a grid of `cell` m."""
+    x0, x1, y0, y1 = (float(v) for v in arena)
+    nx, ny = max(1, int(round((x1 - x0) / cell))), max(1, int(round((y1 - y0) / cell)))
+    xs = x0 + (np.arange(nx) + 0.5) * (x1 - x0) / nx
+    ys = y0 + (np.arange(ny) + 0.5) * (y1 - y0) / ny
+    grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+    return float(np.count_nonzero(~seen_mask(cameras, grid))) * (x1 - x0) * (y1 - y0) / (nx * ny)
