@@ -18,7 +18,8 @@ from visform.common.errors import InputError
 from visform.common.rig import CameraRig, Rig, RobotRig
 from visform.common.specs import MarkerGeometry
 from visform.estimation.spec import EstimationSpec
-from visform.sim.floor_perception import FLOOR_WEIGHT, FloorPerception, unseen_area
+from visform.camera.coverage import unseen_area
+from visform.sim.floor_perception import FLOOR_WEIGHT, FloorPerception
 from visform.vision.colours import MarkerColours
 from visform.vision.tracker import Detections
 

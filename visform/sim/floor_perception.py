@@ -27,7 +27,7 @@ Each camera searches its whole frame only for the robots that may be in its
 view: those predicted inside it, and those no camera tracks. A robot known to
 be elsewhere costs a camera nothing.
 
-:func:`unseen_area` gives the part of a floor rectangle that no calibrated view covers.
+The part of a floor that no calibrated view covers: :mod:`visform.camera.coverage`.
 """
 
 from __future__ import annotations
@@ -38,12 +38,13 @@ from typing import Sequence
 
 import numpy as np
 
+from visform.camera.coverage import front_sign
 from visform.camera.lens import jacobian_det
 from visform.common.angles import wrap_angle
 from visform.common.errors import InputError
 from visform.common.rig import CameraRig, Rig
 from visform.common.stage_clock import NO_CLOCK, StageClock
-from visform.common.types import Frame, Mask, Matrix3, Poses
+from visform.common.types import Frame, Mask, Poses
 from visform.estimation.alphabeta import FilteredPoses
 from visform.estimation.spec import EstimationSpec
 from visform.vision.tracker import Detections, Tracker
@@ -125,7 +126,7 @@ class FloorPerception:
         self.lag = np.array([c.rig.latency_frames / c.rig.fps for c in self.cameras])   # s
         self.size = np.array([c.rig.size for c in self.cameras], float)                  # (k, 2) W, H
         self.ramp = BORDER_RAMP * self.size.min(axis=1)                                   # (k,) px
-        self.front = np.array([_front_sign(h, s) for h, s in zip(H, self.size)])         # w's sign ahead
+        self.front = np.array([front_sign(h, s) for h, s in zip(H, self.size)])         # w's sign ahead
         self._nan = np.full((self.n, 3), np.nan)
         self._missed = Detections(np.zeros(self.n, bool), np.full((self.n, 2), np.nan), np.full(self.n, np.nan))
         self.frames = np.zeros(self.k, int)            # frames delivered, per camera
@@ -294,42 +295,3 @@ def _floor_poses(H_inv: np.ndarray, ideal: np.ndarray) -> tuple[np.ndarray, np.n
     det = np.abs(J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0])
     with np.errstate(divide="ignore", invalid="ignore"):
         return out, 1.0 / det
-
-
-def _front_sign(H: Matrix3, size: np.ndarray) -> float:
-    """The sign of the homogeneous scale w of floor points in front of the
-    camera: w's at the floor point seen at the image centre."""
-    centre = np.linalg.solve(H, np.array([(size[0] - 1) / 2, (size[1] - 1) / 2, 1.0]))
-    return float(np.sign(H[2] @ (centre / centre[2])))
-
-
-def seen_mask(cameras: Sequence[CameraRig], xy: np.ndarray) -> np.ndarray:
-    """(N,) whether any camera's raw frame holds each floor point (N, 2), by
-    its calibrated homography and lens."""
-    seen = np.zeros(len(xy), bool)
-    for c in cameras:
-        if c.homography is None:
-            continue
-        H = np.asarray(c.homography, float)
-        q = xy @ H[:, :2].T + H[:, 2]
-        ahead = q[:, 2] * _front_sign(H, np.asarray(c.size, float)) > 0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = q[:, :2] / q[:, 2:]
-        ok = ahead & np.isfinite(uv).all(axis=1)
-        if c.lens is not None and ok.any():
-            uv[ok] = c.lens.distort(uv[ok])
-        W, Hh = c.size
-        seen |= ok & (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < Hh - 0.5)
-    return seen
-
-
-def unseen_area(cameras: Sequence[CameraRig], arena: Sequence[float], cell: float = 0.005) -> float:
-    """The area (m^2) of the floor rectangle `arena` [xmin, xmax, ymin, ymax]
-    that no camera's frame holds (by the calibrated homographies, lenses and
-    frame sizes), counted on a grid of `cell` m."""
-    x0, x1, y0, y1 = (float(v) for v in arena)
-    nx, ny = max(1, int(round((x1 - x0) / cell))), max(1, int(round((y1 - y0) / cell)))
-    xs = x0 + (np.arange(nx) + 0.5) * (x1 - x0) / nx
-    ys = y0 + (np.arange(ny) + 0.5) * (y1 - y0) / ny
-    grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
-    return float(np.count_nonzero(~seen_mask(cameras, grid))) * (x1 - x0) * (y1 - y0) / (nx * ny)
