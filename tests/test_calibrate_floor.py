@@ -5,58 +5,20 @@ their overlap, and the bad input of several cameras."""
 
 from __future__ import annotations
 
-import copy
 import re
 
 import numpy as np
 import pytest
+from floor_helpers import SIZE, clicked_points, two_camera_scenario
 
 from visform.apps import cli
 from visform.calibrate.file import read_calibration, write_table
 from visform.calibrate.floor import overlap_area, view_outline
-from visform.camera.homography import project
 from visform.camera.render import Renderer
 from visform.common.tables import load_toml
 from visform.estimation.spec import EstimationSpec
 from visform.session.resolver import resolve
-from visform.sim import scenario
 from visform.sim.perception import Perception
-
-SIZE = (1280, 720)
-ARENA = [-1.5, 1.5, -0.75, 0.75]          # a 3 m x 1.5 m floor
-# two 1280x720 cameras 2 m up, each over one half and turned and tilted a little
-# (the second mounted the other way round): views 3.0 m x 1.7 m, overlapping ~1.5 m
-CAMERAS = [
-    {"id": 1, "width": 1280, "height_px": 720, "focal_px": 840.0, "height": 2.0,
-     "position": [-0.75, 0.02], "yaw_deg": 2.0, "tilt_deg": 2.0},
-    {"id": 2, "width": 1280, "height_px": 720, "focal_px": 840.0, "height": 2.0,
-     "position": [0.75, -0.03], "yaw_deg": -178.0, "tilt_deg": -2.0},
-]
-
-
-def two_camera_scenario(cameras=CAMERAS) -> scenario.Scenario:
-    data = copy.deepcopy(load_toml(scenario.builtin_path("paper-sim1")))
-    data.pop("camera", None)
-    data.update(cameras=copy.deepcopy(cameras), sensing="cameras", arena=ARENA)
-    return scenario.parse(data, "two-cameras.toml")
-
-
-def clicked_points(s, tmp_path, noise_px=0.3, seed=32) -> list[str]:
-    """Floor marks every 0.3 m; each camera's CSV holds those it sees (10 px
-    inside its frame) at their true pixels plus seeded Gaussian noise."""
-    rng = np.random.default_rng(seed)
-    gx, gy = np.meshgrid(np.arange(-1.35, 1.36, 0.3), np.arange(-0.6, 0.61, 0.3))
-    floor = np.column_stack([gx.ravel(), gy.ravel()])
-    paths = []
-    for cam in s.cameras:
-        uv = project(cam.homography(), floor)
-        inside = np.all((uv > 10) & (uv < np.array(cam.size) - 10), axis=1)
-        uv = uv[inside] + rng.normal(0.0, noise_px, (int(inside.sum()), 2))
-        path = tmp_path / f"cam{cam.id}.csv"
-        path.write_text("x,y,u,v\n" + "".join(f"{x:.4f},{y:.4f},{u:.3f},{v:.3f}\n"
-                                               for (x, y), (u, v) in zip(floor[inside], uv)))
-        paths.append(str(path))
-    return paths
 
 
 def test_two_cameras_calibrated_into_one_floor_agree_within_3_mm_across_their_overlap(tmp_path, capsys):

@@ -104,7 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     scen.set_defaults(handler="visform.apps.cli:scenarios_command")
 
     track = sub.add_parser("track", help="track robots in a video, image folder, dataset or camera")
-    track.add_argument("source", help="video file, image folder, dataset folder, or cam:N")
+    track.add_argument("source", nargs="+",
+                       help="video file, image folder, dataset folder, or cam:N; several synchronised files "
+                            "(one per camera of the --calibration's [[cameras]], in its order): one floor")
     track.add_argument("--markers", metavar="FILE", help="JSON file with the robots' colours")
     track.add_argument("--calibration", metavar="FILE", help="calibration TOML file")
     track.add_argument("--formation", metavar="FILE", help="desired formation (scenario or TOML)")

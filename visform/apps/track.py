@@ -64,6 +64,10 @@ def with_decode_threads(source: Source, threads: int | None) -> Source:
 def track_command(args: argparse.Namespace) -> int:
     from visform.apps.formation_file import read_formation
 
+    sources = args.source if isinstance(args.source, list) else [args.source]
+    if len(sources) > 1:
+        return track_floor_command(args, sources)
+    args.source = sources[0]
     form = read_formation(args.formation) if args.formation else None
     source = with_decode_threads(open_source(args.source), getattr(args, "decode_threads", None))
     rig = resolve(source=source, calibration=args.calibration, markers=args.markers,
@@ -82,5 +86,47 @@ def track_command(args: argparse.Namespace) -> int:
         sys.stderr.write(f"visform: note: {result.stop_reason}; outputs keep every frame tracked\n")
     if result.interrupted:
         sys.stderr.write("visform: interrupted; outputs keep every frame tracked\n")
+        return 130
+    return 0
+
+
+def track_floor_command(args: argparse.Namespace, specs: list[str]) -> int:
+    """`visform track FILE FILE ... --calibration FILE`: several synchronised
+    recordings, one per camera of the calibration's [[cameras]] (in its order)."""
+    from visform.apps.formation_file import read_formation
+    from visform.session.track_floor import track_floor
+
+    for flag, value in (("--explain", getattr(args, "explain", False)), ("--publish", getattr(args, "publish", None)),
+                        ("--roi", getattr(args, "roi", None))):
+        if value:
+            raise InputError(f"{flag}: tracks one source; with {len(specs)} sources (one floor) it is not available")
+    for spec in specs:
+        if spec.startswith("cam:") or "://" in spec:
+            raise InputError(f"{spec}: track of several sources reads recorded files (for live cameras: "
+                             "visform live SOURCE SOURCE ...)")
+    form = read_formation(args.formation) if args.formation else None
+    sources = [with_decode_threads(open_source(spec), getattr(args, "decode_threads", None)) for spec in specs]
+    rates = {round(src.fps, 3) for src in sources}
+    if len(rates) > 1:
+        raise InputError(f"{', '.join(specs)}: frame rates {', '.join(f'{src.fps:g}' for src in sources)} differ: "
+                         "the files of one recording step together at one rate")
+    rig = resolve(source=sources[0], calibration=args.calibration, markers=args.markers,
+                  robots=form.robots if form is not None else None,
+                  camera_sizes=[tuple(src.size) for src in sources], camera_fps=sources[0].fps)
+    out = Path(args.out)
+    result = track_floor(sources, rig, out, formation=form, video=args.video, name=Path(specs[0]).name)
+    print(f"tracked {result.steps} steps of {len(sources)} cameras, {result.robots} robots, "
+          f"{result.detections} robot-steps seen -> {out / 'poses.csv'} (each camera's detections: "
+          f"{out / 'detections.csv'})")
+    for c in result.cameras:
+        line = (f"camera {c['id']} ({c['source']}): {c['frames']} frames, {c['detections']} detections, "
+                f"{c['missing']} steps without its frame")
+        if c["extra"]:
+            line += f", {c['extra']} frames skipped (two in one step)"
+        if c["ended_at"] is not None:
+            line += f"; ended at t = {c['ended_at']:.3f} s, its robots coasted"
+        print(line)
+    if result.interrupted:
+        sys.stderr.write("visform: interrupted; outputs keep every step tracked\n")
         return 130
     return 0

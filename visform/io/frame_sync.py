@@ -181,39 +181,45 @@ class Matched:
 
 def matched_frames(sources: Sequence, counts: list[dict] | None = None) -> Iterator[Matched]:
     """The steps of several synchronised recordings (see the module's doc);
-    `counts` (one dict per source, if given) gets ``frames``, ``missing``
-    (steps without its frame), ``extra`` (frames skipped: two in one step)
-    and ``ended_at`` (the step time it ended, if before the others)."""
+    each an iterable of ``(index, t, frame)`` whose frame stays valid until
+    the next is taken (read-ahead rings). `counts` (one dict per source, if
+    given) gets ``frames``, ``missing`` (steps without its frame), ``extra``
+    (frames skipped: two in one step's window) and ``ended_at`` (the last
+    step's time with its frame, when it ended before the others)."""
     dt = 1.0 / sources[0].fps
     its = [iter(s) for s in sources]
     pending: list[tuple[int, float, Frame] | None] = [next(it, None) for it in its]
+    used = [False] * len(its)
     counts = counts if counts is not None else [{} for _ in sources]
     for c in counts:
         c.update(frames=0, missing=0, extra=0, ended_at=None)
+    last_with = [None] * len(its)
     k = 0
-    while any(p is not None for p in pending):
+    while True:
         t = k * dt
-        frames: list[Frame | None] = []
-        indices: list[int] = []
         for i, it in enumerate(its):
+            if used[i]:                     # the frame of the step before is no longer needed
+                pending[i], used[i] = next(it, None), False
             while pending[i] is not None and pending[i][1] < t - 0.5 * dt:   # before this step's window
                 counts[i]["extra"] += 1
                 pending[i] = next(it, None)
-            p = pending[i]
+        if all(p is None for p in pending):
+            break
+        frames: list[Frame | None] = []
+        indices: list[int] = []
+        for i, p in enumerate(pending):
             if p is not None and p[1] <= t + 0.5 * dt:
                 frames.append(p[2])
                 indices.append(p[0])
                 counts[i]["frames"] += 1
-                pending[i] = next(it, None)
-                if pending[i] is None and counts[i]["ended_at"] is None:
-                    counts[i]["ended_at"] = t
+                used[i] = True
+                last_with[i] = t
             else:
                 frames.append(None)
                 indices.append(-1)
                 counts[i]["missing"] += 1
         yield Matched(k, t, tuple(frames), tuple(indices))
         k += 1
-    last = (k - 1) * dt
-    for c in counts:
-        if c["ended_at"] is not None and c["ended_at"] >= last:
-            c["ended_at"] = None            # ended with the others
+    end = max((t for t in last_with if t is not None), default=None)
+    for c, t in zip(counts, last_with):
+        c["ended_at"] = t if t is not None and t < end else None

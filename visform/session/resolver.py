@@ -35,7 +35,8 @@ if TYPE_CHECKING:
 
 def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Calibration | None" = None,
             markers: str | Path | None = None, roi: str | Path | None = None, source=None,
-            robots: "Sequence[MarkerColours] | None" = None, size: tuple[int, int] | None = None) -> Rig:
+            robots: "Sequence[MarkerColours] | None" = None, size: tuple[int, int] | None = None,
+            camera_sizes: Sequence[tuple[int, int]] | None = None, camera_fps: float | None = None) -> Rig:
     """The rig of a run (`scenario`) or of a track (`source`, the opened frame
     source: its size and rate, and what a dataset's meta.json carries).
     `calibration`: a calibration file (or one already read; None: the
@@ -43,7 +44,10 @@ def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Ca
     colours and the marker model); `roi`: a CSV of ``u,v`` polygon points;
     `robots`: the robots' colours when nothing else gives them (a formation
     file's); `size`: the frames' size when a live camera gives it (else the
-    scenario's camera's, or the source's). Precedence: `markers`/`roi` >
+    scenario's camera's, or the source's). `camera_sizes`: the frames' sizes
+    of several sources (live cameras, recorded files; at `camera_fps`), one per
+    camera of the calibration's ``[[cameras]]`` list in its order: the rig's
+    cameras are then the calibration's. Precedence: `markers`/`roi` >
     calibration > scenario/source."""
     if scenario is None and source is None:
         raise ValueError("resolve: a scenario or a source is needed")
@@ -90,7 +94,9 @@ def resolve(scenario: "Scenario | None" = None, *, calibration: "str | Path | Ca
                          "markers")
     polygon = read_roi_file(roi, size) if roi is not None else calibration_roi(cal, size)
     cameras = (CameraRig(tuple(size), fps, H, lens, polygon, latency),)
-    if len(specs) > 1:
+    if camera_sizes is not None:
+        cameras = _source_cameras(cal, camera_sizes, camera_fps or cameras[0].fps)
+    elif len(specs) > 1:
         cameras = _scenario_cameras(scenario, cal)
     rigged = tuple(RobotRig(c.id, c, models.get(c.id), teams.get(c.id, DEFAULT_TEAM)) for c in colours)
     jv = jphi = None
@@ -112,6 +118,31 @@ def _scenario_cameras(scenario: "Scenario", cal: "Calibration | None") -> tuple[
                              "(each of several cameras needs its [[cameras]] entry, matched by id)", "calibration")
         lens = _calibrated_lens(cal, spec.size, f"scenario {scenario.name}'s camera {spec.id}", c)
         cameras.append(CameraRig(spec.size, spec.fps, c.homography, lens, None, spec.latency_frames, spec.id))
+    return tuple(cameras)
+
+
+def _source_cameras(cal: "Calibration | None", sizes: Sequence[tuple[int, int]], fps: float) -> tuple[CameraRig, ...]:
+    """The rig's cameras for several sources, one per camera of the
+    calibration's [[cameras]] list in its order, each with its homography
+    (and lens), checked against the source's frame size."""
+    k = len(sizes)
+    if cal is None:
+        raise InputError(f"calibration: {k} sources need a calibration file with a [[cameras]] list "
+                         "(one camera per source, in its order)", "calibration")
+    if len(cal.cameras) != k:
+        have = ("no camera" if not cal.cameras else "one [camera]" if len(cal.cameras) == 1
+                else f"{len(cal.cameras)} cameras")
+        raise InputError(f"{cal.path}: cameras: {k} sources but the calibration has {have} "
+                         "(one [[cameras]] entry per source, in the same order)", "calibration")
+    cameras = []
+    for i, (c, size) in enumerate(zip(cal.cameras, sizes)):
+        if c.homography is None:
+            raise InputError(f"{cal.path}: cameras: camera {c.id} has no calibrated homography "
+                             f"(source {i + 1} is camera {c.id})", "calibration")
+        if c.image_size is not None and tuple(c.image_size) != tuple(size):
+            raise InputError(f"{cal.path}: cameras: camera {c.id} was calibrated on {c.image_size[0]}x"
+                             f"{c.image_size[1]} frames, source {i + 1} gives {size[0]}x{size[1]}", "calibration")
+        cameras.append(CameraRig(tuple(size), fps, c.homography, c.lens, None, 0, c.id))
     return tuple(cameras)
 
 

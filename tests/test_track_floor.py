@@ -1,0 +1,125 @@
+"""`visform track FILE FILE --calibration FILE`: two synchronised recordings
+of one floor (one per camera), matched by their frames' times and fused into
+floor poses; a file that ends early is reported and its robots coast; bad
+input of several sources is one line, exit 2."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+from floor_helpers import calibrated, two_camera_scenario
+
+from visform.apps import cli
+from visform.camera.render import Renderer
+from visform.report.overlay import open_writer
+
+FPS = 30.0
+
+
+def truth(k: int) -> np.ndarray:
+    """Robot 1 crosses the seam along y = -0.4 at 0.6 m/s; robot 2 stays in
+    camera 1's view only, robot 3 in camera 2's only."""
+    t = k / FPS
+    return np.array([[-0.9 + 0.6 * t, -0.4, 0.0], [-1.3, 0.35, 1.0], [1.3, 0.35, -2.0]])
+
+
+def record(s, tmp_path, frames=(60, 40)) -> list[str]:
+    """Each camera's FFV1 recording of the same world, camera 2's cut short."""
+    colours = [(r.front, r.back) for r in s.robots]
+    paths = []
+    for cam, count in zip(s.cameras, frames):
+        renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena)
+        path = tmp_path / f"cam{cam.id}.mkv"
+        writer = open_writer(path, FPS, cam.size, "FFV1")
+        for k in range(count):
+            writer.write(renderer.render(truth(k), k / FPS))
+        writer.release()
+        paths.append(str(path))
+    return paths
+
+
+def columns(path) -> tuple[list[str], list[list[str]]]:
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], rows[1:]
+
+
+def test_two_recordings_are_matched_by_time_and_fused_on_the_floor(tmp_path, capsys):
+    s = two_camera_scenario()
+    cal = calibrated(s, tmp_path)
+    files = record(s, tmp_path)
+    capsys.readouterr()
+    out = tmp_path / "track"
+    markers = str(_markers(s, tmp_path))
+    assert cli.main(["track", *files, "--calibration", cal, "--markers", markers, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "tracked 60 steps of 2 cameras, 3 robots" in printed
+    assert "camera 1 (" in printed and "60 frames" in printed
+    assert "camera 2 (" in printed and "40 frames" in printed and "ended at t = 1.300 s, its robots coasted" in printed
+
+    head, rows = columns(out / "poses.csv")
+    assert head[:13] == ["frame", "t", "robot", "detected", "u", "v", "heading", "u_f", "v_f", "heading_f",
+                         "du", "dv", "dheading"] and head[13:] == ["x", "y", "theta", "x_f", "y_f", "theta_f", "cameras"]
+    col = {k: i for i, k in enumerate(head)}
+    for r in rows:
+        step, robot = int(r[col["frame"]]), int(r[col["robot"]])
+        assert all(r[col[c]] == "" for c in head[4:13])          # no one image plane
+        if step < 40:                                             # every robot seen while both files run
+            assert r[col["detected"]] == "1"
+            xy = np.array([float(r[col["x"]]), float(r[col["y"]])])
+            assert np.linalg.norm(xy - truth(step)[robot - 1, :2]) <= 0.003, (step, robot, xy)
+            assert r[col["cameras"]] == {1: "1", 2: "1", 3: "2"}[robot] or (robot == 1 and r[col["cameras"]] in ("1+2", "2"))
+        elif robot == 3:                                          # camera 2 ended: robot 3 unseen, coasting
+            assert r[col["detected"]] == "0" and r[col["cameras"]] == "" and r[col["x"]] == ""
+        elif robot == 2:
+            assert r[col["cameras"]] == "1"
+    overlap = [r for r in rows if int(r[col["robot"]]) == 1 and r[col["cameras"]] == "1+2"]
+    assert len(overlap) >= 20                                     # robot 1 across the overlap, seen by both
+
+    head, dets = columns(out / "detections.csv")
+    assert head == ["frame", "t", "camera", "source_frame", "robot", "u", "v", "heading", "x", "y", "theta", "weight"]
+    both: dict[int, dict[int, np.ndarray]] = {}
+    for r in dets:
+        if r[4] == "1":
+            both.setdefault(int(r[0]), {})[int(r[2])] = np.array([float(r[8]), float(r[9])])
+    gaps = [np.linalg.norm(d[1] - d[2]) for d in both.values() if len(d) == 2]
+    assert len(gaps) >= 20 and max(gaps) <= 0.003                 # the two cameras agree within 3 mm
+
+
+@pytest.mark.parametrize("case, message", [
+    ("three", "3 sources but the calibration has 2 cameras"),
+    ("one-camera", "2 sources but the calibration has one [camera]"),
+    ("no-calibration", "2 sources need a calibration file with a [[cameras]] list"),
+    ("explain", "--explain: tracks one source"),
+])
+def test_bad_several_source_input_is_one_line_exit_2(tmp_path, capsys, case, message):
+    s = two_camera_scenario()
+    cal = calibrated(s, tmp_path)
+    files = record(s, tmp_path, frames=(3, 3))
+    markers = ["--markers", str(_markers(s, tmp_path))]
+    argv = ["track", *files, "--calibration", cal, "--out", str(tmp_path / "o"), *markers]
+    if case == "three":
+        argv = ["track", *files, files[0], "--calibration", cal, "--out", str(tmp_path / "o"), *markers]
+    elif case == "one-camera":
+        one = tmp_path / "one.toml"
+        assert cli.main(["calibrate", "camera", "--points", str(tmp_path / "cam1.csv"), "--out", str(one)]) == 0
+        argv[argv.index(cal)] = str(one)
+    elif case == "no-calibration":
+        argv = ["track", *files, "--out", str(tmp_path / "o"), *markers]
+    elif case == "explain":
+        argv.append("--explain")
+    capsys.readouterr()
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+
+
+def _markers(s, tmp_path):
+    import json
+
+    path = tmp_path / "markers.json"
+    path.write_text(json.dumps({"robots": [{"id": r.id, "front": list(r.front), "back": list(r.back)}
+                                           for r in s.robots]}))
+    return path
