@@ -61,6 +61,7 @@ class FrameSync:
         self.cameras, self.dt, self.say, self.silent_s = list(cameras), dt, say, silent_s
         self.counts = [CameraCounts(c.name) for c in self.cameras]
         self.last: Arrival | None = None
+        self.walls: tuple[float, ...] = ()        # the last step's frames' arrivals (monotonic s; nan: none)
         self.steps = 0
         self._cond = threading.Condition()
         self._expected = math.nan
@@ -97,6 +98,7 @@ class FrameSync:
             self.steps += 1
             for k in range(len(self.cameras)):
                 self.counts[k].late += 1
+            self.walls = (math.nan,) * len(self.cameras)
             return (None,) * len(self.cameras)
         ref = min(a.wall for a in new if a is not None)
         until = ref + 0.5 * self.dt
@@ -104,6 +106,7 @@ class FrameSync:
             self._cond.wait_for(lambda: all(self._settled(c, ref) for c in self.cameras) or self.ended,
                                 max(0.0, until - time.monotonic()))
         frames: list[Frame | None] = []
+        walls: list[float] = []
         for k, c in enumerate(self.cameras):
             a = c.peek()
             if a is not None and a.wall < ref - 0.5 * self.dt:      # delivered long before the others
@@ -117,11 +120,14 @@ class FrameSync:
             if a is None:
                 self.counts[k].late += 1
                 frames.append(None)
+                walls.append(math.nan)
             else:
                 self.counts[k].taken += 1
                 frames.append(a.frame)
+                walls.append(a.wall)
                 if a.wall == ref:
                     self.last = a
+        self.walls = tuple(walls)
         self._expected = ref + self.dt
         self._silences()
         self.steps += 1
