@@ -59,3 +59,96 @@ def calibrated(s, tmp_path) -> str:
     assert cli.main(["calibrate", "camera", "--points", csvs[0], "--points", csvs[1], "--image-size",
                      str(s.cameras[0].width), str(s.cameras[0].height_px), "--out", str(out)]) == 0
     return str(out)
+
+
+LIVE_SCENARIO = """
+name = "two-cameras-live"
+description = "three robots cross the seam of two 640x480 cameras (400 px/m) to a triangle"
+plane = "world"
+sensing = "cameras"
+duration = 20.0
+seed = 0
+arena = [-1.2, 1.2, -0.55, 0.55]
+calibration = "cal.toml"
+
+[timing]
+physics_dt = 0.002
+
+[[cameras]]
+id = 1
+width = 640
+height_px = 480
+fps = 30.0
+focal_px = 600.0
+height = 1.5
+position = [-0.5, 0.0]
+yaw_deg = 1.0
+
+[[cameras]]
+id = 2
+width = 640
+height_px = 480
+fps = 30.0
+focal_px = 600.0
+height = 1.5
+position = [0.5, 0.01]
+yaw_deg = 179.0
+
+[controller]
+kg = [30, 30, 30, 30, 15, 15]
+a = 50.0
+u_max = 12.0
+
+[formation]
+desired = [0.2, 0.0, 0.6, 0.0, 0.4, 0.3]
+velocity = [0.0, 0.0]
+
+[[robots]]
+id = 1
+pose = [-0.85, -0.2, 0.0]
+gains = [1.0, 1.3, 2.7]
+motor = { Kv = 0.0119, Tv = 0.132, Kphi = 0.17, Tphi = 0.365 }
+front = [220, 40, 40]
+back = [235, 215, 40]
+
+[[robots]]
+id = 2
+pose = [-0.75, -0.35, 0.3]
+gains = [1.0, 1.3, 2.7]
+motor = { Kv = 0.0119, Tv = 0.132, Kphi = 0.17, Tphi = 0.365 }
+front = [40, 90, 230]
+back = [235, 215, 40]
+
+[[robots]]
+id = 3
+pose = [-0.6, 0.1, -0.3]
+gains = [1.0, 1.3, 2.7]
+motor = { Kv = 0.0119, Tv = 0.132, Kphi = 0.17, Tphi = 0.365 }
+front = [40, 200, 60]
+back = [235, 215, 40]
+"""
+
+
+def live_scenario(tmp_path) -> str:
+    """Two 640x480 cameras over a 2.4 m x 1.1 m floor, three robots driving
+    across their seam: the scenario file, with its calibration from clicked
+    marks (0.3 px noise) beside it."""
+    path = tmp_path / "two-cameras-live.toml"
+    path.write_text(LIVE_SCENARIO)
+    s = scenario.load(str(path))
+    rng = np.random.default_rng(40)
+    gx, gy = np.meshgrid(np.arange(-1.15, 1.16, 0.23), np.arange(-0.5, 0.51, 0.25))
+    floor = np.column_stack([gx.ravel(), gy.ravel()])
+    args = ["calibrate", "camera"]
+    for cam in s.cameras:
+        uv = project(cam.homography(), floor)
+        inside = np.all((uv > 8) & (uv < np.array(cam.size) - 8), axis=1)
+        uv = uv[inside] + rng.normal(0.0, 0.3, (int(inside.sum()), 2))
+        csv = tmp_path / f"live-cam{cam.id}.csv"
+        csv.write_text("x,y,u,v\n" + "".join(f"{x:.4f},{y:.4f},{u:.3f},{v:.3f}\n"
+                                              for (x, y), (u, v) in zip(floor[inside], uv)))
+        args += ["--points", str(csv)]
+    from visform.apps import cli
+
+    assert cli.main(args + ["--image-size", "640", "480", "--out", str(tmp_path / "cal.toml")]) == 0
+    return str(path)

@@ -14,6 +14,7 @@ from floor_helpers import SIZE, clicked_points, two_camera_scenario
 from visform.apps import cli
 from visform.calibrate.file import read_calibration, write_table
 from visform.calibrate.floor import overlap_area, view_outline
+from visform.camera.homography import project
 from visform.camera.render import Renderer
 from visform.common.tables import load_toml
 from visform.estimation.spec import EstimationSpec
@@ -125,3 +126,36 @@ def test_the_one_camera_command_into_a_camera_list_asks_for_its_id(tmp_path, cap
     capsys.readouterr()
     assert cli.main(["calibrate", "camera", "--points", csvs[0], "--out", str(out)]) == 2
     assert "has a [[cameras]] list (ids 1, 2): give --ids N" in capsys.readouterr().err
+
+
+def test_a_board_seen_by_both_cameras_at_once_puts_them_in_one_floor_frame(tmp_path, capsys):
+    """One picture per camera of a board lying in their overlap at a known
+    pose: both homographies in the board's floor frame; the cameras agree
+    within 3 mm over the board and 0.2 m around it (further away, one view
+    of a board extrapolates: floor points spread over each view do better)."""
+    import cv2
+
+    from visform.camera.board import BoardSpec, render_board
+    from visform.camera.homography import unproject
+
+    s = two_camera_scenario()
+    spec = BoardSpec(9, 6, 0.08, origin=(-0.4, -0.3), angle_deg=3.0)
+    (tmp_path / "board.toml").write_text("cols = 9\nrows = 6\nsquare = 0.08\norigin = [-0.4, -0.3]\n"
+                                         "angle_deg = 3.0\n")
+    views = []
+    for cam in s.cameras:
+        cv2.imwrite(str(tmp_path / f"board{cam.id}.png"), render_board(spec, cam.homography(), cam.size))
+        views.append(str(tmp_path / f"board{cam.id}.png"))
+    out = tmp_path / "cal.toml"
+    assert cli.main(["calibrate", "camera", "--board", views[0], "--floor", views[0], "--board", views[1],
+                     "--floor", views[1], "--board-spec", str(tmp_path / "board.toml"), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    m = re.search(r"cameras 1 and 2: overlap [0-9.]+ m\^2; 54 floor points seen by both: disagreement RMS "
+                  r"([0-9.]+) mm", printed)
+    assert m and float(m.group(1)) <= 3.0, printed
+    cal = read_calibration(out)
+    gx, gy = np.meshgrid(np.linspace(-0.6, 0.44, 14), np.linspace(-0.5, 0.3, 11))     # the corners +- 0.2 m
+    xy = np.column_stack([gx.ravel(), gy.ravel()])
+    seen = [unproject(c.homography, c.lens.undistort(project(true.homography(), xy)))
+            for c, true in zip(cal.cameras, s.cameras)]
+    assert np.linalg.norm(seen[0] - seen[1], axis=1).max() <= 0.003

@@ -207,8 +207,11 @@ def build_parser() -> argparse.ArgumentParser:
     mk.set_defaults(handler="visform.apps.dataset_make:make_command")
 
     live = sub.add_parser("live", help="the closed loop on a real rig, in real time")
-    live.add_argument("source", help="cam:N, a stream URL (http://.../stream.mjpg, rtsp://...), a video file, "
-                                     "or ssl://HOST:PORT (SSL-Vision packets; a world-plane --scenario)")
+    live.add_argument("source", nargs="+",
+                      help="cam:N, a stream URL (http://.../stream.mjpg, rtsp://...), a video file, "
+                           "or ssl://HOST:PORT (SSL-Vision packets; a world-plane --scenario); several "
+                           "cameras over one floor: one per camera of the --calibration's [[cameras]], in "
+                           "its order (a world-plane --scenario)")
     live.add_argument("--scenario", default="paper-experiment",
                       help="the robots, gains, models and formation (default paper-experiment)")
     live.add_argument("--formation", metavar="FILE",
@@ -231,8 +234,11 @@ def build_parser() -> argparse.ArgumentParser:
     live.set_defaults(handler="visform.apps.live:live_command")
 
     rig = sub.add_parser("rig", help="the simulator as a rig: real-time world, MJPEG camera, robot link")
-    rig.add_argument("scenario", help="built-in name or TOML path (an image-plane scenario)")
-    rig.add_argument("--port", type=_port, default=8080, help="camera HTTP port on 127.0.0.1 (0: any free; default 8080)")
+    rig.add_argument("scenario", help="built-in name or TOML path (an image-plane scenario, or a world-plane "
+                                      "one with sensing = \"cameras\": a stream per camera)")
+    rig.add_argument("--port", type=_port, default=8080,
+                     help="camera HTTP port on 127.0.0.1 (0: any free; default 8080); several cameras on "
+                          "PORT, PORT+1, ...")
     rig.add_argument("--link", default="udp://127.0.0.1:9000", metavar="URL",
                      help="where the robots listen: udp://HOST:PORT (default udp://127.0.0.1:9000), "
                           "serial://DEVICE?baud=N, or serial://pty (a new pseudo-terminal)")

@@ -272,6 +272,10 @@ def with_formation(s: Scenario, path: str) -> Scenario:
 
 def live_command(args) -> int:
     s = scenario_mod.load(args.scenario).with_overrides(args.duration)
+    sources = args.source if isinstance(args.source, list) else [args.source]
+    if len(sources) > 1:
+        return live_floor_command(args, s, sources)
+    args.source = sources[0]
     ssl = args.source.startswith("ssl:")
     if ssl and s.plane != "world":
         raise InputError(f"{args.scenario}: live {args.source}: SSL-Vision packets give floor positions: "
@@ -314,6 +318,50 @@ def live_command(args) -> int:
         sys.stderr.write("visform: interrupted; robots stopped; outputs hold every completed step\n")
         return 130
     if ended and (ssl or not Path(args.source).is_file()):       # a replayed file may end
+        sys.stderr.write(f"visform: error: {ended}; outputs hold every completed step\n")
+        return 2
+    return 0
+
+
+def live_floor_command(args, s: Scenario, sources: list[str]) -> int:
+    """`visform live SOURCE SOURCE ...`: several cameras over one floor
+    (visform.apps.live_floor), one per camera of the calibration's [[cameras]]."""
+    for src in sources:
+        if src.startswith("ssl:"):
+            raise InputError(f"{src}: SSL-Vision packets are one source of floor poses: give it alone")
+    if s.plane != "world":
+        raise InputError(f"{args.scenario}: live with {len(sources)} cameras controls on the floor: the scenario "
+                         "must be world-plane (plane = \"world\", formation in m)")
+    if s.faults.faults:
+        raise InputError(f"{args.scenario}: faults: a live run injects no faults (remove the [faults] table)")
+    if args.publish is not None:
+        raise InputError(f"--publish: live with {len(sources)} cameras publishes no pose stream yet "
+                         "(visform track publishes one camera's)")
+    if args.formation:
+        s = with_formation(s, args.formation)
+    link = "dry-run" if args.dry_run else args.link
+    if link is None:
+        raise InputError("live: where are the robots? --link udp://HOST:PORT | serial://DEVICE?baud=N, or --dry-run")
+    if args.view_host is not None and args.view is None:
+        raise InputError("live: --view-host needs --view PORT")
+    out = Path(args.out) if args.out else Path("runs") / f"live-{s.name}-{datetime.now():%Y%m%d-%H%M%S}"
+    check_writable(out)
+    say = (lambda line: sys.stderr.write(line + "\n")) if args.dry_run else (lambda line: print(line, flush=True))
+    from visform.apps.live_floor import run_live_floor
+
+    result = run_live_floor(s, sources, link, out, calibration=args.calibration, video=not args.no_video,
+                            view_port=args.view, announce=say, key_file=args.key, view_host=args.view_host)
+    sm, ended = result.summary, result.ended
+    lat = sm["live"]["latency_ms"]
+    late = ", ".join(f"camera {c['id']} {c['late_steps']}" for c in sm["live"]["cameras"])
+    say(f"{s.name} live: {sm['steps']} steps in {sm['wall_time_s']:.1f} s; {error_summary(sm)}; latency median "
+        + ("-" if lat is None else f"{lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms")
+        + f"; steps without a camera's frame: {late}")
+    say(f"outputs in {out}/")
+    if sm["interrupted"]:
+        sys.stderr.write("visform: interrupted; robots stopped; outputs hold every completed step\n")
+        return 130
+    if ended and not all(Path(src).is_file() for src in sources):       # replayed files may end
         sys.stderr.write(f"visform: error: {ended}; outputs hold every completed step\n")
         return 2
     return 0

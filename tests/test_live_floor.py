@@ -1,0 +1,151 @@
+"""Several cameras on a live rig, all on 127.0.0.1 and bounded: `visform rig`
+serving each camera of a two-camera scenario as its own MJPEG stream, and
+`visform live URL URL` against it converging as `visform run` of the same
+scenario does; bad input of several live sources is one line, exit 2."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+
+import cv2
+import numpy as np
+import pytest
+from floor_helpers import live_scenario
+
+from visform.io.runlog import settle_time
+from visform.report.overlay import open_writer
+from visform.sim import scenario
+
+LINE = re.compile(r"rig: cameras (\S+) (\S+) link (\S+)")
+
+
+class TwoCameraRig:
+    def __init__(self, out, path: str, duration: float):
+        self.out = out
+        self.proc = subprocess.Popen([sys.executable, "-m", "visform", "rig", path, "--port", "0",
+                                      "--link", "udp://127.0.0.1:0", "--duration", str(duration), "--out", str(out)],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline()
+        m = LINE.match(line)
+        if not m:
+            self.proc.kill()
+            raise AssertionError(f"rig did not start: {line!r} {self.proc.stderr.read()}")
+        self.cameras, self.link = [m.group(1), m.group(2)], m.group(3)
+
+    def status(self, k: int) -> dict:
+        with urllib.request.urlopen(self.cameras[k].replace("/stream.mjpg", "/status.json"), timeout=5) as r:
+            return json.loads(r.read())
+
+    def stop(self) -> dict:
+        self.proc.send_signal(signal.SIGTERM)
+        _, err = self.proc.communicate(timeout=30)
+        assert self.proc.returncode == 130, err
+        return json.loads((self.out / "rig.json").read_text())
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.communicate()
+
+
+def rows(path) -> dict[str, np.ndarray]:
+    import csv
+
+    with open(path) as fh:
+        table = list(csv.reader(fh))
+    return {k: np.array([float(r[i]) if r[i] else np.nan for r in table[1:]]) for i, k in enumerate(table[0])}
+
+
+@pytest.mark.slow
+def test_the_rig_serves_each_camera_as_its_own_stream(tmp_path):
+    path = live_scenario(tmp_path)
+    rig = TwoCameraRig(tmp_path / "rig", path, duration=30)
+    try:
+        frames = []
+        for url in rig.cameras:
+            assert url.startswith("http://127.0.0.1:")
+            cap = cv2.VideoCapture(url, cv2.CAP_FFMPEG)
+            ok, frame = cap.read()
+            cap.release()
+            assert ok and frame.shape == (480, 640, 3) and frame.std() > 5
+            frames.append(frame.astype(float))
+        assert np.abs(frames[0] - frames[1]).mean() > 5          # two views, not one stream twice
+        st = [rig.status(0), rig.status(1)]
+        assert all("owners" in x and len(x["frames_per_camera"]) == 2 for x in st)
+        report = rig.stop()
+    finally:
+        rig.kill()
+    assert len(report["frames_per_camera"]) == 2 and min(report["frames_per_camera"]) > 0
+    assert len(report["streams"]) == 2
+
+
+@pytest.mark.slow
+def test_live_with_two_streams_converges_as_run_does(tmp_path):
+    path = live_scenario(tmp_path)
+    s = scenario.load(path)
+    ref = subprocess.run([sys.executable, "-m", "visform", "run", path, "--no-video", "--out", str(tmp_path / "run")],
+                         capture_output=True, text=True, timeout=300)
+    assert ref.returncode == 0, ref.stderr
+    run_summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    rig = TwoCameraRig(tmp_path / "rig", path, duration=90)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "visform", "live", *rig.cameras, "--scenario", path,
+                               "--link", rig.link, "--out", str(tmp_path / "live"), "--no-video"],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        rig.stop()
+    finally:
+        rig.kill()
+    summary = json.loads((tmp_path / "live" / "summary.json").read_text())
+    live = summary["live"]
+    assert live["sources"] == rig.cameras and [c["id"] for c in live["cameras"]] == [1, 2]
+    assert all(c["frames_taken"] > 0.8 * summary["steps"] for c in live["cameras"])   # both cameras fed the steps
+    log = rows(tmp_path / "live" / "log.csv")
+    norms = np.linalg.norm(np.column_stack([log[f"e{k}"] for k in range(1, 2 * s.n + 1)]), axis=1)
+    ref_log = rows(tmp_path / "run" / "log.csv")
+    ref_norms = np.linalg.norm(np.column_stack([ref_log[f"e{k}"] for k in range(1, 2 * s.n + 1)]), axis=1)
+    ref_settle = settle_time(ref_log["t"], ref_norms)
+    assert ref_settle is not None and ref_settle == pytest.approx(run_summary["settle_time"])
+    assert summary["settle_time"] is not None and summary["settle_time"] <= 1.3 * ref_settle, \
+        (summary["settle_time"], ref_settle)
+    assert np.nanmax(norms[log["t"] > log["t"][-1] - 2.0]) <= 0.005       # at the triangle within 5 mm
+    truth = rows(tmp_path / "rig" / "truth.csv")                          # the rig's truth: robots there too
+    t_live = truth["wall"] - live["t0_monotonic"]
+    last = (t_live > summary["duration"] - 1.0) & (t_live <= summary["duration"])
+    goal = s.formation.at(summary["duration"])[0]
+    for i in range(s.n):
+        xy = np.column_stack([truth[f"x{i + 1}"][last], truth[f"y{i + 1}"][last]])
+        assert np.linalg.norm(xy - goal[i], axis=1).max() <= 0.01
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--calibration", "one"], "2 sources but the calibration has one [camera]"),
+    (["--scenario", "paper-experiment"], "the scenario must be world-plane"),
+    (["--publish", "udp://127.0.0.1:9"], "--publish: live with 2 cameras"),
+])
+def test_bad_several_live_source_input_is_one_line_exit_2(tmp_path, extra, message):
+    path = live_scenario(tmp_path)
+    one = tmp_path / "one.toml"
+    from visform.apps import cli
+
+    assert cli.main(["calibrate", "camera", "--points", str(tmp_path / "live-cam1.csv"), "--out", str(one)]) == 0
+    extra = [str(one) if e == "one" else e for e in extra]
+    files = []
+    for k in (1, 2):                       # two short recordings (their frames are never tracked here)
+        writer = open_writer(tmp_path / f"c{k}.mkv", 30.0, (640, 480), "FFV1")
+        for _ in range(3):
+            writer.write(np.zeros((480, 640, 3), np.uint8))
+        writer.release()
+        files.append(str(tmp_path / f"c{k}.mkv"))
+    argv = ["live", *files, "--dry-run", "--out", str(tmp_path / "o")]
+    if "--scenario" not in extra:
+        argv += ["--scenario", path]
+    proc = subprocess.run([sys.executable, "-m", "visform", *argv, *extra], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
