@@ -93,6 +93,8 @@ def test_two_recordings_are_matched_by_time_and_fused_on_the_floor(tmp_path, cap
     ("one-camera", "2 sources but the calibration has one [camera]"),
     ("no-calibration", "2 sources need a calibration file with a [[cameras]] list"),
     ("explain", "--explain: tracks one source"),
+    ("lens-only", "camera 2 has no calibrated homography (source 2 is camera 2)"),
+    ("size", "camera 2 was calibrated on 640x480 frames, source 2 gives 1280x720"),
 ])
 def test_bad_several_source_input_is_one_line_exit_2(tmp_path, capsys, case, message):
     s = two_camera_scenario()
@@ -110,6 +112,14 @@ def test_bad_several_source_input_is_one_line_exit_2(tmp_path, capsys, case, mes
         argv = ["track", *files, "--out", str(tmp_path / "o"), *markers]
     elif case == "explain":
         argv.append("--explain")
+    elif case in ("lens-only", "size"):         # camera 2's entry: a lens and no homography, or other frames
+        from visform.calibrate.file import read_calibration, write_cameras
+
+        H = read_calibration(cal).camera_of(2).homography.tolist()
+        entry = ({"id": 2, "camera_matrix": [[900.0, 0.0, 639.5], [0.0, 900.0, 359.5], [0.0, 0.0, 1.0]],
+                  "distortion": [-0.1, 0.0, 0.0, 0.0, 0.0], "image_size": [1280, 720]} if case == "lens-only"
+                 else {"id": 2, "homography": H, "image_size": [640, 480]})
+        write_cameras(cal, [entry])
     capsys.readouterr()
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
