@@ -75,7 +75,8 @@ def test_the_rig_serves_each_camera_as_its_own_stream(tmp_path):
             cap.release()
             assert ok and frame.shape == (480, 640, 3) and frame.std() > 5
             frames.append(frame.astype(float))
-        assert np.abs(frames[0] - frames[1]).mean() > 5          # two views, not one stream twice
+        # two views, not one stream twice: the robots start in camera 1's view only (x < -0.31 m)
+        assert (np.abs(frames[0] - frames[1]).max(axis=2) > 60).sum() > 200
         st = [rig.status(0), rig.status(1)]
         assert all("owners" in x and len(x["frames_per_camera"]) == 2 for x in st)
         report = rig.stop()
