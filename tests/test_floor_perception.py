@@ -11,6 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from visform.camera.homography import project
 from visform.camera.lens import Lens, jacobian_det
 from visform.camera.render import Renderer
 from visform.camera.spec import CameraSpec, EffectsSpec
@@ -123,7 +124,7 @@ def test_weights_favour_the_view_centre_over_lens_edges_and_borders():
     near_border = ideal.copy()
     near_border[2, :2] = [2.0, 179.5]            # robot 3: 2 px from camera 2's left border
     det2 = Detections(np.ones(3, bool), near_border[:, :2], near_border[:, 2])
-    poses, seen, w, fused = p._fuse([det1, det2])
+    poses, seen, w, fused, rejected = p._fuse([det1, det2])
     assert seen.all() and np.allclose(w.sum(axis=1), 1.0)
     assert w[0, 0] == pytest.approx(0.5, abs=1e-3)
     # the lens's local area scale there, det d(raw)/d(ideal), is the weight ratio
@@ -178,3 +179,25 @@ def test_a_camera_without_a_homography_is_named():
     rig = replace(rig, cameras=(rig.cameras[0], replace(rig.cameras[1], homography=None)))
     with pytest.raises(InputError, match="camera 2: no calibrated homography"):
         FloorPerception.of_rig(rig, DT)
+
+
+def test_a_detection_far_from_its_robots_track_is_rejected_and_forgotten():
+    """Camera 2 takes robot 1 for its reversed twin (another robot's place,
+    heading turned 180 deg): the fusion keeps camera 1's robot 1 and camera 2
+    drops that track, to search for it again."""
+    p = FloorPerception.of_rig(_rig(SPECS), DT)
+    truth = np.array([[0.0, 0.05, 0.0], [0.1, -0.1, 0.5], [0.8, 0.15, -2.0]])
+    for _ in range(3):                                   # live tracks at the truth
+        p.filter.update(truth, np.ones(3, bool))
+    uv = [project(c.homography(), truth[:, :2]) for c in SPECS]
+    wrong = uv[1].copy()
+    wrong[0] = uv[1][1]                                   # robot 1 reported at robot 2's place
+    det1 = Detections(np.array([True, True, False]), uv[0], np.array([0.0, -0.5, np.nan]))
+    det2 = Detections(np.array([True, False, True]), wrong, np.array([np.pi - 0.5, np.nan, 2.0]))
+    poses, seen, w, fused, rejected = p._fuse([det1, det2])
+    assert rejected.tolist() == [[False, False, False], [True, False, False]]
+    assert seen[0].tolist() == [True, False] and w[0].tolist() == [1.0, 0.0]
+    np.testing.assert_allclose(fused[:, :2], truth[:, :2], atol=1e-9)
+    p.cameras[1].tracker.tracked[:] = True
+    p.cameras[1].tracker.forget(rejected[1])
+    assert p.cameras[1].tracker.tracked.tolist() == [False, True, True]

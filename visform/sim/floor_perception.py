@@ -53,6 +53,9 @@ from visform.vision.tracker_setup import make_tracker
 BORDER_RAMP = 0.1    # of the frame's smaller side: the band over which a camera's weight rises from 0 to 1
 BORDER_PAD = 3.0     # px beyond the marks' reach where the weight is still 0
 FLOOR_WEIGHT = 1e-3  # of a camera's weight kept at its border (a robot seen there alone is still measured)
+GATE_M = 0.05        # m: a detection this far from its robot's predicted track (plus GATE_SPEED m/s of
+GATE_SPEED = 0.3     # the time since it was last seen) is someone else's, and so is one turned by GATE_TURN
+GATE_TURN = np.pi / 2
 HANDOVER_WEIGHT = 0.25   # a robot's main camera changes when it keeps less than this share of the weight
 
 
@@ -132,6 +135,7 @@ class FloorPerception:
         self.frames = np.zeros(self.k, int)            # frames delivered, per camera
         self.missing = np.zeros(self.k, int)           # steps without a frame, per camera
         self.detections = np.zeros(self.k, int)        # robot detections, per camera
+        self.rejected = np.zeros(self.k, int)          # detections far from the robot's fused track, per camera
         self.handovers = np.zeros(self.n, int)         # changes of each robot's main camera
         self._main = np.full(self.n, -1)
 
@@ -170,7 +174,11 @@ class FloorPerception:
             d = self.clock.timed("track", cam.tracker.update, frame, search[c])
             self.detections[c] += int(np.count_nonzero(d.detected))
             dets.append(d)
-        poses, seen, weights, fused = self.clock.timed("fuse", self._fuse, dets)
+        poses, seen, weights, fused, rejected = self.clock.timed("fuse", self._fuse, dets)
+        for c, cam in enumerate(self.cameras):
+            if rejected[c].any():
+                cam.tracker.forget(rejected[c])
+                self.rejected[c] += int(np.count_nonzero(rejected[c]))
         f = self.clock.timed("filter", self.filter.update, fused, seen.any(axis=1))
         self._count_handovers(weights, seen.any(axis=1))
         return FloorEstimate(tuple(dets), poses, seen, weights, fused, f)
@@ -204,9 +212,12 @@ class FloorPerception:
                     uv[c, ok] = cam.lens.distort(uv[c, ok])
         return uv, w * self.front[:, None] > 0
 
-    def _fuse(self, dets: Sequence[Detections]) -> tuple[np.ndarray, np.ndarray, np.ndarray, Poses]:
+    def _fuse(self, dets: Sequence[Detections]) -> tuple[np.ndarray, np.ndarray, np.ndarray, Poses, np.ndarray]:
         """Each camera's floor poses (k, n, 3), which saw whom (n, k), the
-        normalised weights (n, k) and the fused poses (n, 3)."""
+        normalised weights (n, k), the fused poses (n, 3) and the detections
+        rejected (k, n): away from the robot's live track by more than
+        GATE_M (plus GATE_SPEED times its age) or GATE_TURN in heading (a
+        camera's first sighting of a reversed twin taken for the other)."""
         k, n = self.k, self.n
         raw = np.full((k, n, 3), np.nan)
         for c, d in enumerate(dets):
@@ -222,10 +233,12 @@ class FloorPerception:
         seen = np.stack([d.detected for d in dets])                        # (k, n)
         floor, px_per_m2 = _floor_poses(self.H_inv, ideal)
         weight = px_per_m2 * lens_det * (self._border_ramp(raw[..., :2]) + FLOOR_WEIGHT)
-        weight = np.where(seen & np.isfinite(floor).all(axis=2) & np.isfinite(weight), weight, 0.0)
         rates = np.where(self.filter.started[:, None], self.filter.gh.dx, 0.0)
         floor += self.lag[:, None, None] * rates[None]                       # to the estimate's time
         floor[..., 2] = wrap_angle(floor[..., 2])
+        rejected = self._gate(floor) & seen
+        seen = seen & ~rejected
+        weight = np.where(seen & np.isfinite(floor).all(axis=2) & np.isfinite(weight), weight, 0.0)
         total = weight.sum(axis=0)                                           # (n,)
         any_seen = total > 0
         wn = np.divide(weight, total, out=np.zeros_like(weight), where=any_seen[None])
@@ -235,7 +248,20 @@ class FloorPerception:
         th = np.nan_to_num(floor[..., 2])
         fused[any_seen, 2] = np.arctan2((wn * np.sin(th)).sum(axis=0), (wn * np.cos(th)).sum(axis=0))[any_seen]
         floor[~seen] = np.nan
-        return floor, any_seen[:, None] & (weight.T > 0), wn.T, fused
+        return floor, any_seen[:, None] & (weight.T > 0), wn.T, fused, rejected
+
+    def _gate(self, floor: np.ndarray) -> np.ndarray:
+        """(k, n): floor poses (k, n, 3) too far from their robot's live track's prediction."""
+        f = self.filter
+        gap = f.age + self.dt
+        live = f.started & (gap <= self.max_coast)
+        if not live.any():
+            return np.zeros(floor.shape[:2], bool)
+        pred = f.gh.predict()
+        with np.errstate(invalid="ignore"):
+            far = np.hypot(*(floor[..., :2] - pred[None, :, :2]).transpose(2, 0, 1)) > GATE_M + GATE_SPEED * gap
+            turned = np.abs(wrap_angle(floor[..., 2] - pred[None, :, 2])) > GATE_TURN
+        return (far | turned) & live[None]
 
     def _border_ramp(self, uv: np.ndarray) -> np.ndarray:
         """(k, n): 0 to 1 with each raw detection's distance from its frame's
@@ -259,10 +285,13 @@ class FloorPerception:
         self._main = main
 
     def report(self) -> dict:
-        """The summary's keys: per camera its frames, steps without one and
-        detections; per robot its handovers (changes of the camera weighing most)."""
-        return {"cameras": [{"id": c.rig.id, "frames": int(f), "frames_missing": int(m), "detections": int(d)}
-                            for c, f, m, d in zip(self.cameras, self.frames, self.missing, self.detections)],
+        """The summary's keys: per camera its frames, steps without one,
+        detections and detections rejected by the gate; per robot its
+        handovers (changes of the camera weighing most)."""
+        return {"cameras": [{"id": c.rig.id, "frames": int(f), "frames_missing": int(m), "detections": int(d),
+                             "rejected": int(r)}
+                            for c, f, m, d, r in zip(self.cameras, self.frames, self.missing, self.detections,
+                                                     self.rejected)],
                 "handovers": [int(h) for h in self.handovers]}
 
 

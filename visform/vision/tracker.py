@@ -289,6 +289,12 @@ class Tracker:
             heading = wrap(heading + self.image_offset)
         return Detections(found, uv, heading)
 
+    def forget(self, robots: Mask) -> None:
+        """Drop the tracks of `robots` (n,): found to be someone else by a
+        wider view (another camera's fused track); the next frame searches
+        for them again (its learned marker geometry is kept)."""
+        self.tracked &= ~np.asarray(robots, bool)
+
     def _in_roi(self, uv: Points) -> Mask:
         """Which points (m, 2) lie in the region of interest (NaN: none)."""
         h, w = self.roi.shape
