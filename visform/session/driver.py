@@ -159,7 +159,8 @@ def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = N
     check_steps(s)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    if rig is None and (s.plane == "image" or calibration is not None or s.calibration is not None):
+    if rig is None and (s.plane == "image" or s.sensing == "cameras" or calibration is not None
+                        or s.calibration is not None):
         from visform.session.resolver import resolve   # OpenCV: not for a plain world-plane run
 
         rig = resolve(s, calibration=calibration)

@@ -160,19 +160,25 @@ class CameraSensing:
 def simulated_camera(s: Scenario, world, record: str | None = None,
                      clock: StageClock | None = None, camera: int = 0) -> tuple[FrameSource, dict]:
     """The chain of frame sources of scenario `s`'s camera number `camera`
-    watching `world`, and its delivery-fault wrapper's drop counts (by fault index)."""
+    watching `world`, and its delivery-fault wrapper's drop counts (by fault index).
+    Each camera draws its own sensor noise and faults (the first camera's are
+    those of a one-camera run); `record` is the first camera's recording, the
+    others' beside it (``NAME.cam<id>.mkv``)."""
     cam = s.cameras[camera]
     if s.effects.codec != "none":
         raise InputError(f"{s.name}: effects.codec {s.effects.codec!r}: a codec round trip is made by "
                          "`visform dataset make` only (the closed loop's camera renders frames without it)")
     colours = [(r.front, r.back) for r in s.robots]
-    renderer = Renderer(cam, s.markers, colours, s.effects, s.seed, arena=s.arena, board=s.board)
-    drop_ss, noise_ss = np.random.SeedSequence([s.seed, _STREAMS]).spawn(2)
+    streams = [s.seed, _STREAMS] + ([cam.id] if camera else [])
+    seed = s.seed if not camera else int(np.random.SeedSequence(streams).generate_state(1)[0])
+    renderer = Renderer(cam, s.markers, colours, s.effects, seed, arena=s.arena, board=s.board)
+    drop_ss, noise_ss = np.random.SeedSequence(streams).spawn(2)
     source: FrameSource = RenderedCamera(renderer, world, clock)
     if s.faults.of("occlusion", "lighting", "noise"):
         source = SceneFaults(source, s.faults, world, cam.homography(), np.random.default_rng(noise_ss))
     if record:
-        source = Recording(source, Path(record), cam.fps, cam.size)
+        path = Path(record) if not camera else Path(record).with_stem(f"{Path(record).stem}.cam{cam.id}")
+        source = Recording(source, path, cam.fps, cam.size)
     source = KnownLatency(source, cam.latency_frames)
     dropped: dict = {}
     if s.faults.of("latency", "frame_drops"):

@@ -40,7 +40,6 @@ import numpy as np
 
 from visform.camera.coverage import front_sign
 from visform.camera.lens import jacobian_det
-from visform.common.angles import wrap_angle
 from visform.common.errors import InputError
 from visform.common.rig import CameraRig, Rig
 from visform.common.stage_clock import NO_CLOCK, StageClock
@@ -129,7 +128,11 @@ class FloorPerception:
         self.lag = np.array([c.rig.latency_frames / c.rig.fps for c in self.cameras])   # s
         self.size = np.array([c.rig.size for c in self.cameras], float)                  # (k, 2) W, H
         self.ramp = BORDER_RAMP * self.size.min(axis=1)                                   # (k,) px
+        self._per_ramp = 1.0 / self.ramp[:, None]
+        self._far_edge = self.size[:, None, :] - 0.5                                     # (k, 1, 2)
         self.front = np.array([front_sign(h, s) for h, s in zip(H, self.size)])         # w's sign ahead
+        self._lenses = [c for c, cam in enumerate(self.cameras) if cam.lens is not None]
+        self._lagged = bool(self.lag.any())
         self._nan = np.full((self.n, 3), np.nan)
         self._missed = Detections(np.zeros(self.n, bool), np.full((self.n, 2), np.nan), np.full(self.n, np.nan))
         self.frames = np.zeros(self.k, int)            # frames delivered, per camera
@@ -201,7 +204,8 @@ class FloorPerception:
     def _to_raw(self, xy: np.ndarray) -> tuple[np.ndarray, Mask]:
         """Floor points (m, 2) in every camera's raw pixels (k, m, 2), and
         whether each lies in front of the camera (k, m)."""
-        q = np.einsum("kij,mj->kmi", self.H[:, :, :2], xy) + self.H[:, None, :, 2]
+        H = self.H[:, None]                                                # (k, 1, 3, 3)
+        q = xy[:, :1] * H[..., 0] + xy[:, 1:] * H[..., 1] + H[..., 2]       # (k, m, 3)
         w = q[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = q[..., :2] / w[..., None]
@@ -218,61 +222,76 @@ class FloorPerception:
         rejected (k, n): away from the robot's live track by more than
         GATE_M (plus GATE_SPEED times its age) or GATE_TURN in heading (a
         camera's first sighting of a reversed twin taken for the other)."""
-        k, n = self.k, self.n
-        raw = np.full((k, n, 3), np.nan)
-        for c, d in enumerate(dets):
-            raw[c, :, :2] = d.uv
-            raw[c, :, 2] = d.heading
-        ideal = raw.copy()
-        lens_det = np.ones((k, n))
-        for c, cam in enumerate(self.cameras):
-            hit = dets[c].detected
-            if cam.lens is not None and hit.any():
-                ideal[c, hit] = cam.lens.undistort_poses(raw[c, hit])
-                lens_det[c, hit] = np.abs(jacobian_det(cam.lens.K, cam.lens.D, cam.lens.model, ideal[c, hit, :2]))
         seen = np.stack([d.detected for d in dets])                        # (k, n)
-        floor, px_per_m2 = _floor_poses(self.H_inv, ideal)
-        weight = px_per_m2 * lens_det * (self._border_ramp(raw[..., :2]) + FLOOR_WEIGHT)
-        rates = np.where(self.filter.started[:, None], self.filter.gh.dx, 0.0)
-        floor += self.lag[:, None, None] * rates[None]                       # to the estimate's time
-        floor[..., 2] = wrap_angle(floor[..., 2])
-        rejected = self._gate(floor) & seen
-        seen = seen & ~rejected
-        weight = np.where(seen & np.isfinite(floor).all(axis=2) & np.isfinite(weight), weight, 0.0)
-        total = weight.sum(axis=0)                                           # (n,)
+        uv = np.stack([d.uv for d in dets])                                # (k, n, 2) raw px
+        heading = np.stack([d.heading for d in dets])
+        ideal_uv, ideal_heading, lens_det = uv, heading, 1.0
+        if self._lenses:
+            ideal_uv, ideal_heading, lens_det = uv.copy(), heading.copy(), np.ones(seen.shape)
+            for c in self._lenses:
+                hit = seen[c]
+                if hit.any():
+                    lens = self.cameras[c].lens
+                    ideal = lens.undistort_poses(np.column_stack([uv[c, hit], heading[c, hit]]))
+                    ideal_uv[c, hit], ideal_heading[c, hit] = ideal[:, :2], ideal[:, 2]
+                    lens_det[c, hit] = np.abs(jacobian_det(lens.K, lens.D, lens.model, ideal[:, :2]))
+        xy, cos, sin, px_per_m2 = _floor_poses(self.H_inv, ideal_uv, ideal_heading)
+        f = self.filter
+        if self._lagged:                                                   # to the estimate's time
+            rates = np.where(f.started[:, None], f.gh.dx, 0.0)
+            xy = xy + self.lag[:, None, None] * rates[None, :, :2]
+            turn = self.lag[:, None] * rates[None, :, 2]
+            cos, sin = cos * np.cos(turn) - sin * np.sin(turn), sin * np.cos(turn) + cos * np.sin(turn)
+        rejected = self._gate(xy, cos, sin) & seen
+        ok = seen & ~rejected
+        weight = px_per_m2 * lens_det * (self._border_ramp(uv) + FLOOR_WEIGHT)
+        weight = np.where(ok & np.isfinite(weight), weight, 0.0)
+        total = weight.sum(axis=0)                                         # (n,)
         any_seen = total > 0
-        wn = np.divide(weight, total, out=np.zeros_like(weight), where=any_seen[None])
-        xy = np.nan_to_num(floor[..., :2])
-        fused = np.full((n, 3), np.nan)
-        fused[any_seen, :2] = np.einsum("kn,kni->ni", wn, xy)[any_seen]
-        th = np.nan_to_num(floor[..., 2])
-        fused[any_seen, 2] = np.arctan2((wn * np.sin(th)).sum(axis=0), (wn * np.cos(th)).sum(axis=0))[any_seen]
-        floor[~seen] = np.nan
-        return floor, any_seen[:, None] & (weight.T > 0), wn.T, fused, rejected
+        wn = weight / np.where(any_seen, total, 1.0)
+        xy0 = np.where(ok[..., None], xy, 0.0)
+        fused = np.full((self.n, 3), np.nan)
+        fused[any_seen, :2] = (wn[..., None] * xy0).sum(axis=0)[any_seen]
+        c_sum = (wn * np.where(ok, cos, 0.0)).sum(axis=0)
+        s_sum = (wn * np.where(ok, sin, 0.0)).sum(axis=0)
+        fused[any_seen, 2] = np.arctan2(s_sum, c_sum)[any_seen]
+        poses = np.full(xy.shape[:2] + (3,), np.nan)
+        poses[ok, :2] = xy[ok]
+        poses[ok, 2] = np.arctan2(sin[ok], cos[ok])
+        return poses, (weight > 0).T, wn.T, fused, rejected
 
-    def _gate(self, floor: np.ndarray) -> np.ndarray:
-        """(k, n): floor poses (k, n, 3) too far from their robot's live track's prediction."""
+    def _gate(self, xy: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+        """(k, n): floor poses (positions (k, n, 2), headings' cos and sin) too
+        far from their robot's live track's prediction."""
         f = self.filter
         gap = f.age + self.dt
         live = f.started & (gap <= self.max_coast)
         if not live.any():
-            return np.zeros(floor.shape[:2], bool)
+            return np.zeros(cos.shape, bool)
         pred = f.gh.predict()
+        d = xy - pred[None, :, :2]
         with np.errstate(invalid="ignore"):
-            far = np.hypot(*(floor[..., :2] - pred[None, :, :2]).transpose(2, 0, 1)) > GATE_M + GATE_SPEED * gap
-            turned = np.abs(wrap_angle(floor[..., 2] - pred[None, :, 2])) > GATE_TURN
+            far = d[..., 0] ** 2 + d[..., 1] ** 2 > (GATE_M + GATE_SPEED * gap) ** 2
+            turned = cos * np.cos(pred[:, 2]) + sin * np.sin(pred[:, 2]) < np.cos(GATE_TURN)
         return (far | turned) & live[None]
 
     def _border_ramp(self, uv: np.ndarray) -> np.ndarray:
         """(k, n): 0 to 1 with each raw detection's distance from its frame's
         border, beyond the reach of the robot's marks (its tracker's learned
         spacing and mark extent; NaN uv: 0)."""
-        W, H = self.size[:, 0, None], self.size[:, 1, None]
-        d = np.minimum(np.minimum(uv[..., 0] + 0.5, W - 0.5 - uv[..., 0]),
-                       np.minimum(uv[..., 1] + 0.5, H - 0.5 - uv[..., 1]))
-        reach = np.stack([_reach(c.tracker) for c in self.cameras]) + BORDER_PAD
-        x = np.clip((d - reach) / self.ramp[:, None], 0.0, 1.0)
-        return np.nan_to_num(x * x * (3.0 - 2.0 * x))
+        d = np.minimum(uv + 0.5, self._far_edge - uv).min(axis=2)          # px to the nearest border
+        x = (d - self._reach()) * self._per_ramp
+        x = np.fmin(np.fmax(x, 0.0), 1.0)                                  # fmax: NaN -> 0
+        return x * x * (3.0 - 2.0 * x)
+
+    def _reach(self) -> np.ndarray:
+        """(k, n) px from each robot's centre to its marks' far ends in each
+        view, as that camera's tracker learned them (not yet learned: the
+        largest it learned, else 0), plus BORDER_PAD."""
+        g = np.stack([c.tracker.geom for c in self.cameras])               # (k, n, 4)
+        reach = (g[..., 0] + g[..., 3]) * 0.5
+        fill = np.fmax(np.fmax.reduce(reach, axis=1), 0.0)                  # all NaN -> 0
+        return np.where(reach == reach, reach, fill[:, None]) + BORDER_PAD
 
     def _count_handovers(self, weights: np.ndarray, seen: Mask) -> None:
         """A robot's main camera changes (a handover) when the one it had keeps
@@ -295,32 +314,20 @@ class FloorPerception:
                 "handovers": [int(h) for h in self.handovers]}
 
 
-def _reach(tracker: Tracker) -> np.ndarray:
-    """(n,) px from a robot's centre to its marks' far ends, as its tracker
-    learned them (before it learned them: the largest learned, else 0)."""
-    g = tracker.geom
-    reach = (g[:, 0] + g[:, 3]) / 2
-    known = np.isfinite(reach)
-    if known.all():
-        return reach
-    fill = float(reach[known].max()) if known.any() else 0.0
-    return np.where(known, reach, fill)
-
-
-def _floor_poses(H_inv: np.ndarray, ideal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ideal image poses (k, n, 3) through each camera's ideal -> floor map
-    H_inv (k, 3, 3): floor poses (k, n, 3) (headings through the map's local
-    Jacobian) and the ideal pixels per square metre there (k, n), 1 / |det J|."""
-    uv = ideal[..., :2]
-    q = np.einsum("kij,knj->kni", H_inv[:, :, :2], uv) + H_inv[:, None, :, 2]
-    w = q[..., 2:]
-    xy = q[..., :2] / w
+def _floor_poses(H_inv: np.ndarray, uv: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Ideal image points (k, n, 2) and headings (k, n) through each camera's
+    ideal -> floor map H_inv (k, 3, 3): floor points (k, n, 2), the floor
+    headings' cos and sin (k, n) (through the map's local Jacobian) and the
+    ideal pixels per square metre there (k, n), 1 / |det J|."""
+    Hx, Hy, Hc = H_inv[:, None, :, 0], H_inv[:, None, :, 1], H_inv[:, None, :, 2]     # (k, 1, 3) columns
+    q = uv[..., :1] * Hx + uv[..., 1:] * Hy + Hc
+    w = q[..., 2]
+    xy = q[..., :2] / w[..., None]
     A, h = H_inv[:, None, :2, :2], H_inv[:, None, 2, :2]                 # (k, 1, 2, 2), (k, 1, 2)
-    J = (A - xy[..., :, None] * h[..., None, :]) / w[..., None]           # (k, n, 2, 2) d(floor)/d(ideal)
-    d = np.einsum("knij,knj->kni", J, np.stack([np.cos(ideal[..., 2]), np.sin(ideal[..., 2])], axis=-1))
-    out = np.empty(ideal.shape)
-    out[..., :2] = xy
-    out[..., 2] = np.arctan2(d[..., 1], d[..., 0])
-    det = np.abs(J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0])
+    J = (A - xy[..., :, None] * h[..., None, :]) / w[..., None, None]     # (k, n, 2, 2) d(floor)/d(ideal)
+    c, s = np.cos(heading), np.sin(heading)
+    dx, dy = J[..., 0, 0] * c + J[..., 0, 1] * s, J[..., 1, 0] * c + J[..., 1, 1] * s
     with np.errstate(divide="ignore", invalid="ignore"):
-        return out, 1.0 / det
+        norm = np.hypot(dx, dy)
+        det = np.abs(J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0])
+        return xy, dx / norm, dy / norm, 1.0 / det

@@ -94,6 +94,15 @@ def build_parts(s: Scenario, rig: Rig | None, out: Path | None, video: bool = Tr
     dropped: dict = {}
     if sensing is not None:
         sense = sensing(s, world)
+    elif s.plane == "world" and s.sensing == "cameras":
+        from visform.sim.floor_sensing import Mosaic, floor_sensing  # OpenCV only for camera runs
+
+        if rig is None:
+            raise InputError(f"{s.name}: sensing = \"cameras\" needs a calibration file with each camera's "
+                             "homography (calibration = \"...\" or --calibration)", "calibration")
+        size = Mosaic([c.size for c in s.cameras]).size
+        sense, dropped = floor_sensing(s, rig, world, _annotated(s, out, video, probes.frames, size), record,
+                                       slots.drawn, probes.clock)
     elif s.plane == "world":
         sense = IdealSensing(world)
     else:
@@ -118,12 +127,14 @@ def build_parts(s: Scenario, rig: Rig | None, out: Path | None, video: bool = Tr
                  safety)
 
 
-def _annotated(s: Scenario, out: Path | None, video: bool, sinks: Sequence[Callable[[Frame], None]]):
+def _annotated(s: Scenario, out: Path | None, video: bool, sinks: Sequence[Callable[[Frame], None]],
+               size: tuple[int, int] | None = None):
     """The annotated frames' writer: `out`/video.mp4 (if `video`) and `sinks`,
-    off the loop's thread when there are sinks; None when nothing is written."""
+    off the loop's thread when there are sinks; None when nothing is written.
+    `size`: the frames' (default the camera's)."""
     from visform.report.overlay import open_writer
 
-    writer = open_writer(out / "video.mp4", s.camera.fps, s.camera.size) if video else None
+    writer = open_writer(out / "video.mp4", s.camera.fps, size or s.camera.size) if video else None
     if not sinks:
         return writer
     from visform.io.background_frames import BackgroundFrames

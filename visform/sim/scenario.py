@@ -45,7 +45,7 @@ COORD_MAX = 1e6     # positions (m or px)
 class Timing:
     duration: float     # s simulated
     physics_dt: float   # s, fixed pymunk step
-    control_dt: float   # s, world-plane control period (image plane: 1/camera.fps)
+    control_dt: float   # s, world-plane control period (image plane, sensing = "cameras": 1/camera fps)
 
 
 @dataclass(frozen=True)
@@ -249,6 +249,12 @@ def parse(data: dict, filename: str, source: str = "") -> Scenario:
         if len(cameras) > 1:
             raise InputError(f"{filename}: cameras: the image plane is one camera's view; several cameras "
                              'need plane = "world" with sensing = "cameras"')
+    elif sensing == "cameras":           # one control step a frame of every camera
+        rates = sorted({c.fps for c in cameras})
+        if len(rates) > 1:
+            raise InputError(f"{filename}: cameras: fps: the cameras over one floor run at one frame rate, "
+                             f"got {', '.join(f'{r:g}' for r in rates)}")
+        timing = Timing(duration, physics_dt, 1.0 / camera.fps)
     else:
         timing = Timing(duration, physics_dt, control_dt)
     return Scenario(name, description, plane, seed, timing, controller,

@@ -31,7 +31,9 @@ Figures (``NAME.median_UNIT`` and friends in the JSON):
 - ``closed_loop.*``: simulated seconds per second of ``visform.session.driver.run``
   (physics, sensing, control and logging; no figures, no video), by CPU time
   less that of set-up, and by the loop's own ``wall_time_s``; plus the time
-  of each stage inside the loop.
+  of each stage inside the loop. ``closed_loop.arena_*`` (``arena``): the
+  world plane through several cameras over one floor, beside one camera over
+  arena-2cam's floor in the same run (the cost per camera).
 - ``offline_tracking.FMT``: `visform track` of a 1280x720 file (decoding in a
   reader thread ahead of the tracker) against decoding it alone, by the wall
   clock (the ratio's target) and by CPU time, and the floor of the wall
@@ -70,4 +72,5 @@ from visform.apps.bench.cases import (  # noqa: F401  (each registers its cases,
     memory,
     live,
     auth,
+    arena,
 )
