@@ -129,7 +129,7 @@ def test_arena_2cam_reaches_its_slots_across_the_seam_and_back(tmp_path):
     final = loop.parts.world.poses[:, :2]
     assert np.hypot(*(final - slots).T).max() < 5e-3
     assert (loop.parts.sensing.perception.handovers >= 2).all()       # across and back
-    assert not dict(loop.parts.world.contacts)
+    assert not any(dict(loop.parts.world.contacts).values())
 
 
 def test_arena_4cam_sees_every_robot_from_the_start():
@@ -143,7 +143,7 @@ def test_arena_4cam_sees_every_robot_from_the_start():
 def test_arena_4cam_reaches_its_ring_without_contact_or_violation(tmp_path):
     s = scenario.load("arena-4cam")
     sm = run(s, tmp_path, video=False, progress=False, figures=False).summary
-    assert not sm["contacts"]
+    assert not any(sm["contacts"].values()), sm["contacts"]
     safety = sm["safety"]
     assert safety["min_pair_distance_m"] >= s.safety.distance, safety
     arr_final = sm["slot_error_final_max"]
