@@ -173,6 +173,50 @@ class TruthLog:
 RIG_ROUTES = {"/stream.mjpg", "/status.json", "/events"}     # what a rig served beyond 127.0.0.1 answers
 
 
+class FramePublisher:
+    """One camera's frames JPEG-encoded and served from a thread of its own
+    (OpenCV's encoder releases the GIL: several cameras encode at once, off
+    the world's loop). A frame not yet taken when the next comes is replaced
+    by it (counted in `replaced`), as a busy camera drops frames."""
+
+    def __init__(self, server: StreamServer, size: tuple[int, int]):
+        self.server = server
+        self.replaced = 0
+        self._buffers = [np.empty((size[1], size[0], 3), np.uint8) for _ in range(3)]
+        self._ready: np.ndarray | None = None       # the frame waiting to be encoded
+        self._busy: np.ndarray | None = None        # the frame being encoded
+        self._cond = threading.Condition()
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name=f"encode:{server.port}", daemon=True)
+        self._thread.start()
+
+    def publish(self, frame: np.ndarray) -> None:
+        with self._cond:
+            if self._ready is not None:
+                self.replaced += 1
+            buf = next(b for b in self._buffers if b is not self._ready and b is not self._busy)
+            np.copyto(buf, frame)
+            self._ready = buf
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._ready is not None or self._closing)
+                if self._ready is None:
+                    return
+                self._busy, self._ready = self._ready, None
+            self.server.publish_frame(self._busy)
+            with self._cond:
+                self._busy = None
+
+    def close(self) -> None:
+        with self._cond:
+            self._closing = True
+            self._cond.notify()
+        self._thread.join(timeout=2)
+
+
 def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path | None,
             jpeg_quality: int = 90, announce=print, key: Key | None = None, host: str | None = None) -> dict:
     """Run the rig until `duration` wall seconds have passed (None: until
@@ -211,6 +255,10 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
                                    **({"frames_per_camera": frames} if len(frames) > 1 else {})})
 
     status(0.0)
+    # several cameras: each encoded in a thread of its own; one camera as it always was, on the loop
+    publishers = ([FramePublisher(server, c.size) for server, c in zip(servers, s.cameras)]
+                  if len(servers) > 1 else [])
+    publish = [p.publish for p in publishers] or [servers[0].publish_frame]
     urls = [server.with_token("/stream.mjpg") for server in servers]
     announce(f"rig: camera {urls[0]} link {receiver.where}" if len(urls) == 1 else
              f"rig: cameras {' '.join(urls)} link {receiver.where}")
@@ -228,7 +276,7 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
                 for k in due:
                     frame = cameras[k].capture(t)        # None: a scenario's frame-drop fault
                     if frame is not None:
-                        servers[k].publish_frame(frame)
+                        publish[k](frame)
                     frames[k] += 1
                     next_frame[k] += periods[k]
                 if truth is not None and 0 in due:
@@ -246,9 +294,12 @@ def run_rig(s: Scenario, port: int, link: str, duration: float | None, out: Path
         interrupted = True
     finally:
         report = receiver.close()
+        for p in publishers:
+            p.close()
         report["stream"] = servers[0].stats()
         if len(servers) > 1:
-            report["streams"] = [server.stats() for server in servers]
+            report["streams"] = [dict(server.stats(), frames_replaced=p.replaced)
+                                 for server, p in zip(servers, publishers)]
         for server in servers:
             server.close()
         if truth is not None:

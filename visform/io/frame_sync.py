@@ -5,7 +5,10 @@ takes the first new frame of any camera as the step's reference, then every
 other camera's newest frame captured within half a period of it (waiting
 for it at most until then); a camera with none is late for that step (None:
 the robots only it sees coast). No new frame from any camera by half a
-period after the step was due: every camera is None for the step. A camera
+period after the step was due, or frames that came more than a period and a
+half after the last step's (a period lost on the way: they are the next
+step's): every camera is None for the step, so the filters coast over the
+gap and their rates stay true (as one live camera does). A camera
 with no frame for SILENT_S is reported silent (once, and again when its
 frames come back); the loop ends only when every camera is (the caller's
 NO_FRAME_S).
@@ -62,7 +65,7 @@ class FrameSync:
         self.counts = [CameraCounts(c.name) for c in self.cameras]
         self.last: Arrival | None = None
         self.walls: tuple[float, ...] = ()        # the last step's frames' arrivals (monotonic s; nan: none)
-        self.steps = 0
+        self.steps = self.coasted = 0            # steps; steps with no camera's frame
         self._cond = threading.Condition()
         self._expected = math.nan
         self._t0 = time.monotonic()
@@ -93,14 +96,14 @@ class FrameSync:
                                 max(0.0, deadline - now))
         new = [c.peek() for c in self.cameras]
         if all(a is None for a in new):                 # nothing this period: every camera coasts
-            self._expected = (now if first else self._expected) + self.dt
-            self._silences()
-            self.steps += 1
-            for k in range(len(self.cameras)):
-                self.counts[k].late += 1
-            self.walls = (math.nan,) * len(self.cameras)
-            return (None,) * len(self.cameras)
+            if first:
+                self._expected = now
+            return self._coast()
         ref = min(a.wall for a in new if a is not None)
+        if not first and ref > self._expected + 0.5 * self.dt:
+            # the newest frames came more than a period and a half after the last step's: a period's
+            # frames were lost on the way; this step coasts, and the next takes these (rates stay true)
+            return self._coast()
         until = ref + 0.5 * self.dt
         with self._cond:                                 # the others: captured within half a period of it
             self._cond.wait_for(lambda: all(self._settled(c, ref) for c in self.cameras) or self.ended,
@@ -132,6 +135,17 @@ class FrameSync:
         self._silences()
         self.steps += 1
         return tuple(frames)
+
+    def _coast(self) -> tuple[None, ...]:
+        """A step with no frame: every camera late, the schedule a period on."""
+        self._expected += self.dt
+        self._silences()
+        self.steps += 1
+        self.coasted += 1
+        for n in self.counts:
+            n.late += 1
+        self.walls = (math.nan,) * len(self.cameras)
+        return (None,) * len(self.cameras)
 
     def _settled(self, camera: LiveCamera, ref: float) -> bool:
         """Whether `camera` has a frame captured after half a period before `ref`."""
