@@ -61,7 +61,8 @@ def test_two_recordings_are_matched_by_time_and_fused_on_the_floor(tmp_path, cap
 
     head, rows = columns(out / "poses.csv")
     assert head[:13] == ["frame", "t", "robot", "detected", "u", "v", "heading", "u_f", "v_f", "heading_f",
-                         "du", "dv", "dheading"] and head[13:] == ["x", "y", "theta", "x_f", "y_f", "theta_f", "cameras"]
+                         "du", "dv", "dheading"]
+    assert head[13:] == ["x", "y", "theta", "x_f", "y_f", "theta_f", "cameras"]
     col = {k: i for i, k in enumerate(head)}
     for r in rows:
         step, robot = int(r[col["frame"]]), int(r[col["robot"]])
@@ -70,7 +71,8 @@ def test_two_recordings_are_matched_by_time_and_fused_on_the_floor(tmp_path, cap
             assert r[col["detected"]] == "1"
             xy = np.array([float(r[col["x"]]), float(r[col["y"]])])
             assert np.linalg.norm(xy - truth(step)[robot - 1, :2]) <= 0.003, (step, robot, xy)
-            assert r[col["cameras"]] == {1: "1", 2: "1", 3: "2"}[robot] or (robot == 1 and r[col["cameras"]] in ("1+2", "2"))
+            by = r[col["cameras"]]
+            assert by == {1: "1", 2: "1", 3: "2"}[robot] or (robot == 1 and by in ("1+2", "2"))
         elif robot == 3:                                          # camera 2 ended: robot 3 unseen, coasting
             assert r[col["detected"]] == "0" and r[col["cameras"]] == "" and r[col["x"]] == ""
         elif robot == 2:
@@ -133,3 +135,42 @@ def _markers(s, tmp_path):
     path.write_text(json.dumps({"robots": [{"id": r.id, "front": list(r.front), "back": list(r.back)}
                                            for r in s.robots]}))
     return path
+
+
+def test_a_recorded_run_of_two_cameras_tracks_back_to_its_truth(tmp_path, capsys):
+    """`visform run --record cam.mkv` of a two-camera scenario records both
+    cameras (cam.mkv, cam.cam2.mkv); tracking the two files finds every robot
+    where the run's world had it (its log's true poses), within 3 mm."""
+    import json
+
+    from floor_helpers import live_scenario
+
+    path = live_scenario(tmp_path)
+    rec = tmp_path / "cam.mkv"
+    code = cli.main(["run", path, "--duration", "2", "--no-video", "--record", str(rec),
+                     "--out", str(tmp_path / "run")])
+    if code == 2 and "--record" in capsys.readouterr().err:
+        pytest.skip("visform run --record of a several-camera scenario is refused on this branch")
+    assert code == 0
+    files = [str(rec), str(tmp_path / "cam.cam2.mkv")]
+    (tmp_path / "markers.json").write_text(json.dumps({"robots": [
+        {"id": 1, "front": [220, 40, 40], "back": [235, 215, 40]},
+        {"id": 2, "front": [40, 90, 230], "back": [235, 215, 40]},
+        {"id": 3, "front": [40, 200, 60], "back": [235, 215, 40]}]}))
+    capsys.readouterr()
+    out = tmp_path / "track"
+    assert cli.main(["track", *files, "--calibration", str(tmp_path / "cal.toml"), "--markers",
+                     str(tmp_path / "markers.json"), "--out", str(out)]) == 0
+    assert "tracked 60 steps of 2 cameras" in capsys.readouterr().out
+    head, log = columns(tmp_path / "run" / "log.csv")
+    lc = {k: i for i, k in enumerate(head)}
+    head, rows = columns(out / "poses.csv")
+    col = {k: i for i, k in enumerate(head)}
+    worst = 0.0
+    for r in rows:
+        step, robot = int(r[col["frame"]]), int(r[col["robot"]])
+        assert r[col["detected"]] == "1", (step, robot)
+        true = np.array([float(log[step][lc[f"x{robot}"]]), float(log[step][lc[f"y{robot}"]])])
+        worst = max(worst, float(np.linalg.norm(np.array([float(r[col["x"]]), float(r[col["y"]])]) - true)))
+    assert worst <= 0.003, worst
+
