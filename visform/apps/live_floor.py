@@ -17,8 +17,9 @@ The same safety as the one-camera loop (visform.apps.live): nothing moves
 until every robot has been seen by some camera; voltages clipped; stop
 packets at every end; the owner check on every source that is a visform
 rig's stream. Outputs as `visform live`; summary.json's ``live`` table has
-``sources`` and, per camera, frames taken, late steps, frames too late to
-match and its silent spells (``cameras``).
+``sources``, per camera frames taken, late steps, frames too late to match
+and its silent spells (``cameras``), and ``sync``: steps, steps with no
+camera's frame, and the spread of each step's frames' arrivals (ms).
 """
 
 from __future__ import annotations
@@ -181,6 +182,7 @@ def run_live_floor(s: Scenario, sources: list[str], link: str, out: Path, *, cal
                          "frames_received": sum(c["frames_received"] for c in per),
                          "frames_skipped": sum(c["frames_skipped"] for c in per),
                          "cameras": [dict(c, id=cam.id) for c, cam in zip(per, rig.cameras)],
+                         "sync": sync.timing(),
                          **timing.report(), "ended": ended[0],
                          **({"view": view.server.stats()} if view is not None else {})}}
 

@@ -66,6 +66,7 @@ class FrameSync:
         self.last: Arrival | None = None
         self.walls: tuple[float, ...] = ()        # the last step's frames' arrivals (monotonic s; nan: none)
         self.steps = self.coasted = 0            # steps; steps with no camera's frame
+        self.spreads: list[float] = []           # per step with several frames: their arrivals' spread (s)
         self._cond = threading.Condition()
         self._expected = math.nan
         self._t0 = time.monotonic()
@@ -131,6 +132,9 @@ class FrameSync:
                 if a.wall == ref:
                     self.last = a
         self.walls = tuple(walls)
+        taken = [w for w in walls if not math.isnan(w)]
+        if len(taken) > 1:
+            self.spreads.append(max(taken) - min(taken))
         self._expected = ref + self.dt
         self._silences()
         self.steps += 1
@@ -182,6 +186,14 @@ class FrameSync:
         """Per camera: its counts and silent spells (s after the synchroniser started)."""
         return [dict(n.report(self._t0), frames_received=c.received, frames_skipped=c.skipped)
                 for c, n in zip(self.cameras, self.counts)]
+
+    def timing(self) -> dict:
+        """Steps, steps coasted (no camera's frame), and the spread of the
+        matched frames' arrivals per step (ms: median, max)."""
+        spread = sorted(self.spreads)
+        return {"steps": self.steps, "coasted": self.coasted,
+                "spread_ms": None if not spread else {"median": round(1000 * spread[len(spread) // 2], 3),
+                                                      "max": round(1000 * spread[-1], 3)}}
 
     def close(self) -> None:
         for c in self.cameras:
