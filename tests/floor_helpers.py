@@ -63,7 +63,7 @@ def calibrated(s, tmp_path) -> str:
 
 LIVE_SCENARIO = """
 name = "two-cameras-live"
-description = "three robots cross the seam of two 640x480 cameras (400 px/m) to a triangle"
+description = "three robots cross the seam of two 480x360 cameras (300 px/m) to a triangle"
 plane = "world"
 sensing = "cameras"
 duration = 20.0
@@ -76,20 +76,20 @@ physics_dt = 0.002
 
 [[cameras]]
 id = 1
-width = 640
-height_px = 480
+width = 480
+height_px = 360
 fps = 30.0
-focal_px = 600.0
+focal_px = 450.0
 height = 1.5
 position = [-0.5, 0.0]
 yaw_deg = 1.0
 
 [[cameras]]
 id = 2
-width = 640
-height_px = 480
+width = 480
+height_px = 360
 fps = 30.0
-focal_px = 600.0
+focal_px = 450.0
 height = 1.5
 position = [0.5, 0.01]
 yaw_deg = 179.0
@@ -130,7 +130,7 @@ back = [235, 215, 40]
 
 
 def live_scenario(tmp_path) -> str:
-    """Two 640x480 cameras over a 2.4 m x 1.1 m floor, three robots driving
+    """Two 480x360 cameras over a 2.4 m x 1.1 m floor, three robots driving
     across their seam: the scenario file, with its calibration from clicked
     marks (0.3 px noise) beside it."""
     path = tmp_path / "two-cameras-live.toml"
@@ -150,5 +150,6 @@ def live_scenario(tmp_path) -> str:
         args += ["--points", str(csv)]
     from visform.apps import cli
 
-    assert cli.main(args + ["--image-size", "640", "480", "--out", str(tmp_path / "cal.toml")]) == 0
+    size = [str(v) for v in s.cameras[0].size]
+    assert cli.main(args + ["--image-size", *size, "--out", str(tmp_path / "cal.toml")]) == 0
     return str(path)
