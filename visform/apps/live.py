@@ -24,6 +24,9 @@ Outputs as `visform run` (log.csv with the truth columns empty, plus the
 timing columns; summary.json; figures; video.mp4 unless --no-video), and
 summary.json's ``live`` table: source, link, frames received and skipped,
 coasted steps, latency median / p99 / max, the monotonic clock at t = 0.
+
+Several sources (``visform live SOURCE SOURCE ...``): several cameras over
+one floor, a world-plane scenario (visform.apps.live_floor).
 """
 
 from __future__ import annotations

@@ -36,6 +36,11 @@ were dropped, it coasts over the missing periods first, so its rates stay true.
 Exit status: a truncated or corrupt file is an InputError (2) raised after the
 frames decoded before the fault are written; a camera that stops delivering
 ends cleanly (0) with a note; Ctrl-C keeps the outputs and returns 130.
+
+Several files (`visform track FILE FILE ... --calibration FILE`): the
+synchronised recordings of several cameras over one floor, one per camera of
+the calibration's ``[[cameras]]`` in its order, matched by their frames'
+times and fused on the floor (visform.session.track_floor).
 """
 
 from __future__ import annotations
