@@ -159,3 +159,16 @@ def test_views_that_leave_floor_unseen_are_warned(capsys):
     assert check_coverage(wide, resolve(wide)) == pytest.approx(0.6, abs=0.01)
     assert "m^2 of the arena [-1.5, 1.5, -0.9, 0.9] unseen" in capsys.readouterr().err
     assert check_coverage(s, resolve(s)) == 0.0 and capsys.readouterr().err == ""
+
+
+def test_cameras_sensing_needs_each_cameras_calibration_and_one_frame_rate(tmp_path):
+    from visform.common.errors import InputError
+    from visform.common.tables import load_toml
+
+    s = scenario.load("arena-2cam")
+    with pytest.raises(InputError, match="camera 1 has no calibrated homography"):
+        run(replace(s, calibration=None), tmp_path, video=False, progress=False, figures=False)
+    data = load_toml(scenario.builtin_path("arena-2cam"))
+    data["cameras"][1]["fps"] = 25.0
+    with pytest.raises(InputError, match="cameras: fps: the cameras over one floor run at one frame rate"):
+        scenario.parse(data, "two-rates.toml")

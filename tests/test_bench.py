@@ -189,7 +189,8 @@ CASE_NAMES = (
     "memory.closed_loop.paper_experiment", "memory.long_run.paper_experiment", "live.latency", "live.soak",
     "live.ssl_latency",     # added since: SSL-Vision packets in, commands out
 )
-ADDED_SINCE = ("auth.command_path", "auth.view_reader")     # cases of modules added after the split
+ADDED_SINCE = ("auth.command_path", "auth.view_reader",     # cases of modules added after the split
+               "closed_loop.arena_2cam.one_camera", "closed_loop.arena_2cam.effects", "closed_loop.arena_4cam")
 
 
 def test_the_case_package_registers_the_same_cases():

@@ -115,8 +115,8 @@ class FloorPerception:
         self.k = len(self.cameras)
         for c in self.cameras:
             if c.rig.homography is None:
-                raise InputError(f"camera {c.rig.id}: no calibrated homography (the floor's cameras need "
-                                 "one each, in one floor frame)", "calibration")
+                raise InputError(f"camera {c.rig.id}: no calibrated homography (several cameras over one floor "
+                                 "need a calibration file with one per camera, in one floor frame)", "calibration")
         self.dt = float(dt)
         self.clock = clock or NO_CLOCK
         self.filter = estimation.pose_filter(self.n, self.dt)
@@ -148,10 +148,6 @@ class FloorPerception:
         """The floor perception of every camera of `rig`, in its order (each
         tracker takes the marks' size and the view's handedness from its
         camera's calibrated homography)."""
-        for c in rig.cameras:
-            if c.homography is None:
-                raise InputError(f"camera {c.id}: no calibrated homography (several cameras over one floor "
-                                 "need a calibration file with one per camera)", "calibration")
         cams = [FloorCamera(make_tracker(rig.colours, c.size, rig.marker, c.homography, rig.colour_classes,
                                          c.roi), c) for c in rig.cameras]
         return cls(cams, dt, estimation, clock)
