@@ -11,7 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from visform.camera.homography import project
+from visform.camera.homography import project, unproject
 from visform.camera.lens import Lens, jacobian_det
 from visform.camera.render import Renderer
 from visform.camera.spec import CameraSpec, EffectsSpec
@@ -201,3 +201,27 @@ def test_a_detection_far_from_its_robots_track_is_rejected_and_forgotten():
     p.cameras[1].tracker.tracked[:] = True
     p.cameras[1].tracker.forget(rejected[1])
     assert p.cameras[1].tracker.tracked.tolist() == [False, True, True]
+
+
+def test_a_cameras_known_latency_is_brought_to_the_estimates_time():
+    """Camera 2 delivers its frames 2 frames late (and says so): its floor
+    poses of a robot driving at 0.2 m/s are 13 mm behind camera 1's, unless
+    advanced along the track's rates by its latency."""
+    late = [SPECS[0], replace(SPECS[1], latency_frames=2)]
+    truth = _crossing(steps=120)
+    renderers = _renderers(late)
+    queue = []
+
+    def delayed(k, frames):
+        queue.append(frames[1].copy())
+        return [frames[0], queue[max(0, len(queue) - 3)]]
+
+    p = FloorPerception.of_rig(_rig(late), DT)
+    est = _run(p, renderers, truth, delayed)
+    both = [e for e in est[30:] if e.seen[0].all()]
+    assert len(both) > 10
+    gap = np.array([e.camera_poses[1, 0, 0] - e.camera_poses[0, 0, 0] for e in both])
+    as_seen = np.array([unproject(late[1].homography(), e.detections[1].uv[:1])[0, 0]
+                        - e.camera_poses[0, 0, 0] for e in both])
+    assert np.median(as_seen) == pytest.approx(-2 * DT * 0.2, abs=1e-3)       # its frame: 13 mm behind
+    assert np.abs(np.median(gap)) < 1e-3
