@@ -172,3 +172,18 @@ def test_cameras_sensing_needs_each_cameras_calibration_and_one_frame_rate(tmp_p
     data["cameras"][1]["fps"] = 25.0
     with pytest.raises(InputError, match="cameras: fps: the cameras over one floor run at one frame rate"):
         scenario.parse(data, "two-rates.toml")
+
+
+def test_a_cameras_run_records_each_camera_beside_the_first(tmp_path):
+    """`visform run --record` of several cameras: one lossless file per camera,
+    every frame of the run in each; a world-plane run with ideal sensing has none."""
+    from visform.apps.cli import main
+    from visform.io.sources import VideoFile
+
+    rec = tmp_path / "cam.mkv"
+    assert main(["run", "arena-2cam", "--duration", "0.2", "--record", str(rec), "--no-video",
+                 "--out", str(tmp_path / "run")]) == 0
+    for path in (rec, tmp_path / "cam.cam2.mkv"):
+        video = VideoFile.open(path)
+        assert tuple(video.size) == (1280, 720) and sum(1 for _ in video) == 6
+    assert main(["run", "paper-sim1", "--duration", "0.2", "--record", str(rec), "--out", str(tmp_path / "r2")]) == 2

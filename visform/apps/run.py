@@ -21,8 +21,8 @@ def run_command(args) -> int:
         s = replace(s, safety=replace(s.safety, enabled=False))
     if args.assignment:
         s = replace(s, formation=replace(s.formation, assignment=args.assignment))
-    if args.record and s.plane != "image":
-        raise InputError(f"--record: scenario {s.name} is a world-plane run and has no camera")
+    if args.record and s.plane != "image" and s.sensing != "cameras":
+        raise InputError(f"--record: scenario {s.name} is a world-plane run with ideal sensing and has no camera")
     out = Path(args.out) if args.out else Path("runs") / f"{s.name}-{datetime.now():%Y%m%d-%H%M%S}"
     check_writable(out)
     view, hooks, probes = None, RunHooks(), Probes()
@@ -31,7 +31,7 @@ def run_command(args) -> int:
 
         view = LiveView(args.view, s.name, "run", s.units, [r.id for r in s.robots], s.controller.u_max)
         hooks = RunHooks(on_step=Paced(view, s.timing.control_dt))
-        if s.plane == "image":
+        if s.plane == "image" or s.sensing == "cameras":
             probes = Probes(frames=(view.server.publish_frame,))
         print(f"live view: {view.url} (the run goes in real time)", flush=True)
     # SIGTERM before the loop starts is Ctrl-C (cli.main); inside it, the driver ends the step first.
