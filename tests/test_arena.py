@@ -64,6 +64,7 @@ def _check_rederived(name):
     shipped = read_calibration(s.calibration)
     xy = _floor_grid(s.arena)
     for spec, table in zip(s.cameras, floor_calibration(s)):
+        assert table["image_size"] == list(spec.size) == list(shipped.camera_of(spec.id).image_size)
         seen = xy[_in_view(spec, xy)]
         again = project(np.array(table["homography"]), seen)
         assert np.abs(again - project(shipped.camera_of(spec.id).homography, seen)).max() < 0.05, spec.id

@@ -103,13 +103,13 @@ def floor_points(s: Scenario, click_px: float = CLICK_PX, seed: int = 0,
 
 def floor_calibration(s: Scenario, click_px: float = CLICK_PX, seed: int = 0) -> list[dict]:
     """The ``[[cameras]]`` entries of scenario `s`'s calibration file: each
-    camera's fitted homography and its residuals."""
+    camera's fitted homography, its residuals and its frames' size."""
     tables = []
     for cam, pts in zip(s.cameras, floor_points(s, click_px, seed)):
         fit = fit_homography(pts.world, pts.image, where=f"{s.name}: camera {cam.id}")
         tables.append({"id": cam.id, "homography": [[float(v) for v in row] for row in fit.H],
                        "reprojection_rms_px": round(fit.rms_px, 4), "reprojection_rms_mm": round(fit.rms_mm, 3),
-                       "points": int(fit.inliers.sum()),
+                       "points": int(fit.inliers.sum()), "image_size": [int(v) for v in cam.size],
                        "source": f"{pts.boards} board placements, corners clicked with {click_px:g} px noise"})
     return tables
 
