@@ -10,7 +10,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 import urllib.request
 
 import cv2
@@ -18,6 +17,7 @@ import numpy as np
 import pytest
 from floor_helpers import live_scenario
 
+from visform.apps import cli
 from visform.io.runlog import settle_time
 from visform.report.overlay import open_writer
 from visform.sim import scenario
@@ -131,11 +131,9 @@ def test_live_with_two_streams_converges_as_run_does(tmp_path):
     (["--scenario", "paper-experiment"], "the scenario must be world-plane"),
     (["--publish", "udp://127.0.0.1:9"], "--publish: live with 2 cameras"),
 ])
-def test_bad_several_live_source_input_is_one_line_exit_2(tmp_path, extra, message):
+def test_bad_several_live_source_input_is_one_line_exit_2(tmp_path, capsys, extra, message):
     path = live_scenario(tmp_path)
     one = tmp_path / "one.toml"
-    from visform.apps import cli
-
     assert cli.main(["calibrate", "camera", "--points", str(tmp_path / "live-cam1.csv"), "--out", str(one)]) == 0
     extra = [str(one) if e == "one" else e for e in extra]
     files = []
@@ -148,6 +146,7 @@ def test_bad_several_live_source_input_is_one_line_exit_2(tmp_path, extra, messa
     argv = ["live", *files, "--dry-run", "--out", str(tmp_path / "o")]
     if "--scenario" not in extra:
         argv += ["--scenario", path]
-    proc = subprocess.run([sys.executable, "-m", "visform", *argv, *extra], capture_output=True, text=True,
-                          timeout=60)
-    assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+    capsys.readouterr()
+    assert cli.main([*argv, *extra]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err

@@ -46,6 +46,7 @@ def columns(path) -> tuple[list[str], list[list[str]]]:
     return rows[0], rows[1:]
 
 
+@pytest.mark.slow
 def test_two_recordings_are_matched_by_time_and_fused_on_the_floor(tmp_path, capsys):
     s = two_camera_scenario()
     cal = calibrated(s, tmp_path)
@@ -137,6 +138,7 @@ def _markers(s, tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_a_recorded_run_of_two_cameras_tracks_back_to_its_truth(tmp_path, capsys):
     """`visform run --record cam.mkv` of a two-camera scenario records both
     cameras (cam.mkv, cam.cam2.mkv); tracking the two files finds every robot
@@ -147,11 +149,8 @@ def test_a_recorded_run_of_two_cameras_tracks_back_to_its_truth(tmp_path, capsys
 
     path = live_scenario(tmp_path)
     rec = tmp_path / "cam.mkv"
-    code = cli.main(["run", path, "--duration", "2", "--no-video", "--record", str(rec),
-                     "--out", str(tmp_path / "run")])
-    if code == 2 and "--record" in capsys.readouterr().err:
-        pytest.skip("visform run --record of a several-camera scenario is refused on this branch")
-    assert code == 0
+    assert cli.main(["run", path, "--duration", "2", "--no-video", "--record", str(rec),
+                     "--out", str(tmp_path / "run")]) == 0
     files = [str(rec), str(tmp_path / "cam.cam2.mkv")]
     (tmp_path / "markers.json").write_text(json.dumps({"robots": [
         {"id": 1, "front": [220, 40, 40], "back": [235, 215, 40]},

@@ -73,19 +73,9 @@ class FrameSync:
         for c in self.cameras:
             c.on_frame = self._arrived
 
-    @classmethod
-    def opened(cls, sources, fps: float, dt: float, say: Callable[[str], None] = print,
-               replay: bool = False) -> "FrameSync":
-        """A synchroniser over new LiveCameras of `sources` (opened frame sources)."""
-        return cls([LiveCamera(src, replay=replay, fps=fps) for src in sources], dt, say)
-
     def _arrived(self) -> None:
         with self._cond:
             self._cond.notify_all()
-
-    @property
-    def size(self) -> list[tuple[int, int]]:
-        return [c.size for c in self.cameras]
 
     def capture(self, t: float) -> tuple[Frame | None, ...]:  # noqa: ARG002 (paced by the frames)
         """One step's frames, one per camera (None: none in time for this step)."""
