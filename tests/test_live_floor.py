@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import re
 import signal
+import socket
 import subprocess
 import sys
 import urllib.request
@@ -95,19 +96,32 @@ def test_live_with_two_streams_converges_as_run_does(tmp_path):
     assert ref.returncode == 0, ref.stderr
     run_summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     rig = TwoCameraRig(tmp_path / "rig", path, duration=90)
+    poses = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)         # the published floor poses
+    poses.bind(("127.0.0.1", 0))
+    poses.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     try:
         proc = subprocess.run([sys.executable, "-m", "visform", "live", *rig.cameras, "--scenario", path,
-                               "--link", rig.link, "--out", str(tmp_path / "live"), "--no-video"],
+                               "--link", rig.link, "--out", str(tmp_path / "live"), "--no-video",
+                               "--publish", f"udp://127.0.0.1:{poses.getsockname()[1]}"],
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr
         rig.stop()
+        poses.setblocking(False)
+        published = []
+        while True:
+            try:
+                published.append(json.loads(poses.recv(65536)))
+            except BlockingIOError:
+                break
     finally:
+        poses.close()
         rig.kill()
     summary = json.loads((tmp_path / "live" / "summary.json").read_text())
     live = summary["live"]
     assert live["sources"] == rig.cameras and [c["id"] for c in live["cameras"]] == [1, 2]
     # both cameras fed most steps (on a loaded machine a frame now and then comes too late for its step)
     assert all(c["frames_taken"] > 0.6 * summary["steps"] for c in live["cameras"]), live["cameras"]
+    assert len(published) >= 0.9 * summary["steps"] and all(len(m["robots"]) == s.n for m in published)
     log = rows(tmp_path / "live" / "log.csv")
     norms = np.linalg.norm(np.column_stack([log[f"e{k}"] for k in range(1, 2 * s.n + 1)]), axis=1)
     ref_log = rows(tmp_path / "run" / "log.csv")
@@ -129,7 +143,7 @@ def test_live_with_two_streams_converges_as_run_does(tmp_path):
 @pytest.mark.parametrize("extra, message", [
     (["--calibration", "one"], "2 sources but the calibration has one [camera]"),
     (["--scenario", "paper-experiment"], "the scenario must be world-plane"),
-    (["--publish", "udp://127.0.0.1:9"], "--publish: live with 2 cameras"),
+    (["ssl://127.0.0.1:10006"], "SSL-Vision packets are one source of floor poses: give it alone"),
 ])
 def test_bad_several_live_source_input_is_one_line_exit_2(tmp_path, capsys, extra, message):
     path = live_scenario(tmp_path)
@@ -143,6 +157,8 @@ def test_bad_several_live_source_input_is_one_line_exit_2(tmp_path, capsys, extr
             writer.write(np.zeros((360, 480, 3), np.uint8))
         writer.release()
         files.append(str(tmp_path / f"c{k}.mkv"))
+    if extra[0].startswith("ssl:"):                 # a third source
+        files, extra = files + extra, []
     argv = ["live", *files, "--dry-run", "--out", str(tmp_path / "o")]
     if "--scenario" not in extra:
         argv += ["--scenario", path]

@@ -173,3 +173,69 @@ def test_a_recorded_run_of_two_cameras_tracks_back_to_its_truth(tmp_path, capsys
         worst = max(worst, float(np.linalg.norm(np.array([float(r[col["x"]]), float(r[col["y"]])]) - true)))
     assert worst <= 0.003, worst
 
+
+
+def test_the_floor_poses_are_published_a_json_line_a_step(tmp_path, capsys):
+    """--publish udp://127.0.0.1:PORT with two files: one JSON line per step,
+    the pixel keys null (no one image), the floor poses those of poses.csv."""
+    import json
+    import socket
+
+    s = two_camera_scenario()
+    cal = calibrated(s, tmp_path)
+    files = record(s, tmp_path, frames=(8, 8))
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", 0))
+    listener.settimeout(5.0)
+    try:
+        port = listener.getsockname()[1]
+        assert cli.main(["track", *files, "--calibration", cal, "--markers", str(_markers(s, tmp_path)),
+                         "--publish", f"udp://127.0.0.1:{port}", "--out", str(tmp_path / "t")]) == 0
+        lines = [json.loads(listener.recv(65536)) for _ in range(8)]
+    finally:
+        listener.close()
+    head, rows = columns(tmp_path / "t" / "poses.csv")
+    col = {k: i for i, k in enumerate(head)}
+    assert [m["frame"] for m in lines] == list(range(8))
+    for m in lines:
+        for r in m["robots"]:
+            row = next(x for x in rows if int(x[col["frame"]]) == m["frame"] and int(x[col["robot"]]) == r["id"])
+            assert r["detected"] and r["u"] is None and r["u_f"] is None
+            assert r["x"] == pytest.approx(float(row[col["x"]]), abs=1e-6)
+            assert r["y_f"] == pytest.approx(float(row[col["y_f"]]), abs=1e-6)
+
+
+def test_the_floor_poses_go_out_as_ssl_vision_packets(tmp_path):
+    """--publish ssl://127.0.0.1:PORT with two files: the geometry packet's
+    field spans both views; each detection packet holds every robot at its
+    fused floor position (mm)."""
+    import socket
+
+    from visform.io.ssl_vision import messages
+
+    s = two_camera_scenario()
+    cal = calibrated(s, tmp_path)
+    files = record(s, tmp_path, frames=(4, 4))
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", 0))
+    listener.settimeout(5.0)
+    try:
+        port = listener.getsockname()[1]
+        assert cli.main(["track", *files, "--calibration", cal, "--markers", str(_markers(s, tmp_path)),
+                         "--publish", f"ssl://127.0.0.1:{port}", "--out", str(tmp_path / "t")]) == 0
+        packets = []
+        for _ in range(5):                                   # the geometry packet, then 4 detections
+            p = messages().SSL_WrapperPacket()
+            p.ParseFromString(listener.recv(65536))
+            packets.append(p)
+    finally:
+        listener.close()
+    geometry = [p for p in packets if p.HasField("geometry")]
+    detections = [p.detection for p in packets if p.HasField("detection")]
+    assert len(geometry) == 1 and len(detections) == 4
+    assert geometry[0].geometry.field.field_length > 4000          # both views: about 4.6 m along x
+    for k, d in enumerate(detections):
+        got = {r.robot_id: (r.x, r.y) for r in d.robots_yellow}
+        assert sorted(got) == [1, 2, 3]
+        for rid, (x, y) in got.items():
+            assert np.hypot(x - 1000 * truth(k)[rid - 1, 0], y - 1000 * truth(k)[rid - 1, 1]) < 3.0   # mm

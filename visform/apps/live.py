@@ -337,9 +337,6 @@ def live_floor_command(args, s: Scenario, sources: list[str]) -> int:
                          "must be world-plane (plane = \"world\", formation in m)")
     if s.faults.faults:
         raise InputError(f"{args.scenario}: faults: a live run injects no faults (remove the [faults] table)")
-    if args.publish is not None:
-        raise InputError(f"--publish: live with {len(sources)} cameras publishes no pose stream yet "
-                         "(visform track publishes one camera's)")
     if args.formation:
         s = with_formation(s, args.formation)
     link = "dry-run" if args.dry_run else args.link
@@ -353,7 +350,8 @@ def live_floor_command(args, s: Scenario, sources: list[str]) -> int:
     from visform.apps.live_floor import run_live_floor
 
     result = run_live_floor(s, sources, link, out, calibration=args.calibration, video=not args.no_video,
-                            view_port=args.view, announce=say, key_file=args.key, view_host=args.view_host)
+                            view_port=args.view, announce=say, publish=args.publish, key_file=args.key,
+                            view_host=args.view_host)
     sm, ended = result.summary, result.ended
     lat = sm["live"]["latency_ms"]
     late = ", ".join(f"camera {c['id']} {c['late_steps']}" for c in sm["live"]["cameras"])

@@ -41,6 +41,7 @@ from visform.io.sources import VideoFile, open_source
 from visform.report.overlay import open_writer
 from visform.session.driver import RunHooks, RunResult, check_steps, drive
 from visform.session.resolver import resolve
+from visform.session.track_floor import FloorPoseStream
 from visform.sim.controller import SeedController
 from visform.sim.floor_perception import FloorPerception
 from visform.sim.floor_sensing import FloorSensing, Mosaic
@@ -81,12 +82,13 @@ def startup_check(sync: FrameSync, perception: FloorPerception, link: RobotLink,
 
 
 def run_live_floor(s: Scenario, sources: list[str], link: str, out: Path, *, calibration=None,
-                   video: bool = True, view_port: int | None = None, announce=print,
+                   video: bool = True, view_port: int | None = None, announce=print, publish: str | None = None,
                    key_file: str | None = None, view_host: str | None = None) -> RunResult:
     """Run world-plane scenario `s`'s controller on the rig: frames from
     `sources` (one per camera of `calibration`'s [[cameras]], in its order),
-    commands to `link`, for s.timing.duration s. The result's ``ended`` says
-    why the run ended early (None when it ran its course)."""
+    commands to `link`, for s.timing.duration s; `publish`: each step's floor
+    poses out there (visform.session.track_floor.FloorPoseStream). The
+    result's ``ended`` says why the run ended early (None when it ran its course)."""
     from visform.apps.live import Timing, check_owner
 
     check_steps(s)
@@ -119,7 +121,7 @@ def run_live_floor(s: Scenario, sources: list[str], link: str, out: Path, *, cal
     replay = all(isinstance(o, VideoFile) for o in opened)
     dt = s.timing.control_dt
     sync = FrameSync([LiveCamera(o, replay=replay, fps=1.0 / dt) for o in opened], dt, say=announce)
-    robots = view = frames = None
+    robots = view = frames = stream = None
     try:
         cal = calibration if calibration is not None else s.calibration
         if cal is None:
@@ -127,6 +129,7 @@ def run_live_floor(s: Scenario, sources: list[str], link: str, out: Path, *, cal
                              "list (--calibration FILE)", "calibration")
         rig = resolve(s, calibration=cal, camera_sizes=[o.size for o in opened], camera_fps=1.0 / dt)
         s = rig.believed(s)
+        stream = FloorPoseStream(publish, rig) if publish else None
         key_file = key_file or rig.key_file
         robots = RobotLink(link, ids, key=read_key(key_file) if key_file else None)
         perception = FloorPerception.of_rig(rig, dt, s.estimation)
@@ -146,12 +149,16 @@ def run_live_floor(s: Scenario, sources: list[str], link: str, out: Path, *, cal
             frames = BackgroundFrames(sinks, releases)     # encoding off the commands' path
         startup_steps = startup_check(sync, perception, robots, ids)
     except BaseException:
-        for close in (robots and robots.close, frames and frames.release, sync.close, view and view.close):
+        for close in (robots and robots.close, frames and frames.release, sync.close, view and view.close,
+                      stream and stream.close):
             if close:
                 close()
         raise
     slots = SlotAssignment(s.formation)
-    sensing = FloorSensing(sync, perception, rig, s.estimation.max_coast, video=frames, desired=slots.drawn)
+    published = None if stream is None else (lambda est: stream.send(sync.steps, sync.steps * dt, est,
+                                                                      sync.last.wall if sync.last else None))
+    sensing = FloorSensing(sync, perception, rig, s.estimation.max_coast, video=frames, desired=slots.drawn,
+                           on_estimate=published)
     log = RunLog(out / "log.csv", s.n, TIMING_COLUMNS)
     safety = SafetyFilter(s, None, start_known=False) if s.safety.enabled else None
     parts = Parts(None, sensing, SeedController.from_scenario(s, reference_filter=safety), robots,
@@ -192,3 +199,5 @@ def run_live_floor(s: Scenario, sources: list[str], link: str, out: Path, *, cal
     finally:
         if view is not None:
             view.close()
+        if stream is not None:
+            stream.close()

@@ -101,8 +101,7 @@ def track_floor_command(args: argparse.Namespace, specs: list[str]) -> int:
     from visform.apps.formation_file import read_formation
     from visform.session.track_floor import track_floor
 
-    for flag, value in (("--explain", getattr(args, "explain", False)), ("--publish", getattr(args, "publish", None)),
-                        ("--roi", getattr(args, "roi", None))):
+    for flag, value in (("--explain", getattr(args, "explain", False)), ("--roi", getattr(args, "roi", None))):
         if value:
             raise InputError(f"{flag}: tracks one source; with {len(specs)} sources (one floor) it is not available")
     for spec in specs:
@@ -119,7 +118,8 @@ def track_floor_command(args: argparse.Namespace, specs: list[str]) -> int:
                   robots=form.robots if form is not None else None,
                   camera_sizes=[tuple(src.size) for src in sources], camera_fps=sources[0].fps)
     out = Path(args.out)
-    result = track_floor(sources, rig, out, formation=form, video=args.video, name=Path(specs[0]).name)
+    result = track_floor(sources, rig, out, formation=form, video=args.video, publish=getattr(args, "publish", None),
+                         name=Path(specs[0]).name)
     print(f"tracked {result.steps} steps of {len(sources)} cameras, {result.robots} robots, "
           f"{result.detections} robot-steps seen -> {out / 'poses.csv'} (each camera's detections: "
           f"{out / 'detections.csv'})")

@@ -13,7 +13,8 @@ fused floor perception (visform.sim.floor_perception) and writes:
   one row per robot a camera detected (its raw pixels, its own floor pose
   and its weight in the fusion), so the cameras can be compared;
 - with a formation (units m), ``errors.csv`` and the figures as `visform
-  track` writes them; with `video`, ``annotated-<id>.mp4`` per camera.
+  track` writes them; with `video`, ``annotated-<id>.mp4`` per camera; with
+  `publish`, each step's floor poses as a pose stream (:class:`FloorPoseStream`).
 
 Steps without a camera's frame are counted per camera; a file that ends
 before the others is reported, and the robots only it saw coast (then stop
@@ -87,6 +88,47 @@ class DetectionsWriter(_Flushing):
         self._written()
 
 
+class FloorPoseStream:
+    """Each step's fused floor poses out to `spec`: ``udp://HOST:PORT``, one
+    JSON line as `visform track --publish` sends (the pixel keys null: no one
+    image; ``x..theta_f`` the fused measured and filtered floor poses), or
+    ``ssl://HOST:PORT``, an SSL-Vision packet (the fused floor poses in mm,
+    each robot's pixels in the camera weighing most; the field: the extent
+    of every calibrated view on the floor)."""
+
+    def __init__(self, spec: str, rig: Rig):
+        self.ssl = spec.startswith("ssl:")
+        n = len(rig.ids)
+        self._nan3, self._nan6 = np.full((n, 3), np.nan), np.full((n, 6), np.nan)
+        if self.ssl:
+            from visform.calibrate.floor import view_outline
+            from visform.io.ssl_vision import SslPublisher
+
+            floor = np.concatenate([view_outline(c.homography, c.size, c.lens, f"camera {c.id}")
+                                    for c in rig.cameras]) * 1000.0
+            extent = floor.max(axis=0) - floor.min(axis=0)
+            self.out = SslPublisher(spec, rig.ids, rig.teams, (int(round(extent[0])), int(round(extent[1]))))
+            self._t0 = time.time()          # the protocol's clock (Unix s) at the source's t = 0
+        else:
+            from visform.io.pose_publisher import PosePublisher
+
+            self.out = PosePublisher(spec, rig.ids)
+
+    def send(self, step: int, t: float, est, wall: float | None = None) -> None:
+        """Step `step` at time `t` (s), its frames read at monotonic `wall` if live."""
+        seen = est.seen.any(axis=1)
+        if self.ssl:
+            main = est.weights.argmax(axis=1)                  # each robot's camera weighing most
+            uv = np.stack([d.uv for d in est.detections])[main, np.arange(len(main))]
+            t_capture = self._t0 + t if wall is None else self.out.unix_time(wall)
+            self.out.send(step, t_capture, seen, uv, est.world[:, :3])
+        else:
+            self.out.send(step, t, seen, self._nan3, self._nan6, est.world)
+
+    def close(self) -> None:
+        self.out.close()
+
+
 @dataclass(frozen=True)
 class FloorTrackResult:
     """What a floor track did: steps, robots, fused detections (robot-steps
@@ -103,11 +145,12 @@ class FloorTrackResult:
 
 
 def track_floor(sources: Sequence, rig: Rig, out: str | Path, *, formation=None, video: bool = False,
-                progress: bool | None = None, name: str = "track") -> FloorTrackResult:
+                publish: str | None = None, progress: bool | None = None, name: str = "track") -> FloorTrackResult:
     """Track the synchronised `sources` (one per camera of `rig`, in its
-    order) into `out` (see the module's doc). A source failing mid-way raises
-    InputError after the steps before it are written; Ctrl-C ends the track
-    (``interrupted``)."""
+    order) into `out` (see the module's doc); `publish`: each step's floor
+    poses out there (:class:`FloorPoseStream`). A source failing mid-way
+    raises InputError after the steps before it are written; Ctrl-C ends the
+    track (``interrupted``)."""
     from visform.formation.error_model import formation_error
     from visform.report.overlay import draw_overlay, open_writer
 
@@ -119,6 +162,7 @@ def track_floor(sources: Sequence, rig: Rig, out: str | Path, *, formation=None,
         if formation.units != "m":
             raise InputError(f"{formation.source}: units = {formation.units!r}: several cameras track on the "
                              "floor: give the formation in m", "formation")
+    publisher = FloorPoseStream(publish, rig) if publish else None     # before any output: a refusal writes nothing
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     dt = 1.0 / sources[0].fps
@@ -147,6 +191,8 @@ def track_floor(sources: Sequence, rig: Rig, out: str | Path, *, formation=None,
             est = perception.update(m.frames)
             writer.write(m.index, m.t, est)
             detections.write(m.index, m.t, m.indices, est)
+            if publisher is not None:
+                publisher.send(m.index, m.t, est)
             if formation is not None:
                 pose = est.filtered.pose
                 e = formation_error(pose[:, :2], slots.desired(m.t - formation.t0, pose[:, :2])[0])
@@ -170,7 +216,7 @@ def track_floor(sources: Sequence, rig: Rig, out: str | Path, *, formation=None,
         interrupted = True
     finally:
         wall = time.perf_counter() - wall0
-        for closing in (bar, *decoded, writer, detections, errors):
+        for closing in (bar, *decoded, writer, detections, errors, publisher):
             if closing is not None:
                 closing.close()
         for w in videos:
