@@ -63,10 +63,10 @@ def calibrated(s, tmp_path) -> str:
 
 LIVE_SCENARIO = """
 name = "two-cameras-live"
-description = "three robots cross the seam of two 480x360 cameras (300 px/m) to a triangle"
+description = "three robots cross the seam of two 480x360 cameras (300 px/m, 15 frames/s) to a triangle"
 plane = "world"
 sensing = "cameras"
-duration = 20.0
+duration = 30.0
 seed = 0
 arena = [-1.2, 1.2, -0.55, 0.55]
 calibration = "cal.toml"
@@ -78,7 +78,7 @@ physics_dt = 0.002
 id = 1
 width = 480
 height_px = 360
-fps = 30.0
+fps = 15.0
 focal_px = 450.0
 height = 1.5
 position = [-0.5, 0.0]
@@ -88,7 +88,7 @@ yaw_deg = 1.0
 id = 2
 width = 480
 height_px = 360
-fps = 30.0
+fps = 15.0
 focal_px = 450.0
 height = 1.5
 position = [0.5, 0.01]
@@ -130,7 +130,7 @@ back = [235, 215, 40]
 
 
 def live_scenario(tmp_path) -> str:
-    """Two 480x360 cameras over a 2.4 m x 1.1 m floor, three robots driving
+    """Two 480x360 cameras (15 frames/s) over a 2.4 m x 1.1 m floor, three robots driving
     across their seam: the scenario file, with its calibration from clicked
     marks (0.3 px noise) beside it."""
     path = tmp_path / "two-cameras-live.toml"

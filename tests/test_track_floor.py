@@ -160,7 +160,7 @@ def test_a_recorded_run_of_two_cameras_tracks_back_to_its_truth(tmp_path, capsys
     out = tmp_path / "track"
     assert cli.main(["track", *files, "--calibration", str(tmp_path / "cal.toml"), "--markers",
                      str(tmp_path / "markers.json"), "--out", str(out)]) == 0
-    assert "tracked 60 steps of 2 cameras" in capsys.readouterr().out
+    assert "tracked 30 steps of 2 cameras" in capsys.readouterr().out
     head, log = columns(tmp_path / "run" / "log.csv")
     lc = {k: i for i, k in enumerate(head)}
     head, rows = columns(out / "poses.csv")
