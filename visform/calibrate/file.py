@@ -13,11 +13,20 @@ source = "board.png"            # optional
 camera_matrix = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
 distortion = [k1, k2, p1, p2, k3]    # or k1..k4 with lens_model = "fisheye"
 lens_model = "standard"
-image_size = [1280, 720]        # the frames the lens was calibrated on (w, h)
+image_size = [1280, 720]        # the frames the lens (or, without one, the homography) was calibrated on (w, h)
 view_rms_px = [0.1, 0.12]       # optional: reprojection RMS per board view
 line_rms_px = [0.3, 0.4]        # optional: straightness per line after a --lines fit
 fixed = ["principal point"]     # optional: what the fit held fixed, and why in `note`
 note = "..."                    # optional
+
+# several cameras over one floor: a [[cameras]] list instead of [camera], each
+# with the keys above plus its `id` (unique; matched with a scenario's
+# [[cameras]] ids and, for live sources, given in this order), homographies in
+# one common floor frame. One [camera] is a list of one camera, id 1.
+# [[cameras]]
+# id = 1
+# homography = [[...], [...], [...]]
+# image_size = [1280, 720]      # the view's extent: the overlaps and the floor left unseen follow
 
 [colours]                       # visform calibrate colours (layout owned by the tracker)
 
@@ -52,7 +61,7 @@ import math
 import os
 import re
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -81,12 +90,13 @@ class CameraCalibration:
     view_rms_px: tuple[float, ...] | None = None
     fixed: tuple[str, ...] | None = None
     note: str | None = None
+    id: int = 1                         # the camera's id among several ([[cameras]])
 
 
 @dataclass(frozen=True)
 class Calibration:
     path: str
-    camera: CameraCalibration | None = None
+    cameras: tuple[CameraCalibration, ...] = ()   # [camera] (one) or [[cameras]], ids unique
     robots: dict[int, MotorModel] = field(default_factory=dict)
     colours: dict | None = None         # raw: the tracker validates its own layout
     markers: dict | None = None
@@ -94,6 +104,15 @@ class Calibration:
     roi: dict | None = None             # raw: ``polygon = [[u, v], ...]`` px, read by `visform track`
     teams: dict | None = None           # raw: robot id -> "yellow" | "blue" (SSL-Vision packets)
     key_file: str | None = None         # [link] key_file, resolved against the file's folder
+
+    @property
+    def camera(self) -> CameraCalibration | None:
+        """The first camera (the only one of a one-camera rig), None without any."""
+        return self.cameras[0] if self.cameras else None
+
+    def camera_of(self, camera_id: int) -> CameraCalibration | None:
+        """The camera with id `camera_id`, None if the file has none."""
+        return next((c for c in self.cameras if c.id == camera_id), None)
 
     def motor(self, robot_id: int) -> MotorModel:
         """The motor model of robot `robot_id`; InputError if the file has none."""
@@ -106,11 +125,7 @@ def read_calibration(path: str | Path) -> Calibration:
     """Read and validate a calibration file; errors name the file and field."""
     path = Path(path)
     top = Table(load_toml(path), f"{path}:")
-    camera = None
-    if top.has("camera"):
-        t = top.table("camera")
-        camera = read_camera_table(t)
-        t.done()
+    cameras = _read_cameras(top, path)
     robots: dict[int, MotorModel] = {}
     if top.has("robots"):
         rt = top.table("robots")
@@ -130,17 +145,41 @@ def read_calibration(path: str | Path) -> Calibration:
         if key_file is not None:
             key_file = str(path.parent / Path(key_file).expanduser())
     top.done()
-    return Calibration(str(path), camera, robots, **raw, key_file=key_file)
+    return Calibration(str(path), cameras, robots, **raw, key_file=key_file)
+
+
+def _read_cameras(top: Table, path: Path) -> tuple[CameraCalibration, ...]:
+    """``[camera]`` (a list of one, id 1) or ``[[cameras]]`` (each with a unique ``id``)."""
+    if top.has("camera") and top.has("cameras"):
+        raise InputError(f"{path}: camera, cameras: give one [camera] or a [[cameras]] list, not both")
+    if top.has("camera"):
+        t = top.table("camera")
+        camera = read_camera_table(t)
+        t.done()
+        return (camera,)
+    if not top.has("cameras"):
+        return ()
+    cameras = []
+    for t in top.tables("cameras"):
+        cam = replace(read_camera_table(t), id=t.int("id", low=1, high=999))
+        t.done()
+        if any(c.id == cam.id for c in cameras):
+            raise InputError(f"{t.where}.id: camera id {cam.id} is given twice (ids must be unique)")
+        cameras.append(cam)
+    return tuple(cameras)
 
 
 def read_camera_table(t: Table) -> CameraCalibration:
-    """A calibration file's ``[camera]`` (the caller calls ``t.done()``)."""
+    """A calibration file's ``[camera]`` or one of its ``[[cameras]]`` without
+    its ``id`` (the caller reads that and calls ``t.done()``)."""
     lens = size = None
     if t.has("distortion") or t.has("camera_matrix"):
         K = t.matrix("camera_matrix", (3, 3))
         size = tuple(int(v) for v in t.vector("image_size", 2, positive=True))
         lens = lens_from_values(K, t.vector("distortion"), t.str("lens_model", "standard"), size,
                                 t.where.rstrip(":"))
+    elif t.has("image_size"):             # without a lens: the frames the homography refers to
+        size = tuple(int(v) for v in t.vector("image_size", 2, positive=True))
     H = t.matrix("homography", (3, 3), None) if lens is not None else t.matrix("homography", (3, 3))
     if H is not None and (not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12):
         raise InputError(f"{t.where}.homography: singular matrix")
@@ -175,7 +214,11 @@ def write_table(path: str | Path, name: str, table: dict) -> None:
         if not isinstance(node, dict):
             raise InputError(f"{path}: {k}: is not a table, cannot write {name} into it")
     node[keys[-1]] = table
-    text = _HEADER + dumps(data)
+    _replace(path, _HEADER + dumps(data))
+
+
+def _replace(path: Path, text: str) -> None:
+    """Write `text` to `path` atomically (a temporary file renamed over it)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
@@ -188,6 +231,31 @@ def write_table(path: str | Path, name: str, table: dict) -> None:
     except OSError as exc:
         Path(tmp).unlink(missing_ok=True)
         raise InputError(f"{path}: cannot write: {exc}") from None
+
+
+def write_cameras(path: str | Path, entries: list[dict]) -> list[int]:
+    """Add or replace cameras (each entry a ``[[cameras]]`` table with its
+    ``id``) in the file at `path`, keeping the other cameras (in their order,
+    new ids after them) and every other table; a ``[camera]`` table there
+    becomes camera 1 of the list. Returns the ids of the file's cameras."""
+    path = Path(path)
+    data = load_toml(path) if path.exists() else {}
+    old = data.get("cameras", [])
+    if not isinstance(old, list) or not all(isinstance(c, dict) for c in old):
+        raise InputError(f"{path}: cameras: is not an array of tables, cannot write cameras into it")
+    cameras = [dict(c) for c in old]
+    if isinstance(data.get("camera"), dict):
+        cameras.insert(0, {"id": 1, **data["camera"]})
+    ids = [c.get("id") for c in cameras]
+    for entry in entries:
+        if entry["id"] in ids:
+            cameras[ids.index(entry["id"])] = entry
+        else:
+            cameras.append(entry)
+            ids.append(entry["id"])
+    rest = {k: v for k, v in data.items() if k not in ("camera", "cameras")}
+    _replace(path, _HEADER + dumps({"cameras": cameras, **rest}))
+    return ids
 
 
 # --- a small TOML writer -------------------------------------------------------
