@@ -31,6 +31,8 @@ one floor, a world-plane scenario (visform.apps.live_floor).
 
 from __future__ import annotations
 
+import argparse
+
 import json
 import math
 import sys
@@ -278,7 +280,7 @@ def live_command(args) -> int:
     sources = args.source if isinstance(args.source, list) else [args.source]
     if len(sources) > 1:
         return live_floor_command(args, s, sources)
-    args.source = sources[0]
+    args = argparse.Namespace(**{**vars(args), "source": sources[0]})
     ssl = args.source.startswith("ssl:")
     if ssl and s.plane != "world":
         raise InputError(f"{args.scenario}: live {args.source}: SSL-Vision packets give floor positions: "

@@ -72,7 +72,7 @@ def track_command(args: argparse.Namespace) -> int:
     sources = args.source if isinstance(args.source, list) else [args.source]
     if len(sources) > 1:
         return track_floor_command(args, sources)
-    args.source = sources[0]
+    args = argparse.Namespace(**{**vars(args), "source": sources[0]})
     form = read_formation(args.formation) if args.formation else None
     source = with_decode_threads(open_source(args.source), getattr(args, "decode_threads", None))
     rig = resolve(source=source, calibration=args.calibration, markers=args.markers,

@@ -357,12 +357,9 @@ def per_camera(args) -> tuple[list[int] | None, list]:
     one = lambda values, i: values[i] if len(values) == k else (values[0] if values else None)  # noqa: E731
     spaces = []
     for i in range(k):
-        ns = argparse.Namespace(**vars(args))
-        for name, values in lists.items():
-            setattr(ns, name, one(values, i))
-        ns.image_size = one(sizes, i)
-        ns.camera_id = None if ids is None else ids[i]
-        spaces.append(ns)
+        spaces.append(argparse.Namespace(**{**vars(args), **{name: one(values, i) for name, values in lists.items()},
+                                            "image_size": one(sizes, i),
+                                            "camera_id": None if ids is None else ids[i]}))
     return ids, spaces
 
 

@@ -71,7 +71,7 @@ class FrameSync:
         self._expected = math.nan
         self._t0 = time.monotonic()
         for c in self.cameras:
-            c.on_frame = self._arrived
+            c.notify(self._arrived)
 
     def _arrived(self) -> None:
         with self._cond:

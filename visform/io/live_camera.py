@@ -37,12 +37,9 @@ class LiveCamera:
     file in real time. Counts frames received and skipped (replaced by a newer
     one before the loop took them)."""
 
-    def __init__(self, source: Source, replay: bool = False, fps: float | None = None,
-                 on_frame: Callable[[], None] | None = None):
-        """`fps`: the frame rate the loop expects (default: the source's own);
-        `on_frame()` is called from the reader thread after each frame arrives
-        (several cameras' synchroniser waits on it)."""
-        self.on_frame = on_frame
+    def __init__(self, source: Source, replay: bool = False, fps: float | None = None):
+        """`fps`: the frame rate the loop expects (default: the source's own)."""
+        self.on_frame: Callable[[], None] | None = None
         self.source, self.name, self.size = source, source.name, source.size
         self.fps = fps or source.fps
         self.dt = 1.0 / source.fps
@@ -57,6 +54,11 @@ class LiveCamera:
         self._expected = math.nan             # when the next frame is due (monotonic s)
         self._thread = threading.Thread(target=self._read, name=f"camera {self.name}", daemon=True)
         self._thread.start()
+
+    def notify(self, on_frame: Callable[[], None]) -> None:
+        """Call `on_frame()` from the reader thread after each frame arrives
+        (several cameras' synchroniser waits on it)."""
+        self.on_frame = on_frame
 
     def _read(self) -> None:
         start = None
