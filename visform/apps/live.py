@@ -32,7 +32,6 @@ one floor, a world-plane scenario (visform.apps.live_floor).
 from __future__ import annotations
 
 import argparse
-
 import json
 import math
 import sys
