@@ -21,7 +21,7 @@ import sys
 from visform.apps.bench import THREAD_ENV
 
 # (module, attribute): the calls inside which the suite measures
-MEASURED = (("visform.apps.bench.harness", "per_call_many"), ("visform.sim.loop", "run"),
+MEASURED = (("visform.apps.bench.harness", "per_call_many"), ("visform.session.driver", "run"),
             ("visform.apps.bench.offline", "decode_seconds"), ("visform.apps.bench.offline", "visform_track_seconds"),
             ("visform.envs.bench", "_episode"))
 
