@@ -214,34 +214,6 @@ def test_local_rendering_equals_the_full_frame_pipeline(effects):
 
 
 @pytest.mark.parametrize("effects", [EffectsSpec(), EffectsSpec(noise_sigma=2.0, blur_sigma=0.6),
-                                     EffectsSpec(noise_sigma=2.0, blur_sigma=0.6, brightness_amplitude=0.2),
-                                     EffectsSpec(noise_sigma=2.0, blur_sigma=0.6, occluders=(
-                                         Occluder(t_on=0.0, t_off=9.0, start=(250.0, 200.0), size=(60.0, 40.0)),))],
-                         ids=["none", "noise-blur", "brightness", "occluder"])
-def test_robots_drawn_in_one_batch_equal_the_full_frame_pipeline(effects):
-    """Robots alone in their rectangles are drawn together in one mosaic, the
-    rest (at the frame's edge, touching another robot, under an occluder) one
-    rectangle at a time: every frame, with some of each, is the full-frame one."""
-    H = CameraSpec().homography()
-    uv = np.array([[3.0, 470.0], [150.0, 300.0], [172.0, 306.0], [250.0, 200.0], [400.0, 120.0], [500.0, 380.0],
-                   [330.0, 420.0]])
-    poses = np.column_stack([hg.unproject(H, uv), [0.5, 1.0, 1.1, 0.2, -0.7, 2.5, 3.0]])
-    colours = [COLOURS[k % 3] for k in range(len(poses))]
-    fast = _renderer(effects, colours=colours, seed=4)
-    slow = _renderer(effects, colours=colours, seed=4)
-    batched = []
-    real = fast._render_batch
-    fast._render_batch = lambda items, *a: (batched.append(len(items)), real(items, *a))
-    for k in range(4):
-        a = fast.render(poses + k * 0.002, k / 30)
-        b = slow.render_reference(poses + k * 0.002, k / 30)
-        d = np.abs(a.astype(int) - b)
-        assert d.max() <= 1 and np.count_nonzero(d) < 20     # as the local-rendering test above
-    # the edge robot, the touching pair and the occluded one are not batched; the other three are
-    assert batched == [3] * 4 if effects.occluders else batched == [4] * 4
-
-
-@pytest.mark.parametrize("effects", [EffectsSpec(), EffectsSpec(noise_sigma=2.0, blur_sigma=0.6),
                                      EffectsSpec(noise_sigma=2.0, jpeg_quality=85)],
                          ids=["none", "noise-blur", "noise-jpeg"])
 def test_frames_redrawn_in_the_renderers_own_buffers_leave_no_trace(effects):

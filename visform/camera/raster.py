@@ -27,7 +27,6 @@ Rect = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) in pixels
 SUPERSAMPLE = 2                 # per axis; a power of two (box-averaged in 2x steps)
 _SHIFT = 8                      # fractional bits of the fixed-point vertices
 _HALVINGS = SUPERSAMPLE.bit_length() - 1
-FIXED_PX = SUPERSAMPLE * (1 << _SHIFT)    # one pixel in `to_fixed`'s coordinates
 # px by which OpenCV's fills grow a shape (measured on 400 random rectangles, 10-25 x 5-12 px, at
 # any angle: area less true area over perimeter, 0.68 +/- 0.03 supersampled pixels anti-aliased,
 # 0.49 +/- 0.07 plain, alike at 2x and 4x)
@@ -145,7 +144,8 @@ def to_fixed(points: NDArray, origin: NDArray) -> NDArray[np.int32]:
     """Pixel coordinates (..., 2) to the fixed-point coordinates of supersampled
     patches whose top-left pixels are `origin` (broadcast against points; pixel
     centres at integers at both levels)."""
-    return np.rint((points - origin) * FIXED_PX + (0.5 * SUPERSAMPLE - 0.5) * (1 << _SHIFT)).astype(np.int32)
+    k = SUPERSAMPLE * (1 << _SHIFT)
+    return np.rint((points - origin) * k + (0.5 * SUPERSAMPLE - 0.5) * (1 << _SHIFT)).astype(np.int32)
 
 
 def draw_patch(polygons: list[NDArray[np.int32]], colours: list[tuple[float, ...]],
@@ -164,23 +164,8 @@ def draw_patch(polygons: list[NDArray[np.int32]], colours: list[tuple[float, ...
             cv2.fillConvexPoly(buf, poly, bgra, line, _SHIFT)
         else:
             cv2.fillPoly(buf, [poly], bgra, cv2.LINE_AA, _SHIFT)
-    return downsample(buf)
-
-
-def draw_polygons(buf: NDArray[np.uint8], points: NDArray[np.int32], parts: list[slice],
-                  colours: list[tuple[float, ...]], line_types: list[int]) -> None:
-    """Paint into the supersampled BGRA layer `buf` the convex polygons
-    `points[part]` (fixed-point in `buf`'s own coordinates) as `draw_patch` does."""
-    for part, colour, line in zip(parts, colours, line_types):
-        cv2.fillConvexPoly(buf, points[part], (*colour, 255), line, _SHIFT)
-
-
-def downsample(buf: NDArray[np.uint8], dst: NDArray[np.uint8] | None = None) -> NDArray[np.uint8]:
-    """The supersampled layer `buf` box-averaged down to pixels (into `dst`, when given)."""
-    for k in range(_HALVINGS):
-        last = k == _HALVINGS - 1
-        buf = cv2.resize(buf, (buf.shape[1] // 2, buf.shape[0] // 2), dst=dst if last else None,
-                         interpolation=cv2.INTER_AREA)
+    for _ in range(_HALVINGS):
+        buf = cv2.resize(buf, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
     return buf
 
 
@@ -188,8 +173,8 @@ def bounding_rects(points: NDArray, margin: int = 1) -> NDArray[np.int64]:
     """Integer pixel rectangles (n, 4) x0, y0, x1, y1 (exclusive) holding every
     pixel that the hull of each set of points (n, k, 2) touches, anti-aliasing
     included."""
-    axes = np.ascontiguousarray(np.moveaxis(points, -1, 1))     # (n, 2, k): numpy reduces a contiguous
-    lohi = np.concatenate([axes.min(axis=2), axes.max(axis=2)], axis=1)   # last axis ~8x faster than k
+    axes = points.transpose(0, 2, 1).copy()     # (n, 2, k): numpy reduces a contiguous last axis
+    lohi = np.concatenate([axes.min(axis=2), axes.max(axis=2)], axis=1)   # ~9x faster than the k one
     rects = np.floor(lohi + 0.5).astype(np.int64)
     rects += (-margin, -margin, margin + 1, margin + 1)
     return rects

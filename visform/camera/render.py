@@ -36,16 +36,12 @@ from visform.camera import homography as hg
 from visform.camera import lens as ln
 from visform.camera.raster import (
     AA_GROWTH,
-    FIXED_PX,
-    SUPERSAMPLE,
     Rect,
     Sprite,
     band_coverage,
     bounding_rects,
     box_coverage,
-    downsample,
     draw_patch,
-    draw_polygons,
     mark_samples,
     painted_polygons,
     to_fixed,
@@ -70,6 +66,7 @@ JPEG_BANK = 8                    # compressed noisy floors kept when JPEG and no
 NOISE_BANK = 8                   # noisy floors kept when noise is on without JPEG
 _LINES = [cv2.LINE_8, cv2.LINE_AA, cv2.LINE_AA]   # body, then the two marks
 _KEEP = (1.0 - np.arange(256, dtype=np.float32) / 255).reshape(1, 256)   # alpha -> 1 - coverage
+CULL_MIN = 8                     # robots for culling by bounding squares (fewer: all are projected)
 _SQUARE = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])   # a square's corners / half side
 _PICKS = 256                     # frames' base picks drawn at a time
 _BAR_SAMPLES = (8, 16)           # quadrature grid over each mark (along, across) for `visible`
@@ -194,7 +191,6 @@ class Renderer:
         self._out = np.empty((h, w, 3), np.uint8)      # frames under a brightness change
         self._held: dict[int, tuple[Frame, list[Rect]]] = {}     # base -> its frame, rectangles drawn
         self._picks: list[int] = []                    # the next frames' bases, last first
-        self._tile_buffers: _Tiles | None = None       # the batch's mosaic (`_render_batch`)
 
     def _paint_field(self, floor: NDArray[np.float32], effects: EffectsSpec, rng: np.random.Generator) -> None:
         """The field's lines and rails, the ball and the opponents (static, in the arena)."""
@@ -324,7 +320,7 @@ class Renderer:
         # world corners as complex numbers: centre + (local corner + inset) * exp(i phi)
         w = np.abs(poses[:, :2] @ self._Hc[2, :2] + self._Hc[2, 2])
         metres_per_px = np.sqrt(w * w * w / self._det_h)[:, None]
-        near = self._near_view(poses, metres_per_px[:, 0])
+        near = self._near_view(poses, metres_per_px[:, 0]) if n >= CULL_MIN else range(n)
         if len(near) < n:               # only robots that may reach the canvas (several cameras: a share)
             poses, metres_per_px, n = poses[near], metres_per_px[near], len(near)
         z = poses[:, :2].copy().view(np.complex128) + (self._local + metres_per_px * self._inward) \
@@ -336,10 +332,10 @@ class Renderer:
         rects = bounding_rects(uv)
         np.minimum(np.maximum(rects, 0, out=rects), self._clip, out=rects)
         polys = to_fixed(uv, rects[:, None, :2])
-        return [(i, tuple(r), p) for i, r, p, a in zip(near.tolist(), rects.tolist(), polys, ahead.tolist())
+        return [(i, tuple(r), p) for i, r, p, a in zip(near, rects.tolist(), polys, ahead.tolist())
                 if a and r[0] < r[2] and r[1] < r[3]]
 
-    def _near_view(self, poses: Poses, metres_per_px: NDArray) -> NDArray[np.intp]:
+    def _near_view(self, poses: Poses, metres_per_px: NDArray) -> list[int]:
         """Indices of the robots whose bounding square (axis-aligned, of the
         painted polygons' farthest corner, insets included) may reach the canvas:
         a homography maps the square to a convex quadrilateral holding the robot,
@@ -353,7 +349,18 @@ class Renderer:
         u, v = uv[..., 0], uv[..., 1]
         cw, ch = self._csize
         meets = (u.max(axis=1) > -2) & (u.min(axis=1) < cw + 1) & (v.max(axis=1) > -2) & (v.min(axis=1) < ch + 1)
-        return np.flatnonzero(meets | ~((P[..., 2] * self._sign) > 0).all(axis=1))
+        return np.flatnonzero(meets | ~((P[..., 2] * self._sign) > 0).all(axis=1)).tolist()
+
+    def _robot_sprites(self, poses: Poses) -> list[Sprite]:
+        sprites = []
+        front, back = self._painted
+        colours = [self._body] * 3
+        for i, r, p in self._robot_shapes(poses):
+            colours[front], colours[back] = self._colours[i]
+            patch = draw_patch([p[s] for s in self._parts], colours, (r[3] - r[1], r[2] - r[0]),
+                               line_types=_LINES)
+            sprites.append(self._sprite(r, patch))
+        return sprites
 
     def _occluder_boxes(self, t: float) -> list[tuple[float, float, float, float]]:
         """The axis-aligned occluders' boxes at time t (ideal pixels)."""
@@ -428,12 +435,10 @@ class Renderer:
         overwrites: copy it to keep it."""
         k, offset, base = self._pick()
         gain = self._gain_at(t)
-        shapes = self._robot_shapes(np.asarray(poses, float))
-        occluders = self._occluder_sprites(t)
-        drawn = [r for _, r, _ in shapes] + [s.rect for s in occluders]
+        sprites = self._robot_sprites(np.asarray(poses, float)) + self._occluder_sprites(t)
         jpeg = bool(self.effects.jpeg_quality)
         rects = []
-        for j, paste in enumerate(self._pastes(drawn)):
+        for paste in self._pastes([s.rect for s in sprites]):
             if paste[0] >= paste[2] or paste[1] >= paste[3]:    # beyond the frame (lens margin)
                 continue
             if jpeg:   # whole blocks, plus the 2-px reach of chroma upsampling
@@ -441,7 +446,7 @@ class Renderer:
                 enc = _align(_grow(paste, 2, self.size), self.size)
             else:
                 enc = paste
-            rects.append((j, paste, enc))
+            rects.append((paste, enc))
         dirty: list[Rect] | None = None
         if out is None and gain != 1.0:
             out = self._out
@@ -453,28 +458,16 @@ class Renderer:
             if k not in self._held:
                 self._held[k] = (base.copy(), [])
             out, dirty = self._held[k]
-            _restore(out, base, dirty, [paste for _, paste, _ in rects])
+            _restore(out, base, dirty, [paste for paste, _ in rects])
             dirty.clear()
-        sources = self._sources([enc for _, _, enc in rects])
+        sources = self._sources([enc for _, enc in rects])
         noise = self._noise_at(offset)
-        alone = self._alone(rects, sources, drawn, len(shapes))
-        if alone.any():     # robots whose rectangles meet nothing else: drawn and developed in one batch
-            self._render_batch([(shapes[rects[q][0]], rects[q][1], sources[q]) for q in np.flatnonzero(alone)],
-                               out, noise, gain)
-        # the rest one rectangle at a time: near the frame's edge, touching another robot or an occluder,
-        # with a lens, JPEG or a lighting gain
-        sprites = [self._robot_sprite(*shapes[j]) if j < len(shapes) else occluders[j - len(shapes)]
-                   for j in range(len(drawn)) if not (j < len(alone) and alone[j])]
-        sprite_rects = [s.rect for s in sprites]
+        drawn = [s.rect for s in sprites]
         direct = self.lens is None and not jpeg      # rounded straight into the frame
-        for q, ((_, paste, enc), rs) in enumerate(zip(rects, sources)):
-            if dirty is not None:
-                dirty.append(paste)
-            if alone[q]:
-                continue
+        for (paste, enc), rs in zip(rects, sources):
             # only the sprites that reach this rectangle (a plain test: n x n of them)
             x0, y0, x1, y1 = rs
-            here = [s for s, (a, b, c, d) in zip(sprites, sprite_rects) if a < x1 and x0 < c and b < y1 and y0 < d]
+            here = [s for s, (a, b, c, d) in zip(sprites, drawn) if a < x1 and x0 < c and b < y1 and y0 < d]
             area = slice(paste[1], paste[3]), slice(paste[0], paste[2])
             # direct: straight into the frame (paste == enc, the developed rectangle)
             patch = self._finish(here, rs, enc, noise, out[area] if direct else None)
@@ -482,91 +475,15 @@ class Renderer:
                 cv2.convertScaleAbs(_view(patch, paste, enc[:2]), dst=out[area], alpha=gain)
             elif not direct:
                 out[area] = _view(patch, paste, enc[:2])
+            if dirty is not None:
+                dirty.append(paste)
         return out
-
-    def _alone(self, rects: list[tuple[int, Rect, Rect]], sources: list[Rect], drawn: list[Rect],
-               robots: int) -> NDArray[np.bool_]:
-        """(len(rects),) which rectangles may be drawn in the batch: a robot's,
-        whose scene rectangle holds the whole blur margin and does not reach the
-        frame's edge (nor is the robot cut by it), and meets no other sprite (then no other rectangle's scene
-        meets this robot either), without a lens, JPEG or lighting gain."""
-        m = len(rects)
-        if not m or self.lens is not None or self.effects.jpeg_quality or self._gain is not None \
-                or self._veil is not None:
-            return np.zeros(m, bool)
-        D = np.array(drawn)                                   # (s, 4) every sprite's rectangle
-        S = np.array(sources)                                 # (m, 4) each rectangle's scene
-        meets = ((D[None, :, 0] < S[:, None, 2]) & (S[:, None, 0] < D[None, :, 2])
-                 & (D[None, :, 1] < S[:, None, 3]) & (S[:, None, 1] < D[None, :, 3]))
-        own = np.array([j for j, _, _ in rects])
-        whole = (S == D[own] + 2 * self._radius * np.array([-1, -1, 1, 1])).all(axis=1) \
-            & (S[:, :2] > 0).all(axis=1) & (S[:, 2] < self.size[0]) & (S[:, 3] < self.size[1])   # nor the robot
-        return (own < robots) & whole & (np.count_nonzero(meets, axis=1) == 1)
-
-    def _robot_sprite(self, i: int, r: Rect, p: NDArray[np.int32]) -> Sprite:
-        front, back = self._painted
-        colours = [self._body] * 3
-        colours[front], colours[back] = self._colours[i]
-        return self._sprite(r, draw_patch([p[s] for s in self._parts], colours, (r[3] - r[1], r[2] - r[0]),
-                                          line_types=_LINES))
-
-    def _render_batch(self, items: list[tuple[tuple[int, Rect, NDArray[np.int32]], Rect, Rect]],
-                      out: Frame, noise: NDArray | None, gain: float) -> None:
-        """Robots alone in their rectangles, drawn into `out` as `_finish` would
-        draw each, with the per-pixel work done once over a mosaic of tiles (one a
-        robot, its scene rectangle at the tile's corner): the polygons painted
-        into one supersampled layer, averaged down, composited over the floor,
-        blurred, rounded; then each tile's paste rectangle, with its noise, into
-        the frame. Tiles meet only in blur margins, which are not pasted."""
-        spans = np.array([rs for _, _, rs in items])
-        th, tw = (spans[:, 3] - spans[:, 1]).max(), (spans[:, 2] - spans[:, 0]).max()
-        tiles = self._tiles(len(items), int(th), int(tw))
-        scene, layer, small = tiles.scene, tiles.layer, tiles.small
-        layer.fill(0)
-        front, back = self._painted
-        colours = [self._body] * 3
-        for q, ((i, r, p), _, rs) in enumerate(items):
-            y = q * tiles.th
-            np.copyto(scene[y:y + rs[3] - rs[1], :rs[2] - rs[0]], _view(self._floor, rs))
-            colours[front], colours[back] = self._colours[i]
-            draw_polygons(layer, p + FIXED_PX * np.array([r[0] - rs[0], y + r[1] - rs[1]], np.int32),
-                          self._parts, colours, _LINES)
-        downsample(layer, dst=small)
-        cv2.LUT(cv2.extractChannel(small, 3, dst=tiles.alpha), _KEEP, dst=tiles.keep1)
-        cv2.cvtColor(tiles.keep1, cv2.COLOR_GRAY2BGR, dst=tiles.keep)
-        cv2.cvtColor(small, cv2.COLOR_BGRA2BGR, dst=tiles.colour)
-        cv2.multiply(scene, tiles.keep, dst=scene)
-        cv2.add(scene, tiles.colour, dst=scene, dtype=cv2.CV_32F)
-        self._blur(scene)
-        developed = cv2.convertScaleAbs(scene, dst=tiles.developed)
-        in_range = 1 <= self._room
-        for q, (_, paste, rs) in enumerate(items):
-            y = q * tiles.th + paste[1] - rs[1]
-            src = developed[y:y + paste[3] - paste[1], paste[0] - rs[0]:paste[2] - rs[0]]
-            area = out[paste[1]:paste[3], paste[0]:paste[2]]
-            if noise is None:
-                np.copyto(area, src)
-            else:
-                fx.add_noise(src, _view(noise, paste), dst=area, in_range=in_range)
-            if gain != 1.0:
-                cv2.convertScaleAbs(area, dst=area, alpha=gain)
-
-    def _tiles(self, m: int, th: int, tw: int) -> "_Tiles":
-        """The batch's buffers for m tiles of th x tw px (at least), kept and
-        grown by whole 16 px so that a usual frame allocates nothing."""
-        t = self._tile_buffers
-        if t is None or m > t.count or th > t.th or tw > t.tw:
-            old = (0, 0, 0) if t is None else (t.count, t.th, t.tw)
-            t = self._tile_buffers = _Tiles(max(m, old[0]), max(-(-th // 16) * 16, old[1]),
-                                            max(-(-tw // 16) * 16, old[2]))
-        return t.first(m)
 
     def render_reference(self, poses: Poses, t: float) -> Frame:
         """The same frame through the plain full-frame pipeline (slow; for
         checking `render`).  Draws the same random numbers as `render`."""
         _, offset, _ = self._pick()
-        sprites = [self._robot_sprite(*shape) for shape in self._robot_shapes(np.asarray(poses, float))] \
-            + self._occluder_sprites(t)
+        sprites = self._robot_sprites(np.asarray(poses, float)) + self._occluder_sprites(t)
         whole = (0, 0, *self.size)
         return cv2.convertScaleAbs(self._finish(sprites, (0, 0, *self._csize), whole, self._noise_at(offset)),
                                    alpha=self._gain_at(t))
@@ -619,31 +536,6 @@ class Renderer:
             return np.ones(len(ideal), bool)
         c = ideal - np.array(self._origin, float)
         return (c[:, 0] >= 0) & (c[:, 0] <= self._csize[0] - 1) & (c[:, 1] >= 0) & (c[:, 1] <= self._csize[1] - 1)
-
-
-class _Tiles:
-    """The buffers of `Renderer._render_batch` for `count` tiles of th x tw px:
-    the scene (float32 BGR), the supersampled BGRA layer and its average, its
-    alpha, 1 - coverage (one channel and three), its colour, the developed
-    8-bit tiles. `first(m)` gives the same for the first m tiles (views)."""
-
-    def __init__(self, count: int, th: int, tw: int, arrays: dict | None = None):
-        self.count, self.th, self.tw = count, th, tw
-        h, s = count * th, SUPERSAMPLE
-        self._arrays = arrays or {
-            "scene": np.zeros((h, tw, 3), np.float32), "layer": np.zeros((h * s, tw * s, 4), np.uint8),
-            "small": np.zeros((h, tw, 4), np.uint8), "alpha": np.zeros((h, tw), np.uint8),
-            "keep1": np.zeros((h, tw), np.float32), "keep": np.zeros((h, tw, 3), np.float32),
-            "colour": np.zeros((h, tw, 3), np.uint8), "developed": np.zeros((h, tw, 3), np.uint8)}
-        for name, a in self._arrays.items():
-            setattr(self, name, a)
-
-    def first(self, m: int) -> "_Tiles":
-        if m == self.count:
-            return self
-        rows = m * self.th
-        return _Tiles(m, self.th, self.tw, {k: a[:rows * SUPERSAMPLE] if k == "layer" else a[:rows]
-                                            for k, a in self._arrays.items()})
 
 
 _SPLIT_AREA = 2048      # px: a smaller rectangle is restored whole (one copy, its pixels likely cached)
