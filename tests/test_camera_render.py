@@ -443,3 +443,25 @@ def test_texture_floor_is_textured_and_seeded():
     # the arena edge: beyond the walls the floor is darker
     wide = _renderer(EffectsSpec(), camera=replace(CameraSpec(), height=3.0)).render(np.zeros((0, 3)), 0.0)
     assert wide[240, 320].mean() > 1.8 * wide[5, 5].mean()
+
+
+def test_culled_robots_are_those_that_draw_nothing(monkeypatch):
+    """From CULL_MIN robots the renderer projects only those whose bounding
+    square may reach the canvas: the shapes it keeps are exactly those of
+    projecting every robot (robots inside, across every edge, just outside
+    and far off; a camera tilted 30 deg)."""
+    import visform.camera.render as render
+
+    cam = CameraSpec(tilt_deg=30.0)
+    H = cam.homography()
+    rng = np.random.default_rng(3)
+    uv = np.concatenate([rng.uniform([-60, -60], [700, 540], (60, 2)),
+                         [[-20.0, 240.0], [660.0, 240.0], [320.0, -20.0], [320.0, 500.0], [5000.0, 300.0]]])
+    poses = np.column_stack([hg.unproject(H, uv), rng.uniform(-3, 3, len(uv))])
+    colours = [COLOURS[k % 3] for k in range(len(poses))]
+    culled = _renderer(camera=cam, colours=colours)._robot_shapes(poses)
+    monkeypatch.setattr(render, "CULL_MIN", 10**9)
+    every = _renderer(camera=cam, colours=colours)._robot_shapes(poses)
+    assert 0 < len(culled) < len(poses)
+    assert [(i, r) for i, r, _ in culled] == [(i, r) for i, r, _ in every]
+    assert all(np.array_equal(a[2], b[2]) for a, b in zip(culled, every))
