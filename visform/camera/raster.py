@@ -173,7 +173,8 @@ def bounding_rects(points: NDArray, margin: int = 1) -> NDArray[np.int64]:
     """Integer pixel rectangles (n, 4) x0, y0, x1, y1 (exclusive) holding every
     pixel that the hull of each set of points (n, k, 2) touches, anti-aliasing
     included."""
-    lohi = np.concatenate([np.minimum.reduce(points, axis=1), np.maximum.reduce(points, axis=1)], axis=1)
+    axes = points.transpose(0, 2, 1).copy()     # (n, 2, k): numpy reduces a contiguous last axis
+    lohi = np.concatenate([axes.min(axis=2), axes.max(axis=2)], axis=1)   # ~9x faster than the k one
     rects = np.floor(lohi + 0.5).astype(np.int64)
     rects += (-margin, -margin, margin + 1, margin + 1)
     return rects

@@ -66,6 +66,8 @@ JPEG_BANK = 8                    # compressed noisy floors kept when JPEG and no
 NOISE_BANK = 8                   # noisy floors kept when noise is on without JPEG
 _LINES = [cv2.LINE_8, cv2.LINE_AA, cv2.LINE_AA]   # body, then the two marks
 _KEEP = (1.0 - np.arange(256, dtype=np.float32) / 255).reshape(1, 256)   # alpha -> 1 - coverage
+CULL_MIN = 8                     # robots for culling by bounding squares (fewer: all are projected)
+_SQUARE = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])   # a square's corners / half side
 _PICKS = 256                     # frames' base picks drawn at a time
 _BAR_SAMPLES = (8, 16)           # quadrature grid over each mark (along, across) for `visible`
 
@@ -140,6 +142,7 @@ class Renderer:
         self._local = local[:, 0] + 1j * local[:, 1]                     # (k,) complex
         self._inward = inward[:, 0] + 1j * inward[:, 1]
         self._det_h = abs(float(np.linalg.det(self._Hc)))
+        self._reach, self._inward_reach = float(np.abs(self._local).max()), float(np.abs(self._inward).max())
         ends = np.cumsum([len(p) for p in polys]).tolist()
         self._parts = [slice(a, b) for a, b in zip([0] + ends[:-1], ends)]    # in painting order, body first
         self._body = bgr(markers.body_colour)
@@ -317,6 +320,9 @@ class Renderer:
         # world corners as complex numbers: centre + (local corner + inset) * exp(i phi)
         w = np.abs(poses[:, :2] @ self._Hc[2, :2] + self._Hc[2, 2])
         metres_per_px = np.sqrt(w * w * w / self._det_h)[:, None]
+        near = self._near_view(poses, metres_per_px[:, 0]) if n >= CULL_MIN else range(n)
+        if len(near) < n:               # only robots that may reach the canvas (several cameras: a share)
+            poses, metres_per_px, n = poses[near], metres_per_px[near], len(near)
         z = poses[:, :2].copy().view(np.complex128) + (self._local + metres_per_px * self._inward) \
             * np.exp(1j * poses[:, 2])[:, None]
         P = z.view(np.float64).reshape(n, len(self._local), 2) @ self._Hxy + self._Hw     # (n, k, 3)
@@ -326,8 +332,24 @@ class Renderer:
         rects = bounding_rects(uv)
         np.minimum(np.maximum(rects, 0, out=rects), self._clip, out=rects)
         polys = to_fixed(uv, rects[:, None, :2])
-        return [(i, tuple(r), p) for i, (r, p, a) in enumerate(zip(rects.tolist(), polys, ahead.tolist()))
+        return [(i, tuple(r), p) for i, r, p, a in zip(near, rects.tolist(), polys, ahead.tolist())
                 if a and r[0] < r[2] and r[1] < r[3]]
+
+    def _near_view(self, poses: Poses, metres_per_px: NDArray) -> list[int]:
+        """Indices of the robots whose bounding square (axis-aligned, of the
+        painted polygons' farthest corner, insets included) may reach the canvas:
+        a homography maps the square to a convex quadrilateral holding the robot,
+        so a robot whose square's corners (all in front of the camera) bound a
+        box off the canvas draws nothing. Four points a robot, not every corner."""
+        reach = self._reach + self._inward_reach * metres_per_px
+        corners = poses[:, None, :2] + reach[:, None, None] * _SQUARE         # (n, 4, 2)
+        P = corners @ self._Hxy + self._Hw
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = P[..., :2] / P[..., 2:]
+        u, v = uv[..., 0], uv[..., 1]
+        cw, ch = self._csize
+        meets = (u.max(axis=1) > -2) & (u.min(axis=1) < cw + 1) & (v.max(axis=1) > -2) & (v.min(axis=1) < ch + 1)
+        return np.flatnonzero(meets | ~((P[..., 2] * self._sign) > 0).all(axis=1)).tolist()
 
     def _robot_sprites(self, poses: Poses) -> list[Sprite]:
         sprites = []
