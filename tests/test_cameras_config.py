@@ -93,3 +93,32 @@ def test_bad_calibration_camera_lists(tmp_path, text, message):
     path.write_text(text.format(H=_H(0)))
     with pytest.raises(InputError, match=message):
         read_calibration(path)
+
+
+def test_a_camera_sets_its_own_effects_over_the_scenarios():
+    """A [[cameras]] entry's ``effects`` sub-table sets keys over the shared
+    [effects] for that camera alone; the frames show it (sensor noise of
+    sigma 8 grey levels against none, on a plain floor corner without robots)."""
+    from types import SimpleNamespace
+
+    from visform.sim.camera_sensing import simulated_camera
+
+    cams = [dict(TWO[0], effects={"noise_sigma": 0.0}), dict(TWO[1])]
+    s = scenario.parse(_world_scenario(cams, sensing="cameras", effects={"noise_sigma": 8.0, "blur_sigma": 0.5}),
+                       "fx.toml")
+    assert s.effects_of(0).noise_sigma == 0.0 and s.effects_of(0).blur_sigma == 0.5     # the rest kept
+    assert s.effects_of(1) is s.effects and s.effects.noise_sigma == 8.0
+    world = SimpleNamespace(poses=np.array([r.pose for r in s.robots]))
+    spread = []
+    for k in range(2):
+        source, _ = simulated_camera(s, world, camera=k)
+        frame = source.capture(0.0)
+        source.close()
+        spread.append(float(frame[:24, :24].astype(float).std(axis=(0, 1)).max()))   # per channel
+    assert spread[0] < 1.0 and 5.0 < spread[1] < 11.0, spread     # sigma 8 after rounding and clipping
+
+
+def test_a_cameras_effects_must_be_a_table():
+    cams = [dict(TWO[0], effects=3.0), dict(TWO[1])]
+    with pytest.raises(InputError, match=r"cameras\[0\]\.effects: expected a table"):
+        scenario.parse(_world_scenario(cams, sensing="cameras"), "bad.toml")

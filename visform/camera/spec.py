@@ -44,6 +44,7 @@ class CameraSpec:
     distortion: tuple[float, ...] = ()               # empty: no lens distortion
     lens_model: str = "standard"                     # or "fisheye"
     id: int = 1
+    effects: "EffectsSpec | None" = None             # its own effects (None: the scenario's [effects])
 
     @classmethod
     def from_table(cls, t: Table) -> "CameraSpec":

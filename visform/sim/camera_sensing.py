@@ -164,14 +164,14 @@ def simulated_camera(s: Scenario, world, record: str | None = None,
     Each camera draws its own sensor noise and faults (the first camera's are
     those of a one-camera run); `record` is the first camera's recording, the
     others' beside it (``NAME.cam<id>.mkv``)."""
-    cam = s.cameras[camera]
-    if s.effects.codec != "none":
-        raise InputError(f"{s.name}: effects.codec {s.effects.codec!r}: a codec round trip is made by "
+    cam, effects = s.cameras[camera], s.effects_of(camera)
+    if effects.codec != "none":
+        raise InputError(f"{s.name}: effects.codec {effects.codec!r}: a codec round trip is made by "
                          "`visform dataset make` only (the closed loop's camera renders frames without it)")
     colours = [(r.front, r.back) for r in s.robots]
     streams = [s.seed, _STREAMS] + ([cam.id] if camera else [])
     seed = s.seed if not camera else int(np.random.SeedSequence(streams).generate_state(1)[0])
-    renderer = Renderer(cam, s.markers, colours, s.effects, seed, arena=s.arena, board=s.board)
+    renderer = Renderer(cam, s.markers, colours, effects, seed, arena=s.arena, board=s.board)
     drop_ss, noise_ss = np.random.SeedSequence(streams).spawn(2)
     source: FrameSource = RenderedCamera(renderer, world, clock)
     if s.faults.of("occlusion", "lighting", "noise"):

@@ -87,7 +87,7 @@ def floor_points(s: Scenario, click_px: float = CLICK_PX, seed: int = 0,
     for c, cam in enumerate(s.cameras):
         world, image, seen = [], [], 0
         for k, board in enumerate(boards):
-            frame = Renderer(cam, s.markers, [], s.effects, s.seed + 7919 * c + k, arena=s.arena,
+            frame = Renderer(cam, s.markers, [], s.effects_of(c), s.seed + 7919 * c + k, arena=s.arena,
                              board=board).render(np.zeros((0, 3)), 0.0)
             corners = board_corners(frame, board)
             if corners is None:         # not wholly in this view

@@ -139,6 +139,10 @@ class Scenario:
         """The first camera (the only one of an image-plane run)."""
         return self.cameras[0]
 
+    def effects_of(self, camera: int) -> EffectsSpec:
+        """The effects camera number `camera` renders with: its own, else the scenario's."""
+        return self.cameras[camera].effects or self.effects
+
     @property
     def n(self) -> int:
         return len(self.robots)
@@ -268,12 +272,25 @@ def _cameras(top: Table, filename: str) -> tuple[CameraSpec, ...]:
         raise InputError(f"{filename}: camera, cameras: give one [camera] or a [[cameras]] list, not both")
     if not top.has("cameras"):
         return (CameraSpec.from_table(top.table("camera")),)
-    cameras = tuple(CameraSpec.from_table(t) for t in top.tables("cameras"))
+    shared = top.data.get("effects", {})
+    cameras = tuple(_camera(t, shared) for t in top.tables("cameras"))
     ids = [c.id for c in cameras]
     dup = sorted({i for i in ids if ids.count(i) > 1})
     if dup:
         raise InputError(f"{filename}: cameras: camera id {dup[0]} is given twice (ids must be unique)")
     return cameras
+
+
+def _camera(t: Table, shared: dict) -> CameraSpec:
+    """One of ``[[cameras]]``; its ``effects`` sub-table, if any, sets keys
+    over the scenario's ``[effects]`` for that camera alone."""
+    own = t.data.get("effects")
+    if own is None:
+        return CameraSpec.from_table(t)
+    if not isinstance(own, dict):
+        raise InputError(f"{t.where}.effects: expected a table, got {type(own).__name__}")
+    spec = CameraSpec.from_table(Table({k: v for k, v in t.data.items() if k != "effects"}, t.where))
+    return replace(spec, effects=EffectsSpec.from_table(Table({**shared, **own}, f"{t.where}.effects")))
 
 
 def _robot(t: Table) -> RobotSpec:
