@@ -44,6 +44,7 @@ from visform.common.types import Matrix3, Points
 GEOMETRY_EVERY_S = 1.0    # a geometry packet this often, as SSL-Vision sends its own
 MAX_ROBOTS = 64           # robots of one team in one packet: beyond, the packet is dropped
 MAX_DATAGRAM = 65536
+RECEIVE_BUFFER = 1 << 22   # bytes asked of the kernel for the receiver (it grants up to net.core.rmem_max)
 PIP = "pip install 'visform[ssl]'"
 
 
@@ -236,6 +237,8 @@ class SslReceiver:
         a = self.address
         try:
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)   # more listeners, as SSL's tools
+            # datagrams that come while the loop holds the interpreter wait in the kernel (capped at rmem_max)
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
             if a.multicast:
                 self._sock.bind((a.host, a.port))     # the group's address: its datagrams only, no unicast listener
                 member = socket.inet_aton(a.iface) if a.iface else struct.pack("=I", socket.INADDR_ANY)
