@@ -102,6 +102,10 @@ HEAVY = ("scipy", "matplotlib", "osqp", "dask", "distributed", "cv2", "gymnasium
     "import visform.apps.cli as c; c.build_parser()",             # visform --help
     "import visform.apps.cli as c, io, contextlib\n"              # visform scenarios
     "with contextlib.redirect_stdout(io.StringIO()): c.main(['scenarios'])",
+    "import visform.apps.cli as c, io, contextlib, os, tempfile\n"  # a smoke run without its figures
+    "with tempfile.TemporaryDirectory() as d, contextlib.redirect_stdout(io.StringIO()):\n"
+    "    assert c.main(['run', 'paper-sim1', '--duration', '0.1', '--no-figures', '--out', d]) == 0\n"
+    "    assert sorted(os.listdir(d)) == ['log.csv', 'summary.json'], os.listdir(d)",
 ])
 def test_start_up_loads_no_heavy_library(code):
     """Start-up stays short: the libraries that take longer to load than numpy

@@ -93,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="built-in name or TOML path (default: paper-experiment)")
     run.add_argument("--out", help="output directory (default runs/<scenario>-<timestamp>)")
     run.add_argument("--no-video", action="store_true", help="do not write video.mp4")
+    run.add_argument("--no-figures", action="store_true",
+                     help="do not draw trajectories.png and errors.png (no matplotlib: a quick smoke run)")
     run.add_argument("--no-safety", action="store_true", help="turn the scenario's [safety] filter off")
     run.add_argument("--assignment", choices=("fixed", "optimal"),
                      help="robot-to-slot assignment instead of the scenario's")

@@ -37,7 +37,8 @@ def run_command(args) -> int:
     # SIGTERM before the loop starts is Ctrl-C (cli.main); inside it, the driver ends the step first.
     try:
         result = run(s, out, video=not args.no_video, record=args.record, calibration=args.calibration, probes=probes,
-                     hooks=hooks, log_format=args.log_format, log_every=args.log_every)
+                     hooks=hooks, figures=not args.no_figures, log_format=args.log_format,
+                     log_every=args.log_every)
     finally:
         if view is not None:
             view.close()

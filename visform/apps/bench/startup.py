@@ -3,7 +3,8 @@ little, against ``python -c "import numpy"`` (the floor every visform command
 stands on) in the same run.
 
 Each command runs in a fresh interpreter, the commands taking turns (numpy,
---help, scenarios, the loop's import, a short run; again), so a change of load
+--help, scenarios, the loop's import, a short run with and without its
+figures, matplotlib's import; again), so a change of load
 on a shared machine hits them alike. The figure is the child's CPU time (user +
 system: on a quiet machine the wall time, which is kept beside it); the
 baseline is the numpy import, so *vs baseline* says how many numpy imports a
@@ -36,6 +37,11 @@ def commands(out: str) -> dict[str, tuple[list[str], Target | None, str]]:
         "startup.run_paper_sim1_0.1s": ([py, "-m", "visform", "run", "paper-sim1", "--duration", "0.1",
                                          "--out", out], Target("<=", 1.0),
                                         "visform run paper-sim1 --duration 0.1 (log, summary, figures)"),
+        "startup.run_paper_sim1_0.1s_no_figures": ([py, "-m", "visform", "run", "paper-sim1", "--duration", "0.1",
+                                                    "--no-figures", "--out", out], Target("<=", 1.0),
+                                                   "the same run with --no-figures (log, summary)"),
+        "startup.import_matplotlib": ([py, "-c", "import matplotlib.figure, matplotlib.backends.backend_agg"], None,
+                                      "what the figures' library costs to import, before drawing"),
     }
 
 
