@@ -4,13 +4,14 @@ before it; a consumer that stops early stops the reader and releases the source.
 
 from __future__ import annotations
 
+import sys
 import threading
 
 import cv2
 import numpy as np
 import pytest
 
-from visform.io.read_ahead import read_ahead
+from visform.io.read_ahead import READER_NICE, read_ahead
 from visform.io.sources import VideoFile
 from visform.vision import synthetic as sy
 
@@ -98,6 +99,37 @@ def test_reused_frame_stays_valid_until_the_next_is_taken(video):
         assert (k, t) == (k0, t0) and np.array_equal(frame, frame0), f"frame {k} overwritten"
         n += 1
     assert n == len(seq)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+def test_low_priority_lowers_the_reader_and_its_threads_not_the_consumer(video):
+    """With low_priority the source runs READER_NICE steps of niceness above
+    the consumer (capped at 19), and so does a thread it starts (as FFmpeg's
+    decoding threads are started by the capture the reader opens); the
+    consumer's own niceness stays; the frames are the ones of the plain path."""
+    import os
+
+    def nice() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    mine = nice()
+    seen = {}
+
+    def source():
+        seen["reader"] = nice()
+        child = threading.Thread(target=lambda: seen.__setitem__("child", nice()))
+        child.start()
+        child.join()
+        yield from range(3)
+
+    assert list(read_ahead(source(), depth=2, low_priority=True)) == [0, 1, 2]
+    assert seen == {"reader": min(19, mine + READER_NICE), "child": min(19, mine + READER_NICE)}
+    assert nice() == mine
+    plain = list(read_ahead(source(), depth=2))
+    assert plain == [0, 1, 2] and seen["reader"] == mine
+    low = list(read_ahead(video, depth=2, low_priority=True))
+    assert [(k, t) for k, t, _ in low] == [(k, t) for k, t, _ in video]
+    assert all(np.array_equal(a[2], b[2]) for a, b in zip(low, video))
 
 
 def test_reuse_leaves_other_sources_as_they_are():

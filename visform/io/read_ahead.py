@@ -15,6 +15,17 @@ then stays valid until the consumer takes the next one, no later. This saves
 the reader an allocation per frame, and with it a wait for the GIL (the
 array is allocated under it, in the middle of the decoding call).
 
+With ``low_priority=True`` the reader thread runs READER_NICE steps of
+niceness below the consumer's, and so do the decoding threads it starts
+(FFmpeg's, created when the capture opens in the reader; Linux threads inherit
+their creator's niceness). The consumer, the stage that must never wait for a
+core, then runs whenever it can, and the decoder takes the rest of both cores.
+At equal priority the decoder's threads (the reader and FFmpeg's three) took
+part of the tracker's core, filled the queue, and then stopped while the
+tracker ran alone on one core: a quarter of the run on a 2-core machine. Where
+threads have no niceness of their own (not Linux) or it is refused, nothing
+changes.
+
 The two threads meet only in C: the items go through a ``queue.SimpleQueue``
 and the free places ahead are tokens in another, so a KeyboardInterrupt
 landing in the consumer at any moment cannot leave a Python-level lock held
@@ -25,7 +36,9 @@ would then wait on it for ever).
 
 from __future__ import annotations
 
+import os
 import queue
+import sys
 import threading
 from typing import Iterable, Iterator, TypeVar
 
@@ -34,6 +47,7 @@ T = TypeVar("T")
 DEPTH = 8       # items decoded ahead at most (8 frames of 1920x1080 BGR: 50 MB)
 _POLL_S = 0.05  # how often a reader blocked on a full queue looks whether to stop
 RING_SPARE = 2  # reused arrays beyond `depth`: the consumer's and the reader's
+READER_NICE = 5  # niceness the reader adds to its own with low_priority (weight 1024 -> 335 against the consumer)
 
 
 class _End:
@@ -43,10 +57,24 @@ class _End:
         self.error = error
 
 
-def read_ahead(source: Iterable[T], depth: int = DEPTH, reuse: bool = False) -> Iterator[T]:
+def lower_own_priority(step: int) -> None:
+    """Raise the calling thread's niceness by `step` (at most 19), where a
+    thread has a niceness of its own (Linux); elsewhere, or if refused, nothing."""
+    if not sys.platform.startswith("linux"):
+        return
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + step))
+    except OSError:
+        pass
+
+
+def read_ahead(source: Iterable[T], depth: int = DEPTH, reuse: bool = False,
+               low_priority: bool = False) -> Iterator[T]:
     """Iterate `source` in a reader thread at most `depth` items ahead of the
     caller; `reuse`: frames decoded into reused arrays where the source can
-    (each valid until the next is taken)."""
+    (each valid until the next is taken); `low_priority`: the reader, and the
+    threads it starts, below the caller's priority (Linux)."""
     if depth < 1:
         raise ValueError(f"read_ahead: depth must be >= 1, got {depth!r}")
     decoded = getattr(source, "decoded", None)
@@ -69,6 +97,8 @@ def read_ahead(source: Iterable[T], depth: int = DEPTH, reuse: bool = False) -> 
         return False
 
     def reader() -> None:
+        if low_priority:
+            lower_own_priority(READER_NICE)
         it = iter(source)
         try:
             for item in it:

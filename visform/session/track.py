@@ -8,8 +8,10 @@ fault or an interrupt keeps every frame tracked before it.
 
 Frames are decoded in a reader thread running ahead of the tracker
 (visform.io.read_ahead), in order; a video file's frames are decoded into
-reused arrays. The filter steps at the nominal frame period; when a frame's
-time says frames were dropped, it coasts over the missing periods first.
+reused arrays, by threads running below the tracker's priority (the tracker
+is the stage that must not wait for a core). The filter steps at the nominal
+frame period; when a frame's time says frames were dropped, it coasts over
+the missing periods first.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from visform.common.rig import Rig
 from visform.common.types import Frame
 from visform.estimation.spec import EstimationSpec
 from visform.io.read_ahead import read_ahead
+from visform.io.sources import VideoFile
 from visform.sim.perception import Perception, world_poses
 from visform.vision import chroma
 from visform.vision.explain import explain
@@ -262,7 +265,8 @@ def track(source: "Source", rig: Rig, out: str | Path | None = None, *, formatio
     frames = seen = 0
     fault: InputError | None = None
     interrupted = False
-    decoded = read_ahead(source, reuse=True)    # the next frames decode while this one is tracked
+    # the next frames decode while this one is tracked; a file's decoder below the tracker's priority
+    decoded = read_ahead(source, reuse=True, low_priority=isinstance(source, VideoFile))
     show = sys.stderr.isatty() if progress is None else progress
     bar = None
     if show:

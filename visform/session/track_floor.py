@@ -175,7 +175,7 @@ def track_floor(sources: Sequence, rig: Rig, out: str | Path, *, formation=None,
               if video else [])
     lenses = [c.lens for c in rig.cameras]
     counts: list[dict] = [{} for _ in sources]
-    decoded = [read_ahead(src, reuse=True) for src in sources]     # each file decodes in its own thread
+    decoded = [read_ahead(src, reuse=True, low_priority=True) for src in sources]   # each file in its own thread
     steps = seen = 0
     times, plane, errs = [], [], []
     fault: InputError | None = None
