@@ -78,7 +78,7 @@ def _offline_case(label: str, suffix: str, fourcc: str):
         scene = f"{len(frames) * OFFLINE_PERIODS} frames, {w}x{h}, {n} robots, {fourcc} {suffix}"
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
         wall_ratio = tuple(a / b for a, b in zip(trk_t.wall, dec_t.wall))
-        floor = tuple(a / cores / b for a, b in zip(trk_t.cpu, dec_t.wall))
+        floor = tuple(max(1.0, a / cores / b) for a, b in zip(trk_t.cpu, dec_t.wall))   # nor below decoding's wall
         figures = [times_ms(name, trk_t, baseline=base,
                             note="`visform track FILE --markers M`: read-ahead decoding, tracker, filter, poses.csv"),
                    times_ms(base, dec_t, note=f"{scene}, decoding alone (FFmpeg's threads: OpenCV's default)"),
@@ -86,8 +86,8 @@ def _offline_case(label: str, suffix: str, fourcc: str):
                           target=None if label in OFFLINE_FLOOR_TARGET else Target("<=", 1.15),
                           note="wall time of visform track / wall time of decoding alone (2 threads overlap)"),
                    Figure(f"{name}.wall_ratio_floor", "x", floor,
-                          note=f"CPU time of visform track spread over {cores} cores / wall time of decoding alone: "
-                               "no overlap does better at today's costs"),
+                          note=f"CPU time of visform track spread over {cores} cores / wall time of decoding alone, "
+                               "or 1 if less (it decodes too): no overlap does better at today's costs"),
                    Figure(f"{name}.wall_ratio_vs_floor", "x", tuple(a / f for a, f in zip(wall_ratio, floor)),
                           target=Target("<=", 1.05) if label in OFFLINE_FLOOR_TARGET else None,
                           note="the wall ratio over its CPU floor, repeat by repeat: how much of the overlap "
