@@ -15,16 +15,16 @@ then stays valid until the consumer takes the next one, no later. This saves
 the reader an allocation per frame, and with it a wait for the GIL (the
 array is allocated under it, in the middle of the decoding call).
 
-With ``low_priority=True`` the reader thread runs READER_NICE steps of
-niceness below the consumer's, and so do the decoding threads it starts
-(FFmpeg's, created when the capture opens in the reader; Linux threads inherit
-their creator's niceness). The consumer, the stage that must never wait for a
+With ``low_priority=True`` the reader thread runs at a lower priority, its
+niceness READER_NICE above the consumer's, and so do the decoding threads it
+starts (FFmpeg's, created when the capture opens in the reader; Linux threads
+inherit their creator's niceness). The consumer, the stage that must never wait for a
 core, then runs whenever it can, and the decoder takes the rest of both cores.
 At equal priority the decoder's threads (the reader and FFmpeg's three) took
 part of the tracker's core, filled the queue, and then stopped while the
-tracker ran alone on one core: a quarter of the run on a 2-core machine. Where
-threads have no niceness of their own (not Linux) or it is refused, nothing
-changes.
+tracker ran alone on one core (a 2-core VM: 9-26 % of the run wanted one core,
+6-15 % with the lower priority). Where threads have no niceness of their own
+(not Linux) or it is refused, nothing changes.
 
 The two threads meet only in C: the items go through a ``queue.SimpleQueue``
 and the free places ahead are tokens in another, so a KeyboardInterrupt
