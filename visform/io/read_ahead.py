@@ -22,7 +22,7 @@ inherit their creator's niceness). The consumer, the stage that must never wait 
 core, then runs whenever it can, and the decoder takes the rest of both cores.
 At equal priority the decoder's threads (the reader and FFmpeg's three) took
 part of the tracker's core, filled the queue, and then stopped while the
-tracker ran alone on one core (a 2-core VM: 9-26 % of the run wanted one core,
+tracker ran alone on one core (a 2-core VM: 9-30 % of the run wanted one core,
 6-15 % with the lower priority). Where threads have no niceness of their own
 (not Linux) or it is refused, nothing changes.
 
