@@ -214,26 +214,41 @@ def test_lens_writes_what_the_command_writes_and_straightens_the_lines(wide, tmp
     assert max(p["error_mm"] for p in result["homography"]["points"]) < 5.0
 
 
-def test_lens_alone_says_the_homography_must_be_fitted_again(wide):
+def test_lens_alone_keeps_what_it_may_and_refuses_to_leave_a_stale_homography(wide):
+    """Lens then homography, as `calibrate camera` merges them: the lens alone
+    goes into a file without a homography; the homography is then fitted
+    through it and the plumb-line fit's keys stay. A lens alone over a file
+    whose homography was fitted without it is refused (that homography would
+    be wrong through the lens) and the file is left as it was."""
     s, frames, store = wide
     for k, pts in enumerate(_floor_lines(s, np.random.default_rng(3))):
         for u, v in pts:
             store.apply("lines", {"op": "add", "item": {"line": k, "u": float(u), "v": float(v)}})
     store.calibration.parent.mkdir(parents=True, exist_ok=True)
-    store.calibration.write_text("[camera]\nhomography = [[500.0, 0.0, 640.0], [0.0, -500.0, 360.0], "
-                                 "[0.0, 0.0, 1.0]]\nreprojection_rms_px = 0.2\n")
     result = actions.calibrate(store, frames, "lens")
-    assert result["homography"] is None and "calibrate the homography again" in result["note"]
-    camera = load_toml(store.calibration)["camera"]
-    assert "homography" not in camera and camera["image_size"] == [1280, 720]
-    # the homography then is fitted through the lens the file now has (--distortion)
+    assert result["homography"] is None and result["note"] is None
+    lens_table = load_toml(store.calibration)["camera"]
+    assert "homography" not in lens_table and lens_table["image_size"] == [1280, 720]
     H, lens = s.camera.homography(), s.camera.lens()
     world = np.array([[x, y] for x in (-1.0, -0.3, 0.3, 1.0) for y in (-0.5, 0.0, 0.5)])
     for (x, y), (u, v) in zip(world, lens.distort(project(H, world))):
         store.apply("floor", {"op": "add", "item": {"x": float(x), "y": float(y), "u": float(u), "v": float(v)}})
     result = actions.calibrate(store, frames, "homography")
     assert result["lens"] and max(p["error_mm"] for p in result["points"]) < 5.0
-    assert "distortion" in load_toml(store.calibration)["camera"]
+    camera = load_toml(store.calibration)["camera"]
+    kept = {k: v for k, v in lens_table.items() if k != "source"}     # source: now the floor points'
+    assert {"line_rms_px", "fixed", "note"} <= set(kept)
+    _same({k: camera[k] for k in kept}, kept)
+    assert "homography" in camera and "kept the lens" in result["report"]
+    # a homography fitted on raw pixels, then a lens alone: refused, nothing written
+    text = ("[camera]\nhomography = [[500.0, 0.0, 640.0], [0.0, -500.0, 360.0], [0.0, 0.0, 1.0]]\n"
+            "reprojection_rms_px = 0.2\n")
+    store.calibration.write_text(text)
+    store.apply("floor", {"op": "clear"})
+    with pytest.raises(InputError, match="fitted through no lens and would be wrong through this one: click "
+                                         "the floor points"):
+        actions.calibrate(store, frames, "lens")
+    assert store.calibration.read_text() == text
 
 
 def test_roi_goes_into_the_calibration_and_check_says_who_is_outside(noisy):

@@ -166,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "with --points also the homography")
     cam.add_argument("--focal-px", type=float, metavar="F",
                      help="with --lines: the focal length the coefficients refer to (default: the "
-                          "image's half diagonal)")
+                          "image's half diagonal); with --board: the lens's, held if the views cannot fix it")
     cam.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), action="append",
                      help="the size of the frames the points were clicked on (with --lines: needed; with "
                           "--points: the view's extent, for the overlaps)")

@@ -187,26 +187,68 @@ class LensFit:
     rms_px: float                      # over all views
     fixed: tuple[str, ...]             # what the fit held fixed
     note: str                          # why, in one line ("" when nothing was fixed)
+    warning: str = ""                  # the views could not fix the focal length: the numbers, what to add
+    focal_sd_px: float = 0.0           # the focal length's standard deviation over the views (inf: none)
+    tilt_deg: tuple[float, ...] = ()   # per view: the board's tilt from square-on (deg), as fitted
 
 
 MIN_VIEWS_FULL = 3     # views that determine the principal point and tangential terms
+FOCAL_SD = 0.02        # focal length undetermined: its standard deviation over 2 % of it
+FOCAL_NONE = 0.25      # not determined at all (sd over 25 %): held at --focal-px, else the image's larger side
+PROFILE_STEP = 0.05    # the focal length held at (1 -+ 5 %) of the fit's to measure that
+NOISE_FLOOR_PX = 0.1   # corner noise assumed at least (rendered corners can be cleaner than a camera's)
+
+
+def focal_sd(fit, flags: int, K, rms: float, corners: int) -> float:
+    """The focal length's standard deviation (px) over the views, from the
+    profile of the fit: refitted with f held at (1 -+ PROFILE_STEP) f, the
+    rise of the sum of squared residuals over sigma^2 (sigma: the fit's RMS,
+    at least NOISE_FLOOR_PX) is (step / sd)^2 for a quadratic profile. The
+    profile re-optimises every other parameter, so it holds where OpenCV's
+    linearised stdDeviationsIntrinsics do not (square-on views, where the
+    focal length trades off against the board's distance and tilt: there it
+    gave 4e-6 px for a fit 4.5x off)."""
+    f = float(K[0, 0])
+    sigma2 = max(rms, NOISE_FLOOR_PX) ** 2
+    rises = []
+    for step in (-PROFILE_STEP, PROFILE_STEP):
+        Kh = K.copy()
+        Kh[0, 0] *= 1 + step
+        Kh[1, 1] *= 1 + step
+        held = fit(flags | cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_FOCAL_LENGTH, Kh)[0]
+        rises.append(corners * max(held ** 2 - rms ** 2, 0.0) / sigma2)
+    rise = float(np.mean(rises))
+    return PROFILE_STEP * f / np.sqrt(rise) if rise > 0 else float("inf")
+
+
+def _tilts(rvecs) -> tuple[float, ...]:
+    """Each view's board tilt from square-on (deg): the angle between its normal and the optical axis."""
+    return tuple(float(np.degrees(np.arccos(min(1.0, abs(cv2.Rodrigues(r)[0][2, 2]))))) for r in rvecs)
 
 
 def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], model: str = "standard",
-                   where: str = "board") -> LensFit:
+                   where: str = "board", focal_px: float | None = None) -> LensFit:
     """Intrinsics and distortion from the board's inner corners (raw px, one
     array per view, ordered as :func:`corners_world` of the board's own frame)
     with cv2.calibrateCamera (or cv2.fisheye.calibrate). One view of a plane
     cannot determine the principal point, the aspect ratio, the tangential
     terms or k3 alongside the focal length: they are fixed (image centre,
     square pixels, zero) and the fit says so. k3 stays 0 (over a board its
-    effect trades off against k1 and k2)."""
+    effect trades off against k1 and k2). Views square-on to the camera (a
+    board flat on the floor under it; any number of them) cannot fix the focal
+    length either (:func:`focal_sd` over FOCAL_SD of it): the fit warns with
+    the numbers and holds it at `focal_px` if given; without, it keeps the
+    fitted value when that is merely uncertain, and holds the image's larger
+    side when the views do not fix it at all (sd over FOCAL_NONE of it). The
+    distortion is then fitted for that focal length."""
     local = BoardSpec(spec.cols, spec.rows, spec.square)
     obj = np.column_stack([corners_world(local), np.zeros(spec.cols * spec.rows)]).astype(np.float32)
     img = [v.reshape(-1, 1, 2).astype(np.float32) for v in views]
     w, h = size
-    K0 = np.array([[max(w, h), 0.0, (w - 1) / 2], [0.0, max(w, h), (h - 1) / 2], [0.0, 0.0, 1.0]])
+    f0 = float(focal_px) if focal_px else float(max(w, h))
+    K0 = np.array([[f0, 0.0, (w - 1) / 2], [0.0, f0, (h - 1) / 2], [0.0, 0.0, 1.0]])
     n = len(views)
+    warning, sd, tilts = "", 0.0, ()
     if model == "fisheye":
         if n < MIN_VIEWS_FULL:
             raise InputError(f"{where}: {n} view(s): the fisheye model needs at least "
@@ -220,33 +262,63 @@ def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], 
         except cv2.error as exc:
             raise InputError(f"{where}: the fisheye fit failed ({str(exc).strip().splitlines()[-1]})") from None
         coefficients, fixed, note = D.ravel(), (), ""
+        tilts = _tilts(rvecs)
         project = lambda k: cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rvecs[k], tvecs[k], K, D)[0]  # noqa: E731
     else:
         flags = cv2.CALIB_FIX_K3
         fixed: tuple[str, ...] = ("k3 = 0",)
         note = "k3 held at 0 (over a board it trades off against k1, k2)"
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-        fit = lambda fl: cv2.calibrateCameraExtended([obj] * n, img, size, K0.copy(), np.zeros(5),  # noqa: E731
-                                                     flags=fl, criteria=crit)
-        if n < MIN_VIEWS_FULL:
-            flags |= (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_PRINCIPAL_POINT
-                      | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST)
+        fit = lambda fl, K=K0: cv2.calibrateCameraExtended([obj] * n, img, size, K.copy(),  # noqa: E731
+                                                           np.zeros(5), flags=fl, criteria=crit)
+        restrict = (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_PRINCIPAL_POINT
+                    | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST)
+        restricted = n < MIN_VIEWS_FULL
+        if restricted:
+            flags |= restrict
             fixed += ("principal point = image centre", "fx = fy", "p1 = p2 = 0")
-            # what the view still leaves undetermined (the standard deviation of
-            # its effect at the frame's corners over 0.5 px) is held too: the
-            # focal length of a board seen square-on, k2 (then k1) of a small board
+        # the focal length, from the profile of the fit (any number of views);
+        # views that cannot fix it cannot fix the principal point either
+        first = fit(flags)
+        f1 = float(first[1][0, 0])
+        sd = focal_sd(fit, flags, first[1], first[0], n * len(obj))
+        if (not np.isfinite(sd) or sd > FOCAL_SD * abs(f1)) and not restricted:
+            flags |= restrict
+            fixed += ("principal point = image centre", "fx = fy", "p1 = p2 = 0")
+            restricted = True
+            first = fit(flags)
+            f1 = float(first[1][0, 0])
+            sd = focal_sd(fit, flags, first[1], first[0], n * len(obj))
+        if not np.isfinite(sd) or sd > FOCAL_SD * abs(f1):
+            tilts = _tilts(first[3])
+            hold = bool(focal_px) or not np.isfinite(sd) or sd > FOCAL_NONE * abs(f1)
+            if hold:
+                flags |= cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_FOCAL_LENGTH
+                fixed += (f"f = {f0:g} px",)
+            warning = (f"{where}: the focal length is undetermined by these {n} view(s) (fitted {f1:.1f} px, "
+                       f"sd {sd:.3g} px, over {FOCAL_SD:.0%} of it; boards tilted {max(tilts):.1f} deg from "
+                       "square-on at most): "
+                       + (f"held at {f0:g} px (--focal-px)" if focal_px else
+                          f"held at {f0:g} px, a guess (--focal-px F gives the lens's)" if hold else
+                          "kept, uncertain (--focal-px F holds the lens's)")
+                       + f"; add {MIN_VIEWS_FULL} or more views of the board tilted 20-45 deg to fit it")
+        if restricted:
+            # what the views still leave undetermined (the standard deviation of
+            # its effect at the frame's corners over 0.5 px) is held too: k2
+            # (then k1) of a small board
             r = float(np.hypot(w, h)) / 2 / K0[0, 0]
-            for flag, name, k, effect in ((cv2.CALIB_FIX_FOCAL_LENGTH, f"f = {K0[0, 0]:g} px", 0, None),
-                                          (cv2.CALIB_FIX_K2, "k2 = 0", 5, 5),
-                                          (cv2.CALIB_FIX_K1, "k1 = 0", 4, 3)):
+            for flag, name, k, effect in ((cv2.CALIB_FIX_K2, "k2 = 0", 5, 5), (cv2.CALIB_FIX_K1, "k1 = 0", 4, 3)):
                 std = fit(flags)[5].ravel()
-                spread = max(std[0], std[1]) * r if effect is None else std[k] * K0[0, 0] * r ** effect
+                spread = std[k] * K0[0, 0] * r ** effect
                 if not np.isfinite(spread) or spread > 0.5:
                     flags |= flag
                     fixed += (name,)
-            note = (f"{n} view(s) of a plane cannot determine {', '.join(fixed[1:])}: held so (give "
-                    f"{MIN_VIEWS_FULL} or more tilted views to fit them); k3 held at 0")
+        if len(fixed) > 1:
+            note = (f"{n} view(s) of a plane{' nearly square-on' if warning else ''} cannot determine "
+                    f"{', '.join(fixed[1:])}: held so (give {MIN_VIEWS_FULL} or more tilted views to fit them); "
+                    "k3 held at 0")
         _, K, D, rvecs, tvecs = fit(flags)[:5]
+        tilts = tilts or _tilts(rvecs)
         coefficients = D.ravel()[:5]
         project = lambda k: cv2.projectPoints(obj, rvecs[k], tvecs[k], K, D)[0]  # noqa: E731
     per_view = []
@@ -255,7 +327,7 @@ def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], 
         per_view.append(float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))))
     lens = lens_from_values(K, coefficients, model, size, f"{where}: fitted lens")
     total = float(np.sqrt(np.mean(np.square(per_view))))
-    return LensFit(lens, tuple(per_view), total, fixed, note)
+    return LensFit(lens, tuple(per_view), total, fixed, note, warning, sd, tilts)
 
 
 def board_views(source: str, limit: int = 40) -> list[tuple[str, NDArray[np.uint8]]]:
@@ -306,9 +378,10 @@ def _image_size(args) -> tuple[int, int] | None:
 
 @dataclass(frozen=True)
 class CameraResult:
-    """One camera's calibration: its table's keys, and (with a homography) the
-    floor points and ideal pixels it was fitted on, the homography, the
-    frames' size (if known) and its lens (if any)."""
+    """One camera's calibration: the keys of the parts it fitted (`parts`:
+    "lens", "homography"; a lens kept from the file is used, not in `keys`),
+    and (with a homography) the floor points and ideal pixels it was fitted
+    on, the homography, the frames' size (if known) and its lens (if any)."""
 
     keys: dict
     world: Points | None = None
@@ -316,6 +389,55 @@ class CameraResult:
     H: Matrix3 | None = None
     size: tuple[int, int] | None = None
     lens: Lens | None = None
+    parts: tuple[str, ...] = ()
+    lens_from: str = ""             # where a lens not fitted here came from ("" fitted)
+
+
+# a camera table's keys by the part of the calibration they describe: a step
+# replaces the parts it fits and keeps the others (image_size without a lens:
+# the frames the homography refers to, replaced when the step knows them)
+PART_KEYS = {
+    "lens": ("camera_matrix", "distortion", "lens_model", "image_size", "view_rms_px", "line_rms_px",
+             "fixed", "note"),
+    "homography": ("homography", "reprojection_rms_px", "reprojection_rms_mm", "points", "source"),
+}
+
+
+def has_part(table: dict, part: str) -> bool:
+    return ("camera_matrix" in table or "distortion" in table) if part == "lens" else "homography" in table
+
+
+def same_lens(table: dict, lens: Lens) -> bool:
+    """Whether the file's camera table holds exactly `lens` (a step run again)."""
+    try:
+        return (table.get("lens_model", "standard") == lens.model
+                and np.allclose(table["camera_matrix"], lens.K, rtol=1e-9, atol=0.0)
+                and np.allclose(table["distortion"], lens.coefficients, rtol=1e-9, atol=0.0))
+    except (KeyError, TypeError, ValueError):
+        return False
+
+
+def merge_camera(old: dict, result: CameraResult) -> tuple[dict, str]:
+    """The camera's table after this step (`old`: the file's, {} for a new
+    camera): the parts `result` fitted replace the file's, the others are
+    kept; and what was replaced and kept, in words."""
+    drop = {k for p in result.parts for k in PART_KEYS[p]}
+    keys = dict(result.keys)
+    if "homography" not in result.parts and has_part(old, "homography"):
+        keys.pop("source", None)                    # `source` names the homography's points
+    table = {**{k: v for k, v in old.items() if k not in drop}, **keys}
+    said = []
+    for part in result.parts:
+        said.append(f"{'replaced' if has_part(old, part) else 'added'} the {part}"
+                    + (f" ({result.lens_from})" if part == "lens" and result.lens_from else ""))
+    for part in ("lens", "homography"):
+        if part not in result.parts and has_part(old, part):
+            kept = [k for k in old if k in PART_KEYS[part]]
+            said.append(f"kept the {part} ({', '.join(kept)})"
+                        + (", the points undistorted through it" if part == "lens" else ""))
+    if not has_part(table, "homography"):
+        said.append("no homography: add --points CSV for one")
+    return table, "; ".join(said)
 
 
 def _listed(value) -> list:
@@ -368,32 +490,54 @@ def calibrate_camera_command(args) -> int:
     --board-spec TOML [--floor IMAGE] | --lines CSV [--points CSV]) --out FILE`;
     each of --points, --board (with --floor), --lines once per camera for
     several cameras over one floor (ids 1, 2, ... or --ids), written as the
-    file's [[cameras]] list with the cameras' overlaps and disagreement."""
+    file's [[cameras]] list with the cameras' overlaps and disagreement. Each
+    camera's table keeps the parts (lens, homography) this step does not fit."""
     if not (args.points or args.board or args.lines):
         raise InputError("calibrate camera: give --points CSV, --board SOURCE or --lines CSV")
     ids, spaces = per_camera(args)
     if ids is None:
-        result = _calibrate_one(spaces[0])
         existing = _existing_ids(args.out)
         if existing:
             raise InputError(f"{args.out}: has a [[cameras]] list (ids {', '.join(map(str, existing))}): "
                              "give --ids N to add or replace camera N in it")
-        write_table(args.out, "camera", result.keys)
-        print(f"wrote [camera] to {args.out}" if result.H is not None else
-              f"wrote [camera] (lens model, no homography: add --points CSV for one) to {args.out}")
+        old = old_camera(args.out, None)
+        result = _calibrate_one(spaces[0], old)
+        table, said = merge_camera(old, result)
+        write_table(args.out, "camera", table)
+        print(f"wrote [camera] to {args.out}: {said}")
         return 0
     from visform.calibrate.file import write_cameras
 
-    results = {}
+    results, entries = {}, []
     for cid, ns in zip(ids, spaces):
         print(f"camera {cid}:")
-        results[cid] = _calibrate_one(ns)
-    listed = write_cameras(args.out, [{"id": cid, **r.keys} for cid, r in results.items()])
+        old = old_camera(args.out, cid)
+        results[cid] = _calibrate_one(ns, old)
+        table, said = merge_camera(old, results[cid])
+        entries.append(({"id": cid, **{k: v for k, v in table.items() if k != "id"}}, said))
+    listed = write_cameras(args.out, [entry for entry, _ in entries])
     print(f"wrote cameras {', '.join(map(str, ids))} into the [[cameras]] list of {args.out} "
           f"(cameras {', '.join(map(str, listed))})")
+    for (entry, said) in entries:
+        print(f"camera {entry['id']}: {said}")
     for line in overlap_report(args.out, results):
         print(line)
     return 0
+
+
+def old_camera(path, camera_id: int | None) -> dict:
+    """The file's table of the camera this step writes ({}: none yet): its
+    [camera] (`camera_id` None, or 1 of a file whose [camera] becomes camera 1)
+    or the [[cameras]] entry with that id."""
+    if not Path(path).is_file():
+        return {}
+    data = load_toml(path)
+    if isinstance(data.get("camera"), dict) and camera_id in (None, 1):
+        return dict(data["camera"])
+    cams = data.get("cameras")
+    if camera_id is not None and isinstance(cams, list):
+        return next((dict(c) for c in cams if isinstance(c, dict) and c.get("id") == camera_id), {})
+    return {}
 
 
 def _existing_ids(path) -> list[int]:
@@ -453,19 +597,37 @@ def _lens_keys(lens: Lens, size: tuple[int, int]) -> dict:
             "image_size": [int(size[0]), int(size[1])]}
 
 
-def _calibrate_one(args) -> "CameraResult":
+def _calibrate_one(args, old: dict | None = None) -> "CameraResult":
     """One camera's calibration from `args` (one --points, --board or --lines
-    each): its table's keys and the points its homography was fitted on."""
-    lens, size, table = None, None, {}
+    each): the keys of what it fits and the points its homography was fitted
+    on. `old`: the camera's table in the --out file, whose lens --points alone
+    fits through (kept), and whose homography a new lens alone would make
+    wrong (refused: give --points too)."""
+    old = old or {}
+    label = "[camera]" if getattr(args, "camera_id", None) is None else f"camera {args.camera_id}"
+    lens, size, table, lens_from = None, None, {}, ""
     if args.lines:
         from visform.calibrate.plumbline import plumbline_command_part
 
         lens, size, table = plumbline_command_part(args)
         if args.distortion:
             raise InputError("--lines: estimates the distortion itself; drop --distortion")
+        if not args.points and has_part(old, "homography") and not same_lens(old, lens):
+            through = "another lens" if has_part(old, "lens") else "no lens (raw pixels)"
+            raise InputError(f"{args.out}: {label}: its homography was fitted through {through} and would be "
+                             f"wrong through this one: give --points CSV too (the floor points it was fitted on"
+                             + (f", {old['source']}" if isinstance(old.get("source"), str) else "")
+                             + ") to fit it again through the new lens")
     if args.points:
         if args.distortion:
             lens, size = _read_lens_file(args.distortion, getattr(args, "camera_id", None))
+            table, lens_from = _lens_table(args.distortion, getattr(args, "camera_id", None)), \
+                f"from {args.distortion}"
+            if Path(args.distortion).resolve() == Path(args.out).resolve() and same_lens(old, lens):
+                lens_from = "kept"
+        elif not args.lines and has_part(old, "lens"):
+            lens, size = _read_lens_file(args.out, getattr(args, "camera_id", None))
+            lens_from = "kept"
         world, image = read_points_csv(args.points)
         where, source = str(args.points), str(args.points)
         if lens is not None:
@@ -497,7 +659,8 @@ def _calibrate_one(args) -> "CameraResult":
                 raise InputError(f"{args.floor}: cannot read an image from this file")
             floor_corners = find_board(floor, spec, str(args.floor))
         size = (views[0][1].shape[1], views[0][1].shape[0])
-        fit = calibrate_lens(corners, spec, size, args.lens_model, str(args.board))
+        fit = calibrate_lens(corners, spec, size, args.lens_model, str(args.board),
+                             getattr(args, "focal_px", None))
         lens = fit.lens
         for name, rms in zip(names, fit.view_rms_px):
             print(f"view {name}: reprojection RMS {rms:.3f} px")
@@ -505,6 +668,8 @@ def _calibrate_one(args) -> "CameraResult":
         print(f"{len(names)} view(s): fx {lens.K[0, 0]:.1f}, fy {lens.K[1, 1]:.1f}, centre "
               f"({lens.K[0, 2]:.1f}, {lens.K[1, 2]:.1f}) px, {lens.model} distortion [{D}], "
               f"RMS {fit.rms_px:.3f} px")
+        if fit.warning:
+            print(f"warning: {fit.warning}")
         if fit.note:
             print(f"note: {fit.note}")
         table = {"view_rms_px": [round(v, 4) for v in fit.view_rms_px], "fixed": list(fit.fixed),
@@ -518,12 +683,12 @@ def _calibrate_one(args) -> "CameraResult":
         image = lens.undistort(floor_corners)
         world = corners_world(spec)
         where, source = str(floor_name), str(args.board)
-        if any(f.startswith("f = ") for f in table["fixed"]):   # focal length a guess: a free homography
+        if fit.warning:                 # focal length undetermined by the views: a free homography
             fit = fit_homography(world, image, where=where)
         else:
             fit = floor_homography(world, image, lens.K, where)
     else:
-        return CameraResult({**_lens_keys(lens, size), **table, "source": str(args.lines)})
+        return CameraResult({**_lens_keys(lens, size), **table, "source": str(args.lines)}, parts=("lens",))
     if not args.board:
         fit = fit_homography(world, image, where=where)
     print(_table(world, image, fit))
@@ -537,7 +702,26 @@ def _calibrate_one(args) -> "CameraResult":
         "reprojection_rms_mm": round(fit.rms_mm, 3),
         "points": int(fit.inliers.sum()),
         "source": source,
-        **({} if lens is None else {**_lens_keys(lens, size), **table}),
-        **({"image_size": [int(size[0]), int(size[1])]} if lens is None and size is not None else {}),
     }
-    return CameraResult(keys, world[fit.inliers], image[fit.inliers], fit.H, size, lens)
+    if lens is None:
+        parts = ("homography",)
+        if size is not None:
+            keys["image_size"] = [int(size[0]), int(size[1])]
+    elif lens_from == "kept":
+        parts = ("homography",)
+    else:
+        parts = ("lens", "homography")
+        keys.update({**_lens_keys(lens, size), **table})
+    return CameraResult(keys, world[fit.inliers], image[fit.inliers], fit.H, size, lens, parts, lens_from)
+
+
+def _lens_table(path: str, camera_id: int | None) -> dict:
+    """The lens keys (PART_KEYS["lens"]) of the camera of calibration file
+    `path` that :func:`_read_lens_file` reads the lens of (validated there)."""
+    data = load_toml(path)
+    cams = data.get("cameras") if isinstance(data.get("cameras"), list) else []
+    if camera_id is not None and len(cams) > 1:
+        table = next(c for c in cams if c.get("id") == camera_id)
+    else:
+        table = data.get("camera") if isinstance(data.get("camera"), dict) else cams[0]
+    return {k: table[k] for k in PART_KEYS["lens"] if k in table}

@@ -234,10 +234,15 @@ def _lens(store: Store, frames, markers=None, at=None) -> dict:
         except InputError as exc:
             note = f"homography not fitted, lens only: {exc}"
     if printed is None:
-        had = _current_lens(store) is not None or _has_homography(store)
+        from visform.calibrate.camera import has_part, old_camera, same_lens
+
+        old = old_camera(store.calibration, None)
+        if has_part(old, "homography") and not same_lens(old, fit.lens):
+            raise InputError("calibrate lens: the calibration's homography was fitted through "
+                             + ("another lens" if has_part(old, "lens") else "no lens")
+                             + " and would be wrong through this one: click the floor points (Floor mode) to "
+                             "fit it again with the lens" + (f" ({note})" if note else ""))
         printed = _command(_camera_args(store, frames, points=False, lines=True, distortion=False))
-        if had and note is None:
-            note = "[camera] now holds the lens alone: calibrate the homography again (floor points)"
     lens = fit.lens
     out = []
     for i, rb, mb, ra, ma in zip(fit.line_ids, fit.rms_before, fit.max_before, fit.rms_after, fit.max_after):
@@ -249,15 +254,6 @@ def _lens(store: Store, frames, markers=None, at=None) -> dict:
     k1, k2 = lens.coefficients[:2]
     return {"report": printed, "note": note, "k1": float(k1), "k2": float(k2), "focal_px": float(lens.K[0, 0]),
             "lines": out, "homography": homography}
-
-
-def _has_homography(store: Store) -> bool:
-    if not store.calibration.is_file():
-        return False
-    from visform.calibrate.file import read_calibration
-
-    camera = read_calibration(store.calibration).camera
-    return camera is not None and camera.homography is not None
 
 
 def _straight_line(ideal: np.ndarray, lens) -> np.ndarray:
