@@ -196,20 +196,22 @@ MIN_VIEWS_FULL = 3     # views that determine the principal point and tangential
 FOCAL_SD = 0.02        # focal length undetermined: its standard deviation over 2 % of it
 FOCAL_NONE = 0.25      # not determined at all (sd over 25 %): held at --focal-px, else the image's larger side
 PROFILE_STEP = 0.05    # the focal length held at (1 -+ 5 %) of the fit's to measure that
-NOISE_FLOOR_PX = 0.1   # corner noise assumed at least (rendered corners can be cleaner than a camera's)
+NOISE_FLOOR_PX = 0.05  # corner noise per coordinate assumed at least (rendered corners are cleaner)
 
 
 def focal_sd(fit, flags: int, K, rms: float, corners: int) -> float:
     """The focal length's standard deviation (px) over the views, from the
     profile of the fit: refitted with f held at (1 -+ PROFILE_STEP) f, the
-    rise of the sum of squared residuals over sigma^2 (sigma: the fit's RMS,
-    at least NOISE_FLOOR_PX) is (step / sd)^2 for a quadratic profile. The
-    profile re-optimises every other parameter, so it holds where OpenCV's
-    linearised stdDeviationsIntrinsics do not (square-on views, where the
-    focal length trades off against the board's distance and tilt: there it
-    gave 4e-6 px for a fit 4.5x off)."""
+    rise of the sum of squared residuals over sigma^2 (sigma: the fit's
+    per-coordinate residual, rms / sqrt 2, at least NOISE_FLOOR_PX) is
+    (step / sd)^2 for a quadratic profile. The profile re-optimises every
+    other parameter, so it holds where OpenCV's linearised
+    stdDeviationsIntrinsics do not (square-on views, where the focal length
+    trades off against the board's distance and tilt: there it gave 4e-6 px
+    for a fit 4.5x off). `fit(flags, K)`: calibrateCameraExtended's result;
+    `rms`: the fit's (OpenCV's: sqrt(sum of squared 2-D residuals / corners))."""
     f = float(K[0, 0])
-    sigma2 = max(rms, NOISE_FLOOR_PX) ** 2
+    sigma2 = max(rms / np.sqrt(2.0), NOISE_FLOOR_PX) ** 2
     rises = []
     for step in (-PROFILE_STEP, PROFILE_STEP):
         Kh = K.copy()
