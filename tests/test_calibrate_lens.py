@@ -51,7 +51,7 @@ def test_board_views_recover_the_lens_within_5_percent():
     assert abs(k1 / -0.3 - 1) < 0.05 and abs(k2 / 0.1 - 1) < 0.05, (k1, k2)
     assert abs(fit.lens.K[0, 0] / 800.0 - 1) < 0.01
     assert max(fit.view_rms_px) < 0.2
-    assert fit.fixed == ("k3 = 0",)
+    assert fit.fixed == ("k3 = 0",) and fit.warning == ""      # the views fix the focal length
 
 
 def test_one_view_fixes_what_it_cannot_determine_and_says_so():
