@@ -13,6 +13,10 @@ The fit is OpenCV's ``findHomography`` with RANSAC (its inliers refined by
 Levenberg-Marquardt). Each point's residual is reported in pixels (measured
 minus projected) and on the floor in millimetres (unprojected measurement minus
 the known position); the RMS over the inliers goes into ``[camera]``.
+
+In steps: a camera's table is a lens part and a homography part
+(PART_KEYS); a step replaces the parts it fits and keeps the others, and
+refuses a new lens alone over a homography fitted through another lens.
 """
 
 from __future__ import annotations

@@ -1,5 +1,7 @@
 """The calibration file (TOML): read and validated once; each `calibrate`
-subcommand adds or replaces its own table and keeps the others.
+subcommand adds or replaces its own table and keeps the others (`calibrate
+camera` within a camera's table: the lens keys or the homography keys it
+fits, keeping the others; visform.calibrate.camera.PART_KEYS).
 
 ```toml
 [camera]                        # visform calibrate camera
