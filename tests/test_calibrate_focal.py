@@ -136,3 +136,29 @@ def test_focal_sd_matches_the_spread_of_noisy_refits():
         fs.append(r[1][0, 0])
         sds.append(focal_sd(fit, flags, r[1], r[0], len(obj)))
     assert np.median(sds) == pytest.approx(np.std(fs, ddof=1), rel=0.35)
+
+
+def test_fisheye_tilted_views_fit_f_and_square_on_views_are_refused():
+    """The fisheye model (corners projected through a 500 px fisheye lens,
+    0.1 px seeded noise): six hand-held views fit f within 2 % (measured
+    0.5 %) without a warning; four square-on views are refused in one line
+    naming what helps (OpenCV's fisheye fit cannot start from them, or, a
+    few degrees off, fits absurd coefficients)."""
+    K = intrinsics(500.0, K_TRUE[:2, 2])
+    D = np.array([0.05, 0.01, -0.002, 0.0005])
+    obj = np.column_stack([corners_world(HANDHELD), np.zeros(HANDHELD.cols * HANDHELD.rows)]).reshape(-1, 1, 3)
+    rng = np.random.default_rng(3)
+
+    def seen(r, t):
+        uv = cv2.fisheye.projectPoints(obj, np.reshape(r, (3, 1)), np.reshape(t, (3, 1)), K, D)[0].reshape(-1, 2)
+        return uv + rng.normal(0.0, 0.1, uv.shape)
+
+    fit = calibrate_lens([seen(r, t) for r, t in board_view_poses(6, HANDHELD, rng)], HANDHELD, SIZE, "fisheye")
+    assert fit.warning == "" and fit.fixed == () and abs(fit.lens.K[0, 0] / 500.0 - 1) < 0.02
+    R = cv2.Rodrigues(np.array([np.pi, 0.0, 0.0]))[0]
+    flat = [seen(cv2.Rodrigues(R)[0].ravel(), np.array([dx, dy, z]) - R @ np.array([4.0, 2.5, 0.0]) * HANDHELD.square)
+            for dx, dy, z in ((-0.2, -0.1, 1.2), (0.2, 0.1, 1.3), (0.0, 0.15, 1.1), (0.1, -0.1, 1.4))]
+    for views in (flat, [v + rng.normal(0.0, 0.05, v.shape) for v in flat]):
+        with pytest.raises(InputError, match="views of the board tilted 20-45 deg") as e:
+            calibrate_lens(views, HANDHELD, SIZE, "fisheye")
+        assert "\n" not in str(e.value)

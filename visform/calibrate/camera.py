@@ -203,7 +203,8 @@ PROFILE_STEP = 0.05    # the focal length held at (1 -+ 5 %) of the fit's to mea
 NOISE_FLOOR_PX = 0.05  # corner noise per coordinate assumed at least (rendered corners are cleaner)
 
 
-def focal_sd(fit, flags: int, K, rms: float, corners: int) -> float:
+def focal_sd(fit, flags: int, K, rms: float, corners: int,
+             hold: int = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_FOCAL_LENGTH) -> float:
     """The focal length's standard deviation (px) over the views, from the
     profile of the fit: refitted with f held at (1 -+ PROFILE_STEP) f, the
     rise of the sum of squared residuals over sigma^2 (sigma: the fit's
@@ -213,7 +214,8 @@ def focal_sd(fit, flags: int, K, rms: float, corners: int) -> float:
     stdDeviationsIntrinsics do not (square-on views, where the focal length
     trades off against the board's distance and tilt: there it gave 4e-6 px
     for a fit 4.5x off). `fit(flags, K)`: calibrateCameraExtended's result;
-    `rms`: the fit's (OpenCV's: sqrt(sum of squared 2-D residuals / corners))."""
+    `rms`: the fit's (OpenCV's: sqrt(sum of squared 2-D residuals / corners));
+    `hold`: the flags that hold f at K's (cv2.fisheye's for that model)."""
     f = float(K[0, 0])
     sigma2 = max(rms / np.sqrt(2.0), NOISE_FLOOR_PX) ** 2
     rises = []
@@ -221,10 +223,20 @@ def focal_sd(fit, flags: int, K, rms: float, corners: int) -> float:
         Kh = K.copy()
         Kh[0, 0] *= 1 + step
         Kh[1, 1] *= 1 + step
-        held = fit(flags | cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_FOCAL_LENGTH, Kh)[0]
+        held = fit(flags | hold, Kh)[0]
         rises.append(corners * max(held ** 2 - rms ** 2, 0.0) / sigma2)
     rise = float(np.mean(rises))
     return PROFILE_STEP * f / np.sqrt(rise) if rise > 0 else float("inf")
+
+
+def _focal_warning(where: str, n: int, f1: float, sd: float, tilts, f0: float, focal_px, hold: bool) -> str:
+    """The one line that says the views do not fix the focal length: the numbers, what was done, what to add."""
+    return (f"{where}: the focal length is undetermined by these {n} view(s) (fitted {f1:.1f} px, sd {sd:.3g} px, "
+            f"over {FOCAL_SD:.0%} of it; boards tilted {max(tilts):.1f} deg from square-on at most): "
+            + (f"held at {f0:g} px (--focal-px)" if focal_px else
+               f"held at {f0:g} px, a guess (--focal-px F gives the lens's)" if hold else
+               "kept, uncertain (--focal-px F holds the lens's)")
+            + f"; add {MIN_VIEWS_FULL} or more views of the board tilted 20-45 deg to fit it")
 
 
 def _tilts(rvecs) -> tuple[float, ...]:
@@ -246,7 +258,10 @@ def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], 
     the numbers and holds it at `focal_px` if given; without, it keeps the
     fitted value when that is merely uncertain, and holds the image's larger
     side when the views do not fix it at all (sd over FOCAL_NONE of it). The
-    distortion is then fitted for that focal length."""
+    distortion is then fitted for that focal length. The fisheye model does
+    the same (holding the principal point too); OpenCV's fisheye fit cannot
+    start from square-on views at all, or fits absurd coefficients: refused,
+    naming what helps."""
     local = BoardSpec(spec.cols, spec.rows, spec.square)
     obj = np.column_stack([corners_world(local), np.zeros(spec.cols * spec.rows)]).astype(np.float32)
     img = [v.reshape(-1, 1, 2).astype(np.float32) for v in views]
@@ -261,14 +276,32 @@ def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], 
                              f"{MIN_VIEWS_FULL} views of the board")
         flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-        try:
-            _, K, D, rvecs, tvecs = cv2.fisheye.calibrate([o.reshape(-1, 1, 3) for o in [obj] * n], img,
-                                                          size, K0.copy(), np.zeros(4), flags=flags,
-                                                          criteria=crit)
-        except cv2.error as exc:
-            raise InputError(f"{where}: the fisheye fit failed ({str(exc).strip().splitlines()[-1]})") from None
-        coefficients, fixed, note = D.ravel(), (), ""
-        tilts = _tilts(rvecs)
+        objs = [obj.reshape(-1, 1, 3)] * n
+
+        def fit(fl, K=K0):
+            try:
+                return cv2.fisheye.calibrate(objs, img, size, K.copy(), np.zeros(4), flags=fl, criteria=crit)
+            except cv2.error as exc:
+                raise InputError(f"{where}: the fisheye fit failed ({str(exc).strip().splitlines()[-1].strip('> ')}): "
+                                 "views of the board tilted 20-45 deg, all over the frame, help") from None
+
+        first = fit(flags)
+        f1, fixed, note = float(first[1][0, 0]), (), ""
+        sd = focal_sd(fit, flags, first[1], first[0], n * len(obj),
+                      cv2.fisheye.CALIB_USE_INTRINSIC_GUESS | cv2.fisheye.CALIB_FIX_FOCAL_LENGTH)
+        if not np.isfinite(sd) or sd > FOCAL_SD * abs(f1):
+            tilts = _tilts(first[3])
+            hold = bool(focal_px) or not np.isfinite(sd) or sd > FOCAL_NONE * abs(f1)
+            flags |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS | cv2.fisheye.CALIB_FIX_PRINCIPAL_POINT
+            fixed = ("principal point = image centre",)
+            if hold:
+                flags |= cv2.fisheye.CALIB_FIX_FOCAL_LENGTH
+                fixed += (f"f = {f0:g} px",)
+            warning = _focal_warning(where, n, f1, sd, tilts, f0, focal_px, hold)
+            note = f"{n} views of a plane nearly square-on cannot determine {', '.join(fixed)}: held so"
+        _, K, D, rvecs, tvecs = fit(flags)
+        coefficients = D.ravel()
+        tilts = tilts or _tilts(rvecs)
         project = lambda k: cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rvecs[k], tvecs[k], K, D)[0]  # noqa: E731
     else:
         flags = cv2.CALIB_FIX_K3
@@ -301,13 +334,7 @@ def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], 
             if hold:
                 flags |= cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_FOCAL_LENGTH
                 fixed += (f"f = {f0:g} px",)
-            warning = (f"{where}: the focal length is undetermined by these {n} view(s) (fitted {f1:.1f} px, "
-                       f"sd {sd:.3g} px, over {FOCAL_SD:.0%} of it; boards tilted {max(tilts):.1f} deg from "
-                       "square-on at most): "
-                       + (f"held at {f0:g} px (--focal-px)" if focal_px else
-                          f"held at {f0:g} px, a guess (--focal-px F gives the lens's)" if hold else
-                          "kept, uncertain (--focal-px F holds the lens's)")
-                       + f"; add {MIN_VIEWS_FULL} or more views of the board tilted 20-45 deg to fit it")
+            warning = _focal_warning(where, n, f1, sd, tilts, f0, focal_px, hold)
         if restricted:
             # what the views still leave undetermined (the standard deviation of
             # its effect at the frame's corners over 0.5 px) is held too: k2
@@ -331,7 +358,10 @@ def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], 
     for k in range(n):
         r = project(k).reshape(-1, 2) - views[k]
         per_view.append(float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))))
-    lens = lens_from_values(K, coefficients, model, size, f"{where}: fitted lens")
+    try:
+        lens = lens_from_values(K, coefficients, model, size, f"{where}: fitted lens")
+    except InputError as exc:          # what the views leave open ran off
+        raise InputError(f"{exc}: views of the board tilted 20-45 deg, all over the frame, help") from None
     total = float(np.sqrt(np.mean(np.square(per_view))))
     return LensFit(lens, tuple(per_view), total, fixed, note, warning, sd, tilts)
 
