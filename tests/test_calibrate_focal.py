@@ -58,9 +58,9 @@ def test_the_reported_flat_view_warns_holds_f_and_keeps_the_floor_right(tmp_path
     out = tmp_path / "cal.toml"
     assert cli.main(["calibrate", "camera", "--board", str(tmp_path / "floor.png"), "--board-spec",
                      str(tmp_path / "board.toml"), "--out", str(out)]) == 0
-    printed = capsys.readouterr().out
-    warnings = [line for line in printed.splitlines() if line.startswith("warning:")]
-    assert len(warnings) == 1, printed
+    printed = capsys.readouterr().err
+    warnings = [line for line in printed.splitlines() if line.startswith("visform: warning: ")]
+    assert len(warnings) == 1 and printed.strip() == warnings[0], printed
     m = re.search(r"the focal length is undetermined by these 1 view\(s\) \(fitted ([0-9.]+) px, sd ([0-9.e+]+) px, "
                   r"over 2% of it; boards tilted ([0-9.]+) deg from square-on at most\): held at 1280 px, a guess "
                   r"\(--focal-px F gives the lens's\); add 3 or more views", warnings[0])
@@ -75,7 +75,7 @@ def test_the_reported_flat_view_warns_holds_f_and_keeps_the_floor_right(tmp_path
     # the lens's focal length given: held there
     assert cli.main(["calibrate", "camera", "--board", str(tmp_path / "floor.png"), "--board-spec",
                      str(tmp_path / "board.toml"), "--focal-px", "840", "--out", str(out)]) == 0
-    assert "held at 840 px (--focal-px)" in capsys.readouterr().out
+    assert "held at 840 px (--focal-px)" in capsys.readouterr().err
     camera = read_calibration(out).camera
     assert camera.lens.K[0, 0] == 840.0 and "f = 840 px" in camera.fixed
 

@@ -21,6 +21,7 @@ refuses a new lens alone over a homography fitted through another lens.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -440,6 +441,7 @@ PART_KEYS = {
 
 
 def has_part(table: dict, part: str) -> bool:
+    """Whether a camera table holds `part` ("lens": a lens model; "homography")."""
     return ("camera_matrix" in table or "distortion" in table) if part == "lens" else "homography" in table
 
 
@@ -705,7 +707,7 @@ def _calibrate_one(args, old: dict | None = None) -> "CameraResult":
               f"({lens.K[0, 2]:.1f}, {lens.K[1, 2]:.1f}) px, {lens.model} distortion [{D}], "
               f"RMS {fit.rms_px:.3f} px")
         if fit.warning:
-            print(f"warning: {fit.warning}")
+            sys.stderr.write(f"visform: warning: {fit.warning}\n")
         if fit.note:
             print(f"note: {fit.note}")
         table = {"view_rms_px": [round(v, 4) for v in fit.view_rms_px], "fixed": list(fit.fixed),
