@@ -286,7 +286,7 @@ def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], 
                 raise InputError(f"{where}: the fisheye fit failed ({str(exc).strip().splitlines()[-1].strip('> ')}): "
                                  "views of the board tilted 20-45 deg, all over the frame, help") from None
 
-        first = fit(flags)
+        first, first_flags = fit(flags), flags
         f1, fixed, note = float(first[1][0, 0]), (), ""
         sd = focal_sd(fit, flags, first[1], first[0], n * len(obj),
                       cv2.fisheye.CALIB_USE_INTRINSIC_GUESS | cv2.fisheye.CALIB_FIX_FOCAL_LENGTH)
@@ -300,7 +300,7 @@ def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], 
                 fixed += (f"f = {f0:g} px",)
             warning = _focal_warning(where, n, f1, sd, tilts, f0, focal_px, hold)
             note = f"{n} views of a plane nearly square-on cannot determine {', '.join(fixed)}: held so"
-        _, K, D, rvecs, tvecs = fit(flags)
+        _, K, D, rvecs, tvecs = first if flags == first_flags else fit(flags)
         coefficients = D.ravel()
         tilts = tilts or _tilts(rvecs)
         project = lambda k: cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rvecs[k], tvecs[k], K, D)[0]  # noqa: E731
@@ -319,14 +319,14 @@ def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], 
             fixed += ("principal point = image centre", "fx = fy", "p1 = p2 = 0")
         # the focal length, from the profile of the fit (any number of views);
         # views that cannot fix it cannot fix the principal point either
-        first = fit(flags)
+        first, first_flags = fit(flags), flags
         f1 = float(first[1][0, 0])
         sd = focal_sd(fit, flags, first[1], first[0], n * len(obj))
         if (not np.isfinite(sd) or sd > FOCAL_SD * abs(f1)) and not restricted:
             flags |= restrict
             fixed += ("principal point = image centre", "fx = fy", "p1 = p2 = 0")
             restricted = True
-            first = fit(flags)
+            first, first_flags = fit(flags), flags
             f1 = float(first[1][0, 0])
             sd = focal_sd(fit, flags, first[1], first[0], n * len(obj))
         if not np.isfinite(sd) or sd > FOCAL_SD * abs(f1):
@@ -351,7 +351,7 @@ def calibrate_lens(views: list[Points], spec: BoardSpec, size: tuple[int, int], 
             note = (f"{n} view(s) of a plane{' nearly square-on' if warning else ''} cannot determine "
                     f"{', '.join(fixed[1:])}: held so (give {MIN_VIEWS_FULL} or more tilted views to fit them); "
                     "k3 held at 0")
-        _, K, D, rvecs, tvecs = fit(flags)[:5]
+        _, K, D, rvecs, tvecs = (first if flags == first_flags else fit(flags))[:5]   # the first fit if final
         tilts = tilts or _tilts(rvecs)
         coefficients = D.ravel()[:5]
         project = lambda k: cv2.projectPoints(obj, rvecs[k], tvecs[k], K, D)[0]  # noqa: E731
