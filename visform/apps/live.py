@@ -31,7 +31,6 @@ one floor, a world-plane scenario (visform.apps.live_floor).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -123,6 +122,72 @@ def check_owner(source: str, ids) -> None:
                              "robots' watchdog)")
 
 
+def open_unowned(sources: list[str], ids) -> list:
+    """Each of `sources` opened (visform.io.sources.open_source) while it is
+    asked who drives robots `ids` (check_owner); on a refusal or a failure,
+    every source opened is stopped, nothing sent, and the error raised."""
+    refused: list[InputError] = []
+
+    def ask(source: str) -> None:
+        try:
+            check_owner(source, ids)
+        except InputError as exc:
+            refused.append(exc)
+
+    askers = [threading.Thread(target=ask, args=(src,), name="owner", daemon=True) for src in sources]
+    for a in askers:                            # asked while the sources open
+        a.start()
+    opened = []
+    try:
+        for src in sources:
+            opened.append(open_source(src))
+        for a in askers:
+            a.join(OWNER_WAIT_S)                # bounded: each request's own timeout
+        if refused:                             # another session drives
+            raise refused[0]
+    except BaseException:
+        for o in opened:
+            getattr(o, "stop", lambda: None)()
+        raise
+    return opened
+
+
+def frame_sinks(s: Scenario, out: Path, fps: float, size, *, video: bool, view_port: int | None,
+                view_host: str | None, announce) -> tuple[BackgroundFrames | None, object]:
+    """Where a live run's frames go, off the commands' path: video.mp4 at
+    `fps` and `size` (`video`), and the live view on `view_port` behind a
+    token (its URL announced). (BackgroundFrames, else None; the LiveView,
+    else None)."""
+    sinks, releases = [], []
+    view = None
+    if video:
+        writer = open_writer(out / "video.mp4", fps, size)
+        sinks.append(writer.write)
+        releases.append(writer.release)
+    if view_port is not None:
+        from visform.apps.view import LiveView
+
+        view = LiveView(view_port, s.name, "live", s.units, [r.id for r in s.robots], s.controller.u_max,
+                        host=view_host)
+        sinks.append(view.server.publish_frame)
+        announce(f"live view: {view.url}")
+    return (BackgroundFrames(sinks, releases) if sinks else None), view
+
+
+def close_all(*closes) -> None:
+    """Call each of `closes` that is not None, in order (what a live run's
+    set-up opened, when it fails)."""
+    for close in closes:
+        if close:
+            close()
+
+
+def protocol_of(robots: RobotLink) -> dict:
+    """The summary's wire protocol and session id of link `robots`."""
+    return {"protocol": VERSION if robots.key is None else VERSION_KEYED,
+            "session": None if robots.session is None else f"{robots.session:016x}"}
+
+
 class Timing:
     """The log's timing columns for the step just taken: when its frame (or
     packet) was read (monotonic s; empty for a coasted step), the latency from
@@ -166,21 +231,7 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
     run ended early (None when it ran its course)."""
     check_steps(s)
     ids = [r.id for r in s.robots]
-    refused: list[InputError] = []
-
-    def ask() -> None:
-        try:
-            check_owner(source, ids)
-        except InputError as exc:
-            refused.append(exc)
-
-    asker = threading.Thread(target=ask, name="owner", daemon=True)   # asked while the camera opens
-    asker.start()
-    src = open_source(source)
-    asker.join(OWNER_WAIT_S)                    # bounded: the request's own timeout
-    if refused:                                 # another session drives: nothing sent
-        getattr(src, "stop", lambda: None)()
-        raise refused[0]
+    src, = open_unowned([source], ids)
     replay = isinstance(src, VideoFile)
     cam = LiveCamera(src, replay=replay, fps=s.camera.fps)
     robots = view = frames = stream = None
@@ -192,42 +243,18 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
         key = read_key(key_file) if key_file else None
         robots = RobotLink(link, ids, key=key)
         perception, jacobian = estimators(s, rig)
-        sinks, releases = [], []
-        if video:
-            writer = open_writer(out / "video.mp4", s.camera.fps, cam.size)
-            sinks.append(writer.write)
-            releases.append(writer.release)
-        if view_port is not None:
-            from visform.apps.view import LiveView
-
-            view = LiveView(view_port, s.name, "live", s.units, ids, s.controller.u_max, host=view_host)
-            sinks.append(view.server.publish_frame)
-            announce(f"live view: {view.url}")
-        if sinks:
-            frames = BackgroundFrames(sinks, releases)     # encoding off the commands' path
+        frames, view = frame_sinks(s, out, s.camera.fps, cam.size, video=video, view_port=view_port,
+                                   view_host=view_host, announce=announce)
         startup_frames = startup_check(cam, perception, robots, ids)
     except BaseException:
-        for close in (robots and robots.close, frames and frames.release, cam.close, view and view.close,
-                      stream and stream.close):
-            if close:
-                close()
+        close_all(robots and robots.close, frames and frames.release, cam.close, view and view.close,
+                  stream and stream.close)
         raise
     slots = SlotAssignment(s.formation)
     published = None if stream is None else (lambda est: stream.send(cam.last.index, cam.last.t_source, est, cam.last.wall))
     sensing = CameraSensing(cam, perception, jacobian, ids, s.estimation.max_coast,
                             homography=rig.camera.homography, video=frames, desired=slots.drawn,
                             on_estimate=published)
-    log = RunLog(out / "log.csv", s.n, TIMING_COLUMNS)
-    # as `visform run` has it, but the robots start wherever they are: the filter separates them
-    safety = (SafetyFilter(s, rig.camera.homography, start_known=False) if s.safety.enabled else None)
-    parts = Parts(None, sensing, SeedController.from_scenario(s, reference_filter=safety), robots,
-                  VoltageGuard(s.controller.u_max), log, {}, slots, safety)
-    timing = Timing(lambda: cam.last, robots)
-    t0 = time.monotonic()
-
-    def shown(record) -> None:
-        view.update(None, record.t, record.error, record.voltages,
-                    timing.latencies[-1] if timing.latencies else None)
 
     def end_reason() -> str | None:
         if cam.ended:
@@ -237,27 +264,52 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
                     + (f" ({cam.stop_reason})" if cam.stop_reason else "") + "; every robot stopped")
         return None
 
+    def report(t0: float) -> dict:     # after the parts closed: the camera, the video and the robots' stop packets
+        return {"source": source, "link": link, "t0_monotonic": t0, "startup_frames": startup_frames,
+                **protocol_of(robots), "frames_received": cam.received, "frames_skipped": cam.skipped}
+
+    return drive_live(s, out, sensing, robots, slots, last=lambda: cam.last, end_reason=end_reason, report=report,
+                      homography=rig.camera.homography, view=view,
+                      closes=(view and view.close, stream and stream.close))
+
+
+def drive_live(s: Scenario, out: Path, sensing, robots: RobotLink, slots: SlotAssignment, *,
+               last: Callable[[], object], end_reason: Callable[[], str | None], report: Callable[[float], dict],
+               homography=None, view=None, closes=()) -> RunResult:
+    """Drive a live run's loop as every `visform live` does: log.csv with
+    the timing columns (`last()`: the arrival the sensing took last); the
+    safety filter as `visform run` has it, but the robots start wherever
+    they are (`homography`: the image's; None on the floor); the seed's
+    controller; the voltage guard; until `end_reason()` gives a reason.
+    `view` is shown each step; `closes` are called at the end. The
+    summary's ``live`` table: `report(t0)` (t0: the monotonic clock at
+    t = 0), then the latencies and coasted steps, why the run ended, and
+    the view's counts."""
+    log = RunLog(out / "log.csv", s.n, TIMING_COLUMNS)
+    safety = SafetyFilter(s, homography, start_known=False) if s.safety.enabled else None
+    parts = Parts(None, sensing, SeedController.from_scenario(s, reference_filter=safety), robots,
+                  VoltageGuard(s.controller.u_max), log, {}, slots, safety)
+    timing = Timing(last, robots)
+    t0 = time.monotonic()
     ended: list[str | None] = [None]
 
     def noted_end() -> str | None:
         ended[0] = end_reason()
         return ended[0]
 
-    def report() -> dict:       # after the parts closed: the camera, the video and the robots' stop packets
-        return {"live": {"source": source, "link": link, "t0_monotonic": t0, "startup_frames": startup_frames,
-                         "protocol": VERSION if robots.key is None else VERSION_KEYED,
-                         "session": None if robots.session is None else f"{robots.session:016x}",
-                         "frames_received": cam.received, "frames_skipped": cam.skipped, **timing.report(),
-                         "ended": ended[0], **({"view": view.server.stats()} if view is not None else {})}}
+    def shown(record) -> None:
+        view.update(None, record.t, record.error, record.voltages,
+                    timing.latencies[-1] if timing.latencies else None)
 
-    hooks = RunHooks(on_step=shown if view is not None else None, end_reason=noted_end, report=report)
+    def table() -> dict:
+        return {"live": {**report(t0), **timing.report(), "ended": ended[0],
+                         **({"view": view.server.stats()} if view is not None else {})}}
+
+    hooks = RunHooks(on_step=shown if view is not None else None, end_reason=noted_end, report=table)
     try:
         return drive(s, ClosedLoop(s, parts, log_extra=timing), out, hooks, progress=False)
     finally:
-        if view is not None:
-            view.close()
-        if stream is not None:
-            stream.close()
+        close_all(*closes)
 
 
 def with_formation(s: Scenario, path: str) -> Scenario:
@@ -274,19 +326,12 @@ def with_formation(s: Scenario, path: str) -> Scenario:
     return replace(s, formation=FormationPlan.from_desired(f.desired - f.velocity * f.t0, f.velocity))
 
 
-def live_command(args) -> int:
-    s = scenario_mod.load(args.scenario).with_overrides(args.duration)
-    sources = args.source if isinstance(args.source, list) else [args.source]
-    if len(sources) > 1:
-        return live_floor_command(args, s, sources)
-    args = argparse.Namespace(**{**vars(args), "source": sources[0]})
-    ssl = args.source.startswith("ssl:")
-    if ssl and s.plane != "world":
-        raise InputError(f"{args.scenario}: live {args.source}: SSL-Vision packets give floor positions: "
-                         "the scenario must be world-plane (plane = \"world\", formation in m)")
-    if not ssl and s.plane != "image":
-        raise InputError(f"{args.scenario}: the live loop needs an image-plane scenario (plane = \"image\"; "
-                         "a world-plane one with an ssl:// source)")
+def live_settings(args, s: Scenario) -> tuple[Scenario, str, Path, Callable[[str], None]]:
+    """What every `visform live` checks and settles alike: no [faults];
+    `--formation`'s formation; the link (`--link`, or `--dry-run`);
+    `--view-host` only with `--view`; the output folder, made and writable;
+    and where the run's lines are said (stderr under --dry-run, whose stdout
+    carries the commands). (s, link, out, say)."""
     if s.faults.faults:
         raise InputError(f"{args.scenario}: faults: a live run injects no faults (remove the [faults] table)")
     if args.formation:
@@ -294,37 +339,61 @@ def live_command(args) -> int:
     link = "dry-run" if args.dry_run else args.link
     if link is None:
         raise InputError("live: where are the robots? --link udp://HOST:PORT | serial://DEVICE?baud=N, or --dry-run")
+    if args.view_host is not None and args.view is None:
+        raise InputError("live: --view-host needs --view PORT")
     out = Path(args.out) if args.out else Path("runs") / f"live-{s.name}-{datetime.now():%Y%m%d-%H%M%S}"
     check_writable(out)
     say = (lambda line: sys.stderr.write(line + "\n")) if args.dry_run else (lambda line: print(line, flush=True))
-    if args.view_host is not None and args.view is None:
-        raise InputError("live: --view-host needs --view PORT")
-    if ssl:
-        for flag, value in (("--view", args.view), ("--publish", args.publish)):
-            if value is not None:
-                raise InputError(f"{flag}: live {args.source} has no frames of its own (the vision is another "
-                                 "program's)")
-        from visform.apps.live_ssl import run_live_ssl
+    return s, link, out, say
 
-        result = run_live_ssl(s, args.source, link, out, calibration=args.calibration, key_file=args.key)
-    else:
-        result = run_live(s, args.source, link, out, calibration=args.calibration, video=not args.no_video,
-                          view_port=args.view, announce=say, publish=args.publish, key_file=args.key,
-                          view_host=args.view_host)
+
+def live_exit(result: RunResult, name: str, out: Path, say, lost: str, replayed: bool) -> int:
+    """Say how live run `name` went (`lost`: what it missed) and where its
+    outputs are; the exit code: 130 when interrupted, 2 when it ended early
+    (unless the sources were `replayed` files, which may end), else 0."""
     sm, ended = result.summary, result.ended
     lat = sm["live"]["latency_ms"]
-    lost = (f"{sum(sm['ssl']['dropped'].values())} packets or detections dropped" if ssl
-            else f"{sm['live']['frames_skipped']} frames skipped")
-    say(f"{s.name} live: {sm['steps']} steps in {sm['wall_time_s']:.1f} s; {error_summary(sm)}; latency median "
+    say(f"{name} live: {sm['steps']} steps in {sm['wall_time_s']:.1f} s; {error_summary(sm)}; latency median "
         + ("-" if lat is None else f"{lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms") + f"; {lost}")
     say(f"outputs in {out}/")
     if sm["interrupted"]:
         sys.stderr.write("visform: interrupted; robots stopped; outputs hold every completed step\n")
         return 130
-    if ended and (ssl or not Path(args.source).is_file()):       # a replayed file may end
+    if ended and not replayed:
         sys.stderr.write(f"visform: error: {ended}; outputs hold every completed step\n")
         return 2
     return 0
+
+
+def live_command(args) -> int:
+    s = scenario_mod.load(args.scenario).with_overrides(args.duration)
+    sources = args.source if isinstance(args.source, list) else [args.source]
+    if len(sources) > 1:
+        return live_floor_command(args, s, sources)
+    source = sources[0]
+    ssl = source.startswith("ssl:")
+    if ssl and s.plane != "world":
+        raise InputError(f"{args.scenario}: live {source}: SSL-Vision packets give floor positions: "
+                         "the scenario must be world-plane (plane = \"world\", formation in m)")
+    if not ssl and s.plane != "image":
+        raise InputError(f"{args.scenario}: the live loop needs an image-plane scenario (plane = \"image\"; "
+                         "a world-plane one with an ssl:// source)")
+    s, link, out, say = live_settings(args, s)
+    if ssl:
+        for flag, value in (("--view", args.view), ("--publish", args.publish)):
+            if value is not None:
+                raise InputError(f"{flag}: live {source} has no frames of its own (the vision is another "
+                                 "program's)")
+        from visform.apps.live_ssl import run_live_ssl
+
+        result = run_live_ssl(s, source, link, out, calibration=args.calibration, key_file=args.key)
+        lost = f"{sum(result.summary['ssl']['dropped'].values())} packets or detections dropped"
+    else:
+        result = run_live(s, source, link, out, calibration=args.calibration, video=not args.no_video,
+                          view_port=args.view, announce=say, publish=args.publish, key_file=args.key,
+                          view_host=args.view_host)
+        lost = f"{result.summary['live']['frames_skipped']} frames skipped"
+    return live_exit(result, s.name, out, say, lost, replayed=not ssl and Path(source).is_file())
 
 
 def live_floor_command(args, s: Scenario, sources: list[str]) -> int:
@@ -336,34 +405,12 @@ def live_floor_command(args, s: Scenario, sources: list[str]) -> int:
     if s.plane != "world":
         raise InputError(f"{args.scenario}: live with {len(sources)} cameras controls on the floor: the scenario "
                          "must be world-plane (plane = \"world\", formation in m)")
-    if s.faults.faults:
-        raise InputError(f"{args.scenario}: faults: a live run injects no faults (remove the [faults] table)")
-    if args.formation:
-        s = with_formation(s, args.formation)
-    link = "dry-run" if args.dry_run else args.link
-    if link is None:
-        raise InputError("live: where are the robots? --link udp://HOST:PORT | serial://DEVICE?baud=N, or --dry-run")
-    if args.view_host is not None and args.view is None:
-        raise InputError("live: --view-host needs --view PORT")
-    out = Path(args.out) if args.out else Path("runs") / f"live-{s.name}-{datetime.now():%Y%m%d-%H%M%S}"
-    check_writable(out)
-    say = (lambda line: sys.stderr.write(line + "\n")) if args.dry_run else (lambda line: print(line, flush=True))
+    s, link, out, say = live_settings(args, s)
     from visform.apps.live_floor import run_live_floor
 
     result = run_live_floor(s, sources, link, out, calibration=args.calibration, video=not args.no_video,
                             view_port=args.view, announce=say, publish=args.publish, key_file=args.key,
                             view_host=args.view_host)
-    sm, ended = result.summary, result.ended
-    lat = sm["live"]["latency_ms"]
-    late = ", ".join(f"camera {c['id']} {c['late_steps']}" for c in sm["live"]["cameras"])
-    say(f"{s.name} live: {sm['steps']} steps in {sm['wall_time_s']:.1f} s; {error_summary(sm)}; latency median "
-        + ("-" if lat is None else f"{lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms")
-        + f"; steps without a camera's frame: {late}")
-    say(f"outputs in {out}/")
-    if sm["interrupted"]:
-        sys.stderr.write("visform: interrupted; robots stopped; outputs hold every completed step\n")
-        return 130
-    if ended and not all(Path(src).is_file() for src in sources):       # replayed files may end
-        sys.stderr.write(f"visform: error: {ended}; outputs hold every completed step\n")
-        return 2
-    return 0
+    late = ", ".join(f"camera {c['id']} {c['late_steps']}" for c in result.summary["live"]["cameras"])
+    return live_exit(result, s.name, out, say, f"steps without a camera's frame: {late}",
+                     replayed=all(Path(src).is_file() for src in sources))

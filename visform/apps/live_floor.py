@@ -24,29 +24,23 @@ camera's frame, and the spread of each step's frames' arrivals (ms).
 
 from __future__ import annotations
 
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from visform.apps.live import close_all, drive_live, frame_sinks, open_unowned, protocol_of
 from visform.common.errors import InputError
 from visform.formation.plan import SlotAssignment
-from visform.io.background_frames import BackgroundFrames
 from visform.io.frame_sync import FrameSync
 from visform.io.live_camera import LiveCamera
-from visform.io.robot_link import VERSION, VERSION_KEYED, RobotLink, read_key
-from visform.io.runlog import TIMING_COLUMNS, RunLog
-from visform.io.sources import VideoFile, open_source
-from visform.report.overlay import open_writer
-from visform.session.driver import RunHooks, RunResult, check_steps, drive
+from visform.io.robot_link import RobotLink, read_key
+from visform.io.sources import VideoFile
+from visform.session.driver import RunResult, check_steps
 from visform.session.resolver import resolve
 from visform.session.track_floor import FloorPoseStream
-from visform.sim.controller import SeedController
 from visform.sim.floor_perception import FloorPerception
 from visform.sim.floor_sensing import FloorSensing, Mosaic
-from visform.sim.loop import ClosedLoop, Parts
-from visform.sim.safety import SafetyFilter, VoltageGuard
 from visform.sim.scenario import Scenario
 
 NO_FRAME_S = 0.5          # no frame from any camera for this long: every robot stopped, the run ends
@@ -89,35 +83,9 @@ def run_live_floor(s: Scenario, sources: list[str], link: str, out: Path, *, cal
     commands to `link`, for s.timing.duration s; `publish`: each step's floor
     poses out there (visform.session.track_floor.FloorPoseStream). The
     result's ``ended`` says why the run ended early (None when it ran its course)."""
-    from visform.apps.live import Timing, check_owner
-
     check_steps(s)
     ids = [r.id for r in s.robots]
-    refused: list[InputError] = []
-
-    def ask(source: str) -> None:
-        try:
-            check_owner(source, ids)
-        except InputError as exc:
-            refused.append(exc)
-
-    askers = [threading.Thread(target=ask, args=(src,), name="owner", daemon=True) for src in sources]
-    for a in askers:
-        a.start()
-    opened = []
-    try:
-        for src in sources:
-            opened.append(open_source(src))
-    except BaseException:
-        for o in opened:
-            getattr(o, "stop", lambda: None)()
-        raise
-    for a in askers:
-        a.join(5.0)                             # bounded: each request's own timeout
-    if refused:                                 # another session drives: nothing sent
-        for o in opened:
-            getattr(o, "stop", lambda: None)()
-        raise refused[0]
+    opened = open_unowned(sources, ids)
     replay = all(isinstance(o, VideoFile) for o in opened)
     dt = s.timing.control_dt
     sync = FrameSync([LiveCamera(o, replay=replay, fps=1.0 / dt) for o in opened], dt, say=announce)
@@ -133,71 +101,36 @@ def run_live_floor(s: Scenario, sources: list[str], link: str, out: Path, *, cal
         key_file = key_file or rig.key_file
         robots = RobotLink(link, ids, key=read_key(key_file) if key_file else None)
         perception = FloorPerception.of_rig(rig, dt, s.estimation)
-        sinks, releases = [], []
-        size = Mosaic([c.size for c in rig.cameras]).size
-        if video:
-            writer = open_writer(out / "video.mp4", 1.0 / dt, size)
-            sinks.append(writer.write)
-            releases.append(writer.release)
-        if view_port is not None:
-            from visform.apps.view import LiveView
-
-            view = LiveView(view_port, s.name, "live", s.units, ids, s.controller.u_max, host=view_host)
-            sinks.append(view.server.publish_frame)
-            announce(f"live view: {view.url}")
-        if sinks:
-            frames = BackgroundFrames(sinks, releases)     # encoding off the commands' path
+        frames, view = frame_sinks(s, out, 1.0 / dt, Mosaic([c.size for c in rig.cameras]).size, video=video,
+                                   view_port=view_port, view_host=view_host, announce=announce)
         startup_steps = startup_check(sync, perception, robots, ids)
     except BaseException:
-        for close in (robots and robots.close, frames and frames.release, sync.close, view and view.close,
-                      stream and stream.close):
-            if close:
-                close()
+        close_all(robots and robots.close, frames and frames.release, sync.close, view and view.close,
+                  stream and stream.close)
         raise
     slots = SlotAssignment(s.formation)
     published = None if stream is None else (lambda est: stream.send(sync.steps, sync.steps * dt, est,
                                                                       sync.last.wall if sync.last else None))
     sensing = FloorSensing(sync, perception, rig, s.estimation.max_coast, video=frames, desired=slots.drawn,
                            on_estimate=published)
-    log = RunLog(out / "log.csv", s.n, TIMING_COLUMNS)
-    safety = SafetyFilter(s, None, start_known=False) if s.safety.enabled else None
-    parts = Parts(None, sensing, SeedController.from_scenario(s, reference_filter=safety), robots,
-                  VoltageGuard(s.controller.u_max), log, {}, slots, safety)
-    timing = Timing(lambda: sync.last, robots)
-    t0 = time.monotonic()
-    ended: list[str | None] = [None]
 
     def end_reason() -> str | None:
         if sync.ended:
-            ended[0] = "every source ended" + (f" ({'; '.join(sync.stop_reasons())})" if sync.stop_reasons() else "")
-        elif sync.silent_for() > NO_FRAME_S:
-            ended[0] = (f"no frame from any camera for {NO_FRAME_S:g} s"
-                        + (f" ({'; '.join(sync.stop_reasons())})" if sync.stop_reasons() else "")
-                        + "; every robot stopped")
-        return ended[0]
+            return "every source ended" + (f" ({'; '.join(sync.stop_reasons())})" if sync.stop_reasons() else "")
+        if sync.silent_for() > NO_FRAME_S:
+            return (f"no frame from any camera for {NO_FRAME_S:g} s"
+                    + (f" ({'; '.join(sync.stop_reasons())})" if sync.stop_reasons() else "")
+                    + "; every robot stopped")
+        return None
 
-    def shown(record) -> None:
-        view.update(None, record.t, record.error, record.voltages,
-                    timing.latencies[-1] if timing.latencies else None)
-
-    def report() -> dict:
+    def report(t0: float) -> dict:
         per = sync.report()
-        return {"live": {"source": sources[0], "sources": list(sources), "link": link, "t0_monotonic": t0,
-                         "startup_frames": startup_steps,
-                         "protocol": VERSION if robots.key is None else VERSION_KEYED,
-                         "session": None if robots.session is None else f"{robots.session:016x}",
-                         "frames_received": sum(c["frames_received"] for c in per),
-                         "frames_skipped": sum(c["frames_skipped"] for c in per),
-                         "cameras": [dict(c, id=cam.id) for c, cam in zip(per, rig.cameras)],
-                         "sync": sync.timing(),
-                         **timing.report(), "ended": ended[0],
-                         **({"view": view.server.stats()} if view is not None else {})}}
+        return {"source": sources[0], "sources": list(sources), "link": link, "t0_monotonic": t0,
+                "startup_frames": startup_steps, **protocol_of(robots),
+                "frames_received": sum(c["frames_received"] for c in per),
+                "frames_skipped": sum(c["frames_skipped"] for c in per),
+                "cameras": [dict(c, id=cam.id) for c, cam in zip(per, rig.cameras)],
+                "sync": sync.timing()}
 
-    hooks = RunHooks(on_step=shown if view is not None else None, end_reason=end_reason, report=report)
-    try:
-        return drive(s, ClosedLoop(s, parts, log_extra=timing), out, hooks, progress=False)
-    finally:
-        if view is not None:
-            view.close()
-        if stream is not None:
-            stream.close()
+    return drive_live(s, out, sensing, robots, slots, last=lambda: sync.last, end_reason=end_reason, report=report,
+                      view=view, closes=(view and view.close, stream and stream.close))

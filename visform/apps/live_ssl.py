@@ -24,16 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
+from visform.apps.live import close_all, drive_live
 from visform.common.errors import InputError
 from visform.formation.plan import SlotAssignment
 from visform.io.robot_link import RobotLink, read_key
-from visform.io.runlog import TIMING_COLUMNS, RunLog
 from visform.io.ssl_vision import SslReceiver
-from visform.session.driver import RunHooks, RunResult, check_steps, drive
+from visform.session.driver import RunResult, check_steps
 from visform.session.resolver import resolve
-from visform.sim.controller import SeedController
-from visform.sim.loop import ClosedLoop, Parts
-from visform.sim.safety import SafetyFilter, VoltageGuard
 from visform.sim.scenario import Scenario
 from visform.sim.ssl_sensing import SslSensing
 
@@ -75,8 +72,6 @@ def run_live_ssl(s: Scenario, source: str, link: str, out: Path, *, calibration=
     `key_file`, else the calibration's [link] key_file), for
     s.timing.duration s. The result's ``ended`` says why the run ended early
     (None: it ran its course)."""
-    from visform.apps.live import Timing
-
     check_steps(s)
     if s.plane != "world":
         raise InputError(f"{s.name}: live {source}: SSL-Vision gives floor positions: the scenario must be "
@@ -99,27 +94,17 @@ def run_live_ssl(s: Scenario, source: str, link: str, out: Path, *, calibration=
         robots = RobotLink(link, ids, key=read_key(key_file) if key_file else None)
         startup_packets = startup_check(sensing, robots, ids, source)
     except BaseException:
-        if robots is not None:
-            robots.close()
-        rx.close()
+        close_all(robots and robots.close, rx.close)
         raise
-    slots = SlotAssignment(s.formation)
-    log = RunLog(out / "log.csv", s.n, TIMING_COLUMNS)
-    safety = SafetyFilter(s, None, start_known=False) if s.safety.enabled else None
-    parts = Parts(None, sensing, SeedController.from_scenario(s, reference_filter=safety), robots,
-                  VoltageGuard(s.controller.u_max), log, {}, slots, safety)
-    timing = Timing(lambda: sensing.last, robots)
-    t0 = time.monotonic()
-    ended: list[str | None] = [None]
 
     def end_reason() -> str | None:
         if rx.silent_for() > NO_PACKET_S:
-            ended[0] = f"{source}: no packet for {NO_PACKET_S:g} s; every robot stopped"
-        return ended[0]
+            return f"{source}: no packet for {NO_PACKET_S:g} s; every robot stopped"
+        return None
 
-    def report() -> dict:
-        return {"live": {"source": source, "link": link, "t0_monotonic": t0, "startup_packets": startup_packets,
-                         "packets_received": rx.packets, **timing.report(), "ended": ended[0]}}
+    def report(t0: float) -> dict:
+        return {"source": source, "link": link, "t0_monotonic": t0, "startup_packets": startup_packets,
+                "packets_received": rx.packets}
 
-    return drive(s, ClosedLoop(s, parts, log_extra=timing), out, RunHooks(end_reason=end_reason, report=report),
-                 progress=False)
+    return drive_live(s, out, sensing, robots, SlotAssignment(s.formation), last=lambda: sensing.last,
+                      end_reason=end_reason, report=report)
