@@ -31,33 +31,35 @@ def two_camera_scenario(cameras=CAMERAS) -> scenario.Scenario:
     return scenario.parse(data, "two-cameras.toml")
 
 
-def clicked_points(s, tmp_path, noise_px=0.3, seed=32) -> list[str]:
-    """Floor marks every 0.3 m; each camera's CSV holds those it sees (10 px
+def clicked_points(s, tmp_path, noise_px=0.3, seed=32, xs=np.arange(-1.35, 1.36, 0.3),
+                   ys=np.arange(-0.6, 0.61, 0.3), margin=10, prefix="cam") -> list[str]:
+    """Floor marks on the grid `xs` x `ys` (m; every 0.3 m by default); each
+    camera's CSV (tmp_path/PREFIX<id>.csv) holds those it sees (`margin` px
     inside its frame) at their true pixels plus seeded Gaussian noise."""
     rng = np.random.default_rng(seed)
-    gx, gy = np.meshgrid(np.arange(-1.35, 1.36, 0.3), np.arange(-0.6, 0.61, 0.3))
+    gx, gy = np.meshgrid(xs, ys)
     floor = np.column_stack([gx.ravel(), gy.ravel()])
     paths = []
     for cam in s.cameras:
         uv = project(cam.homography(), floor)
-        inside = np.all((uv > 10) & (uv < np.array(cam.size) - 10), axis=1)
+        inside = np.all((uv > margin) & (uv < np.array(cam.size) - margin), axis=1)
         uv = uv[inside] + rng.normal(0.0, noise_px, (int(inside.sum()), 2))
-        path = tmp_path / f"cam{cam.id}.csv"
+        path = tmp_path / f"{prefix}{cam.id}.csv"
         path.write_text("x,y,u,v\n" + "".join(f"{x:.4f},{y:.4f},{u:.3f},{v:.3f}\n"
                                                for (x, y), (u, v) in zip(floor[inside], uv)))
         paths.append(str(path))
     return paths
 
 
-def calibrated(s, tmp_path) -> str:
-    """The two cameras calibrated from their clicked marks (0.3 px noise) by
-    `visform calibrate camera`, into tmp_path/cal.toml."""
+def calibrated(s, tmp_path, **marks) -> str:
+    """The cameras calibrated from their clicked marks (clicked_points(**marks):
+    0.3 px noise) by `visform calibrate camera`, into tmp_path/cal.toml."""
     from visform.apps import cli
 
-    csvs = clicked_points(s, tmp_path)
+    points = [arg for csv in clicked_points(s, tmp_path, **marks) for arg in ("--points", csv)]
     out = tmp_path / "cal.toml"
-    assert cli.main(["calibrate", "camera", "--points", csvs[0], "--points", csvs[1], "--image-size",
-                     str(s.cameras[0].width), str(s.cameras[0].height_px), "--out", str(out)]) == 0
+    assert cli.main(["calibrate", "camera", *points, "--image-size", *map(str, s.cameras[0].size),
+                     "--out", str(out)]) == 0
     return str(out)
 
 
@@ -132,24 +134,9 @@ back = [235, 215, 40]
 def live_scenario(tmp_path) -> str:
     """Two 480x360 cameras (15 frames/s) over a 2.4 m x 1.1 m floor, three robots driving
     across their seam: the scenario file, with its calibration from clicked
-    marks (0.3 px noise) beside it."""
+    marks (0.3 px noise; tmp_path/live-cam<id>.csv) beside it."""
     path = tmp_path / "two-cameras-live.toml"
     path.write_text(LIVE_SCENARIO)
-    s = scenario.load(str(path))
-    rng = np.random.default_rng(40)
-    gx, gy = np.meshgrid(np.arange(-1.15, 1.16, 0.23), np.arange(-0.5, 0.51, 0.25))
-    floor = np.column_stack([gx.ravel(), gy.ravel()])
-    args = ["calibrate", "camera"]
-    for cam in s.cameras:
-        uv = project(cam.homography(), floor)
-        inside = np.all((uv > 8) & (uv < np.array(cam.size) - 8), axis=1)
-        uv = uv[inside] + rng.normal(0.0, 0.3, (int(inside.sum()), 2))
-        csv = tmp_path / f"live-cam{cam.id}.csv"
-        csv.write_text("x,y,u,v\n" + "".join(f"{x:.4f},{y:.4f},{u:.3f},{v:.3f}\n"
-                                              for (x, y), (u, v) in zip(floor[inside], uv)))
-        args += ["--points", str(csv)]
-    from visform.apps import cli
-
-    size = [str(v) for v in s.cameras[0].size]
-    assert cli.main(args + ["--image-size", *size, "--out", str(tmp_path / "cal.toml")]) == 0
+    calibrated(scenario.load(str(path)), tmp_path, seed=40, xs=np.arange(-1.15, 1.16, 0.23),
+               ys=np.arange(-0.5, 0.51, 0.25), margin=8, prefix="live-cam")
     return str(path)

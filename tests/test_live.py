@@ -5,7 +5,6 @@ a recorded file replayed with --dry-run. Every process is bounded."""
 
 from __future__ import annotations
 
-import csv
 import gzip
 import io
 import json
@@ -19,7 +18,7 @@ import time
 
 import numpy as np
 import pytest
-from rig_helpers import Rig
+from rig_helpers import Rig, live, rows
 
 from visform.camera.homography import unproject
 from visform.common.errors import InputError
@@ -29,21 +28,6 @@ from visform.sim import scenario
 pytestmark = pytest.mark.slow
 
 REFERENCE = pathlib.Path(__file__).parent / "data" / "reference-logs" / "paper-experiment.csv.gz"
-
-
-def live(out, camera, *args, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "visform", "live", camera, "--out", str(out), "--no-video",
-                             *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
-
-
-def rows(path) -> dict[str, np.ndarray]:
-    """A CSV file (a path, or an open text file) as columns; empty fields NaN."""
-    if isinstance(path, io.TextIOBase):
-        table = list(csv.reader(path))
-    else:
-        with open(path) as fh:
-            table = list(csv.reader(fh))
-    return {k: np.array([float(r[i]) if r[i] else np.nan for r in table[1:]]) for i, k in enumerate(table[0])}
 
 
 def truth_vs_desired(s, rig: Rig, summary: dict, since: float) -> float:

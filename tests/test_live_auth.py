@@ -5,18 +5,11 @@ Both processes and the rig on 127.0.0.1, each bounded by --duration."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
-from rig_helpers import Rig
+from rig_helpers import Rig, live
 
 pytestmark = pytest.mark.slow
-
-
-def live(out, camera, *args) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "visform", "live", camera, "--out", str(out), "--no-video",
-                             *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def test_a_second_live_is_refused_while_the_first_drives(tmp_path):

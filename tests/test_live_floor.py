@@ -6,67 +6,26 @@ scenario does; bad input of several live sources is one line, exit 2."""
 from __future__ import annotations
 
 import json
-import re
-import signal
 import socket
 import subprocess
 import sys
-import urllib.request
 
 import cv2
 import numpy as np
 import pytest
 from floor_helpers import live_scenario
+from rig_helpers import Rig, rows
 
 from visform.apps import cli
 from visform.io.runlog import settle_time
 from visform.report.overlay import open_writer
 from visform.sim import scenario
 
-LINE = re.compile(r"rig: cameras (\S+) (\S+) link (\S+)")
-
-
-class TwoCameraRig:
-    def __init__(self, out, path: str, duration: float):
-        self.out = out
-        self.proc = subprocess.Popen([sys.executable, "-m", "visform", "rig", path, "--port", "0",
-                                      "--link", "udp://127.0.0.1:0", "--duration", str(duration), "--out", str(out)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        line = self.proc.stdout.readline()
-        m = LINE.match(line)
-        if not m:
-            self.proc.kill()
-            raise AssertionError(f"rig did not start: {line!r} {self.proc.stderr.read()}")
-        self.cameras, self.link = [m.group(1), m.group(2)], m.group(3)
-
-    def status(self, k: int) -> dict:
-        with urllib.request.urlopen(self.cameras[k].replace("/stream.mjpg", "/status.json"), timeout=5) as r:
-            return json.loads(r.read())
-
-    def stop(self) -> dict:
-        self.proc.send_signal(signal.SIGTERM)
-        _, err = self.proc.communicate(timeout=30)
-        assert self.proc.returncode == 130, err
-        return json.loads((self.out / "rig.json").read_text())
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.communicate()
-
-
-def rows(path) -> dict[str, np.ndarray]:
-    import csv
-
-    with open(path) as fh:
-        table = list(csv.reader(fh))
-    return {k: np.array([float(r[i]) if r[i] else np.nan for r in table[1:]]) for i, k in enumerate(table[0])}
-
 
 @pytest.mark.slow
 def test_the_rig_serves_each_camera_as_its_own_stream(tmp_path):
     path = live_scenario(tmp_path)
-    rig = TwoCameraRig(tmp_path / "rig", path, duration=30)
+    rig = Rig(tmp_path / "rig", "--link", "udp://127.0.0.1:0", duration=30, scenario=path)
     try:
         frames = []
         for url in rig.cameras:
@@ -95,7 +54,7 @@ def test_live_with_two_streams_converges_as_run_does(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert ref.returncode == 0, ref.stderr
     run_summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    rig = TwoCameraRig(tmp_path / "rig", path, duration=90)
+    rig = Rig(tmp_path / "rig", "--link", "udp://127.0.0.1:0", duration=90, scenario=path)
     poses = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)         # the published floor poses
     poses.bind(("127.0.0.1", 0))
     poses.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
@@ -131,7 +90,7 @@ def test_live_with_two_streams_converges_as_run_does(tmp_path):
     assert summary["settle_time"] is not None and summary["settle_time"] <= 1.3 * ref_settle, \
         (summary["settle_time"], ref_settle)
     assert np.nanmax(norms[log["t"] > log["t"][-1] - 2.0]) <= 0.005       # at the triangle within 5 mm
-    truth = rows(tmp_path / "rig" / "truth.csv")                          # the rig's truth: robots there too
+    truth = rig.truth()                                                   # the rig's truth: robots there too
     t_live = truth["wall"] - live["t0_monotonic"]
     last = (t_live > summary["duration"] - 1.0) & (t_live <= summary["duration"])
     goal = s.formation.at(summary["duration"])[0]

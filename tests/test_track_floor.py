@@ -6,14 +6,16 @@ input of several sources is one line, exit 2."""
 from __future__ import annotations
 
 import csv
+import json
 
 import numpy as np
 import pytest
-from floor_helpers import calibrated, two_camera_scenario
+from floor_helpers import calibrated, live_scenario, two_camera_scenario
 
 from visform.apps import cli
 from visform.camera.render import Renderer
 from visform.report.overlay import open_writer
+from visform.sim import scenario
 
 FPS = 30.0
 
@@ -130,12 +132,30 @@ def test_bad_several_source_input_is_one_line_exit_2(tmp_path, capsys, case, mes
 
 
 def _markers(s, tmp_path):
-    import json
-
     path = tmp_path / "markers.json"
     path.write_text(json.dumps({"robots": [{"id": r.id, "front": list(r.front), "back": list(r.back)}
                                            for r in s.robots]}))
     return path
+
+
+def published(s, tmp_path, scheme: str, frames: int, datagrams: int) -> list[bytes]:
+    """`visform track` of the two cameras' recordings (`frames` each; their
+    calibration from clicked marks) with --publish SCHEME://127.0.0.1:PORT:
+    the first `datagrams` datagrams it sent (5 s each at most)."""
+    import socket
+
+    cal = calibrated(s, tmp_path)
+    files = record(s, tmp_path, frames=(frames, frames))
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", 0))
+    listener.settimeout(5.0)
+    try:
+        port = listener.getsockname()[1]
+        assert cli.main(["track", *files, "--calibration", cal, "--markers", str(_markers(s, tmp_path)),
+                         "--publish", f"{scheme}://127.0.0.1:{port}", "--out", str(tmp_path / "t")]) == 0
+        return [listener.recv(65536) for _ in range(datagrams)]
+    finally:
+        listener.close()
 
 
 @pytest.mark.slow
@@ -143,23 +163,16 @@ def test_a_recorded_run_of_two_cameras_tracks_back_to_its_truth(tmp_path, capsys
     """`visform run --record cam.mkv` of a two-camera scenario records both
     cameras (cam.mkv, cam.cam2.mkv); tracking the two files finds every robot
     where the run's world had it (its log's true poses), within 3 mm."""
-    import json
-
-    from floor_helpers import live_scenario
-
     path = live_scenario(tmp_path)
     rec = tmp_path / "cam.mkv"
     assert cli.main(["run", path, "--duration", "2", "--no-video", "--record", str(rec),
                      "--out", str(tmp_path / "run")]) == 0
     files = [str(rec), str(tmp_path / "cam.cam2.mkv")]
-    (tmp_path / "markers.json").write_text(json.dumps({"robots": [
-        {"id": 1, "front": [220, 40, 40], "back": [235, 215, 40]},
-        {"id": 2, "front": [40, 90, 230], "back": [235, 215, 40]},
-        {"id": 3, "front": [40, 200, 60], "back": [235, 215, 40]}]}))
+    markers = _markers(scenario.load(path), tmp_path)
     capsys.readouterr()
     out = tmp_path / "track"
-    assert cli.main(["track", *files, "--calibration", str(tmp_path / "cal.toml"), "--markers",
-                     str(tmp_path / "markers.json"), "--out", str(out)]) == 0
+    assert cli.main(["track", *files, "--calibration", str(tmp_path / "cal.toml"), "--markers", str(markers),
+                     "--out", str(out)]) == 0
     assert "tracked 30 steps of 2 cameras" in capsys.readouterr().out
     head, log = columns(tmp_path / "run" / "log.csv")
     lc = {k: i for i, k in enumerate(head)}
@@ -178,22 +191,7 @@ def test_a_recorded_run_of_two_cameras_tracks_back_to_its_truth(tmp_path, capsys
 def test_the_floor_poses_are_published_a_json_line_a_step(tmp_path, capsys):
     """--publish udp://127.0.0.1:PORT with two files: one JSON line per step,
     the pixel keys null (no one image), the floor poses those of poses.csv."""
-    import json
-    import socket
-
-    s = two_camera_scenario()
-    cal = calibrated(s, tmp_path)
-    files = record(s, tmp_path, frames=(8, 8))
-    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    listener.bind(("127.0.0.1", 0))
-    listener.settimeout(5.0)
-    try:
-        port = listener.getsockname()[1]
-        assert cli.main(["track", *files, "--calibration", cal, "--markers", str(_markers(s, tmp_path)),
-                         "--publish", f"udp://127.0.0.1:{port}", "--out", str(tmp_path / "t")]) == 0
-        lines = [json.loads(listener.recv(65536)) for _ in range(8)]
-    finally:
-        listener.close()
+    lines = [json.loads(d) for d in published(two_camera_scenario(), tmp_path, "udp", frames=8, datagrams=8)]
     head, rows = columns(tmp_path / "t" / "poses.csv")
     col = {k: i for i, k in enumerate(head)}
     assert [m["frame"] for m in lines] == list(range(8))
@@ -209,27 +207,13 @@ def test_the_floor_poses_go_out_as_ssl_vision_packets(tmp_path):
     """--publish ssl://127.0.0.1:PORT with two files: the geometry packet's
     field spans both views; each detection packet holds every robot at its
     fused floor position (mm)."""
-    import socket
-
     from visform.io.ssl_vision import messages
 
-    s = two_camera_scenario()
-    cal = calibrated(s, tmp_path)
-    files = record(s, tmp_path, frames=(4, 4))
-    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    listener.bind(("127.0.0.1", 0))
-    listener.settimeout(5.0)
-    try:
-        port = listener.getsockname()[1]
-        assert cli.main(["track", *files, "--calibration", cal, "--markers", str(_markers(s, tmp_path)),
-                         "--publish", f"ssl://127.0.0.1:{port}", "--out", str(tmp_path / "t")]) == 0
-        packets = []
-        for _ in range(5):                                   # the geometry packet, then 4 detections
-            p = messages().SSL_WrapperPacket()
-            p.ParseFromString(listener.recv(65536))
-            packets.append(p)
-    finally:
-        listener.close()
+    packets = []
+    for data in published(two_camera_scenario(), tmp_path, "ssl", frames=4, datagrams=5):   # geometry, 4 detections
+        p = messages().SSL_WrapperPacket()
+        p.ParseFromString(data)
+        packets.append(p)
     geometry = [p for p in packets if p.HasField("geometry")]
     detections = [p.detection for p in packets if p.HasField("detection")]
     assert len(geometry) == 1 and len(detections) == 4

@@ -26,7 +26,11 @@ summary.json's ``live`` table: source, link, frames received and skipped,
 coasted steps, latency median / p99 / max, the monotonic clock at t = 0.
 
 Several sources (``visform live SOURCE SOURCE ...``): several cameras over
-one floor, a world-plane scenario (visform.apps.live_floor).
+one floor, a world-plane scenario (visform.apps.live_floor); an ssl:// source:
+another program's vision (visform.apps.live_ssl). What the three share is
+here: the command's checks (live_settings) and closing lines (live_exit), the
+sources opened under the owner check (open_unowned), the frames' sinks
+(frame_sinks) and the driven loop with its ``live`` table (drive_live).
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ import urllib.request
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
@@ -62,6 +66,9 @@ from visform.sim.controller import SeedController
 from visform.sim.loop import ClosedLoop, Parts
 from visform.sim.safety import SafetyFilter, VoltageGuard
 from visform.sim.scenario import Scenario
+
+if TYPE_CHECKING:
+    from visform.apps.view import LiveView
 
 NO_FRAME_S = 0.5          # no frame for this long: every robot stopped, the run ends
 STARTUP_S = 5.0           # every robot must be seen within this long after the camera opens
@@ -153,7 +160,7 @@ def open_unowned(sources: list[str], ids) -> list:
 
 
 def frame_sinks(s: Scenario, out: Path, fps: float, size, *, video: bool, view_port: int | None,
-                view_host: str | None, announce) -> tuple[BackgroundFrames | None, object]:
+                view_host: str | None, announce) -> tuple[BackgroundFrames | None, LiveView | None]:
     """Where a live run's frames go, off the commands' path: video.mp4 at
     `fps` and `size` (`video`), and the live view on `view_port` behind a
     token (its URL announced). (BackgroundFrames, else None; the LiveView,
@@ -275,7 +282,7 @@ def run_live(s: Scenario, source: str, link: str, out: Path, *, calibration=None
 
 def drive_live(s: Scenario, out: Path, sensing, robots: RobotLink, slots: SlotAssignment, *,
                last: Callable[[], object], end_reason: Callable[[], str | None], report: Callable[[float], dict],
-               homography=None, view=None, closes=()) -> RunResult:
+               homography=None, view: LiveView | None = None, closes=()) -> RunResult:
     """Drive a live run's loop as every `visform live` does: log.csv with
     the timing columns (`last()`: the arrival the sensing took last); the
     safety filter as `visform run` has it, but the robots start wherever
