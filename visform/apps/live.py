@@ -174,8 +174,12 @@ def frame_sinks(s: Scenario, out: Path, fps: float, size, *, video: bool, view_p
     if view_port is not None:
         from visform.apps.view import LiveView
 
-        view = LiveView(view_port, s.name, "live", s.units, [r.id for r in s.robots], s.controller.u_max,
-                        host=view_host)
+        try:
+            view = LiveView(view_port, s.name, "live", s.units, [r.id for r in s.robots], s.controller.u_max,
+                            host=view_host)
+        except BaseException:
+            close_all(*releases)         # the video writer opened above
+            raise
         sinks.append(view.server.publish_frame)
         announce(f"live view: {view.url}")
     return (BackgroundFrames(sinks, releases) if sinks else None), view
