@@ -188,9 +188,10 @@ def cluster(files):
 
 
 def _cli(*args: str) -> subprocess.Popen:
-    # SIGINT restored to the default in the child (a non-interactive shell may ignore it)
+    # a process group of its own, as a terminal's foreground job; SIGINT restored to the default
+    # in the child (a non-interactive shell may ignore it)
     return subprocess.Popen([sys.executable, "-m", "visform.apps.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True,
+                            stderr=subprocess.PIPE, text=True, process_group=0,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
@@ -225,10 +226,10 @@ def test_sigint_then_rerun_resumes_to_the_same_table(files, long_reference, tmp_
     deadline = time.monotonic() + WAIT_S
     while _rows_in(tmp_path / "results.csv") < 2 and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.02)
-    proc.send_signal(signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGINT)      # Ctrl-C in a terminal: to every process of the job
     out, err = proc.communicate(timeout=WAIT_S)
     assert proc.returncode == 130, err
-    assert "interrupted" in err and "Traceback" not in err
+    assert "interrupted" in err and "Traceback" not in err and "KeyboardInterrupt" not in err, err
     done = _rows_in(tmp_path / "results.csv")
     assert 2 <= done < 6
     first = _table(tmp_path / "results.csv")

@@ -131,8 +131,20 @@ BAD = {
 }
 
 
+@pytest.fixture
+def no_cluster(monkeypatch):
+    """The sweep command fails (exit 1, not 2) if it starts any part of a cluster."""
+    from visform.apps.sweep import engine
+
+    def started(*args, **kwargs):
+        raise AssertionError("a cluster was started for a bad sweep file")
+
+    monkeypatch.setattr(engine, "start_fork_server", started)
+    monkeypatch.setattr(engine, "Cluster", started)
+
+
 @pytest.mark.parametrize("case", list(BAD), ids=list(BAD))
-def test_bad_sweeps_exit_2_naming_the_key_before_any_run(tmp_path, capsys, case):
+def test_bad_sweeps_exit_2_naming_the_key_before_any_run(tmp_path, capsys, no_cluster, case):
     line, message = BAD[case]
     path = _write(tmp_path, f'base = "paper-experiment"\nseeds = 2\n[set]\nduration = 0.5\n[grid]\n{line}\n')
     out = tmp_path / "out"
@@ -142,7 +154,7 @@ def test_bad_sweeps_exit_2_naming_the_key_before_any_run(tmp_path, capsys, case)
     assert not out.exists()          # nothing ran, nothing written
 
 
-@pytest.mark.parametrize("text, message", [
+BAD_FILES = [
     ('base = "paper-sim1"\n[grid]\n', "grid: empty"),
     ('base = "paper-sim1"\n', "needs exactly one of [grid] or [random]"),
     ('base = "nope"\n[grid]\n"controller.a" = [1.0]\n', "nope: no such file"),
@@ -158,11 +170,24 @@ def test_bad_sweeps_exit_2_naming_the_key_before_any_run(tmp_path, capsys, case)
     ('base = "paper-sim1"\n[success]\nmetric = "speed"\n[grid]\n"controller.a" = [1.0]\n',
      "success.metric: 'speed' is not a metric"),
     ('base = "paper-sim1"\nextra = 1\n[grid]\n"controller.a" = [1.0]\n', "s.toml: extra: unknown key"),
-])
+]
+
+
+@pytest.mark.parametrize("text, message", BAD_FILES)
 def test_bad_sweep_files(tmp_path, text, message):
     with pytest.raises(InputError) as exc:
         spec.load(str(_write(tmp_path, text)))
     assert message in str(exc.value)
+
+
+@pytest.mark.parametrize("text, message", BAD_FILES)
+def test_bad_sweep_files_exit_2_before_any_cluster(tmp_path, capsys, no_cluster, text, message):
+    path = _write(tmp_path, text)
+    for where in ([], ["--workers", "2"], ["--scheduler", "tcp://127.0.0.1:1"]):
+        assert main(["sweep", str(path), "--out", str(tmp_path / "out"), *where]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("visform: error: s.toml") and message in err, err
+    assert not (tmp_path / "out").exists()
 
 
 def test_list_and_missing_dask(capsys, monkeypatch):

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import gc
+import importlib
 import sys
 import threading
 from pathlib import Path
@@ -11,28 +13,36 @@ from visform.common.errors import InputError
 
 
 def sweep_command(args) -> int:
-    if args.list:
-        from visform.apps.sweep import spec
+    from visform.apps.sweep import spec
 
+    if args.list:
         for name in spec.builtin_names():
             sw = spec.load(name)
             print(f"{name:<20} {len(sw.runs):>5} runs  {sw.description}")
         return 0
     if args.sweep is None:
         raise InputError("visform sweep: give a sweep file or a built-in name (visform sweep --list)")
+    # the sweep file read and every run validated before anything starts: bad input
+    # costs no worker
+    sweep = spec.load(args.sweep)
+    out = Path(args.out) if args.out else Path("sweeps") / sweep.name
     from visform.apps.sweep import engine
 
-    # a local cluster's workers start (a process each: Python, Dask, the run's modules)
-    # while this process reads the sweep file and validates every run
-    cluster = engine.Cluster(args.workers, args.scheduler)
-    closing = None
-    try:
-        from visform.session.driver import check_writable
-        from visform.apps.sweep import spec
+    if args.scheduler is None:
+        # a local cluster's workers boot (the fork server's imports) while this process
+        # checks --out, imports Dask and starts the scheduler
+        engine.start_fork_server()
+    from visform.session.driver import check_writable
 
-        sweep = spec.load(args.sweep)
-        out = Path(args.out) if args.out else Path("sweeps") / sweep.name
-        check_writable(out)
+    check_writable(out)
+    cluster = engine.Cluster(args.workers, args.scheduler)
+    closing = loading = None
+    try:
+        cluster.wait()
+        # the figures' modules (matplotlib, 0.8 s) load beside the runs, not after them
+        loading = threading.Thread(target=importlib.import_module, args=("visform.apps.sweep.figures",),
+                                   name="visform-sweep-figures", daemon=True)
+        loading.start()
         outcome = engine.execute(sweep, out, cluster=cluster, keep_runs=args.keep_runs)
         # the workers stop while the figures are drawn
         closing = threading.Thread(target=cluster.close, name="visform-sweep-close")
@@ -46,6 +56,7 @@ def sweep_command(args) -> int:
             sys.stderr.write("visform: interrupted; results.csv holds every finished run, "
                              "rerun the same command to resume\n")
             return 130
+        loading.join()
         from visform.apps.sweep import figures
 
         written = figures.write_all(sweep, out)
@@ -56,3 +67,8 @@ def sweep_command(args) -> int:
             cluster.close()
         else:
             closing.join()
+        if loading is not None:
+            loading.join()
+        # every file is written and closed: the interpreter's last collections would only walk
+        # Dask's and matplotlib's objects (0.3-0.6 s at exit)
+        gc.freeze()

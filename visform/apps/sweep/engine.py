@@ -12,6 +12,7 @@ a worker that dies has its task run again by the scheduler (up to
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import signal
 import sys
@@ -50,6 +51,8 @@ LOCAL_CONFIG = {
     "distributed.admin.tick.interval": "1s",
     "distributed.admin.system-monitor.interval": "5s",
     "distributed.worker.memory.monitor-interval": "1s",
+    # workers forked from multiprocessing's fork server (start_fork_server), not spawned
+    "distributed.worker.multiprocessing-method": "forkserver",
 }
 # imported by each local worker as it starts (dask_setup): the run's modules load
 # before the first task, not inside it
@@ -65,6 +68,33 @@ def distributed():
     return dd
 
 
+def start_fork_server() -> None:
+    """Start multiprocessing's fork server, importing Dask and the run's modules
+    (worker.RUN_MODULES) in a process of its own while this one goes on. A
+    local cluster's nannies fork their workers from it (LOCAL_CONFIG): each is
+    up as soon as the scheduler asks for it, instead of a fresh Python
+    importing all that then (1.8-2.2 s of the start-up); one that exits skips
+    the interpreter's teardown. SIGINT is ignored in it and so in every worker
+    (a disposition kept across exec and fork): a terminal's Ctrl-C, sent to
+    the whole process group, reaches only this process, which stops the
+    cluster itself."""
+    import multiprocessing
+    from multiprocessing import forkserver
+
+    from visform.apps.sweep.worker import RUN_MODULES
+
+    if importlib.util.find_spec("distributed") is None:
+        distributed()                                   # the one-line error
+    multiprocessing.get_context("forkserver").set_forkserver_preload(["distributed", *RUN_MODULES])
+    main = threading.current_thread() is threading.main_thread()     # where signal.signal works
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        forkserver.ensure_running()
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, handler)
+
+
 def default_workers() -> int:
     """One worker per core this process may use (cgroup and affinity limits included)."""
     from dask.system import CPU_COUNT
@@ -78,10 +108,10 @@ class Cluster:
     one from starting) and holds LOCAL_CONFIG until `close`, which closes it."""
 
     def __init__(self, workers: int | None, scheduler: str | None):
-        dd = distributed()
         self.client = self._local = self._settings = self._failed = None
         self._starting: threading.Thread | None = None
         if scheduler is not None:
+            dd = distributed()
             try:
                 self.client = dd.Client(scheduler, timeout=CONNECT_TIMEOUT_S)
             except (OSError, TimeoutError, ValueError) as exc:
@@ -89,6 +119,8 @@ class Cluster:
             n = len(self.client.scheduler_info(n_workers=-1)["workers"])
             self.description = f"{n} worker(s) at {scheduler}"
             return
+        start_fork_server()         # before this process imports Dask
+        dd = distributed()
         import dask
 
         n = workers or default_workers()
@@ -101,9 +133,8 @@ class Cluster:
 
     def _start(self, dd, n: int) -> None:
         try:
-            # SIGINT blocked in this thread, so in the cluster's event-loop thread and the worker
-            # processes it spawns: a terminal's Ctrl-C (sent to the whole process group) reaches
-            # only this process, which then stops the cluster itself
+            # SIGINT blocked in this thread, so in the cluster's event-loop thread: it is handled
+            # in the main thread (the workers ignore it: start_fork_server)
             signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
             # no dashboard; the scheduler's own HTTP server on a free loopback port
             self._local = dd.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,

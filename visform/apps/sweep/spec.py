@@ -154,6 +154,9 @@ def parse(data: dict, path: Path) -> Sweep:
     description = top.str("description", "")
     base = top.str("base")
     base_path = _base_path(base, path)
+    if not base_path.is_file():
+        raise InputError(f"{where}: base {base!r}: not a built-in scenario (visform scenarios lists them), "
+                         f"and {base_path}: no such file")
     base_data = load_toml(base_path)
     base_file, base_source = base_path.name, str(base_path)
     try:

@@ -26,6 +26,11 @@ class RunTask:
     keep: str | None      # directory for the run's own outputs (--keep-runs), else none kept
 
 
+# what _modules imports: the run's modules, which a local cluster's fork server
+# imports before it forks any worker (engine.start_fork_server)
+RUN_MODULES = ("cv2", "visform.sim.scenario", "visform.session.driver")
+
+
 def dask_setup(worker) -> None:  # noqa: ARG001
     """Dask's preload hook (``dask worker --preload visform.apps.sweep.worker``;
     local clusters preload it): a worker loads the run's modules as it starts."""
