@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+import os
 import signal
 import sys
 import threading
@@ -57,6 +58,8 @@ LOCAL_CONFIG = {
 # imported by each local worker as it starts (dask_setup): the run's modules load
 # before the first task, not inside it
 PRELOAD = "visform.apps.sweep.worker"
+# distributed.nanny.pre-spawn-environ's thread pools: one thread unless the environment says
+DASK_THREAD_POOLS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 def distributed():
@@ -77,7 +80,7 @@ def start_fork_server() -> None:
     the interpreter's teardown. SIGINT is ignored in it and so in every worker
     (a disposition kept across exec and fork): a terminal's Ctrl-C, sent to
     the whole process group, reaches only this process, which stops the
-    cluster itself."""
+    cluster itself. Called again: nothing (the server is running)."""
     import multiprocessing
     from multiprocessing import forkserver
 
@@ -85,6 +88,8 @@ def start_fork_server() -> None:
 
     if importlib.util.find_spec("distributed") is None:
         distributed()                                   # the one-line error
+    for name in DASK_THREAD_POOLS:       # as a nanny sets them for a worker it spawns (and in this
+        os.environ.setdefault(name, "1")    # process), before the server loads numpy
     multiprocessing.get_context("forkserver").set_forkserver_preload(["distributed", *RUN_MODULES])
     main = threading.current_thread() is threading.main_thread()     # where signal.signal works
     handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
@@ -104,8 +109,10 @@ def default_workers() -> int:
 
 class Cluster:
     """A Dask client and what it runs on. A local cluster of its own starts in
-    a thread of its own (`wait` waits for its workers, and raises what stopped
-    one from starting) and holds LOCAL_CONFIG until `close`, which closes it."""
+    a thread of its own, its workers forked from the fork server
+    (start_fork_server, called first if it was not), `wait` waits for them
+    (and raises what stopped one from starting); it holds LOCAL_CONFIG until
+    `close`, which closes it."""
 
     def __init__(self, workers: int | None, scheduler: str | None):
         self.client = self._local = self._settings = self._failed = None
