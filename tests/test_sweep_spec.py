@@ -190,6 +190,14 @@ def test_bad_sweep_files_exit_2_before_any_cluster(tmp_path, capsys, no_cluster,
     assert not (tmp_path / "out").exists()
 
 
+def test_unwritable_out_exits_2_before_any_cluster(tmp_path, capsys, no_cluster):
+    path = _write(tmp_path, 'base = "paper-sim1"\n[grid]\n"controller.a" = [40.0]\n')
+    (tmp_path / "file").write_text("")
+    assert main(["sweep", str(path), "--out", str(tmp_path / "file" / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--out " in err and "cannot write there" in err, err
+
+
 def test_list_and_missing_dask(capsys, monkeypatch):
     assert main(["sweep", "--list"]) == 0
     assert "latency-noise" in capsys.readouterr().out

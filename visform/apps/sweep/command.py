@@ -22,19 +22,19 @@ def sweep_command(args) -> int:
         return 0
     if args.sweep is None:
         raise InputError("visform sweep: give a sweep file or a built-in name (visform sweep --list)")
-    # the sweep file read and every run validated before anything starts: bad input
-    # costs no worker
+    # the sweep file read, every run validated and --out checked before anything starts:
+    # bad input costs no worker
     sweep = spec.load(args.sweep)
     out = Path(args.out) if args.out else Path("sweeps") / sweep.name
+    from visform.session.driver import check_writable
+
+    check_writable(out)
     from visform.apps.sweep import engine
 
     if args.scheduler is None:
         # a local cluster's workers boot (the fork server's imports) while this process
-        # checks --out, imports Dask and starts the scheduler
+        # imports Dask and starts the scheduler
         engine.start_fork_server()
-    from visform.session.driver import check_writable
-
-    check_writable(out)
     cluster = engine.Cluster(args.workers, args.scheduler)
     closing = loading = None
     try:
