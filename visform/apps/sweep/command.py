@@ -36,14 +36,14 @@ def sweep_command(args) -> int:
         # imports Dask and starts the scheduler
         engine.start_fork_server()
     cluster = engine.Cluster(args.workers, args.scheduler)
-    closing = loading = None
+    # the figures' modules (matplotlib, 0.8 s) load beside the runs once the first rows are
+    # in, not after the last (nor beside the first run, whose row the start-up waits for)
+    loading = threading.Thread(target=importlib.import_module, args=("visform.apps.sweep.figures",),
+                               name="visform-sweep-figures", daemon=True)
+    closing = None
     try:
-        cluster.wait()
-        # the figures' modules (matplotlib, 0.8 s) load beside the runs, not after them
-        loading = threading.Thread(target=importlib.import_module, args=("visform.apps.sweep.figures",),
-                                   name="visform-sweep-figures", daemon=True)
-        loading.start()
-        outcome = engine.execute(sweep, out, cluster=cluster, keep_runs=args.keep_runs)
+        outcome = engine.execute(sweep, out, cluster=cluster, keep_runs=args.keep_runs,
+                                 first_rows=loading.start)
         # the workers stop while the figures are drawn
         closing = threading.Thread(target=cluster.close, name="visform-sweep-close")
         closing.start()
@@ -56,8 +56,7 @@ def sweep_command(args) -> int:
             sys.stderr.write("visform: interrupted; results.csv holds every finished run, "
                              "rerun the same command to resume\n")
             return 130
-        loading.join()
-        from visform.apps.sweep import figures
+        from visform.apps.sweep import figures      # (or waits for the loading thread's import)
 
         written = figures.write_all(sweep, out)
         print(f"results in {out}/results.csv; " + ", ".join(p.name for p in written))
@@ -67,7 +66,7 @@ def sweep_command(args) -> int:
             cluster.close()
         else:
             closing.join()
-        if loading is not None:
+        if loading.ident is not None:
             loading.join()
         # every file is written and closed: the interpreter's last collections would only walk
         # Dask's and matplotlib's objects (0.3-0.6 s at exit)

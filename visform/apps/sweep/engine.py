@@ -22,7 +22,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator
 
 from visform.apps.sweep.worker import RunTask, run_task
 from visform.common.errors import InputError
@@ -200,10 +200,11 @@ class Outcome:
 
 def execute(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler: str | None = None,
             cluster: Cluster | None = None, keep_runs: bool = False,
-            progress: bool | None = None) -> Outcome:
+            progress: bool | None = None, first_rows: Callable[[], None] | None = None) -> Outcome:
     """Run every run of `sweep` not yet in ``out/results.csv`` on `cluster`
     (left open), else on a cluster of `workers` or at `scheduler` made and
-    closed here. Ctrl-C (or SIGTERM) cancels what is still running; the table
+    closed here; `first_rows` is called once the first runs that finish are in
+    the table. Ctrl-C (or SIGTERM) cancels what is still running; the table
     keeps what finished."""
     from tqdm import tqdm
 
@@ -239,6 +240,8 @@ def execute(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler: s
                             result = {"status": "lost", "error": f"{type(exc).__name__}: {exc}"}
                         table.record(futures[fut], result)
                     table.write()
+                    if ran == 0 and first_rows is not None:
+                        first_rows()
                     ran += len(batch)
                     bar.update(len(batch))
             except KeyboardInterrupt:
