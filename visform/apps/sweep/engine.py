@@ -12,7 +12,9 @@ a worker that dies has its task run again by the scheduler (up to
 
 from __future__ import annotations
 
+import importlib.util
 import logging
+import os
 import signal
 import sys
 import threading
@@ -20,7 +22,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator
 
 from visform.apps.sweep.worker import RunTask, run_task
 from visform.common.errors import InputError
@@ -50,10 +52,14 @@ LOCAL_CONFIG = {
     "distributed.admin.tick.interval": "1s",
     "distributed.admin.system-monitor.interval": "5s",
     "distributed.worker.memory.monitor-interval": "1s",
+    # workers forked from multiprocessing's fork server (start_fork_server), not spawned
+    "distributed.worker.multiprocessing-method": "forkserver",
 }
 # imported by each local worker as it starts (dask_setup): the run's modules load
 # before the first task, not inside it
 PRELOAD = "visform.apps.sweep.worker"
+# distributed.nanny.pre-spawn-environ's thread pools: one thread unless the environment says
+DASK_THREAD_POOLS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 def distributed():
@@ -65,6 +71,35 @@ def distributed():
     return dd
 
 
+def start_fork_server() -> None:
+    """Start multiprocessing's fork server, importing Dask and the run's modules
+    (worker.RUN_MODULES) in a process of its own while this one goes on. A
+    local cluster's nannies fork their workers from it (LOCAL_CONFIG): each is
+    up as soon as the scheduler asks for it, instead of a fresh Python
+    importing all that then (1.8-2.2 s of the start-up); one that exits skips
+    the interpreter's teardown. SIGINT is ignored in it and so in every worker
+    (a disposition kept across exec and fork): a terminal's Ctrl-C, sent to
+    the whole process group, reaches only this process, which stops the
+    cluster itself. Called again: nothing (the server is running)."""
+    import multiprocessing
+    from multiprocessing import forkserver
+
+    from visform.apps.sweep.worker import RUN_MODULES
+
+    if importlib.util.find_spec("distributed") is None:
+        distributed()                                   # the one-line error
+    for name in DASK_THREAD_POOLS:       # as a nanny sets them for a worker it spawns (and in this
+        os.environ.setdefault(name, "1")    # process), before the server loads numpy
+    multiprocessing.get_context("forkserver").set_forkserver_preload(["distributed", *RUN_MODULES])
+    main = threading.current_thread() is threading.main_thread()     # where signal.signal works
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        forkserver.ensure_running()
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, handler)
+
+
 def default_workers() -> int:
     """One worker per core this process may use (cgroup and affinity limits included)."""
     from dask.system import CPU_COUNT
@@ -74,14 +109,16 @@ def default_workers() -> int:
 
 class Cluster:
     """A Dask client and what it runs on. A local cluster of its own starts in
-    a thread of its own (`wait` waits for its workers, and raises what stopped
-    one from starting) and holds LOCAL_CONFIG until `close`, which closes it."""
+    a thread of its own, its workers forked from the fork server
+    (start_fork_server, called first if it was not), `wait` waits for them
+    (and raises what stopped one from starting); it holds LOCAL_CONFIG until
+    `close`, which closes it."""
 
     def __init__(self, workers: int | None, scheduler: str | None):
-        dd = distributed()
         self.client = self._local = self._settings = self._failed = None
         self._starting: threading.Thread | None = None
         if scheduler is not None:
+            dd = distributed()
             try:
                 self.client = dd.Client(scheduler, timeout=CONNECT_TIMEOUT_S)
             except (OSError, TimeoutError, ValueError) as exc:
@@ -89,6 +126,8 @@ class Cluster:
             n = len(self.client.scheduler_info(n_workers=-1)["workers"])
             self.description = f"{n} worker(s) at {scheduler}"
             return
+        start_fork_server()         # before this process imports Dask
+        dd = distributed()
         import dask
 
         n = workers or default_workers()
@@ -101,9 +140,8 @@ class Cluster:
 
     def _start(self, dd, n: int) -> None:
         try:
-            # SIGINT blocked in this thread, so in the cluster's event-loop thread and the worker
-            # processes it spawns: a terminal's Ctrl-C (sent to the whole process group) reaches
-            # only this process, which then stops the cluster itself
+            # SIGINT blocked in this thread, so in the cluster's event-loop thread: it is handled
+            # in the main thread (the workers ignore it: start_fork_server)
             signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
             # no dashboard; the scheduler's own HTTP server on a free loopback port
             self._local = dd.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
@@ -162,10 +200,11 @@ class Outcome:
 
 def execute(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler: str | None = None,
             cluster: Cluster | None = None, keep_runs: bool = False,
-            progress: bool | None = None) -> Outcome:
+            progress: bool | None = None, first_rows: Callable[[], None] | None = None) -> Outcome:
     """Run every run of `sweep` not yet in ``out/results.csv`` on `cluster`
     (left open), else on a cluster of `workers` or at `scheduler` made and
-    closed here. Ctrl-C (or SIGTERM) cancels what is still running; the table
+    closed here; `first_rows` is called once the first runs that finish are in
+    the table. Ctrl-C (or SIGTERM) cancels what is still running; the table
     keeps what finished."""
     from tqdm import tqdm
 
@@ -201,6 +240,8 @@ def execute(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler: s
                             result = {"status": "lost", "error": f"{type(exc).__name__}: {exc}"}
                         table.record(futures[fut], result)
                     table.write()
+                    if ran == 0 and first_rows is not None:
+                        first_rows()
                     ran += len(batch)
                     bar.update(len(batch))
             except KeyboardInterrupt:
