@@ -49,7 +49,7 @@ from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
 
-from visform.common.errors import InputError
+from visform.common.errors import InputError, check_writable
 from visform.formation.plan import FormationPlan, SlotAssignment
 from visform.io.background_frames import BackgroundFrames
 from visform.io.live_camera import LiveCamera
@@ -57,7 +57,7 @@ from visform.io.robot_link import VERSION, VERSION_KEYED, RobotLink, read_key
 from visform.io.runlog import TIMING_COLUMNS, RunLog
 from visform.io.sources import VideoFile, open_source
 from visform.report.overlay import open_writer
-from visform.session.driver import RunHooks, RunResult, check_steps, check_writable, drive, error_summary
+from visform.session.driver import RunHooks, RunResult, check_steps, drive, error_summary
 from visform.session.resolver import resolve
 from visform.session.track import PoseStream
 from visform.sim import scenario as scenario_mod

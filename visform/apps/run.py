@@ -9,8 +9,8 @@ from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
 
-from visform.common.errors import InputError
-from visform.session.driver import RunHooks, check_writable, error_summary, run
+from visform.common.errors import InputError, check_writable
+from visform.session.driver import RunHooks, error_summary, run
 from visform.sim import scenario as scenario_mod
 from visform.sim.loop import Probes
 

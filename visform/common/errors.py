@@ -1,4 +1,7 @@
-"""Errors that the command line reports as one line and exit status 2."""
+"""Errors that the command line reports as one line and exit status 2, and
+the output-folder check that raises one before any work starts."""
+
+from pathlib import Path
 
 
 class InputError(Exception):
@@ -18,3 +21,14 @@ class InputError(Exception):
         if p and text.startswith(p) and text[len(p):len(p) + 1] in (" ", ":"):
             return "--" + p.replace("_", "-") + text[len(p):]
         return text
+
+
+def check_writable(out: Path, parameter: str = "out") -> None:
+    """InputError naming `parameter` when `out` cannot be made or written."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".visform-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise InputError(f"{parameter} {out}: cannot write there: {exc.strerror or exc}", parameter) from None

@@ -169,17 +169,6 @@ def run(s: Scenario, out: str | Path, video: bool = True, record: str | None = N
     return drive(s, loop, out, hooks, progress, figures)
 
 
-def check_writable(out: Path, parameter: str = "out") -> None:
-    """InputError naming `parameter` when `out` cannot be made or written."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".visform-write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        raise InputError(f"{parameter} {out}: cannot write there: {exc.strerror or exc}", parameter) from None
-
-
 def write_summary(out: Path, summary: dict) -> None:
     """`out`/summary.json, replaced whole (never half written)."""
     tmp = out / "summary.json.tmp"

@@ -9,7 +9,7 @@ import sys
 import threading
 from pathlib import Path
 
-from visform.common.errors import InputError
+from visform.common.errors import InputError, check_writable
 
 
 def sweep_command(args) -> int:
@@ -26,8 +26,6 @@ def sweep_command(args) -> int:
     # bad input costs no worker
     sweep = spec.load(args.sweep)
     out = Path(args.out) if args.out else Path("sweeps") / sweep.name
-    from visform.session.driver import check_writable
-
     check_writable(out)
     from visform.apps.sweep import engine
 
