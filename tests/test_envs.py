@@ -373,7 +373,7 @@ def test_parallel_observations_are_each_robots_view():
     env = FormationParallelEnv("paper-sim1", duration=0.2)
     obs, infos = env.reset(seed=0)
     assert env.agents == ["robot_1", "robot_2", "robot_3"] and set(infos) == set(env.agents)
-    whole = env.env._observation(env.env._last)
+    whole, _ = env.env._observation(env.env._last)
     pose, desired = whole["pose"], whole["desired"]
     o2 = obs["robot_2"]
     assert o2.shape == (16,)

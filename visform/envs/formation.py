@@ -139,6 +139,11 @@ class FormationEnv(gym.Env):
             obs["frame"] = spaces.Box(0, 255, (h, w, 3), np.uint8)
         self.observation_space = spaces.Dict(obs)
         self._all_known = np.ones(n, np.int8)
+        # this step's pose and rates, side by side in one block kept for the env: one finiteness
+        # test covers both, and the observation gets a copy of each (numpy's cheapest fresh array)
+        self._measured = np.empty(5 * n)
+        self._pose, self._rates = self._measured[:3 * n].reshape(n, 3), self._measured[3 * n:].reshape(n, 2)
+        self._speed, self._turn_rate = self._rates[:, 0], self._rates[:, 1]
         self._loop: ClosedLoop | None = None
         self._last: Observed | None = None      # the latest observation (render draws it)
         self._top_view: Renderer | None = None
@@ -180,10 +185,10 @@ class FormationEnv(gym.Env):
         self._last_norm = 0.0
         self._done = False
         o = self._last = self._loop.observe()
-        norm = self._error_norm(o)
+        obs, norm = self._observation(o)
         self._tol = self.tolerance if self.tolerance is not None else 0.01 * norm
         self._held_since = o.t if norm < self._tol else None
-        return self._observation(o), self._info(o, norm)
+        return obs, self._info(o, norm)
 
     def step(self, action):
         if self._closed:
@@ -192,7 +197,7 @@ class FormationEnv(gym.Env):
             raise ResetNeeded("FormationEnv.step: call reset() first (the episode has ended)")
         loop, r = self._loop, self.reward_spec
         o = loop.observe()
-        a = np.array(action, dtype=np.float64)      # its own: a caller may reuse its action array
+        a = np.array(action, np.float64)      # its own: a caller may reuse its action array
         if a.shape != self.action_space.shape:
             raise ValueError(f"FormationEnv.step: action of shape {a.shape}, expected {self.action_space.shape}")
         if self.action_mode == "reference":
@@ -207,7 +212,7 @@ class FormationEnv(gym.Env):
         self._guard_seen, self._filtered_seen = counted, filtered
 
         nxt = self._last = loop.observe()
-        norm = self._error_norm(nxt)
+        obs, norm = self._observation(nxt)
         reward = -(r.error * norm + r.intervention * interventions)
         if r.voltage:
             u = rec.voltages / self.scenario.controller.u_max
@@ -218,11 +223,12 @@ class FormationEnv(gym.Env):
             self._held_since = None
         terminated = self._held_since is not None and nxt.t - self._held_since >= self.hold - 1e-9
         truncated = loop.k >= self.steps and not terminated
-        info = self._info(nxt, norm, voltages=rec.voltages, interventions=interventions)
+        info = self._info(nxt, norm)
+        info["voltages"], info["interventions"] = rec.voltages, interventions
         if terminated or truncated:
             self._done = True
             info["report"] = self._end_episode()
-        return self._observation(nxt), float(reward), bool(terminated), bool(truncated), info
+        return obs, float(reward), bool(terminated), bool(truncated), info
 
     def render(self):
         """The camera frame (RGB) with the estimates, the desired formation and
@@ -248,45 +254,44 @@ class FormationEnv(gym.Env):
             return None
         return finish(self.run_scenario, loop, self._out, time.perf_counter() - self._wall0, figures=False)
 
-    def _error_norm(self, o: Observed) -> float:
-        """|y~|; while a robot is unknown, the last known norm (0 before any)."""
-        norm = math.sqrt(o.error.dot(o.error))
-        if math.isfinite(norm):
-            self._last_norm = norm
-        return self._last_norm
-
-    def _observation(self, o: Observed) -> dict:
-        """The observation's arrays, views of one block of their own made for
-        this step (what a step returned never changes afterwards; a user's
-        changes to it never reach the loop): one copy a step, one finiteness
-        test over pose, rates and error."""
-        m, n = o.measurement, self.scenario.n
-        block = np.empty(11 * n)
-        measured = block[:7 * n]                       # pose, rates, error
-        pose, rates, error = block[:3 * n].reshape(n, 3), block[3 * n:5 * n].reshape(n, 2), block[5 * n:7 * n]
-        desired = block[7 * n:].reshape(2, n, 2)       # xi_d, xi_d'
-        pose[...] = m.pose
-        rates[:, 0], rates[:, 1] = m.speed, m.turn_rate
-        error[...] = o.error
-        desired[0], desired[1] = o.desired
-        if math.isfinite(measured.dot(measured)):
+    def _observation(self, o: Observed) -> tuple[dict, float]:
+        """The observation and the error norm |y~| (while a robot is unknown,
+        the last known norm; 0 before any). Every array is this step's own (a
+        copy: what a step returned never changes afterwards, and a user's
+        changes to it never reach the loop); unknown entries of pose, rates
+        and error are 0, with their `known` flag 0."""
+        m, b = o.measurement, self._measured
+        self._pose[...] = m.pose
+        self._speed[...] = m.speed
+        self._turn_rate[...] = m.turn_rate
+        pose, rates, error = self._pose.copy(), self._rates.copy(), o.error.copy()
+        norm2 = error.dot(error)
+        if math.isfinite(b.dot(b) + norm2):
             known = self._all_known.copy()
+            self._last_norm = math.sqrt(norm2)
         else:
             known = np.isfinite(pose).all(axis=1).astype(np.int8)
-            measured[~np.isfinite(measured)] = 0.0     # unknown: 0, with its `known` flag 0
-        obs = {"pose": pose, "rates": rates, "known": known, "desired": desired[0],
-               "desired_velocity": desired[1], "error": error}
+            if math.isfinite(norm2):
+                self._last_norm = math.sqrt(norm2)
+            for a in (pose, rates, error):
+                a[~np.isfinite(a)] = 0.0
+        xi_d, xi_d_dot = o.desired
+        obs = {"pose": pose, "rates": rates, "known": known, "desired": xi_d.copy(),
+               "desired_velocity": xi_d_dot.copy(), "error": error}
         if self.observe_frame:
             obs["frame"] = np.ascontiguousarray(self._frame(o)[..., ::-1])
-        return obs
+        return obs, self._last_norm
 
-    def _info(self, o: Observed, norm: float, **step) -> dict:
+    def _info(self, o: Observed, norm: float) -> dict:
         # copies: infos are kept, compared and stored by their users, and some of the
         # measurement's arrays are the sensing's own state (filters, Jacobians)
-        m = {k: None if v is None else v.copy() for k, v in vars(o.measurement).items()}
+        m = vars(o.measurement).copy()
+        for k, v in m.items():
+            if v is not None:
+                m[k] = v.copy()
         xi_d, xi_d_dot = o.desired
         return {"t": o.t, "measurement": m, "desired": (xi_d.copy(), xi_d_dot.copy()), "error_norm": norm,
-                "seed": self.run_scenario.seed, **step}
+                "seed": self.run_scenario.seed}
 
     def _frame(self, o: Observed) -> np.ndarray:
         """BGR: the frame the tracker saw last, or the top-down view of the measured poses."""
