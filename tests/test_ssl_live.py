@@ -116,6 +116,7 @@ def test_600_malformed_packets_are_dropped_and_counted_while_live_runs(tmp_path)
                        "jump": 0, "no_orientation": 0}, dropped
     assert sm["steps"] == 250 and not sm["interrupted"] and sm["live"]["ended"] is None
     assert sm["live"]["packets_received"] >= 200         # the valid ones went on being taken (50 Hz, 5 s)
+    assert sm["live"]["protocol"] == 1 and sm["live"]["session"] is None    # as every live run says: unkeyed
     assert sm["coasting_frames"] and max(sm["stopped_frames"]) == 0
 
 

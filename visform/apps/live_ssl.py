@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from visform.apps.live import close_all, drive_live
+from visform.apps.live import close_all, drive_live, protocol_of
 from visform.common.errors import InputError
 from visform.formation.plan import SlotAssignment
 from visform.io.robot_link import RobotLink, read_key
@@ -104,7 +104,7 @@ def run_live_ssl(s: Scenario, source: str, link: str, out: Path, *, calibration=
 
     def report(t0: float) -> dict:
         return {"source": source, "link": link, "t0_monotonic": t0, "startup_packets": startup_packets,
-                "packets_received": rx.packets}
+                **protocol_of(robots), "packets_received": rx.packets}
 
     return drive_live(s, out, sensing, robots, SlotAssignment(s.formation), last=lambda: sensing.last,
                       end_reason=end_reason, report=report)
