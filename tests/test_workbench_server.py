@@ -122,8 +122,12 @@ def test_a_post_needs_a_length_and_a_small_body(bench):
     with socket.create_connection((host, int(port)), timeout=5) as s:
         s.sendall(b"POST /api/change HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")
         assert s.recv(64).startswith(b"HTTP/1.0 411")
-    code, _ = request(url, "POST", "/api/change", b"x" * (2 << 20), {"X-Visform-Token": wb.token})
-    assert code == 413
+    # refused from its Content-Length alone, before a byte of it is read (a client
+    # still sending the body then meets a closed socket: so only the headers go)
+    with socket.create_connection((host, int(port)), timeout=5) as s:
+        s.sendall(b"POST /api/change HTTP/1.0\r\nHost: 127.0.0.1\r\nX-Visform-Token: " + wb.token.encode()
+                  + b"\r\nContent-Length: %d\r\n\r\n" % (2 << 20))
+        assert s.recv(64).startswith(b"HTTP/1.0 413")
 
 
 @pytest.mark.parametrize("text, path", [("a/b", True), ("..", True), ("x..y", True), ("C:", True),
